@@ -1,0 +1,18 @@
+//! skinrig — acquisition controller for projector–camera rigs that measure light scattering in skin.
+//!
+//! Layers (one folder each; the math layers `pattern`, `separate`, `sim` never touch a device,
+//! a window or an async runtime):
+//! - [`pattern`]: pattern definitions, shipped sets and exact rasterisation;
+//! - [`separate`]: streaming direct/global separation estimators and QA maps;
+//! - [`sim`]: the simulated scene, projector optics and camera sensor;
+//! - [`rig`]: device traits (`Projector`, `Camera`), backends and the capture loop;
+//! - [`session`]: config, capture plan, session store, manifest;
+//! - [`io`]: image readers and writers, atomic files.
+
+pub mod image;
+pub mod io;
+pub mod pattern;
+pub mod rig;
+pub mod separate;
+pub mod session;
+pub mod sim;
