@@ -1,1 +1,1097 @@
-//! placeholder
+//! Streaming direct/global separation (Nayar et al. 2006) with a projector black level, a
+//! bias-corrected estimator, an N-phase sinusoid estimator, masks and QA maps.
+//!
+//! Frames are folded in one at a time with [`Separator::push`]; [`Separator::finish`] solves
+//! every pixel. The math and its trade-offs are in `docs/separation.md`. Pure math: no I/O.
+//!
+//! Order of work inside a push: the dark frame is never subtracted per frame. Max, min and the
+//! sinusoid sums are all linear in a per-pixel constant (max(f − d) = max(f) − d), so the dark
+//! frame is subtracted once in `finish`, which keeps a frame's fold to a single read.
+
+mod error;
+mod kernel;
+mod settings;
+mod solve;
+#[cfg(test)]
+mod testgen;
+#[cfg(test)]
+mod tests;
+
+use std::f64::consts::TAU;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::image::{Image, Mask};
+
+pub use error::SeparateError;
+pub use kernel::{fold_max_min, fold_max_min_batch};
+pub use settings::{BlackLevel, ClassifySettings, EstimatorKind, NoiseModel, SeparationSettings};
+
+use kernel::{all_finite, fold_checked, max_sample, rows_per_task, Spans};
+use solve::{classify, sinusoid_solve, ClassifyParams, TwoByTwo};
+
+/// Two frames' lit fractions closer than this are the same α (they are usually written as
+/// decimal fractions in a pattern file).
+const LIT_FRACTION_TOLERANCE: f64 = 1e-9;
+
+/// Tolerance on sinusoid phase spacing, in radians.
+const PHASE_TOLERANCE_RAD: f64 = 1e-6;
+
+/// Estimated black levels in [−this, 0) are noise around b = 0 and are clamped to 0; lower
+/// ones mean the frames are wrong.
+const BLACK_LEVEL_NEGATIVE_SLACK: f64 = 0.01;
+
+/// What a pushed frame shows.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub enum FrameRole {
+    /// A binary high-frequency pattern (checkerboard, stripes) with `lit_fraction` = α of
+    /// Nayar's model, for `max-min` and `classify`.
+    HighFrequency { lit_fraction: f64 },
+    /// One of `phases` equally spaced sinusoid phases; the pattern is `½(1 + cos(φ − phase))`.
+    Sinusoid { phase_rad: f64, phases: usize },
+    /// Every projector pixel lit.
+    White,
+    /// Every projector pixel at its black level.
+    Black,
+}
+
+impl FrameRole {
+    fn describe(&self) -> String {
+        match self {
+            Self::HighFrequency { lit_fraction } => {
+                format!("high-frequency (lit fraction {lit_fraction})")
+            }
+            Self::Sinusoid { phase_rad, phases } => {
+                format!("sinusoid (phase {phase_rad} rad of {phases})")
+            }
+            Self::White => "white".to_string(),
+            Self::Black => "black".to_string(),
+        }
+    }
+}
+
+/// Where the black level of a [`Separation`] came from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub enum BlackLevelSource {
+    /// From the settings.
+    Given,
+    /// Median of black/white over `samples` foreground pixel-channels; `clamped_from` holds the
+    /// raw estimate when a slightly negative one was clamped to 0.
+    FromWhiteBlack {
+        samples: usize,
+        clamped_from: Option<f64>,
+    },
+}
+
+/// Per-pixel quality maps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QaMaps {
+    /// `(L+ + L−)/((1+b)·W) − 1` per pixel and channel, when a white frame was pushed: it
+    /// should be 0 everywhere and tests b, camera linearity and synchronisation at once.
+    /// 0 on masked pixels.
+    pub closure: Option<Image>,
+    /// Pixels where any frame reached `saturation_dn` in any channel (before dark subtraction).
+    pub saturation: Mask,
+    /// Pixels whose white level is below the background threshold.
+    pub background: Mask,
+    /// The estimated lit level L+ (dark-subtracted); 0 on masked pixels.
+    pub l_plus: Image,
+    /// The estimated unlit level L− (dark-subtracted); 0 on masked pixels.
+    pub l_minus: Image,
+}
+
+/// Counts and summary numbers of a separation (written to `separation.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeparationStats {
+    /// The estimator that produced the maps.
+    pub estimator: EstimatorKind,
+    /// High-frequency or sinusoid frames folded in.
+    pub pattern_frames: usize,
+    /// Whether a white frame was pushed.
+    pub white_frame: bool,
+    /// Whether a black frame was pushed.
+    pub black_frame: bool,
+    /// Whether a dark frame was set.
+    pub dark_frame: bool,
+    /// α of the high-frequency frames (none for sinusoid).
+    pub lit_fraction: Option<f64>,
+    /// Pixels per frame (width × height).
+    pub pixels: usize,
+    /// Pixels neither background nor saturated: the ones solved.
+    pub foreground_pixels: usize,
+    /// Pixels masked as background.
+    pub background_pixels: usize,
+    /// Pixels masked as saturated.
+    pub saturated_pixels: usize,
+    /// Whether background was masked at all (it needs a white frame).
+    pub background_masked: bool,
+    /// Why something was not done (e.g. "no white frame: background not masked, no closure
+    /// check").
+    pub notes: Vec<String>,
+    /// Median of |closure| over foreground pixel-channels.
+    pub closure_median_abs: Option<f64>,
+    /// 95th percentile of |closure| over foreground pixel-channels.
+    pub closure_p95_abs: Option<f64>,
+    /// Foreground pixel-channels that entered the closure statistics.
+    pub closure_samples: usize,
+    /// `classify`: fraction of foreground samples used in a class mean (the rest were
+    /// ambiguous or rejected as partially lit / outliers).
+    pub classify_used_fraction: Option<f64>,
+    /// Bytes held for pattern frames (`classify` keeps N frames; the others none).
+    pub frame_memory_bytes: usize,
+}
+
+/// The result of [`Separator::finish`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Separation {
+    /// Direct (shallow) component, dark-subtracted, 0 on masked pixels.
+    pub direct: Image,
+    /// Global (deep) component, dark-subtracted, 0 on masked pixels.
+    pub global: Image,
+    /// The black level b used.
+    pub black_level: f64,
+    /// Whether b was given or measured.
+    pub black_level_source: BlackLevelSource,
+    /// The estimator used.
+    pub estimator: EstimatorKind,
+    /// Per-pixel quality maps and masks.
+    pub qa: QaMaps,
+    /// Counts and closure statistics.
+    pub stats: SeparationStats,
+}
+
+/// Running state of the pattern frames.
+#[derive(Debug)]
+enum Accum {
+    /// `max-min` and `classify` (which also keeps the frames).
+    MaxMin {
+        max: Vec<f32>,
+        min: Vec<f32>,
+        frames: Vec<Vec<f32>>,
+        count: usize,
+    },
+    Sinusoid {
+        sum: Vec<f64>,
+        sum_cos: Vec<f64>,
+        sum_sin: Vec<f64>,
+        /// Σcos θ and Σsin θ over the frames, for the dark-frame term.
+        phase_cos: f64,
+        phase_sin: f64,
+        phases_rad: Vec<f64>,
+        phases: usize,
+    },
+}
+
+/// A streaming direct/global separator for frames of one shape.
+///
+/// Push the white and black frames first when there are any: the background they reveal is then
+/// skipped by every later fold. Memory: the max/min (or sinusoid sums) state, the white and
+/// black frames, plus N frames for `classify`.
+#[derive(Debug)]
+pub struct Separator {
+    width: usize,
+    height: usize,
+    channels: usize,
+    settings: SeparationSettings,
+    dark: Option<Vec<f32>>,
+    white: Option<(String, Vec<f32>)>,
+    black: Option<(String, Vec<f32>)>,
+    /// From the white frame, one flag per pixel.
+    background: Option<Vec<bool>>,
+    /// From white, black and sinusoid frames (max-min frames get it from the max in `finish`).
+    saturated: Vec<bool>,
+    spans: Spans,
+    accum: Option<Accum>,
+    /// α of the run and the label of the frame that set it.
+    lit_fraction: Option<(f64, String)>,
+    poisoned: Option<String>,
+    frames_pushed: usize,
+}
+
+impl Separator {
+    /// A separator for `width`×`height` frames of `channels` channels; the settings are
+    /// validated here.
+    pub fn new(
+        width: usize,
+        height: usize,
+        channels: usize,
+        settings: SeparationSettings,
+    ) -> Result<Self, SeparateError> {
+        if width == 0 || height == 0 || channels == 0 {
+            return Err(SeparateError::EmptyShape {
+                width,
+                height,
+                channels,
+            });
+        }
+        settings.validate()?;
+        Ok(Self {
+            width,
+            height,
+            channels,
+            settings,
+            dark: None,
+            white: None,
+            black: None,
+            background: None,
+            saturated: vec![false; width * height],
+            spans: Spans::full(width, height),
+            accum: None,
+            lit_fraction: None,
+            poisoned: None,
+            frames_pushed: 0,
+        })
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &SeparationSettings {
+        &self.settings
+    }
+
+    /// Frames pushed so far (all roles).
+    pub fn frames_pushed(&self) -> usize {
+        self.frames_pushed
+    }
+
+    /// Pixels that later folds still visit (all of them until a white frame masks background).
+    pub fn active_pixels(&self) -> usize {
+        self.spans.active_pixels()
+    }
+
+    /// Sets the camera dark frame (projector off or lens capped), subtracted from every frame.
+    /// It must come before the first frame.
+    pub fn set_dark(&mut self, dark: &Image) -> Result<(), SeparateError> {
+        let label = "dark";
+        self.check_usable()?;
+        self.check_shape(dark, label)?;
+        if self.dark.is_some() {
+            return Err(SeparateError::DuplicateDark {
+                label: label.to_string(),
+            });
+        }
+        if self.frames_pushed > 0 {
+            return Err(SeparateError::DarkAfterFrames {
+                label: label.to_string(),
+                frames: self.frames_pushed,
+            });
+        }
+        self.check_finite(dark.data(), &Spans::full(self.width, self.height), label)?;
+        self.dark = Some(dark.data().to_vec());
+        Ok(())
+    }
+
+    /// Folds one frame in. `label` (a file or frame name) is used in error messages.
+    ///
+    /// Shape, role and α errors leave the separator unchanged. A NaN/∞ sample in a visited
+    /// pixel of a pattern frame is found during the single-pass fold, after part of the frame
+    /// was folded: the separator is then unusable (later calls return `Poisoned`).
+    pub fn push(
+        &mut self,
+        frame: &Image,
+        role: FrameRole,
+        label: &str,
+    ) -> Result<(), SeparateError> {
+        self.check_usable()?;
+        self.check_shape(frame, label)?;
+        match role {
+            FrameRole::White => self.push_white(frame, label)?,
+            FrameRole::Black => self.push_black(frame, label)?,
+            FrameRole::HighFrequency { lit_fraction } => {
+                self.push_high_frequency(frame, role, lit_fraction, label)?
+            }
+            FrameRole::Sinusoid { phase_rad, phases } => {
+                self.push_sinusoid(frame, role, phase_rad, phases, label)?
+            }
+        }
+        self.frames_pushed += 1;
+        tracing::debug!(label, role = %role.describe(), "frame folded");
+        Ok(())
+    }
+
+    fn check_usable(&self) -> Result<(), SeparateError> {
+        match &self.poisoned {
+            Some(label) => Err(SeparateError::Poisoned {
+                label: label.clone(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    fn check_shape(&self, frame: &Image, label: &str) -> Result<(), SeparateError> {
+        let (w, h, c) = frame.shape();
+        if (w, h, c) != (self.width, self.height, self.channels) {
+            return Err(SeparateError::ShapeMismatch {
+                label: label.to_string(),
+                width: self.width,
+                height: self.height,
+                channels: self.channels,
+                got_width: w,
+                got_height: h,
+                got_channels: c,
+            });
+        }
+        Ok(())
+    }
+
+    fn row_len(&self) -> usize {
+        self.width * self.channels
+    }
+
+    /// Checks the samples of the pixels in `spans` (parallel over rows).
+    fn check_finite(&self, data: &[f32], spans: &Spans, label: &str) -> Result<(), SeparateError> {
+        let row_len = self.row_len();
+        let c = self.channels;
+        let ok = data
+            .par_chunks(row_len)
+            .enumerate()
+            .with_min_len(rows_per_task(row_len))
+            .all(|(y, row)| {
+                spans
+                    .row(y)
+                    .iter()
+                    .all(|&(x0, x1)| row.get(x0 * c..x1 * c).map(all_finite).unwrap_or(true))
+            });
+        if ok {
+            Ok(())
+        } else {
+            Err(self.locate_non_finite(data, spans, label))
+        }
+    }
+
+    /// The first non-finite sample of `data` within `spans`, as an error (error path only).
+    fn locate_non_finite(&self, data: &[f32], spans: &Spans, label: &str) -> SeparateError {
+        let c = self.channels;
+        for y in 0..self.height {
+            for &(x0, x1) in spans.row(y) {
+                for x in x0..x1 {
+                    for ch in 0..c {
+                        let i = (y * self.width + x) * c + ch;
+                        if let Some(&v) = data.get(i) {
+                            if !v.is_finite() {
+                                return SeparateError::NonFiniteSample {
+                                    label: label.to_string(),
+                                    value: v,
+                                    x,
+                                    y,
+                                    c: ch,
+                                };
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // Unreachable when the caller saw a non-finite sample; keep a truthful message anyway.
+        SeparateError::NonFiniteSample {
+            label: label.to_string(),
+            value: f32::NAN,
+            x: 0,
+            y: 0,
+            c: 0,
+        }
+    }
+
+    /// Marks pixels of `data` within the current spans that reach the saturation level.
+    fn mark_saturated(&mut self, data: &[f32]) {
+        let Some(sat_dn) = self.settings.saturation_dn else {
+            return;
+        };
+        let (w, c) = (self.width, self.channels);
+        let row_len = w * c;
+        let spans = &self.spans;
+        self.saturated
+            .par_chunks_mut(w)
+            .zip(data.par_chunks(row_len))
+            .enumerate()
+            .with_min_len(rows_per_task(row_len))
+            .for_each(|(y, (sat_row, row))| {
+                for &(x0, x1) in spans.row(y) {
+                    let Some(run) = row.get(x0 * c..x1 * c) else {
+                        continue;
+                    };
+                    // Most runs hold no saturated sample: one vectorised max decides that.
+                    if max_sample(run) < sat_dn {
+                        continue;
+                    }
+                    for (px, s) in run.chunks_exact(c).zip(sat_row[x0..x1].iter_mut()) {
+                        if px.iter().any(|&v| v >= sat_dn) {
+                            *s = true;
+                        }
+                    }
+                }
+            });
+    }
+
+    /// `data − dark`, a fresh vector.
+    fn dark_subtracted(&self, data: &[f32]) -> Vec<f32> {
+        match &self.dark {
+            Some(d) => data.iter().zip(d).map(|(v, d)| v - d).collect(),
+            None => data.to_vec(),
+        }
+    }
+
+    fn push_white(&mut self, frame: &Image, label: &str) -> Result<(), SeparateError> {
+        if let Some((first, _)) = &self.white {
+            return Err(SeparateError::DuplicateFrame {
+                label: label.to_string(),
+                role: "white",
+                first_label: first.clone(),
+            });
+        }
+        self.check_finite(frame.data(), &Spans::full(self.width, self.height), label)?;
+        let white = self.dark_subtracted(frame.data());
+        let background = self.background_from_white(&white, label)?;
+        self.mark_saturated(frame.data());
+        self.spans = Spans::from_skip(self.width, self.height, &background);
+        tracing::debug!(
+            label,
+            background = background.iter().filter(|b| **b).count(),
+            "background masked from the white frame"
+        );
+        self.background = Some(background);
+        self.white = Some((label.to_string(), white));
+        Ok(())
+    }
+
+    /// Background = mean-over-channels white level below `threshold × percentile`.
+    fn background_from_white(
+        &self,
+        white: &[f32],
+        label: &str,
+    ) -> Result<Vec<bool>, SeparateError> {
+        let c = self.channels;
+        let lum: Vec<f32> = white
+            .chunks_exact(c)
+            .map(|px| px.iter().sum::<f32>() / c as f32)
+            .collect();
+        let reference = percentile(&lum, self.settings.background_percentile);
+        if reference.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+            return Err(SeparateError::NoForeground {
+                white_label: label.to_string(),
+            });
+        }
+        let threshold = (self.settings.background_threshold * f64::from(reference)) as f32;
+        Ok(lum.iter().map(|&l| l < threshold).collect())
+    }
+
+    fn push_black(&mut self, frame: &Image, label: &str) -> Result<(), SeparateError> {
+        if let Some((first, _)) = &self.black {
+            return Err(SeparateError::DuplicateFrame {
+                label: label.to_string(),
+                role: "black",
+                first_label: first.clone(),
+            });
+        }
+        self.check_finite(frame.data(), &self.spans, label)?;
+        self.mark_saturated(frame.data());
+        self.black = Some((label.to_string(), self.dark_subtracted(frame.data())));
+        Ok(())
+    }
+
+    fn role_mismatch(&self, role: FrameRole, label: &str) -> SeparateError {
+        SeparateError::RoleMismatch {
+            label: label.to_string(),
+            role: role.describe(),
+            estimator: self.settings.estimator,
+        }
+    }
+
+    fn push_high_frequency(
+        &mut self,
+        frame: &Image,
+        role: FrameRole,
+        alpha: f64,
+        label: &str,
+    ) -> Result<(), SeparateError> {
+        let estimator = self.settings.estimator;
+        if !matches!(estimator, EstimatorKind::MaxMin | EstimatorKind::Classify) {
+            return Err(self.role_mismatch(role, label));
+        }
+        if !alpha.is_finite() || alpha <= 0.0 || alpha >= 1.0 {
+            return Err(SeparateError::InvalidLitFraction {
+                label: label.to_string(),
+                value: alpha,
+            });
+        }
+        match &self.lit_fraction {
+            Some((a, first)) if (a - alpha).abs() > LIT_FRACTION_TOLERANCE => {
+                return Err(SeparateError::MixedLitFraction {
+                    label: label.to_string(),
+                    first_label: first.clone(),
+                    expected: *a,
+                    got: alpha,
+                });
+            }
+            Some(_) => {}
+            None => self.lit_fraction = Some((alpha, label.to_string())),
+        }
+        let n = self.width * self.height * self.channels;
+        let accum = self.accum.get_or_insert_with(|| Accum::MaxMin {
+            max: vec![f32::NEG_INFINITY; n],
+            min: vec![f32::INFINITY; n],
+            frames: Vec::new(),
+            count: 0,
+        });
+        let Accum::MaxMin {
+            max,
+            min,
+            frames,
+            count,
+        } = accum
+        else {
+            // Only max-min/classify reach here, and they only ever create MaxMin state.
+            return Err(self.role_mismatch(role, label));
+        };
+        let (row_len, c) = (self.width * self.channels, self.channels);
+        let rpt = rows_per_task(row_len);
+        let spans = &self.spans;
+        let data = frame.data();
+        let ok = max
+            .par_chunks_mut(rpt * row_len)
+            .zip(min.par_chunks_mut(rpt * row_len))
+            .enumerate()
+            .map(|(t, (mx, mn))| {
+                let mut ok = true;
+                for (r, (mxr, mnr)) in mx
+                    .chunks_mut(row_len)
+                    .zip(mn.chunks_mut(row_len))
+                    .enumerate()
+                {
+                    let y = t * rpt + r;
+                    let Some(fr) = data.get(y * row_len..(y + 1) * row_len) else {
+                        continue;
+                    };
+                    for &(x0, x1) in spans.row(y) {
+                        let (a, b) = (x0 * c, x1 * c);
+                        if let (Some(m1), Some(m2), Some(f)) =
+                            (mxr.get_mut(a..b), mnr.get_mut(a..b), fr.get(a..b))
+                        {
+                            ok &= fold_checked(m1, m2, f);
+                        }
+                    }
+                }
+                ok
+            })
+            .reduce(|| true, |a, b| a && b);
+        if !ok {
+            self.poisoned = Some(label.to_string());
+            return Err(self.locate_non_finite(data, &self.spans, label));
+        }
+        *count += 1;
+        if estimator.keeps_frames() {
+            frames.push(data.to_vec());
+        }
+        Ok(())
+    }
+
+    fn push_sinusoid(
+        &mut self,
+        frame: &Image,
+        role: FrameRole,
+        phase_rad: f64,
+        phases: usize,
+        label: &str,
+    ) -> Result<(), SeparateError> {
+        if self.settings.estimator != EstimatorKind::Sinusoid {
+            return Err(self.role_mismatch(role, label));
+        }
+        if phases < 3 {
+            return Err(SeparateError::BadPhases {
+                reason: format!(
+                    "frame `{label}` declares {phases} phases; the sinusoid estimator needs at \
+                     least 3"
+                ),
+            });
+        }
+        if !phase_rad.is_finite() {
+            return Err(SeparateError::BadPhases {
+                reason: format!("frame `{label}` has a non-finite phase {phase_rad}"),
+            });
+        }
+        let phase = phase_rad.rem_euclid(TAU);
+        if let Some(Accum::Sinusoid {
+            phases: p0,
+            phases_rad,
+            ..
+        }) = &self.accum
+        {
+            if *p0 != phases {
+                return Err(SeparateError::BadPhases {
+                    reason: format!(
+                        "frame `{label}` declares {phases} phases, earlier frames {p0}"
+                    ),
+                });
+            }
+            if phases_rad.len() >= phases {
+                return Err(SeparateError::BadPhases {
+                    reason: format!(
+                        "frame `{label}` is sinusoid frame {} of a {phases}-phase run",
+                        phases_rad.len() + 1
+                    ),
+                });
+            }
+            if let Some(dup) = phases_rad
+                .iter()
+                .find(|&&q| circular_distance(q, phase) < PHASE_TOLERANCE_RAD)
+            {
+                return Err(SeparateError::BadPhases {
+                    reason: format!(
+                        "frame `{label}` repeats phase {dup} rad (given as {phase_rad})"
+                    ),
+                });
+            }
+        }
+        let n = self.width * self.height * self.channels;
+        let accum = self.accum.get_or_insert_with(|| Accum::Sinusoid {
+            sum: vec![0.0; n],
+            sum_cos: vec![0.0; n],
+            sum_sin: vec![0.0; n],
+            phase_cos: 0.0,
+            phase_sin: 0.0,
+            phases_rad: Vec::new(),
+            phases,
+        });
+        let Accum::Sinusoid {
+            sum,
+            sum_cos,
+            sum_sin,
+            phase_cos,
+            phase_sin,
+            phases_rad,
+            ..
+        } = accum
+        else {
+            return Err(self.role_mismatch(role, label));
+        };
+        let (cos_t, sin_t) = (phase.cos(), phase.sin());
+        let (row_len, c) = (self.width * self.channels, self.channels);
+        let rpt = rows_per_task(row_len);
+        let spans = &self.spans;
+        let data = frame.data();
+        let ok = sum
+            .par_chunks_mut(rpt * row_len)
+            .zip(sum_cos.par_chunks_mut(rpt * row_len))
+            .zip(sum_sin.par_chunks_mut(rpt * row_len))
+            .enumerate()
+            .map(|(t, ((s, sc), ss))| {
+                let mut ok = true;
+                let rows = s
+                    .chunks_mut(row_len)
+                    .zip(sc.chunks_mut(row_len))
+                    .zip(ss.chunks_mut(row_len));
+                for (r, ((sr, scr), ssr)) in rows.enumerate() {
+                    let y = t * rpt + r;
+                    let Some(fr) = data.get(y * row_len..(y + 1) * row_len) else {
+                        continue;
+                    };
+                    for &(x0, x1) in spans.row(y) {
+                        let (a, b) = (x0 * c, x1 * c);
+                        let (Some(s1), Some(s2), Some(s3), Some(f)) = (
+                            sr.get_mut(a..b),
+                            scr.get_mut(a..b),
+                            ssr.get_mut(a..b),
+                            fr.get(a..b),
+                        ) else {
+                            continue;
+                        };
+                        if !all_finite(f) {
+                            ok = false;
+                            continue;
+                        }
+                        for (((s1, s2), s3), &v) in s1.iter_mut().zip(s2).zip(s3).zip(f) {
+                            let v = f64::from(v);
+                            *s1 += v;
+                            *s2 += v * cos_t;
+                            *s3 += v * sin_t;
+                        }
+                    }
+                }
+                ok
+            })
+            .reduce(|| true, |a, b| a && b);
+        if !ok {
+            self.poisoned = Some(label.to_string());
+            return Err(self.locate_non_finite(data, &self.spans, label));
+        }
+        *phase_cos += cos_t;
+        *phase_sin += sin_t;
+        phases_rad.push(phase);
+        self.mark_saturated(data);
+        Ok(())
+    }
+
+    /// The black level and where it came from.
+    fn black_level(
+        &self,
+        background: &[bool],
+        saturated: &[bool],
+    ) -> Result<(f64, BlackLevelSource), SeparateError> {
+        match self.settings.black_level {
+            BlackLevel::Given(b) => Ok((b, BlackLevelSource::Given)),
+            BlackLevel::FromWhiteBlack => {
+                let (wl, white) = self
+                    .white
+                    .as_ref()
+                    .ok_or(SeparateError::MissingWhiteBlack { missing: "white" })?;
+                let (bl, black) = self
+                    .black
+                    .as_ref()
+                    .ok_or(SeparateError::MissingWhiteBlack { missing: "black" })?;
+                let c = self.channels;
+                let mut ratios: Vec<f64> = Vec::new();
+                for (p, (wpx, kpx)) in white.chunks_exact(c).zip(black.chunks_exact(c)).enumerate()
+                {
+                    if background.get(p).copied().unwrap_or(true)
+                        || saturated.get(p).copied().unwrap_or(true)
+                    {
+                        continue;
+                    }
+                    for (&w, &k) in wpx.iter().zip(kpx) {
+                        if w > 0.0 {
+                            ratios.push(f64::from(k) / f64::from(w));
+                        }
+                    }
+                }
+                if ratios.is_empty() {
+                    return Err(SeparateError::NoForeground {
+                        white_label: wl.clone(),
+                    });
+                }
+                let samples = ratios.len();
+                let mid = samples / 2;
+                ratios.select_nth_unstable_by(mid, f64::total_cmp);
+                let b = ratios[mid];
+                if !b.is_finite() || !(-BLACK_LEVEL_NEGATIVE_SLACK..1.0).contains(&b) {
+                    return Err(SeparateError::BlackLevelOutOfRange {
+                        value: b,
+                        white_label: wl.clone(),
+                        black_label: bl.clone(),
+                    });
+                }
+                if b < 0.0 {
+                    tracing::warn!(b, "estimated black level slightly negative: clamped to 0");
+                    return Ok((
+                        0.0,
+                        BlackLevelSource::FromWhiteBlack {
+                            samples,
+                            clamped_from: Some(b),
+                        },
+                    ));
+                }
+                Ok((
+                    b,
+                    BlackLevelSource::FromWhiteBlack {
+                        samples,
+                        clamped_from: None,
+                    },
+                ))
+            }
+        }
+    }
+
+    /// Solves every pixel and builds the outputs.
+    pub fn finish(self) -> Result<Separation, SeparateError> {
+        self.check_usable()?;
+        let estimator = self.settings.estimator;
+        let Some(accum) = &self.accum else {
+            return Err(SeparateError::NoHighFrequencyFrames { estimator });
+        };
+        if let Accum::Sinusoid {
+            phases_rad, phases, ..
+        } = accum
+        {
+            check_phase_set(phases_rad, *phases)?;
+        }
+        let (w, h, c) = (self.width, self.height, self.channels);
+        let pixels = w * h;
+        let mut notes = Vec::new();
+        let background = match &self.background {
+            Some(b) => b.clone(),
+            None => {
+                notes.push("no white frame: background not masked, no closure check".to_string());
+                vec![false; pixels]
+            }
+        };
+        let mut saturated = self.saturated.clone();
+        if let (Some(sat_dn), Accum::MaxMin { max, .. }) = (self.settings.saturation_dn, accum) {
+            // The running max is of raw samples, so it answers "did any frame reach sat_dn".
+            for ((s, px), &bg) in saturated
+                .iter_mut()
+                .zip(max.chunks_exact(c))
+                .zip(&background)
+            {
+                if !bg && px.iter().any(|&v| v >= sat_dn) {
+                    *s = true;
+                }
+            }
+        }
+        if self.settings.saturation_dn.is_none() {
+            notes.push("no saturation_dn: saturation not checked".to_string());
+        }
+        let (b, black_level_source) = self.black_level(&background, &saturated)?;
+        let masked: Vec<bool> = background
+            .iter()
+            .zip(&saturated)
+            .map(|(bg, s)| *bg || *s)
+            .collect();
+
+        let solver = match (accum, &self.lit_fraction) {
+            (Accum::MaxMin { .. }, Some((alpha, _))) => Some(TwoByTwo::new(*alpha, b)),
+            _ => None,
+        };
+        let params = ClassifyParams {
+            guard_fraction: self.settings.classify.guard_fraction,
+            reject_sigma: self.settings.classify.reject_sigma,
+            noise: self.settings.noise,
+        };
+        let n = pixels * c;
+        let mut direct = vec![0.0f32; n];
+        let mut global = vec![0.0f32; n];
+        let mut l_plus = vec![0.0f32; n];
+        let mut l_minus = vec![0.0f32; n];
+        let white = self.white.as_ref().map(|(_, v)| v.as_slice());
+        let mut closure = white.map(|_| vec![0.0f32; n]);
+        let dark = self.dark.as_deref();
+        let row_len = w * c;
+        let rpt = rows_per_task(row_len);
+        let task_len = rpt * row_len;
+
+        // One task per block of rows; each returns its closure samples and classify counts.
+        let mut closure_chunks: Vec<Option<&mut [f32]>> = match closure.as_mut() {
+            Some(v) => v.chunks_mut(task_len).map(Some).collect(),
+            None => (0..n.div_ceil(task_len)).map(|_| None).collect(),
+        };
+        let results: Vec<Result<TaskOut, SeparateError>> = direct
+            .par_chunks_mut(task_len)
+            .zip(global.par_chunks_mut(task_len))
+            .zip(l_plus.par_chunks_mut(task_len))
+            .zip(l_minus.par_chunks_mut(task_len))
+            .zip(closure_chunks.par_iter_mut())
+            .enumerate()
+            .map(|(t, ((((d_out, g_out), p_out), m_out), cl_out))| {
+                let mut out = TaskOut::default();
+                let (mut lit, mut unlit, mut samples) = (Vec::new(), Vec::new(), Vec::new());
+                let start = t * task_len;
+                for (k, (dd, gg)) in d_out.iter_mut().zip(g_out.iter_mut()).enumerate() {
+                    let i = start + k;
+                    let p = i / c;
+                    if masked.get(p).copied().unwrap_or(true) {
+                        continue;
+                    }
+                    let d = dark.and_then(|d| d.get(i)).map_or(0.0, |&v| f64::from(v));
+                    let (lp, lm, ld, lg) = match accum {
+                        Accum::MaxMin {
+                            max, min, frames, ..
+                        } => {
+                            let (lp, lm) = if estimator.keeps_frames() {
+                                samples.clear();
+                                samples.extend(
+                                    frames
+                                        .iter()
+                                        .filter_map(|f| f.get(i))
+                                        .map(|&v| (f64::from(v) - d) as f32),
+                                );
+                                let cl = classify(&samples, &params, &mut lit, &mut unlit);
+                                out.used += cl.used;
+                                out.offered += samples.len();
+                                (cl.l_plus, cl.l_minus)
+                            } else {
+                                (
+                                    max.get(i).map_or(0.0, |&v| f64::from(v)) - d,
+                                    min.get(i).map_or(0.0, |&v| f64::from(v)) - d,
+                                )
+                            };
+                            let (ld, lg) = solver.map_or((0.0, 0.0), |s| s.solve(lp, lm));
+                            (lp, lm, ld, lg)
+                        }
+                        Accum::Sinusoid {
+                            sum,
+                            sum_cos,
+                            sum_sin,
+                            phase_cos,
+                            phase_sin,
+                            phases_rad,
+                            ..
+                        } => {
+                            let nf = phases_rad.len() as f64;
+                            let s = sum.get(i).copied().unwrap_or(0.0);
+                            let sc = sum_cos.get(i).copied().unwrap_or(0.0);
+                            let ss = sum_sin.get(i).copied().unwrap_or(0.0);
+                            let offset = s / nf - d;
+                            let re = 2.0 * (sc - d * phase_cos) / nf;
+                            let im = 2.0 * (ss - d * phase_sin) / nf;
+                            let amp = re.hypot(im);
+                            let (ld, lg) = sinusoid_solve(offset, amp, b);
+                            (offset + amp, offset - amp, ld, lg)
+                        }
+                    };
+                    let (x, y, ch) = ((p % w), (p / w), i % c);
+                    for (what, v) in [("direct", ld), ("global", lg), ("L+", lp), ("L-", lm)] {
+                        if !v.is_finite() || v.abs() > f64::from(f32::MAX) {
+                            return Err(SeparateError::NonFiniteResult {
+                                what,
+                                value: v,
+                                x,
+                                y,
+                                c: ch,
+                            });
+                        }
+                    }
+                    *dd = ld as f32;
+                    *gg = lg as f32;
+                    if let Some(v) = p_out.get_mut(k) {
+                        *v = lp as f32;
+                    }
+                    if let Some(v) = m_out.get_mut(k) {
+                        *v = lm as f32;
+                    }
+                    if let (Some(cl), Some(wv)) = (cl_out.as_mut(), white.and_then(|wh| wh.get(i)))
+                    {
+                        let wv = f64::from(*wv);
+                        if wv > 0.0 {
+                            let e = (lp + lm) / ((1.0 + b) * wv) - 1.0;
+                            if e.is_finite() {
+                                if let Some(slot) = cl.get_mut(k) {
+                                    *slot = e as f32;
+                                }
+                                out.closure_abs.push(e.abs() as f32);
+                            }
+                        }
+                    }
+                }
+                Ok(out)
+            })
+            .collect();
+        let mut closure_abs = Vec::new();
+        let (mut used, mut offered) = (0usize, 0usize);
+        for r in results {
+            let r = r?;
+            closure_abs.extend(r.closure_abs);
+            used += r.used;
+            offered += r.offered;
+        }
+        drop(closure_chunks);
+
+        let background_pixels = background.iter().filter(|b| **b).count();
+        let saturated_pixels = saturated.iter().filter(|s| **s).count();
+        let foreground_pixels = masked.iter().filter(|m| !**m).count();
+        let closure_samples = closure_abs.len();
+        let (closure_median_abs, closure_p95_abs) = if closure_abs.is_empty() {
+            (None, None)
+        } else {
+            (
+                Some(f64::from(percentile(&closure_abs, 50.0))),
+                Some(f64::from(percentile(&closure_abs, 95.0))),
+            )
+        };
+        let (pattern_frames, frame_memory_bytes) = match accum {
+            Accum::MaxMin { frames, count, .. } => (
+                *count,
+                frames
+                    .iter()
+                    .map(|f| f.len() * std::mem::size_of::<f32>())
+                    .sum(),
+            ),
+            Accum::Sinusoid { phases_rad, .. } => (phases_rad.len(), 0),
+        };
+        let stats = SeparationStats {
+            estimator,
+            pattern_frames,
+            white_frame: self.white.is_some(),
+            black_frame: self.black.is_some(),
+            dark_frame: self.dark.is_some(),
+            lit_fraction: self.lit_fraction.as_ref().map(|(a, _)| *a),
+            pixels,
+            foreground_pixels,
+            background_pixels,
+            saturated_pixels,
+            background_masked: self.background.is_some(),
+            notes,
+            closure_median_abs,
+            closure_p95_abs,
+            closure_samples,
+            classify_used_fraction: (estimator.keeps_frames() && offered > 0)
+                .then(|| used as f64 / offered as f64),
+            frame_memory_bytes,
+        };
+        let img = |what: &'static str, v: Vec<f32>| {
+            Image::from_vec(w, h, c, v).map_err(|source| SeparateError::Image { what, source })
+        };
+        let qa = QaMaps {
+            closure: closure.map(|v| img("closure", v)).transpose()?,
+            saturation: Mask::from_vec(w, h, saturated).unwrap_or_else(|| Mask::new(w, h, false)),
+            background: Mask::from_vec(w, h, background).unwrap_or_else(|| Mask::new(w, h, false)),
+            l_plus: img("L+", l_plus)?,
+            l_minus: img("L-", l_minus)?,
+        };
+        Ok(Separation {
+            direct: img("direct", direct)?,
+            global: img("global", global)?,
+            black_level: b,
+            black_level_source,
+            estimator,
+            qa,
+            stats,
+        })
+    }
+}
+
+/// What one row block of `finish` reports back.
+#[derive(Debug, Default)]
+struct TaskOut {
+    closure_abs: Vec<f32>,
+    used: usize,
+    offered: usize,
+}
+
+/// Nearest-rank percentile `p` (0–100] of `values` (NaN sorted last); 0 for an empty slice.
+fn percentile(values: &[f32], p: f64) -> f32 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut v = values.to_vec();
+    let rank = ((p / 100.0) * v.len() as f64).ceil() as usize;
+    let k = rank.clamp(1, v.len()) - 1;
+    let (_, x, _) = v.select_nth_unstable_by(k, f32::total_cmp);
+    *x
+}
+
+/// Distance between two angles on the circle, in [0, π].
+fn circular_distance(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(TAU);
+    d.min(TAU - d)
+}
+
+/// The phases must be exactly `phases` values spaced 2π/phases apart (in any order).
+fn check_phase_set(phases_rad: &[f64], phases: usize) -> Result<(), SeparateError> {
+    if phases_rad.len() != phases {
+        return Err(SeparateError::BadPhases {
+            reason: format!(
+                "{} of {phases} sinusoid phases were pushed",
+                phases_rad.len()
+            ),
+        });
+    }
+    let mut sorted = phases_rad.to_vec();
+    sorted.sort_unstable_by(f64::total_cmp);
+    let step = TAU / phases as f64;
+    for (k, pair) in sorted.windows(2).enumerate() {
+        let gap = pair[1] - pair[0];
+        if (gap - step).abs() > PHASE_TOLERANCE_RAD {
+            return Err(SeparateError::BadPhases {
+                reason: format!(
+                    "phases {} and {} rad (sorted positions {k} and {}) are {gap} rad apart; \
+                     {phases} equally spaced phases are {step} rad apart",
+                    pair[0],
+                    pair[1],
+                    k + 1
+                ),
+            });
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,140 @@
+//! Errors of the separation layer.
+
+use thiserror::Error;
+
+use super::settings::EstimatorKind;
+
+/// Everything that can go wrong while configuring a [`super::Separator`], pushing frames into it
+/// or finishing it. Messages name the frame (its label), the setting or the pixel concerned.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SeparateError {
+    /// A settings value is out of range.
+    #[error("invalid separation setting `{key}` = {value}: {reason}")]
+    InvalidSetting {
+        key: &'static str,
+        value: String,
+        reason: String,
+    },
+    /// `Separator::new` was given a zero dimension.
+    #[error("separator dimensions must be non-zero (got {width}x{height}x{channels})")]
+    EmptyShape {
+        width: usize,
+        height: usize,
+        channels: usize,
+    },
+    /// A frame (or the dark frame) does not have the separator's shape.
+    #[error(
+        "frame `{label}` is {got_width}x{got_height}x{got_channels} (WxHxC), \
+         but the separator expects {width}x{height}x{channels}"
+    )]
+    ShapeMismatch {
+        label: String,
+        width: usize,
+        height: usize,
+        channels: usize,
+        got_width: usize,
+        got_height: usize,
+        got_channels: usize,
+    },
+    /// `finish` without any high-frequency (or sinusoid) frame.
+    #[error(
+        "no high-frequency frames were pushed: the `{estimator}` estimator needs at least one"
+    )]
+    NoHighFrequencyFrames { estimator: EstimatorKind },
+    /// A high-frequency frame's lit fraction differs from the run's.
+    #[error(
+        "frame `{label}` has lit fraction {got}, but the earlier high-frequency frames of this \
+         run (first: `{first_label}`) have {expected}; one run must share one lit fraction"
+    )]
+    MixedLitFraction {
+        label: String,
+        first_label: String,
+        expected: f64,
+        got: f64,
+    },
+    /// A lit fraction outside (0, 1).
+    #[error("frame `{label}`: lit fraction {value} must lie strictly between 0 and 1")]
+    InvalidLitFraction { label: String, value: f64 },
+    /// `BlackLevel::FromWhiteBlack` without the frames it needs.
+    #[error(
+        "black level `from-white-black` needs a white and a black frame, but no {missing} \
+         frame was pushed (push it, or give the black level)"
+    )]
+    MissingWhiteBlack { missing: &'static str },
+    /// The estimated black level is unusable.
+    #[error(
+        "black level estimated from white `{white_label}` and black `{black_label}` is {value}, \
+         outside [0, 1): check the frames' roles and the dark frame"
+    )]
+    BlackLevelOutOfRange {
+        value: f64,
+        white_label: String,
+        black_label: String,
+    },
+    /// No foreground pixel to estimate the black level from.
+    #[error(
+        "cannot estimate the black level: no pixel of white frame `{white_label}` is above the \
+         background threshold"
+    )]
+    NoForeground { white_label: String },
+    /// A NaN or infinite sample.
+    #[error("frame `{label}` has a non-finite sample ({value}) at pixel ({x}, {y}) channel {c}")]
+    NonFiniteSample {
+        label: String,
+        value: f32,
+        x: usize,
+        y: usize,
+        c: usize,
+    },
+    /// A frame's role does not fit the configured estimator.
+    #[error("frame `{label}` has role {role}, which the `{estimator}` estimator cannot use")]
+    RoleMismatch {
+        label: String,
+        role: String,
+        estimator: EstimatorKind,
+    },
+    /// A second white or black frame.
+    #[error("frame `{label}` is a second {role} frame (the first was `{first_label}`)")]
+    DuplicateFrame {
+        label: String,
+        role: &'static str,
+        first_label: String,
+    },
+    /// Sinusoid phases that are inconsistent, repeated or not equally spaced.
+    #[error("sinusoid phases: {reason}")]
+    BadPhases { reason: String },
+    /// The dark frame came after frames it would have had to be subtracted from.
+    #[error(
+        "dark frame `{label}` must be set before the first frame ({frames} frame(s) already pushed)"
+    )]
+    DarkAfterFrames { label: String, frames: usize },
+    /// A second dark frame.
+    #[error("dark frame `{label}`: a dark frame is already set")]
+    DuplicateDark { label: String },
+    /// A result that is NaN or infinite (never returned as an image).
+    #[error("non-finite {what} ({value}) at pixel ({x}, {y}) channel {c}")]
+    NonFiniteResult {
+        what: &'static str,
+        value: f64,
+        x: usize,
+        y: usize,
+        c: usize,
+    },
+    /// An earlier `push` failed half-way through folding a frame, so the running state is no
+    /// longer trustworthy.
+    #[error(
+        "the separator is unusable: frame `{label}` was rejected after it had been partly \
+         folded in; start a new separator"
+    )]
+    Poisoned { label: String },
+    /// An estimator name that `FromStr` does not know.
+    #[error("unknown estimator `{name}`; valid names: {valid}")]
+    UnknownEstimator { name: String, valid: String },
+    /// Building an output image failed (a zero dimension; not reachable from a valid separator).
+    #[error("could not build the {what} image: {source}")]
+    Image {
+        what: &'static str,
+        #[source]
+        source: crate::image::ImageError,
+    },
+}

@@ -1,0 +1,316 @@
+//! The streaming kernels: per-element max/min folds and the foreground spans they run over.
+//!
+//! Max and min use `if v > m { v } else { m }` rather than `f32::max`: with the frame value as
+//! the left operand this is exactly x86 `maxps`/`minps` (and AArch64 `fmax`-free compares plus
+//! a select), so LLVM emits one SIMD instruction per 4–16 lanes. `f32::max` has to treat NaN
+//! specially and costs extra compares and blends; NaN is caught by a separate check instead.
+
+use rayon::prelude::*;
+
+/// Inputs smaller than this many samples are folded on the calling thread: splitting them
+/// costs more than it gains.
+const PARALLEL_MIN_SAMPLES: usize = 1 << 16;
+
+/// Samples per parallel task in [`fold_max_min`]: large enough to amortise scheduling, small
+/// enough to balance 16+ cores on a 2048×2048 RGB frame.
+const PARALLEL_CHUNK_SAMPLES: usize = 1 << 17;
+
+/// Samples per tile in [`fold_max_min_batch`]: the max and min tiles (2 × 16 KiB) stay in L1/L2
+/// while every frame of the batch streams past them.
+const BATCH_TILE_SAMPLES: usize = 4096;
+
+/// Lanes of the checked kernel's NaN accumulator (one AVX-512 register, two AVX2 ones).
+const LANES: usize = 16;
+
+/// Folds one frame into running per-sample maxima and minima: `max[i] = max(max[i], frame[i])`,
+/// `min[i] = min(min[i], frame[i])`. Reads each sample once; large inputs are split over rayon's
+/// threads. Only the common prefix of the three slices is folded. NaN samples are ignored (the
+/// separator rejects them before they reach this point).
+pub fn fold_max_min(max: &mut [f32], min: &mut [f32], frame: &[f32]) {
+    let n = max.len().min(min.len()).min(frame.len());
+    let (max, min, frame) = (&mut max[..n], &mut min[..n], &frame[..n]);
+    if n < PARALLEL_MIN_SAMPLES {
+        fold_serial(max, min, frame);
+        return;
+    }
+    max.par_chunks_mut(PARALLEL_CHUNK_SAMPLES)
+        .zip(min.par_chunks_mut(PARALLEL_CHUNK_SAMPLES))
+        .zip(frame.par_chunks(PARALLEL_CHUNK_SAMPLES))
+        .for_each(|((mx, mn), f)| fold_serial(mx, mn, f));
+}
+
+/// Folds several frames at once, tile by tile, so that the running max/min are read and written
+/// once per batch instead of once per frame. Memory traffic per batch of k frames is k frame
+/// reads plus 4 state passes, against 5k for k calls of [`fold_max_min`]: use it when frames
+/// arrive in groups. Frames shorter than the state are folded over their own length.
+pub fn fold_max_min_batch(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) {
+    let n = max.len().min(min.len());
+    let (max, min) = (&mut max[..n], &mut min[..n]);
+    let tile = |(t, (mx, mn)): (usize, (&mut [f32], &mut [f32]))| {
+        let start = t * BATCH_TILE_SAMPLES;
+        for f in frames {
+            let end = (start + mx.len()).min(f.len());
+            if let Some(ft) = f.get(start..end) {
+                let k = ft.len();
+                fold_serial(&mut mx[..k], &mut mn[..k], ft);
+            }
+        }
+    };
+    if n < PARALLEL_MIN_SAMPLES {
+        max.chunks_mut(BATCH_TILE_SAMPLES)
+            .zip(min.chunks_mut(BATCH_TILE_SAMPLES))
+            .enumerate()
+            .for_each(tile);
+    } else {
+        max.par_chunks_mut(BATCH_TILE_SAMPLES)
+            .zip(min.par_chunks_mut(BATCH_TILE_SAMPLES))
+            .enumerate()
+            .with_min_len(PARALLEL_CHUNK_SAMPLES / BATCH_TILE_SAMPLES)
+            .for_each(tile);
+    }
+}
+
+/// The single-threaded fold; kept free of bounds checks and branches so that it vectorises.
+#[inline]
+fn fold_serial(max: &mut [f32], min: &mut [f32], frame: &[f32]) {
+    for ((mx, mn), &v) in max.iter_mut().zip(min.iter_mut()).zip(frame) {
+        *mx = if v > *mx { v } else { *mx };
+        *mn = if v < *mn { v } else { *mn };
+    }
+}
+
+/// [`fold_serial`] that also reports whether every sample was finite, in the same pass:
+/// `v · 0` is ±0 for finite v and NaN for NaN and ±∞, and NaN survives the lane sums. The
+/// lane-array form lets LLVM keep the sums in vector registers.
+#[inline]
+pub(crate) fn fold_checked(max: &mut [f32], min: &mut [f32], frame: &[f32]) -> bool {
+    let n = max.len().min(min.len()).min(frame.len());
+    let (max, min, frame) = (&mut max[..n], &mut min[..n], &frame[..n]);
+    let mut acc = [0.0f32; LANES];
+    let mut mx_it = max.chunks_exact_mut(LANES);
+    let mut mn_it = min.chunks_exact_mut(LANES);
+    let mut f_it = frame.chunks_exact(LANES);
+    for ((mx, mn), f) in (&mut mx_it).zip(&mut mn_it).zip(&mut f_it) {
+        for l in 0..LANES {
+            let v = f[l];
+            mx[l] = if v > mx[l] { v } else { mx[l] };
+            mn[l] = if v < mn[l] { v } else { mn[l] };
+            acc[l] += v * 0.0;
+        }
+    }
+    let (rmx, rmn, rf) = (
+        mx_it.into_remainder(),
+        mn_it.into_remainder(),
+        f_it.remainder(),
+    );
+    let mut tail = 0.0f32;
+    for ((mx, mn), &v) in rmx.iter_mut().zip(rmn.iter_mut()).zip(rf) {
+        *mx = if v > *mx { v } else { *mx };
+        *mn = if v < *mn { v } else { *mn };
+        tail += v * 0.0;
+    }
+    acc.iter().sum::<f32>() + tail == 0.0
+}
+
+/// Whether every sample is finite, vectorised like [`fold_checked`].
+#[inline]
+pub(crate) fn all_finite(samples: &[f32]) -> bool {
+    let mut acc = [0.0f32; LANES];
+    let mut it = samples.chunks_exact(LANES);
+    for f in &mut it {
+        for l in 0..LANES {
+            acc[l] += f[l] * 0.0;
+        }
+    }
+    let tail: f32 = it.remainder().iter().map(|v| v * 0.0).sum();
+    acc.iter().sum::<f32>() + tail == 0.0
+}
+
+/// Largest sample (NaN ignored), vectorised; −∞ for an empty slice.
+#[inline]
+pub(crate) fn max_sample(samples: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut it = samples.chunks_exact(LANES);
+    for f in &mut it {
+        for l in 0..LANES {
+            acc[l] = if f[l] > acc[l] { f[l] } else { acc[l] };
+        }
+    }
+    let mut m = it
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+    for a in acc {
+        m = if a > m { a } else { m };
+    }
+    m
+}
+
+/// Per-row runs of pixels that still need work (not background). Folding span by span keeps
+/// the inner loop a plain contiguous slice loop, so masked-out pixels cost nothing and the
+/// foreground still vectorises.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct Spans {
+    /// `rows[y]` = half-open pixel ranges `[x0, x1)` of row y, in increasing order.
+    rows: Vec<Vec<(usize, usize)>>,
+}
+
+impl Spans {
+    /// Every pixel active.
+    pub(crate) fn full(width: usize, height: usize) -> Self {
+        Self {
+            rows: vec![vec![(0, width)]; height],
+        }
+    }
+
+    /// Active where `skip` is false (`skip` is row-major, one flag per pixel).
+    pub(crate) fn from_skip(width: usize, height: usize, skip: &[bool]) -> Self {
+        let rows = (0..height)
+            .map(|y| {
+                let row = skip.get(y * width..(y + 1) * width).unwrap_or(&[]);
+                let mut spans = Vec::new();
+                let mut start = None;
+                for (x, &s) in row.iter().enumerate() {
+                    match (s, start) {
+                        (false, None) => start = Some(x),
+                        (true, Some(x0)) => {
+                            spans.push((x0, x));
+                            start = None;
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(x0) = start {
+                    spans.push((x0, row.len()));
+                }
+                spans
+            })
+            .collect();
+        Self { rows }
+    }
+
+    /// The spans of row `y` (empty beyond the last row).
+    pub(crate) fn row(&self, y: usize) -> &[(usize, usize)] {
+        self.rows.get(y).map(Vec::as_slice).unwrap_or(&[])
+    }
+
+    /// Number of active pixels.
+    pub(crate) fn active_pixels(&self) -> usize {
+        self.rows.iter().flatten().map(|(a, b)| b - a).sum()
+    }
+}
+
+/// Rows per parallel task for rows of `row_len` samples: about 256 Ki samples (1 MiB of f32)
+/// per task.
+pub(crate) fn rows_per_task(row_len: usize) -> usize {
+    ((1usize << 18) / row_len.max(1)).max(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn reference(max: &[f32], min: &[f32], frames: &[Vec<f32>]) -> (Vec<f32>, Vec<f32>) {
+        let mut mx = max.to_vec();
+        let mut mn = min.to_vec();
+        for f in frames {
+            for i in 0..mx.len() {
+                mx[i] = mx[i].max(f[i]);
+                mn[i] = mn[i].min(f[i]);
+            }
+        }
+        (mx, mn)
+    }
+
+    proptest! {
+        #[test]
+        fn folds_match_scalar_reference(
+            frames in prop::collection::vec(prop::collection::vec(-1e6f32..1e6, 37), 1..6)
+        ) {
+            let init_max = vec![f32::NEG_INFINITY; 37];
+            let init_min = vec![f32::INFINITY; 37];
+            let (rmx, rmn) = reference(&init_max, &init_min, &frames);
+
+            let (mut mx, mut mn) = (init_max.clone(), init_min.clone());
+            for f in &frames { fold_max_min(&mut mx, &mut mn, f); }
+            prop_assert_eq!(&mx, &rmx);
+            prop_assert_eq!(&mn, &rmn);
+
+            let (mut mx, mut mn) = (init_max.clone(), init_min.clone());
+            for f in &frames { prop_assert!(fold_checked(&mut mx, &mut mn, f)); }
+            prop_assert_eq!(&mx, &rmx);
+            prop_assert_eq!(&mn, &rmn);
+
+            let (mut mx, mut mn) = (init_max, init_min);
+            let refs: Vec<&[f32]> = frames.iter().map(Vec::as_slice).collect();
+            fold_max_min_batch(&mut mx, &mut mn, &refs);
+            prop_assert_eq!(&mx, &rmx);
+            prop_assert_eq!(&mn, &rmn);
+        }
+    }
+
+    #[test]
+    fn large_parallel_folds_match_reference() {
+        let n = PARALLEL_MIN_SAMPLES * 3 + 17;
+        let frames: Vec<Vec<f32>> = (0..3)
+            .map(|k| {
+                (0..n)
+                    .map(|i| ((i * 7919 + k * 104729) % 1000) as f32)
+                    .collect()
+            })
+            .collect();
+        let (rmx, rmn) = reference(&vec![-1.0; n], &vec![2000.0; n], &frames);
+        let (mut mx, mut mn) = (vec![-1.0; n], vec![2000.0; n]);
+        for f in &frames {
+            fold_max_min(&mut mx, &mut mn, f);
+        }
+        assert_eq!(mx, rmx);
+        assert_eq!(mn, rmn);
+        let (mut mx, mut mn) = (vec![-1.0; n], vec![2000.0; n]);
+        let refs: Vec<&[f32]> = frames.iter().map(Vec::as_slice).collect();
+        fold_max_min_batch(&mut mx, &mut mn, &refs);
+        assert_eq!(mx, rmx);
+        assert_eq!(mn, rmn);
+    }
+
+    #[test]
+    fn checks_catch_every_non_finite_position() {
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for pos in [0usize, 5, 15, 16, 31, 40] {
+                let mut f = vec![1.0f32; 41];
+                f[pos] = bad;
+                let (mut mx, mut mn) = (vec![0.0; 41], vec![0.0; 41]);
+                assert!(!fold_checked(&mut mx, &mut mn, &f), "{bad} at {pos}");
+                assert!(!all_finite(&f), "{bad} at {pos}");
+            }
+        }
+        assert!(all_finite(&[1.0; 33]));
+        assert!(all_finite(&[f32::MAX, -f32::MAX]));
+    }
+
+    #[test]
+    fn max_sample_finds_the_largest() {
+        let mut v: Vec<f32> = (0..50).map(|i| i as f32 * 0.5).collect();
+        v[17] = 99.0;
+        assert_eq!(max_sample(&v), 99.0);
+        assert_eq!(max_sample(&v[..3]), 1.0);
+        assert_eq!(max_sample(&[]), f32::NEG_INFINITY);
+    }
+
+    #[test]
+    fn spans_cover_exactly_the_unskipped_pixels() {
+        let skip = [
+            true, false, false, true, false, //
+            false, false, false, false, false, //
+            true, true, true, true, true,
+        ];
+        let s = Spans::from_skip(5, 3, &skip);
+        assert_eq!(s.row(0), &[(1, 3), (4, 5)]);
+        assert_eq!(s.row(1), &[(0, 5)]);
+        assert!(s.row(2).is_empty());
+        assert!(s.row(3).is_empty());
+        assert_eq!(s.active_pixels(), skip.iter().filter(|b| !**b).count());
+        assert_eq!(Spans::full(4, 2).active_pixels(), 8);
+    }
+}
