@@ -1,1 +1,32 @@
-//! placeholder
+//! Image readers and writers, and atomic files.
+//!
+//! Every file is written through [`atomic_write`] (temporary file, fsync, rename, directory
+//! fsync), so a crash leaves either the old or the new file, never a torn one. Formats
+//! (details in `docs/formats.md`):
+//! - OpenEXR, linear float32: [`write_exr`], [`write_exr_layers`], [`read_exr`],
+//!   [`read_exr_layers`];
+//! - 16-bit PNG/TIFF (linear counts), RGB float32 TIFF, 8-bit gray PNG: [`write_png16`],
+//!   [`write_tiff16`], [`write_tiff_f32`], [`write_png8_gray`];
+//! - any of them back: [`read_image`] / [`read_image_with`] (8-bit transfer: [`Transfer8`]);
+//! - viewing copies: [`write_preview_png16`];
+//! - the session's raw frames: [`write_frame`] (PNG16 when lossless, else EXR);
+//! - JSON and text: [`write_json`], [`write_text`].
+//!
+//! All samples in memory are the linear `f32` of [`crate::image::Image`]; conversions happen here.
+
+mod atomic;
+mod error;
+mod exr_file;
+mod frame;
+mod preview;
+mod raster;
+
+pub use atomic::{atomic_write, write_json, write_text, WriteSeek};
+pub use error::IoLayerError;
+pub use exr_file::{read_exr, read_exr_layers, write_exr, write_exr_layers, ExrCompression};
+pub use frame::{fits_png16, write_frame};
+pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
+pub use raster::{
+    read_image, read_image_with, write_png16, write_png8_gray, write_tiff16, write_tiff_f32,
+    Transfer8,
+};
