@@ -1,1 +1,584 @@
-//! placeholder
+//! The simulated rig: a face-like subject, projector optics, long-range skin transport and a
+//! camera sensor, with ground truth. Pure math: no devices, no I/O, no clock; deterministic for a
+//! given seed. The model and its formulas are in docs/simulator.md.
+//!
+//! Pipeline of one frame (`drive` = the 8-bit raster the projector window shows):
+//! 1. emission `E = P ∗ gain_c·(b + (1 − b)·(v/255)^γ)` on the subject (= projector) grid, P the
+//!    projector's Gaussian blur;
+//! 2. subject radiance `L = ρd·E + t·(K ∗ (t·E))` per channel, K by FFT;
+//! 3. camera: `L` integrated over each camera pixel's footprint through `projector_from_camera`,
+//!    camera Gaussian blur, scaled to DN (`render_radiance`);
+//! 4. sensor noise, offset, quantisation, saturation (`capture`).
+//!
+//! Everything expensive that does not depend on the frame (scene maps, FFT plans, kernel spectra,
+//! warp taps, ground truth) is built once in [`SimRig::new`].
+
+pub mod optics;
+pub mod rng;
+pub mod scene;
+pub mod sensor;
+pub mod settings;
+pub mod transport;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::image::{Image, ImageError, Mask};
+
+pub use settings::{
+    FaultSettings, GaussianTerm, GeometrySettings, SceneChannel, SceneSettings, SimCameraSettings,
+    SimProjectorSettings, SkinParams, TransportKernel,
+};
+
+use optics::{blur_plane, gaussian_kernel_1d, Edge, Homography, Warp, PAD};
+use rng::{Rng, Stream};
+use scene::SceneMaps;
+use sensor::Sensor;
+use transport::Transport;
+
+/// Errors of the simulator.
+#[derive(Debug, Error)]
+pub enum SimError {
+    /// A setting is out of range or inconsistent.
+    #[error("invalid simulator setting `{key}` = {value}: {reason}")]
+    Setting {
+        key: String,
+        value: String,
+        reason: String,
+    },
+    /// The drive raster does not match the projector.
+    #[error(
+        "drive raster for {what} has {got} bytes; the {width}x{height} projector needs {expected} \
+         (one byte per pixel, row-major)"
+    )]
+    DriveSize {
+        what: String,
+        width: u32,
+        height: u32,
+        expected: usize,
+        got: usize,
+    },
+    /// A capture asked for an impossible exposure.
+    #[error("exposure_us = {value} for capture {capture_index}: must be finite and in (0, 1e8]")]
+    Exposure { capture_index: u64, value: f64 },
+    /// Building an image failed (a bug if it happens: shapes are validated up front).
+    #[error("simulator image: {0}")]
+    Image(#[from] ImageError),
+}
+
+/// Everything that defines a simulated rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Seed of every random stream (noise, faults, scene texture).
+    pub seed: u64,
+    pub scene: SceneSettings,
+    pub projector: SimProjectorSettings,
+    pub camera: SimCameraSettings,
+    pub geometry: GeometrySettings,
+    pub faults: FaultSettings,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            scene: SceneSettings::default(),
+            projector: SimProjectorSettings::default(),
+            camera: SimCameraSettings::default(),
+            geometry: GeometrySettings::default(),
+            faults: FaultSettings::default(),
+        }
+    }
+}
+
+impl SimConfig {
+    /// Validates every part, then that the camera sees the projector frame: all camera corners
+    /// must map to finite projector points and the camera centre must land inside the frame.
+    pub fn validate(&self) -> Result<(), SimError> {
+        self.scene.validate()?;
+        self.projector.validate()?;
+        self.camera.validate()?;
+        self.geometry.validate()?;
+        self.faults.validate()?;
+        let geo_err = |reason: String| SimError::Setting {
+            key: "geometry.camera_from_projector".into(),
+            value: format!("{:?}", self.geometry.camera_from_projector),
+            reason,
+        };
+        let pfc = Homography::new(self.geometry.camera_from_projector)
+            .inverse()
+            .ok_or_else(|| geo_err("the homography is singular".into()))?;
+        let (cw, ch) = (self.camera.width as f64, self.camera.height as f64);
+        for (x, y) in [(0.0, 0.0), (cw, 0.0), (0.0, ch), (cw, ch)] {
+            if pfc.apply(x, y).is_none() {
+                return Err(geo_err(format!(
+                    "camera corner ({x}, {y}) maps to infinity (the subject plane is behind it)"
+                )));
+            }
+        }
+        let (pw, ph) = (self.projector.width as f64, self.projector.height as f64);
+        match pfc.apply(cw / 2.0, ch / 2.0) {
+            Some((u, v)) if (0.0..pw).contains(&u) && (0.0..ph).contains(&v) => Ok(()),
+            other => Err(geo_err(format!(
+                "the camera centre maps to {other:?}, outside the {pw}x{ph} projector frame"
+            ))),
+        }
+    }
+}
+
+/// What the camera does with capture `k` (the device wrapper acts on it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Fault {
+    /// A normal frame.
+    None,
+    /// No frame is delivered (timeout).
+    Drop,
+    /// The previous buffer is delivered again.
+    Stale,
+}
+
+/// The true rig parameters, for the manifest and for judging estimators.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimTruth {
+    /// The whole configuration the rig was built from.
+    pub config: SimConfig,
+    /// Inverse of `config.geometry.camera_from_projector`.
+    pub projector_from_camera: [[f64; 3]; 3],
+    /// Linear size of a projector pixel on the camera at the camera centre (camera px).
+    pub camera_px_per_projector_px: f64,
+    /// Subject size of one camera pixel at the camera centre, mm.
+    pub pitch_mm_per_camera_px: f64,
+    /// DN above offset per unit subject radiance at `config.camera.exposure_us`, per output
+    /// channel (for mono: per unit of the mono-weighted radiance).
+    pub dn_per_unit_radiance: Vec<f64>,
+    /// Saturation level, DN.
+    pub full_scale_dn: f64,
+    /// Padded FFT grid used for the transport.
+    pub fft_size: (usize, usize),
+}
+
+impl SimTruth {
+    /// Period on the subject, in mm, of a pattern with period `period_px` projector pixels.
+    pub fn period_mm(&self, period_px: f64) -> f64 {
+        period_px * self.config.scene.pitch_mm_per_px
+    }
+
+    /// Fraction of channel `channel`'s global transport a pattern of spatial frequency
+    /// `freq_per_mm` (cycles/mm on the subject) leaks into "direct": K̂(f).
+    pub fn kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
+        self.config.scene.kernel.mtf(channel, freq_per_mm)
+    }
+}
+
+/// Ground truth of a scene at the configured exposure, in camera DN above the black offset.
+#[derive(Debug, Clone)]
+pub struct GroundTruth {
+    /// Direct image under full emission 1, no black level: camera(ρd).
+    pub direct: Image,
+    /// Global image under full emission 1: camera(t·(K ∗ t)).
+    pub global: Image,
+    /// True where the camera pixel's centre sees the background (outside the face outline).
+    pub background: Mask,
+    /// The rig parameters.
+    pub params: SimTruth,
+}
+
+/// A built simulated rig; cheap to share across threads (`&self` methods only).
+#[derive(Debug)]
+pub struct SimRig {
+    cfg: SimConfig,
+    pw: usize,
+    ph: usize,
+    cw: usize,
+    ch: usize,
+    cc: usize,
+    emission_lut: [f32; 256],
+    proj_kernel: Vec<f32>,
+    cam_kernel: Vec<f32>,
+    scene: SceneMaps,
+    transport: Transport,
+    warp: Warp,
+    /// DN per unit radiance at the default exposure, per output channel.
+    dn_scale: Vec<f64>,
+    sensor: Sensor,
+    truth: GroundTruth,
+}
+
+/// Which light paths to render (ground truth needs them apart).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Paths {
+    Both,
+    Direct,
+    Global,
+}
+
+impl SimRig {
+    /// Validates `cfg` and builds scene maps, FFT plans, kernel spectra, warp taps and the ground
+    /// truth.
+    pub fn new(cfg: &SimConfig) -> Result<Self, SimError> {
+        cfg.validate()?;
+        let p = &cfg.projector;
+        let c = &cfg.camera;
+        let (pw, ph) = (p.width as usize, p.height as usize);
+        let (cw, ch, cc) = (c.width as usize, c.height as usize, c.channels as usize);
+        let mut emission_lut = [0f32; 256];
+        for (v, e) in emission_lut.iter_mut().enumerate() {
+            let g = (v as f64 / 255.0).powf(p.gamma);
+            *e = (p.black_level + (1.0 - p.black_level) * g) as f32;
+        }
+        let pitch = cfg.scene.pitch_mm_per_px;
+        let kernels_px: Vec<Vec<(f64, f64)>> = SceneChannel::ALL
+            .iter()
+            .map(|&chn| {
+                cfg.scene
+                    .kernel
+                    .channel(chn)
+                    .iter()
+                    .map(|t| (t.weight, t.sigma_mm / pitch))
+                    .collect()
+            })
+            .collect();
+        let transport =
+            Transport::new(pw, ph, &kernels_px).map_err(|(nx, ny)| SimError::Setting {
+                key: "scene.kernel".into(),
+                value: format!("widest sigma at pitch {pitch} mm/px"),
+                reason: format!(
+                    "needs a {nx}x{ny} FFT grid (limit {}); use a coarser pitch or narrower kernel",
+                    transport::MAX_FFT_AXIS
+                ),
+            })?;
+        let cfp = Homography::new(cfg.geometry.camera_from_projector);
+        let pfc = cfp.inverse().ok_or_else(|| SimError::Setting {
+            key: "geometry.camera_from_projector".into(),
+            value: format!("{:?}", cfg.geometry.camera_from_projector),
+            reason: "the homography is singular".into(),
+        })?;
+        let warp = Warp::new(&pfc, cw, ch, pw, ph, c.supersample as usize);
+        let base = c.exposure_us * c.electrons_per_unit_radiance_per_us * c.gain_dn_per_e;
+        let dn_scale: Vec<f64> = if cc == 3 {
+            c.response_rgb.iter().map(|r| base * r).collect()
+        } else {
+            vec![base]
+        };
+        let scene = SceneMaps::new(&cfg.scene, pw, ph, cfg.seed);
+        let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
+        let cam_area_per_proj = pfc
+            .apply(cx, cy)
+            .and_then(|(u, v)| cfp.area_scale_at(u, v))
+            .unwrap_or(1.0);
+        let camera_px_per_projector_px = cam_area_per_proj.sqrt();
+        let params = SimTruth {
+            config: cfg.clone(),
+            projector_from_camera: pfc.matrix(),
+            camera_px_per_projector_px,
+            pitch_mm_per_camera_px: pitch / camera_px_per_projector_px,
+            dn_per_unit_radiance: dn_scale.clone(),
+            full_scale_dn: c.full_scale_dn(),
+            fft_size: transport.padded_size(),
+        };
+        let placeholder = GroundTruth {
+            direct: Image::zeros(cw, ch, cc)?,
+            global: Image::zeros(cw, ch, cc)?,
+            background: Mask::new(cw, ch, true),
+            params,
+        };
+        let mut rig = Self {
+            cfg: cfg.clone(),
+            pw,
+            ph,
+            cw,
+            ch,
+            cc,
+            emission_lut,
+            proj_kernel: gaussian_kernel_1d(p.blur_sigma_px),
+            cam_kernel: gaussian_kernel_1d(c.blur_sigma_px),
+            scene,
+            transport,
+            warp,
+            dn_scale,
+            sensor: Sensor::new(c),
+            truth: placeholder,
+        };
+        rig.truth = rig.compute_ground_truth()?;
+        tracing::debug!(
+            fft = ?rig.truth.params.fft_size,
+            camera_px_per_projector_px,
+            "simulated rig built"
+        );
+        Ok(rig)
+    }
+
+    /// The configuration the rig was built from.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// Projector `(width, height)` in pixels: the drive raster is `width·height` bytes.
+    pub fn projector_size(&self) -> (u32, u32) {
+        (self.cfg.projector.width, self.cfg.projector.height)
+    }
+
+    /// Camera frame shape `(width, height, channels)`.
+    pub fn camera_shape(&self) -> (usize, usize, usize) {
+        (self.cw, self.ch, self.cc)
+    }
+
+    /// Ground truth (computed once, at construction).
+    pub fn ground_truth(&self) -> &GroundTruth {
+        &self.truth
+    }
+
+    /// K̂(f) of a scene channel's transport kernel at `freq_per_mm` cycles per mm on the subject.
+    pub fn kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
+        self.cfg.scene.kernel.mtf(channel, freq_per_mm)
+    }
+
+    /// Mean noise-free white level (direct + global) over the face, DN above offset, averaged over
+    /// channels: the reference level for [`SimCameraSettings::with_relative_noise`].
+    pub fn white_level_dn(&self) -> f64 {
+        let gt = &self.truth;
+        let mut sum = 0.0f64;
+        let mut n = 0usize;
+        for (p, &bg) in gt.background.data().iter().enumerate() {
+            if bg {
+                continue;
+            }
+            for c in 0..self.cc {
+                let i = p * self.cc + c;
+                let d = gt.direct.data().get(i).copied().unwrap_or(0.0);
+                let g = gt.global.data().get(i).copied().unwrap_or(0.0);
+                sum += (d + g) as f64;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            0.0
+        } else {
+            sum / n as f64
+        }
+    }
+
+    /// Noise-free camera image of `drive` at the configured exposure, DN above the black offset
+    /// (not quantised, no nonlinearity, no saturation).
+    pub fn render_radiance(&self, drive: &[u8]) -> Result<Image, SimError> {
+        let emission = self.emission(drive, "render")?;
+        self.render_emission(&emission, Paths::Both)
+    }
+
+    /// A camera frame of `drive`: noise from stream `(seed, capture_index)`, black offset,
+    /// nonlinearity, quantisation and saturation. `exposure_us` scales the signal linearly from
+    /// the configured exposure.
+    pub fn capture(
+        &self,
+        drive: &[u8],
+        exposure_us: f64,
+        capture_index: u64,
+    ) -> Result<Image, SimError> {
+        self.check_exposure(exposure_us, capture_index)?;
+        let emission = self.emission(drive, &format!("capture {capture_index}"))?;
+        let mut img = self.render_emission(&emission, Paths::Both)?;
+        let ratio = (exposure_us / self.cfg.camera.exposure_us) as f32;
+        if ratio != 1.0 {
+            img.data_mut().par_iter_mut().for_each(|v| *v *= ratio);
+        }
+        self.sensor.expose(
+            img.data_mut(),
+            self.cw * self.cc,
+            self.cfg.seed,
+            capture_index,
+        );
+        Ok(img)
+    }
+
+    /// A frame with no light at all: black offset plus read noise, quantised (no dark current).
+    pub fn capture_dark(&self, exposure_us: f64, capture_index: u64) -> Result<Image, SimError> {
+        self.check_exposure(exposure_us, capture_index)?;
+        let mut img = Image::zeros(self.cw, self.ch, self.cc)?;
+        self.sensor.expose(
+            img.data_mut(),
+            self.cw * self.cc,
+            self.cfg.seed,
+            capture_index,
+        );
+        Ok(img)
+    }
+
+    /// The injected fault of capture `capture_index`: one uniform `u` from stream
+    /// `(seed, Fault, capture_index)`; `u < p_drop` → Drop, `u < p_drop + p_stale` → Stale
+    /// (except capture 0, which has no previous buffer), else None.
+    pub fn fault_for(&self, capture_index: u64) -> Fault {
+        let f = &self.cfg.faults;
+        if f.drop_probability <= 0.0 && f.stale_probability <= 0.0 {
+            return Fault::None;
+        }
+        let u = Rng::for_stream(self.cfg.seed, Stream::Fault, capture_index, 0).next_f64();
+        if u < f.drop_probability {
+            Fault::Drop
+        } else if u < f.drop_probability + f.stale_probability && capture_index > 0 {
+            Fault::Stale
+        } else {
+            Fault::None
+        }
+    }
+
+    fn check_exposure(&self, exposure_us: f64, capture_index: u64) -> Result<(), SimError> {
+        if !exposure_us.is_finite() || exposure_us <= 0.0 || exposure_us > 1e8 {
+            return Err(SimError::Exposure {
+                capture_index,
+                value: exposure_us,
+            });
+        }
+        Ok(())
+    }
+
+    /// Projector emission on the subject grid: LUT, then projector blur (zero outside the frame).
+    fn emission(&self, drive: &[u8], what: &str) -> Result<Vec<f32>, SimError> {
+        let expected = self.pw * self.ph;
+        if drive.len() != expected {
+            return Err(SimError::DriveSize {
+                what: what.to_string(),
+                width: self.cfg.projector.width,
+                height: self.cfg.projector.height,
+                expected,
+                got: drive.len(),
+            });
+        }
+        let mut e = vec![0f32; expected];
+        e.par_chunks_mut(self.pw)
+            .zip(drive.par_chunks(self.pw))
+            .for_each(|(o, d)| {
+                for (o, &v) in o.iter_mut().zip(d) {
+                    *o = self.emission_lut[v as usize];
+                }
+            });
+        blur_plane(&mut e, self.pw, self.ph, &self.proj_kernel, Edge::Zero);
+        Ok(e)
+    }
+
+    /// Subject radiance of the chosen paths, one padded plane per scene channel.
+    fn subject_radiance(&self, emission: &[f32], paths: Paths) -> Vec<Vec<f32>> {
+        let (pw, ph) = (self.pw, self.ph);
+        let ppw = pw + 2 * PAD;
+        let mut planes = Vec::with_capacity(3);
+        let mut input = vec![0f32; pw * ph];
+        let mut conv = vec![0f32; pw * ph];
+        for c in 0..3 {
+            let gain = self.cfg.projector.colour_gain_rgb[c] as f32;
+            let (rho, t) = (&self.scene.direct[c], &self.scene.t[c]);
+            if paths != Paths::Direct {
+                input
+                    .par_iter_mut()
+                    .zip(t.par_iter().zip(emission.par_iter()))
+                    .for_each(|(o, (&t, &e))| *o = t * gain * e);
+                self.transport.convolve(c, &input, &mut conv);
+            }
+            let mut plane = vec![0f32; self.warp.padded_len()];
+            plane[PAD * ppw..(PAD + ph) * ppw]
+                .par_chunks_mut(ppw)
+                .enumerate()
+                .for_each(|(y, row)| {
+                    let r = y * pw..(y + 1) * pw;
+                    let dst = &mut row[PAD..PAD + pw];
+                    let (e, rho, t, k) = (
+                        &emission[r.clone()],
+                        &rho[r.clone()],
+                        &t[r.clone()],
+                        &conv[r],
+                    );
+                    for x in 0..pw {
+                        let direct = rho[x] * gain * e[x];
+                        let global = t[x] * k[x];
+                        dst[x] = match paths {
+                            Paths::Both => direct + global,
+                            Paths::Direct => direct,
+                            Paths::Global => global,
+                        };
+                    }
+                });
+            planes.push(plane);
+        }
+        planes
+    }
+
+    /// Camera image of padded subject planes: (mono mix), footprint integration, camera blur,
+    /// DN scaling, interleaving.
+    fn camera_image(&self, planes: &[Vec<f32>]) -> Result<Image, SimError> {
+        let mixed: Vec<Vec<f32>>;
+        let refs: Vec<&[f32]> = if self.cc == 1 {
+            let w = self.cfg.camera.mono_weights_rgb.map(|v| v as f32);
+            let n = self.warp.padded_len();
+            let mut m = vec![0f32; n];
+            for (c, p) in planes.iter().enumerate().take(3) {
+                m.par_iter_mut()
+                    .zip(p.par_iter())
+                    .for_each(|(o, &v)| *o += w[c] * v);
+            }
+            mixed = vec![m];
+            mixed.iter().map(|v| v.as_slice()).collect()
+        } else {
+            planes.iter().map(|v| v.as_slice()).collect()
+        };
+        let mut cam: Vec<Vec<f32>> = vec![Vec::new(); refs.len()];
+        self.warp.apply(&refs, &mut cam);
+        for plane in cam.iter_mut() {
+            blur_plane(plane, self.cw, self.ch, &self.cam_kernel, Edge::Clamp);
+        }
+        let cc = self.cc;
+        let scale: Vec<f32> = self.dn_scale.iter().map(|&s| s as f32).collect();
+        let mut data = vec![0f32; self.cw * self.ch * cc];
+        data.par_chunks_mut(self.cw * cc)
+            .enumerate()
+            .for_each(|(y, row)| {
+                for (x, px) in row.chunks_mut(cc).enumerate() {
+                    for (c, v) in px.iter_mut().enumerate() {
+                        let s = cam.get(c).and_then(|p| p.get(y * self.cw + x)).copied();
+                        *v = s.unwrap_or(0.0) * scale.get(c).copied().unwrap_or(0.0);
+                    }
+                }
+            });
+        Ok(Image::from_vec(self.cw, self.ch, cc, data)?)
+    }
+
+    fn render_emission(&self, emission: &[f32], paths: Paths) -> Result<Image, SimError> {
+        let planes = self.subject_radiance(emission, paths);
+        self.camera_image(&planes)
+    }
+
+    fn compute_ground_truth(&self) -> Result<GroundTruth, SimError> {
+        // Full emission 1 with no black level: a white frame through the projector optics.
+        let mut e1 = vec![1f32; self.pw * self.ph];
+        blur_plane(&mut e1, self.pw, self.ph, &self.proj_kernel, Edge::Zero);
+        let direct = self.render_emission(&e1, Paths::Direct)?;
+        let global = self.render_emission(&e1, Paths::Global)?;
+        // Background: the footprint-averaged face membership below one half.
+        let ppw = self.pw + 2 * PAD;
+        let mut face = vec![0f32; self.warp.padded_len()];
+        for y in 0..self.ph {
+            let src = &self.scene.face[y * self.pw..(y + 1) * self.pw];
+            face[(y + PAD) * ppw + PAD..(y + PAD) * ppw + PAD + self.pw].copy_from_slice(src);
+        }
+        let mut cam = vec![Vec::new()];
+        self.warp.apply(&[&face], &mut cam);
+        let bg: Vec<bool> = cam[0].iter().map(|&f| f < 0.5).collect();
+        let background = Mask::from_vec(self.cw, self.ch, bg).ok_or(SimError::Image(
+            ImageError::WrongLength {
+                width: self.cw,
+                height: self.ch,
+                channels: 1,
+                expected: self.cw * self.ch,
+                got: cam[0].len(),
+            },
+        ))?;
+        Ok(GroundTruth {
+            direct,
+            global,
+            background,
+            params: self.truth.params.clone(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;
