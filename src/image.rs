@@ -205,7 +205,10 @@ impl Mask {
             data: if self.data.is_empty() {
                 vec![0.0]
             } else {
-                self.data.iter().map(|&b| if b { 1.0 } else { 0.0 }).collect()
+                self.data
+                    .iter()
+                    .map(|&b| if b { 1.0 } else { 0.0 })
+                    .collect()
             },
         }
     }
@@ -220,7 +223,11 @@ mod tests {
         assert!(Image::from_vec(2, 2, 3, vec![0.0; 12]).is_ok());
         assert!(matches!(
             Image::from_vec(2, 2, 3, vec![0.0; 11]),
-            Err(ImageError::WrongLength { expected: 12, got: 11, .. })
+            Err(ImageError::WrongLength {
+                expected: 12,
+                got: 11,
+                ..
+            })
         ));
         assert!(matches!(
             Image::zeros(0, 2, 1),
@@ -233,7 +240,7 @@ mod tests {
         let mut im = Image::zeros(3, 2, 3).unwrap();
         assert!(im.set(2, 1, 2, 5.0));
         assert_eq!(im.get(2, 1, 2), Some(5.0));
-        assert_eq!(im.data()[(1 * 3 + 2) * 3 + 2], 5.0);
+        assert_eq!(im.data()[(3 + 2) * 3 + 2], 5.0);
         assert!(!im.set(3, 0, 0, 1.0));
         assert_eq!(im.get(0, 2, 0), None);
     }

@@ -38,6 +38,11 @@ impl EstimatorKind {
         }
     }
 
+    /// Whether this estimator takes sinusoid frames (else shifted binary patterns).
+    pub fn needs_sinusoids(self) -> bool {
+        matches!(self, Self::Sinusoid)
+    }
+
     /// Whether this estimator keeps every high-frequency frame in memory.
     pub fn keeps_frames(self) -> bool {
         matches!(self, Self::Classify)
@@ -149,7 +154,7 @@ impl Default for ClassifySettings {
     fn default() -> Self {
         Self {
             guard_fraction: 0.25,
-            reject_sigma: 3.0,
+            reject_sigma: 2.0,
         }
     }
 }

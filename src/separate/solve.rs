@@ -75,6 +75,10 @@ pub(crate) struct Classes {
 /// Consistency constant: σ ≈ 1.4826 · MAD for Gaussian noise.
 const MAD_TO_SIGMA: f64 = 1.482_602_218_505_602;
 
+/// Without a noise model the symmetric trim around the class median uses this multiple of
+/// `reject_sigma` (3σ at the default): the MAD-based σ is itself uncertain.
+const NO_MODEL_REJECT_FACTOR: f64 = 1.5;
+
 /// Classes smaller than this borrow the pooled noise estimate of both classes: a MAD of fewer
 /// samples is too noisy to set a rejection threshold.
 const MIN_CLASS_FOR_OWN_MAD: usize = 5;
@@ -83,12 +87,18 @@ const MIN_CLASS_FOR_OWN_MAD: usize = 5;
 ///
 /// 1. Guard band: with the sample max M and min m, samples ≥ mid + g·(M−m) are lit, samples
 ///    ≤ mid − g·(M−m) unlit, the rest (half-lit by blur) are dropped.
-/// 2. Class centre: the upper median of the lit class and the lower median of the unlit class;
-///    partially lit samples sit below L+ and above L−, so the one-sided medians lean away from
-///    them, and both are actual samples, so a class is never emptied by step 3.
-/// 3. Rejection: samples farther than `reject_sigma`·σ from their centre are dropped, σ from
-///    the noise model at the centre, else 1.4826·MAD of the class.
-/// 4. Each class is averaged (in f64).
+/// 2. With a noise model (σ at each class's extreme), the plateau: the fully lit samples form the top plateau of the lit class, and a camera pixel
+///    that straddles a blurred square edge gives samples anywhere below it. Starting from the
+///    class extreme, the estimate is the mean of the samples no more than `reject_sigma`·σ on
+///    the partial side of it (none are dropped on the far side: those are noise, and dropping
+///    them is what biases max/min), iterated to a fixed point. Fully lit samples are kept
+///    unless they fall more than `reject_sigma`·σ below the plateau; partial samples are kept
+///    only when within that of it, so both biases are a small fraction of σ.
+/// 3. Without one: class centres are the upper median of the lit class and the lower median of
+///    the unlit class, σ = 1.4826·MAD of each class, and each class is averaged over the samples
+///    within 1.5·`reject_sigma`·σ of its centre. Good when partially lit samples are few (sharp
+///    optics); with many (the simulated rig's blur) it is biased low by a few per cent, so give
+///    the camera's noise model when there is one.
 ///
 /// `lit` and `unlit` are scratch buffers (cleared here) so that the caller can reuse them.
 pub(crate) fn classify(
@@ -126,18 +136,34 @@ pub(crate) fn classify(
     lit.sort_unstable_by(f32::total_cmp);
     unlit.sort_unstable_by(f32::total_cmp);
     // The max is always lit and the min always unlit (guard < ½), so neither class is empty.
-    let c_plus = f64::from(lit.get(lit.len() / 2).copied().unwrap_or(hi));
-    let c_minus = f64::from(
-        unlit
-            .get(unlit.len().saturating_sub(1) / 2)
-            .copied()
-            .unwrap_or(lo),
-    );
     // Below this the threshold is lost in f32 rounding of the samples themselves.
     let floor = 8.0 * f64::from(f32::EPSILON) * hi64.abs().max(lo64.abs()).max(f64::MIN_POSITIVE);
-    let (s_plus, s_minus) = match params.noise {
-        Some(n) => (n.sigma_dn(c_plus), n.sigma_dn(c_minus)),
+    let (mp, np, mm, nm) = match params.noise {
+        Some(n) => {
+            let (mp, np) = plateau_mean(
+                lit,
+                hi64,
+                (params.reject_sigma * n.sigma_dn(hi64)).max(floor),
+                1.0,
+            );
+            let (mm, nm) = plateau_mean(
+                unlit,
+                lo64,
+                (params.reject_sigma * n.sigma_dn(lo64)).max(floor),
+                -1.0,
+            );
+            (mp, np, mm, nm)
+        }
         None => {
+            // Without a noise model: a robust centre (the one-sided medians lean away from the
+            // partially lit samples), σ from the class MAD, and a symmetric trimmed mean.
+            let c_plus = f64::from(lit.get(lit.len() / 2).copied().unwrap_or(hi));
+            let c_minus = f64::from(
+                unlit
+                    .get(unlit.len().saturating_sub(1) / 2)
+                    .copied()
+                    .unwrap_or(lo),
+            );
             let mad_p = mad(lit, c_plus);
             let mad_m = mad(unlit, c_minus);
             let pooled = if lit.len() < MIN_CLASS_FOR_OWN_MAD || unlit.len() < MIN_CLASS_FOR_OWN_MAD
@@ -147,19 +173,66 @@ pub(crate) fn classify(
                 0.0
             };
             let own = |m: f64, n: usize| if n < MIN_CLASS_FOR_OWN_MAD { pooled } else { m };
-            (
-                MAD_TO_SIGMA * own(mad_p, lit.len()),
-                MAD_TO_SIGMA * own(mad_m, unlit.len()),
-            )
+            let reject = NO_MODEL_REJECT_FACTOR * params.reject_sigma;
+            let s_plus = MAD_TO_SIGMA * own(mad_p, lit.len());
+            let s_minus = MAD_TO_SIGMA * own(mad_m, unlit.len());
+            let (mp, np) = trimmed_mean(lit, c_plus, (reject * s_plus).max(floor));
+            let (mm, nm) = trimmed_mean(unlit, c_minus, (reject * s_minus).max(floor));
+            (mp, np, mm, nm)
         }
     };
-    let (mp, np) = trimmed_mean(lit, c_plus, (params.reject_sigma * s_plus).max(floor));
-    let (mm, nm) = trimmed_mean(unlit, c_minus, (params.reject_sigma * s_minus).max(floor));
     Classes {
         l_plus: mp,
         l_minus: mm,
         used: np + nm,
     }
+}
+
+/// Mean of the samples within `half_width` of `centre`.
+fn trimmed_mean(class: &[f32], centre: f64, half_width: f64) -> (f64, usize) {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for &s in class {
+        let v = f64::from(s);
+        if (v - centre).abs() <= half_width {
+            sum += v;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        (centre, 0)
+    } else {
+        (sum / n as f64, n)
+    }
+}
+
+/// Fixed point of "mean of the samples within `depth` of the estimate on the partial side":
+/// `side` = +1 for the lit plateau (partials lie below), −1 for the unlit one (partials above).
+fn plateau_mean(class: &[f32], start: f64, depth: f64, side: f64) -> (f64, usize) {
+    let mut centre = start;
+    let mut used = 0usize;
+    // Each pass can only move the window by less than `depth`; a few passes reach the fixed
+    // point for any realistic class (the loop stops early once membership is stable).
+    for _ in 0..8 {
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for &s in class {
+            let v = f64::from(s);
+            if side * (v - centre) >= -depth {
+                sum += v;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return (centre, used);
+        }
+        let next = sum / n as f64;
+        let stable = n == used;
+        centre = next;
+        used = n;
+        if stable {
+            break;
+        }
+    }
+    (centre, used)
 }
 
 /// Median absolute deviation from `centre` (upper median of the deviations).
@@ -181,24 +254,6 @@ fn pooled_mad(lit: &[f32], c_plus: f64, unlit: &[f32], c_minus: f64) -> f64 {
         .collect();
     dev.sort_unstable_by(f64::total_cmp);
     dev.get(dev.len() / 2).copied().unwrap_or(0.0)
-}
-
-/// Mean of the samples within `half_width` of `centre`, and how many there were. The centre is
-/// one of the samples, so the count is at least 1 for a non-empty class.
-fn trimmed_mean(class: &[f32], centre: f64, half_width: f64) -> (f64, usize) {
-    let (mut sum, mut n) = (0.0f64, 0usize);
-    for &s in class {
-        let v = f64::from(s);
-        if (v - centre).abs() <= half_width {
-            sum += v;
-            n += 1;
-        }
-    }
-    if n == 0 {
-        (centre, 0)
-    } else {
-        (sum / n as f64, n)
-    }
 }
 
 #[cfg(test)]

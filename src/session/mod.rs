@@ -1,1 +1,15 @@
-//! placeholder
+//! Sessions: config, capture plan, the crash-safe session folder, manifest and re-separation.
+//!
+//! A session folder holds `frames/` (every captured frame, written atomically), `journal.jsonl`
+//! (one line per frame, appended after its file is in place), the separated images, QA maps and
+//! `manifest.json`, which records the resolved config, the devices as they reported themselves,
+//! every pattern with its period in px and mm, and every frame with its timing evidence.
+
+pub mod config;
+pub mod export;
+pub mod manifest;
+pub mod run;
+
+pub use config::{ConfigError, SessionConfig};
+pub use manifest::{FrameEntry, Manifest, RecordedRole};
+pub use run::{reseparate, run_session, SessionError, SessionReport};

@@ -62,13 +62,19 @@ pub struct TransportKernel {
 
 impl Default for TransportKernel {
     /// Red light travels furthest in skin (least absorbed by haemoglobin and melanin), blue the
-    /// least: widths of a few mm for red and sub-mm to 2 mm for blue.
+    /// least: widths of a few mm for red and 1 to 2 mm for blue.
+    ///
+    /// Every default term is at least 1 mm wide, so the default checkerboard (period 1.6 mm on
+    /// the subject) leaks K̂(f) < 0.1 % of the global transport into "direct" and the
+    /// simulator's ground truth is what Nayar separation can recover at that period. Real skin
+    /// also scatters over sub-millimetre distances; add narrower terms to study that frequency
+    /// dependence (the manifest records K̂ at the pattern frequency per channel).
     fn default() -> Self {
         let t = |weight, sigma_mm| GaussianTerm { weight, sigma_mm };
         Self {
-            red: vec![t(0.5, 1.0), t(0.35, 2.2), t(0.15, 4.0)],
-            green: vec![t(0.6, 0.7), t(0.3, 1.5), t(0.1, 3.0)],
-            blue: vec![t(0.7, 0.5), t(0.25, 1.0), t(0.05, 2.0)],
+            red: vec![t(0.5, 1.2), t(0.35, 2.2), t(0.15, 4.0)],
+            green: vec![t(0.6, 1.0), t(0.3, 1.8), t(0.1, 3.0)],
+            blue: vec![t(0.7, 1.0), t(0.25, 1.4), t(0.05, 2.0)],
         }
     }
 }

@@ -1,0 +1,60 @@
+//! Subcommands.
+
+pub mod alloc;
+mod bench;
+mod bench_sep;
+mod patterns;
+mod separate;
+mod session;
+
+use clap::{Parser, Subcommand};
+
+/// skinrig — acquisition controller for projector–camera skin-scattering rigs.
+#[derive(Debug, Parser)]
+#[command(name = "skinrig", version, about, long_about = None)]
+pub struct Cli {
+    /// More log output on stderr (-v info, -vv debug). RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run a whole session: capture every pattern, separate, export. With no --config it runs
+    /// the embedded simulated rig.
+    Session(session::SessionArgs),
+    /// Separate frames captured anywhere (EXR, 16-bit PNG/TIFF), or re-separate a session folder.
+    Separate(separate::SeparateArgs),
+    /// List, render and check pattern sets.
+    Patterns(patterns::PatternsArgs),
+    /// Print configs: the embedded default, or a file as resolved.
+    Config(session::ConfigArgs),
+    /// Benchmarks that print tables: run time against error, throughput against bandwidth.
+    Bench(bench::BenchArgs),
+}
+
+pub fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Session(a) => session::run(a),
+        Command::Separate(a) => separate::run(a),
+        Command::Patterns(a) => patterns::run(a),
+        Command::Config(a) => session::config(a),
+        Command::Bench(a) => bench::run(a),
+    }
+}

@@ -1,0 +1,96 @@
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use skinrig::session::{run_session, SessionConfig};
+
+#[derive(Debug, Args)]
+pub struct SessionArgs {
+    /// Session config (TOML). Default: the embedded simulated rig (`skinrig config default`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Session folder to create. Default: sessions/session-<unix time>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ConfigArgs {
+    /// A config file to print as resolved (every default filled in). Default: the embedded one.
+    pub file: Option<PathBuf>,
+}
+
+fn load(config: Option<&PathBuf>) -> anyhow::Result<SessionConfig> {
+    Ok(match config {
+        Some(p) => SessionConfig::from_file(p)?,
+        None => SessionConfig::embedded_default()?,
+    })
+}
+
+pub fn config(a: ConfigArgs) -> anyhow::Result<()> {
+    match &a.file {
+        None => print!("{}", skinrig::session::config::DEFAULT_CONFIG_TOML),
+        Some(_) => {
+            let cfg = load(a.file.as_ref())?;
+            print!(
+                "{}",
+                toml::to_string_pretty(&cfg).context("cannot print the resolved config")?
+            );
+        }
+    }
+    Ok(())
+}
+
+pub fn run(a: SessionArgs) -> anyhow::Result<()> {
+    let cfg = load(a.config.as_ref())?;
+    let dir = a.out.clone().unwrap_or_else(|| {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from(format!("sessions/session-{t}"))
+    });
+    let pb = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let pb = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
+        if let Ok(style) =
+            ProgressStyle::with_template("{spinner} [{elapsed}] {bar:30} {pos}/{len} {msg}")
+        {
+            pb.set_style(style);
+        }
+        pb
+    };
+    let report = run_session(&cfg, &dir, &pb)
+        .with_context(|| format!("session into {} failed", dir.display()))?;
+    pb.finish_and_clear();
+    println!("session     {}", report.dir.display());
+    println!(
+        "frames      {} captured ({} retries, {} stale, {} dropped)",
+        report.frames, report.retries, report.stale_frames, report.dropped_frames
+    );
+    println!("time        {:.2} s", report.wall_s);
+    println!(
+        "separation  {} (black level b = {:.4})",
+        report.estimator, report.black_level
+    );
+    if let Some(e) = report.truth_error {
+        println!(
+            "vs truth    direct rel. RMSE {:.3}% (bias {:+.3}%), global rel. RMSE {:.3}% (bias {:+.3}%) over {} px",
+            100.0 * e.direct_rel_rmse,
+            100.0 * e.direct_rel_bias,
+            100.0 * e.global_rel_rmse,
+            100.0 * e.global_rel_bias,
+            e.pixels
+        );
+    }
+    println!(
+        "outputs     direct.exr global.exr qa.exr previews/ frames/ manifest.json in {}",
+        report.dir.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! Time sources for the capture loop.
+//!
+//! The loop never calls `std::thread::sleep` directly: it asks a [`Clock`]. Hardware uses
+//! [`SystemClock`]; the simulated rig uses [`VirtualClock`], whose `sleep` advances time
+//! instantly, so that simulated latencies of hundreds of milliseconds cost nothing in tests and
+//! every run is deterministic.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+/// Monotonic nanoseconds since the clock's origin, and a way to wait.
+pub trait Clock: Send + Sync {
+    fn now_ns(&self) -> u64;
+    /// Waits `ns` nanoseconds (real or virtual).
+    fn sleep_ns(&self, ns: u64);
+    /// Waits until `deadline_ns`; returns at once if it has passed.
+    fn sleep_until_ns(&self, deadline_ns: u64) {
+        let now = self.now_ns();
+        if deadline_ns > now {
+            self.sleep_ns(deadline_ns - now);
+        }
+    }
+}
+
+/// Wall-clock time from a monotonic origin taken at construction.
+#[derive(Debug)]
+pub struct SystemClock {
+    origin: Instant,
+}
+
+impl SystemClock {
+    pub fn new() -> Self {
+        Self {
+            origin: Instant::now(),
+        }
+    }
+}
+
+impl Default for SystemClock {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Clock for SystemClock {
+    fn now_ns(&self) -> u64 {
+        u64::try_from(self.origin.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
+    fn sleep_ns(&self, ns: u64) {
+        std::thread::sleep(Duration::from_nanos(ns));
+    }
+}
+
+/// Simulated time: starts at 0 and moves only when someone sleeps or advances it.
+#[derive(Debug, Default)]
+pub struct VirtualClock {
+    now_ns: AtomicU64,
+}
+
+impl VirtualClock {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Moves time forward to `t_ns` if it is later than now (time never goes back).
+    pub fn advance_to(&self, t_ns: u64) {
+        self.now_ns.fetch_max(t_ns, Ordering::SeqCst);
+    }
+}
+
+impl Clock for VirtualClock {
+    fn now_ns(&self) -> u64 {
+        self.now_ns.load(Ordering::SeqCst)
+    }
+    fn sleep_ns(&self, ns: u64) {
+        self.now_ns.fetch_add(ns, Ordering::SeqCst);
+    }
+}
+
+/// Converts milliseconds (config units) to whole nanoseconds, saturating; negative → 0.
+pub fn ms_to_ns(ms: f64) -> u64 {
+    if ms.is_finite() && ms > 0.0 {
+        let ns = ms * 1e6;
+        if ns >= u64::MAX as f64 {
+            u64::MAX
+        } else {
+            ns.round() as u64
+        }
+    } else {
+        0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn virtual_clock_moves_only_forward() {
+        let c = VirtualClock::new();
+        assert_eq!(c.now_ns(), 0);
+        c.sleep_ns(5);
+        c.advance_to(3);
+        assert_eq!(c.now_ns(), 5);
+        c.sleep_until_ns(20);
+        assert_eq!(c.now_ns(), 20);
+        c.sleep_until_ns(10);
+        assert_eq!(c.now_ns(), 20);
+    }
+
+    #[test]
+    fn ms_conversion_saturates_and_clamps() {
+        assert_eq!(ms_to_ns(1.5), 1_500_000);
+        assert_eq!(ms_to_ns(-2.0), 0);
+        assert_eq!(ms_to_ns(f64::NAN), 0);
+        assert_eq!(ms_to_ns(1e300), u64::MAX);
+    }
+}

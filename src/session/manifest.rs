@@ -1,0 +1,159 @@
+//! The session manifest and journal: what a session folder holds, self-describing enough to be
+//! re-separated later without the config that made it.
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::config::SessionConfig;
+use crate::rig::{AcceptedCameraSettings, CameraInfo, ProjectorInfo};
+
+/// Manifest format tag; bump on incompatible changes.
+pub const MANIFEST_FORMAT: &str = "skinrig-session/1";
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const JOURNAL_FILE: &str = "journal.jsonl";
+
+/// The role a frame played, as recorded (mirrors the pattern's role, plus `dark`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum RecordedRole {
+    HighFrequency { lit_fraction: f64 },
+    Sinusoid { phase_rad: f64, phases: usize },
+    White,
+    Black,
+    Line,
+    Dark,
+}
+
+/// One pattern of the set, with its period in projector pixels and on the subject.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PatternEntry {
+    pub index: usize,
+    pub name: String,
+    pub role: RecordedRole,
+    pub lit_fraction: f64,
+    /// `[along x, along y]`; absent for flat frames and lines.
+    pub period_px: Option<[f64; 2]>,
+    pub period_mm: Option<[f64; 2]>,
+}
+
+/// One captured frame: its file (relative to the session folder) and its timing evidence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameEntry {
+    /// Capture order, from 0.
+    pub order: usize,
+    pub file: String,
+    /// Index into `patterns`; `None` for the dark frame.
+    pub pattern_index: Option<usize>,
+    pub pattern: String,
+    pub role: RecordedRole,
+    pub sequence: u64,
+    pub trigger_id: u64,
+    pub presented_ns: Option<u64>,
+    pub triggered_ns: Option<u64>,
+    pub exposure_start_ns: u64,
+    pub exposure_us: f64,
+    pub attempt: u32,
+    pub stale_frames: u32,
+    pub dropped_frames: u32,
+}
+
+/// Software that wrote the session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SoftwareInfo {
+    pub name: String,
+    pub version: String,
+}
+
+impl SoftwareInfo {
+    pub fn current() -> Self {
+        Self {
+            name: env!("CARGO_PKG_NAME").into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+}
+
+/// Separation outputs and how they were made.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeparationRecord {
+    pub estimator: String,
+    pub black_level: f64,
+    pub black_level_source: String,
+    pub files: Vec<String>,
+    pub stats: serde_json::Value,
+}
+
+/// Error of the separated images against the simulator's ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TruthError {
+    /// `‖est − gt‖₂ / ‖gt‖₂` over foreground, unsaturated pixels, all channels.
+    pub direct_rel_rmse: f64,
+    pub global_rel_rmse: f64,
+    /// Mean of `(est − gt) / mean(gt)`: the signed bias.
+    pub direct_rel_bias: f64,
+    pub global_rel_bias: f64,
+    pub pixels: usize,
+}
+
+/// Simulator ground truth: files and parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimRecord {
+    pub truth_files: Vec<String>,
+    pub truth: serde_json::Value,
+    pub error: Option<TruthError>,
+}
+
+/// Everything a session folder holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub software: SoftwareInfo,
+    /// `complete`, or `incomplete: <why>` when capture or separation failed part-way.
+    pub status: String,
+    pub created_unix_s: u64,
+    pub config: SessionConfig,
+    pub projector: ProjectorInfo,
+    pub camera: CameraInfo,
+    pub camera_accepted: AcceptedCameraSettings,
+    pub pattern_set: String,
+    pub pitch_mm_per_px: Option<f64>,
+    pub patterns: Vec<PatternEntry>,
+    pub frames: Vec<FrameEntry>,
+    pub separation: Option<SeparationRecord>,
+    pub sim: Option<SimRecord>,
+    pub capture_wall_s: f64,
+}
+
+/// Append-only journal: one JSON line per frame, written after the frame's file is in place,
+/// so a crash leaves a folder whose journal names only complete frames.
+pub struct Journal {
+    path: PathBuf,
+}
+
+impl Journal {
+    pub fn create(dir: &Path) -> std::io::Result<Self> {
+        let path = dir.join(JOURNAL_FILE);
+        OpenOptions::new().create(true).append(true).open(&path)?;
+        Ok(Self { path })
+    }
+
+    pub fn append(&self, entry: &FrameEntry) -> std::io::Result<()> {
+        let mut line = serde_json::to_string(entry).map_err(std::io::Error::other)?;
+        line.push('\n');
+        let mut f = OpenOptions::new().append(true).open(&self.path)?;
+        f.write_all(line.as_bytes())?;
+        f.sync_data()
+    }
+
+    /// Reads a journal back; a torn last line (crash mid-write) is ignored.
+    pub fn read(dir: &Path) -> std::io::Result<Vec<FrameEntry>> {
+        let text = std::fs::read_to_string(dir.join(JOURNAL_FILE))?;
+        Ok(text
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect())
+    }
+}

@@ -1,0 +1,567 @@
+//! Running a session: plan, capture, store, separate, export.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::ProgressBar;
+use thiserror::Error;
+use tracing::{info, warn};
+
+use super::config::{CaptureOrder, ConfigError, SessionConfig};
+use super::export::write_separation;
+use super::manifest::{
+    FrameEntry, Journal, Manifest, PatternEntry, RecordedRole, SeparationRecord, SimRecord,
+    SoftwareInfo, TruthError, MANIFEST_FILE, MANIFEST_FORMAT,
+};
+use crate::image::{Image, Mask};
+use crate::io::{self, IoLayerError};
+use crate::pattern::{Pattern, PatternError, PatternRole, PatternSet};
+use crate::rig::{self, CaptureError, DeviceError, PatternRaster};
+use crate::separate::{FrameRole, NoiseModel, SeparateError, Separation, Separator};
+
+/// Why a session stopped. Frames captured before the failure stay on disk, listed in the
+/// journal and in a manifest marked `incomplete`.
+#[derive(Debug, Error)]
+pub enum SessionError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Pattern(#[from] PatternError),
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    #[error("capture failed after {captured} frames (kept in {dir}): {source}")]
+    Capture {
+        captured: usize,
+        dir: PathBuf,
+        #[source]
+        source: CaptureError,
+    },
+    #[error(transparent)]
+    Separate(#[from] SeparateError),
+    #[error(transparent)]
+    Io(#[from] IoLayerError),
+    #[error("session folder {0} already holds a session; choose another --out")]
+    FolderInUse(PathBuf),
+    #[error("session {dir}: {message}")]
+    Manifest { dir: PathBuf, message: String },
+}
+
+/// What a finished session reports.
+#[derive(Debug, Clone)]
+pub struct SessionReport {
+    pub dir: PathBuf,
+    pub frames: usize,
+    pub retries: u32,
+    pub stale_frames: u32,
+    pub dropped_frames: u32,
+    pub wall_s: f64,
+    pub estimator: String,
+    pub black_level: f64,
+    pub truth_error: Option<TruthError>,
+    pub manifest: Manifest,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
+    move |source| IoLayerError::Io {
+        path: path.to_path_buf(),
+        action: "write",
+        source,
+    }
+}
+
+fn recorded_role(p: &Pattern) -> RecordedRole {
+    match p.role() {
+        PatternRole::HighFrequency => RecordedRole::HighFrequency {
+            lit_fraction: p.lit_fraction(),
+        },
+        PatternRole::Sinusoid {
+            phase_rad, phases, ..
+        } => RecordedRole::Sinusoid { phase_rad, phases },
+        PatternRole::White => RecordedRole::White,
+        PatternRole::Black => RecordedRole::Black,
+        PatternRole::Line => RecordedRole::Line,
+    }
+}
+
+/// The separator's view of a recorded role; `None` for frames it does not take (lines, dark).
+pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
+    match *role {
+        RecordedRole::HighFrequency { lit_fraction } => {
+            Some(FrameRole::HighFrequency { lit_fraction })
+        }
+        RecordedRole::Sinusoid { phase_rad, phases } => {
+            Some(FrameRole::Sinusoid { phase_rad, phases })
+        }
+        RecordedRole::White => Some(FrameRole::White),
+        RecordedRole::Black => Some(FrameRole::Black),
+        RecordedRole::Line | RecordedRole::Dark => None,
+    }
+}
+
+/// The order patterns are captured in: calibration (white, black) first by default, then the
+/// rest, optionally shuffled with a seed (a deterministic Fisher–Yates over SplitMix64).
+pub fn capture_plan(
+    set: &PatternSet,
+    order: CaptureOrder,
+    shuffle_seed: Option<u64>,
+) -> Vec<usize> {
+    let is_cal = |i: &usize| {
+        matches!(
+            set.patterns[*i].role(),
+            PatternRole::White | PatternRole::Black
+        )
+    };
+    let all: Vec<usize> = (0..set.patterns.len()).collect();
+    let (mut first, mut rest): (Vec<usize>, Vec<usize>) = match order {
+        CaptureOrder::CalibrationFirst => all.into_iter().partition(is_cal),
+        CaptureOrder::AsListed => (Vec::new(), all),
+    };
+    if let Some(seed) = shuffle_seed {
+        let mut state = seed;
+        for i in (1..rest.len()).rev() {
+            let j = (splitmix64(&mut state) % (i as u64 + 1)) as usize;
+            rest.swap(i, j);
+        }
+    }
+    first.append(&mut rest);
+    first
+}
+
+fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn unix_now_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+/// Prepares `dir` as a new session folder: it may exist, but must not hold a session.
+fn prepare_dir(dir: &Path) -> Result<(), SessionError> {
+    if dir.join(MANIFEST_FILE).exists() || dir.join(super::manifest::JOURNAL_FILE).exists() {
+        return Err(SessionError::FolderInUse(dir.to_path_buf()));
+    }
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).map_err(io_err(&frames))?;
+    Ok(())
+}
+
+/// Runs a whole session into `dir` and returns its report.
+pub fn run_session(
+    cfg: &SessionConfig,
+    dir: &Path,
+    progress: &ProgressBar,
+) -> Result<SessionReport, SessionError> {
+    let started = Instant::now();
+    cfg.validate("session config")?;
+    let set = PatternSet::resolve(&cfg.session.pattern_set)?;
+    set.check_coverage(cfg.session.blur_half_width_px)?;
+    check_estimator_fits_set(cfg, &set)?;
+
+    let mut rig = rig::open(&cfg.rig, &cfg.sim)?;
+    let pinfo = rig.projector.info();
+    let cinfo = rig.camera.info();
+    let pitch_mm_per_px = match &rig.sim {
+        Some(sim) => Some(sim.config().scene.pitch_mm_per_px),
+        None => cfg.session.pitch_mm_per_px,
+    };
+
+    let rasters: Vec<PatternRaster> = set
+        .patterns
+        .iter()
+        .map(|p| PatternRaster {
+            name: p.name.clone(),
+            width: pinfo.width,
+            height: pinfo.height,
+            data: p.render_u8(pinfo.width, pinfo.height, &set.gamma),
+        })
+        .collect();
+    rig.projector.upload(&rasters)?;
+    let accepted = rig.camera.configure(&cfg.camera)?;
+    info!(exposure_us = accepted.exposure_us, "camera configured");
+
+    prepare_dir(dir)?;
+    let journal = Journal::create(dir).map_err(io_err(dir))?;
+
+    let patterns: Vec<PatternEntry> = set
+        .patterns
+        .iter()
+        .enumerate()
+        .map(|(index, p)| {
+            let period_px = p.period_px();
+            PatternEntry {
+                index,
+                name: p.name.clone(),
+                role: recorded_role(p),
+                lit_fraction: p.lit_fraction(),
+                period_px,
+                period_mm: period_px
+                    .zip(pitch_mm_per_px)
+                    .map(|(px, pitch)| [px[0] * pitch, px[1] * pitch]),
+            }
+        })
+        .collect();
+
+    let mut manifest = Manifest {
+        format: MANIFEST_FORMAT.into(),
+        software: SoftwareInfo::current(),
+        status: "incomplete: capturing".into(),
+        created_unix_s: unix_now_s(),
+        config: cfg.clone(),
+        projector: pinfo.clone(),
+        camera: cinfo.clone(),
+        camera_accepted: accepted.clone(),
+        pattern_set: set.name.clone(),
+        pitch_mm_per_px,
+        patterns,
+        frames: Vec::new(),
+        separation: None,
+        sim: None,
+        capture_wall_s: 0.0,
+    };
+
+    // The separator's noise model: the config's, else what the simulated camera knows.
+    let mut separation = cfg.separation.clone();
+    if separation.noise.is_none() {
+        if let Some(sim) = &rig.sim {
+            let cam = &sim.config().camera;
+            if !cam.noise_free {
+                separation.noise = Some(NoiseModel {
+                    gain_dn_per_electron: cam.gain_dn_per_e,
+                    read_noise_dn: cam.read_noise_e * cam.gain_dn_per_e,
+                });
+            }
+        }
+    }
+    manifest.config.separation = separation.clone();
+    let mut separator = Separator::new(cinfo.width, cinfo.height, cinfo.channels, separation)?;
+
+    let plan = capture_plan(&set, cfg.session.capture_order, cfg.session.shuffle_seed);
+    progress.set_length(plan.len() as u64 + u64::from(cfg.session.dark_frame));
+
+    let mut order = 0usize;
+    let capture_result = (|| -> Result<(), SessionError> {
+        if cfg.session.dark_frame {
+            match rig::capture_dark(rig.camera.as_mut()) {
+                Ok(Some(frame)) => {
+                    let file = store_frame(dir, order, "dark", &frame.image)?;
+                    separator.set_dark(&frame.image)?;
+                    let entry = FrameEntry {
+                        order,
+                        file,
+                        pattern_index: None,
+                        pattern: "dark".into(),
+                        role: RecordedRole::Dark,
+                        sequence: frame.sequence,
+                        trigger_id: frame.trigger_id,
+                        presented_ns: None,
+                        triggered_ns: None,
+                        exposure_start_ns: frame.exposure_start_ns,
+                        exposure_us: frame.exposure_us,
+                        attempt: 0,
+                        stale_frames: 0,
+                        dropped_frames: 0,
+                    };
+                    journal.append(&entry).map_err(io_err(dir))?;
+                    manifest.frames.push(entry);
+                    order += 1;
+                }
+                Ok(None) => warn!("camera cannot take a dark frame by itself; none subtracted"),
+                Err(source) => {
+                    return Err(SessionError::Capture {
+                        captured: order,
+                        dir: dir.to_path_buf(),
+                        source,
+                    })
+                }
+            }
+            progress.inc(1);
+        }
+        for &pi in &plan {
+            let p = &set.patterns[pi];
+            progress.set_message(p.name.clone());
+            let cap = rig::capture_pattern(
+                rig.projector.as_mut(),
+                rig.camera.as_mut(),
+                rig.clock.as_ref(),
+                pi,
+                &p.name,
+                accepted.exposure_us,
+                &cfg.capture,
+            )
+            .map_err(|source| SessionError::Capture {
+                captured: order,
+                dir: dir.to_path_buf(),
+                source,
+            })?;
+            let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
+            let role = recorded_role(p);
+            let entry = FrameEntry {
+                order,
+                file,
+                pattern_index: Some(pi),
+                pattern: p.name.clone(),
+                role: role.clone(),
+                sequence: cap.frame.sequence,
+                trigger_id: cap.frame.trigger_id,
+                presented_ns: Some(cap.presented.presented_ns),
+                triggered_ns: Some(cap.triggered_ns),
+                exposure_start_ns: cap.frame.exposure_start_ns,
+                exposure_us: cap.frame.exposure_us,
+                attempt: cap.attempt,
+                stale_frames: cap.stale_frames,
+                dropped_frames: cap.dropped_frames,
+            };
+            journal.append(&entry).map_err(io_err(dir))?;
+            manifest.frames.push(entry);
+            if let Some(fr) = frame_role(&role) {
+                separator.push(&cap.frame.image, fr, &p.name)?;
+            }
+            order += 1;
+            progress.inc(1);
+        }
+        Ok(())
+    })();
+    manifest.capture_wall_s = started.elapsed().as_secs_f64();
+    if let Err(e) = capture_result {
+        manifest.status = format!("incomplete: {e}");
+        write_manifest(dir, &manifest)?;
+        return Err(e);
+    }
+
+    progress.set_message("separating");
+    let sep = match separator.finish() {
+        Ok(s) => s,
+        Err(e) => {
+            manifest.status = format!("incomplete: separation failed: {e}");
+            write_manifest(dir, &manifest)?;
+            return Err(e.into());
+        }
+    };
+    let files = write_separation(dir, &sep, cfg.export.exr_compression, cfg.export.previews)?;
+    manifest.separation = Some(separation_record(&sep, files)?);
+
+    let mut truth_error = None;
+    if let Some(sim) = &rig.sim {
+        let gt = sim.ground_truth();
+        let tdir = dir.join("truth");
+        std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
+        io::write_exr(
+            &tdir.join("direct.exr"),
+            &gt.direct,
+            cfg.export.exr_compression,
+        )?;
+        io::write_exr(
+            &tdir.join("global.exr"),
+            &gt.global,
+            cfg.export.exr_compression,
+        )?;
+        io::write_exr(
+            &tdir.join("background.exr"),
+            &gt.background.to_image(),
+            cfg.export.exr_compression,
+        )?;
+        let err = truth_error_of(&sep, &gt.direct, &gt.global, &gt.background);
+        truth_error = err;
+        manifest.sim = Some(SimRecord {
+            truth_files: vec![
+                "truth/direct.exr".into(),
+                "truth/global.exr".into(),
+                "truth/background.exr".into(),
+            ],
+            truth: serde_json::to_value(&gt.params).map_err(|e| SessionError::Manifest {
+                dir: dir.to_path_buf(),
+                message: e.to_string(),
+            })?,
+            error: err,
+        });
+    }
+    manifest.status = "complete".into();
+    write_manifest(dir, &manifest)?;
+    let frames = manifest.frames.len();
+    let (retries, stale_frames, dropped_frames) =
+        manifest.frames.iter().fold((0, 0, 0), |(r, s, d), f| {
+            (r + f.attempt, s + f.stale_frames, d + f.dropped_frames)
+        });
+    Ok(SessionReport {
+        dir: dir.to_path_buf(),
+        frames,
+        retries,
+        stale_frames,
+        dropped_frames,
+        wall_s: started.elapsed().as_secs_f64(),
+        estimator: sep.estimator.to_string(),
+        black_level: sep.black_level,
+        truth_error,
+        manifest,
+    })
+}
+
+fn check_estimator_fits_set(cfg: &SessionConfig, set: &PatternSet) -> Result<(), SessionError> {
+    let has_sin = set
+        .patterns
+        .iter()
+        .any(|p| matches!(p.role(), PatternRole::Sinusoid { .. }));
+    let has_hf = set
+        .patterns
+        .iter()
+        .any(|p| matches!(p.role(), PatternRole::HighFrequency));
+    let wants_sin = cfg.separation.estimator.needs_sinusoids();
+    let problem = match (wants_sin, has_sin, has_hf) {
+        (true, false, _) => Some("needs sinusoid patterns, and the set has none"),
+        (false, _, false) => Some("needs shifted binary patterns, and the set has none"),
+        _ => None,
+    };
+    match problem {
+        Some(why) => Err(ConfigError::Invalid {
+            source_name: "session config".into(),
+            key: "separation.estimator".into(),
+            message: format!(
+                "estimator '{}' {why} (pattern set '{}')",
+                cfg.separation.estimator, set.name
+            ),
+        }
+        .into()),
+        None => Ok(()),
+    }
+}
+
+fn store_frame(
+    dir: &Path,
+    order: usize,
+    name: &str,
+    image: &Image,
+) -> Result<String, SessionError> {
+    let stem = format!("frames/{order:03}-{name}");
+    let written = io::write_frame(&dir.join(&stem), image)?;
+    let rel = written
+        .strip_prefix(dir)
+        .map(|p| p.to_string_lossy().into_owned())
+        .unwrap_or_else(|_| written.to_string_lossy().into_owned());
+    Ok(rel)
+}
+
+fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), SessionError> {
+    io::write_json(&dir.join(MANIFEST_FILE), manifest)?;
+    Ok(())
+}
+
+fn separation_record(
+    sep: &Separation,
+    files: Vec<String>,
+) -> Result<SeparationRecord, SessionError> {
+    Ok(SeparationRecord {
+        estimator: sep.estimator.to_string(),
+        black_level: sep.black_level,
+        black_level_source: format!("{:?}", sep.black_level_source),
+        files,
+        stats: serde_json::to_value(&sep.stats).map_err(|e| SessionError::Manifest {
+            dir: PathBuf::new(),
+            message: e.to_string(),
+        })?,
+    })
+}
+
+/// Relative RMSE and bias of direct and global against ground truth, over pixels that are
+/// foreground in the truth, not masked as background by the separation, and unsaturated.
+pub fn truth_error_of(
+    sep: &Separation,
+    gt_direct: &Image,
+    gt_global: &Image,
+    gt_background: &Mask,
+) -> Option<TruthError> {
+    if sep.direct.shape() != gt_direct.shape() || sep.global.shape() != gt_global.shape() {
+        return None;
+    }
+    let c = gt_direct.channels();
+    let (mut dd, mut dg, mut nd, mut ng, mut bd, mut bg) = (0.0f64, 0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut sd, mut sg) = (0.0f64, 0.0f64);
+    let mut pixels = 0usize;
+    for p in 0..gt_direct.pixel_count() {
+        let skip = gt_background.data().get(p).copied().unwrap_or(true)
+            || sep.qa.background.data().get(p).copied().unwrap_or(true)
+            || sep.qa.saturation.data().get(p).copied().unwrap_or(true);
+        if skip {
+            continue;
+        }
+        pixels += 1;
+        for ch in 0..c {
+            let i = p * c + ch;
+            let (ed, td) = (
+                f64::from(sep.direct.data()[i]),
+                f64::from(gt_direct.data()[i]),
+            );
+            let (eg, tg) = (
+                f64::from(sep.global.data()[i]),
+                f64::from(gt_global.data()[i]),
+            );
+            dd += (ed - td).powi(2);
+            dg += (eg - tg).powi(2);
+            nd += td * td;
+            ng += tg * tg;
+            bd += ed - td;
+            bg += eg - tg;
+            sd += td;
+            sg += tg;
+        }
+    }
+    if pixels == 0 || nd <= 0.0 || ng <= 0.0 {
+        return None;
+    }
+    Some(TruthError {
+        direct_rel_rmse: (dd / nd).sqrt(),
+        global_rel_rmse: (dg / ng).sqrt(),
+        direct_rel_bias: bd / sd,
+        global_rel_bias: bg / sg,
+        pixels,
+    })
+}
+
+/// Re-separates a session folder from its manifest (or journal, if the manifest is missing),
+/// optionally with other separation settings.
+pub fn reseparate(
+    dir: &Path,
+    settings: Option<crate::separate::SeparationSettings>,
+) -> Result<(Separation, Manifest), SessionError> {
+    let mpath = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&mpath).map_err(|source| IoLayerError::Io {
+        path: mpath.clone(),
+        action: "read",
+        source,
+    })?;
+    let manifest: Manifest = serde_json::from_str(&text).map_err(|e| SessionError::Manifest {
+        dir: dir.to_path_buf(),
+        message: format!("{MANIFEST_FILE} is not a skinrig manifest: {e}"),
+    })?;
+    if manifest.format != MANIFEST_FORMAT {
+        return Err(SessionError::Manifest {
+            dir: dir.to_path_buf(),
+            message: format!(
+                "manifest format '{}' is not '{MANIFEST_FORMAT}'",
+                manifest.format
+            ),
+        });
+    }
+    let settings = settings.unwrap_or_else(|| manifest.config.separation.clone());
+    let c = &manifest.camera;
+    let mut sep = Separator::new(c.width, c.height, c.channels, settings)?;
+    for f in &manifest.frames {
+        let path = dir.join(&f.file);
+        let image = io::read_image(&path)?;
+        match f.role {
+            RecordedRole::Dark => sep.set_dark(&image)?,
+            ref role => {
+                if let Some(fr) = frame_role(role) {
+                    sep.push(&image, fr, &f.file)?;
+                }
+            }
+        }
+    }
+    Ok((sep.finish()?, manifest))
+}
