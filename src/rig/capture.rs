@@ -183,3 +183,188 @@ pub fn capture_pattern(
 pub fn capture_dark(camera: &mut dyn Camera) -> Result<Option<Frame>, CaptureError> {
     camera.dark_frame().map_err(CaptureError::Dark)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+
+    use super::*;
+    use crate::image::Image;
+    use crate::rig::camera::{AcceptedCameraSettings, CameraInfo, CameraSettings};
+    use crate::rig::clock::VirtualClock;
+    use crate::rig::projector::{PatternRaster, ProjectorInfo};
+
+    /// What the scripted camera does on each receive after a trigger.
+    #[derive(Clone, Copy)]
+    enum Reply {
+        /// A frame of the trigger `offset` back from the latest (0 = this one).
+        Frame {
+            offset: u64,
+            start_delta_ns: i64,
+        },
+        Timeout,
+    }
+
+    struct Scripted<'a> {
+        clock: &'a VirtualClock,
+        replies: VecDeque<Reply>,
+        last_trigger: u64,
+        last_start: u64,
+        receives: usize,
+    }
+
+    impl Camera for Scripted<'_> {
+        fn info(&self) -> CameraInfo {
+            CameraInfo {
+                name: "scripted".into(),
+                width: 1,
+                height: 1,
+                channels: 1,
+                bit_depth: 12,
+            }
+        }
+        fn configure(&mut self, s: &CameraSettings) -> Result<AcceptedCameraSettings, DeviceError> {
+            Ok(AcceptedCameraSettings {
+                exposure_us: s.exposure_us,
+                gain_db: 0.0,
+            })
+        }
+        fn trigger(&mut self) -> Result<u64, DeviceError> {
+            self.last_trigger += 1;
+            self.last_start = self.clock.now_ns();
+            Ok(self.last_trigger)
+        }
+        fn receive(&mut self, timeout_ns: u64) -> Result<Frame, DeviceError> {
+            self.receives += 1;
+            match self.replies.pop_front().unwrap_or(Reply::Timeout) {
+                Reply::Timeout => {
+                    self.clock.sleep_ns(timeout_ns);
+                    Err(DeviceError::Timeout {
+                        device: "scripted".into(),
+                        what: "a frame".into(),
+                        waited_ms: timeout_ns as f64 / 1e6,
+                    })
+                }
+                Reply::Frame {
+                    offset,
+                    start_delta_ns,
+                } => Ok(Frame {
+                    sequence: self.receives as u64,
+                    trigger_id: self.last_trigger.wrapping_sub(offset),
+                    exposure_start_ns: self.last_start.saturating_add_signed(start_delta_ns),
+                    exposure_us: 100.0,
+                    image: Image::zeros(1, 1, 1).unwrap(),
+                }),
+            }
+        }
+    }
+
+    struct OneShot<'a> {
+        clock: &'a VirtualClock,
+    }
+
+    impl Projector for OneShot<'_> {
+        fn info(&self) -> ProjectorInfo {
+            ProjectorInfo {
+                name: "test".into(),
+                width: 1,
+                height: 1,
+                refresh_hz: None,
+            }
+        }
+        fn upload(&mut self, _: &[PatternRaster]) -> Result<(), DeviceError> {
+            Ok(())
+        }
+        fn show(&mut self, index: usize) -> Result<Presented, DeviceError> {
+            let t = self.clock.now_ns();
+            Ok(Presented {
+                index,
+                submitted_ns: t,
+                presented_ns: t + 1_000,
+            })
+        }
+    }
+
+    fn run(replies: &[Reply]) -> (Result<CapturedFrame, CaptureError>, u64) {
+        let clock = VirtualClock::new();
+        let mut cam = Scripted {
+            clock: &clock,
+            replies: replies.iter().copied().collect(),
+            last_trigger: 10,
+            last_start: 0,
+            receives: 0,
+        };
+        let mut proj = OneShot { clock: &clock };
+        let settings = CaptureSettings {
+            settle_ms: 2.0,
+            receive_timeout_ms: 50.0,
+            max_retries: 2,
+        };
+        let r = capture_pattern(&mut proj, &mut cam, &clock, 3, "p3", 100.0, &settings);
+        (r, clock.now_ns())
+    }
+
+    const GOOD: Reply = Reply::Frame {
+        offset: 0,
+        start_delta_ns: 0,
+    };
+
+    #[test]
+    fn waits_the_settle_latency_before_triggering() {
+        let (r, _) = run(&[GOOD]);
+        let c = r.unwrap();
+        assert_eq!(c.attempt, 0);
+        assert_eq!(c.frame.trigger_id, 11);
+        assert!(c.triggered_ns >= c.presented.presented_ns + 2_000_000);
+        assert_eq!(c.pattern_index, 3);
+    }
+
+    #[test]
+    fn stale_buffers_are_drained_then_the_right_frame_accepted() {
+        let stale = Reply::Frame {
+            offset: 1,
+            start_delta_ns: -5_000_000,
+        };
+        let c = run(&[stale, stale, GOOD]).0.unwrap();
+        assert_eq!((c.attempt, c.stale_frames, c.dropped_frames), (0, 2, 0));
+        assert_eq!(c.frame.trigger_id, 11);
+    }
+
+    #[test]
+    fn a_dropped_frame_is_retried_with_a_new_trigger() {
+        let c = run(&[Reply::Timeout, GOOD]).0.unwrap();
+        assert_eq!((c.attempt, c.dropped_frames), (1, 1));
+        assert_eq!(c.frame.trigger_id, 12);
+    }
+
+    #[test]
+    fn a_frame_exposed_before_the_pattern_settled_is_rejected() {
+        let early = Reply::Frame {
+            offset: 0,
+            start_delta_ns: -1_500_000,
+        };
+        let c = run(&[early, GOOD]).0.unwrap();
+        assert_eq!(c.attempt, 1);
+    }
+
+    #[test]
+    fn a_frame_from_a_later_trigger_is_not_accepted() {
+        let future = Reply::Frame {
+            offset: u64::MAX, // trigger id + 1
+            start_delta_ns: 0,
+        };
+        let c = run(&[future, GOOD]).0.unwrap();
+        assert_eq!(c.attempt, 1);
+    }
+
+    #[test]
+    fn gives_up_after_max_retries_naming_the_pattern_and_history() {
+        let (r, now) = run(&[]);
+        let e = r.unwrap_err().to_string();
+        assert!(e.contains("pattern 3 ('p3')"), "{e}");
+        assert!(e.contains("3 attempts"), "{e}");
+        assert_eq!(e.matches("dropped").count(), 3, "{e}");
+        // Three timeouts of 50 ms + exposure, in virtual time: nothing slept for real.
+        assert!(now >= 3 * 50_000_000);
+    }
+}

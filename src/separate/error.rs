@@ -64,7 +64,8 @@ pub enum SeparateError {
     /// The estimated black level is unusable.
     #[error(
         "black level estimated from white `{white_label}` and black `{black_label}` is {value}, \
-         outside [0, 1): check the frames' roles and the dark frame"
+         outside [0, 1): check the frames' roles and the dark frame, and that the capture's settle \
+         latency covers the projector's input lag (a frame showing the previous pattern does this)"
     )]
     BlackLevelOutOfRange {
         value: f64,
