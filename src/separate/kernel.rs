@@ -112,6 +112,113 @@ pub(crate) fn fold_checked(max: &mut [f32], min: &mut [f32], frame: &[f32]) -> b
     acc.iter().sum::<f32>() + tail == 0.0
 }
 
+/// [`fold_checked`] over several frames, tile by tile: each tile of the running max/min stays in
+/// L1 while every frame's matching tile streams past it, so the state is read and written once
+/// per batch and each frame sample is read once. `finite[j]` is cleared when frame j has a
+/// non-finite sample in the folded range. Per sample, frames are folded in slice order, so the
+/// result is bit-identical to folding the frames one after another (signed zeros included).
+///
+/// With `init` the state holds nothing yet: each tile starts as a copy of the first frame's
+/// tile, which is what folding that frame into −∞/+∞ would give, bit for bit (`v > −∞` for
+/// every non-NaN v, and a NaN is reported anyway) — without reading the state or first
+/// filling it, two frame-sizes of memory traffic saved.
+#[inline]
+pub(crate) fn fold_checked_tiles(
+    max: &mut [f32],
+    min: &mut [f32],
+    frames: &[&[f32]],
+    finite: &mut [bool],
+    init: bool,
+) {
+    let n = max.len().min(min.len());
+    let (max, min) = (&mut max[..n], &mut min[..n]);
+    for (t, (mx, mn)) in max
+        .chunks_mut(BATCH_TILE_SAMPLES)
+        .zip(min.chunks_mut(BATCH_TILE_SAMPLES))
+        .enumerate()
+    {
+        let start = t * BATCH_TILE_SAMPLES;
+        if init {
+            let first = frames.first().and_then(|f| f.get(start..start + mx.len()));
+            if let Some(ft) = first {
+                mx.copy_from_slice(ft);
+                mn.copy_from_slice(ft);
+            } else {
+                mx.fill(f32::NEG_INFINITY);
+                mn.fill(f32::INFINITY);
+            }
+        }
+        let tile: Option<Vec<&[f32]>> = frames
+            .iter()
+            .map(|f| f.get(start..start + mx.len()))
+            .collect();
+        match tile {
+            Some(tile) if !fold_tile_registers(mx, mn, &tile) => {
+                // Error path only: say which frames hold the non-finite samples.
+                for (ft, ok) in tile.iter().zip(finite.iter_mut()) {
+                    *ok &= all_finite(ft);
+                }
+            }
+            Some(_) => {}
+            // A frame shorter than the state (not reachable from the separator).
+            None => {
+                for (f, ok) in frames.iter().zip(finite.iter_mut()) {
+                    let end = (start + mx.len()).min(f.len());
+                    if let Some(ft) = f.get(start..end) {
+                        *ok &= fold_checked(mx, mn, ft);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Folds the equal-length `frames` into `max`/`min`, [`LANES`] samples at a time with the
+/// running max and min held in registers across all frames: per sample and frame one load,
+/// one max, one min and the finiteness accumulation — no state loads or stores, which bound
+/// the speed once the data is in cache. Frames are folded in order per sample (bit-identical
+/// to one-by-one folds). Returns whether every sample was finite.
+#[inline]
+fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) -> bool {
+    let n = max.len().min(min.len());
+    let mut acc = [0.0f32; LANES];
+    let blocks = n / LANES;
+    for b in 0..blocks {
+        let r = b * LANES..(b + 1) * LANES;
+        let (Some(mxs), Some(mns)) = (max.get_mut(r.clone()), min.get_mut(r.clone())) else {
+            break;
+        };
+        let mut mx = [0.0f32; LANES];
+        let mut mn = [0.0f32; LANES];
+        mx.copy_from_slice(mxs);
+        mn.copy_from_slice(mns);
+        for f in frames {
+            let Some(v) = f.get(r.clone()) else { continue };
+            let v: &[f32; LANES] = match v.try_into() {
+                Ok(v) => v,
+                Err(_) => continue,
+            };
+            for l in 0..LANES {
+                mx[l] = if v[l] > mx[l] { v[l] } else { mx[l] };
+                mn[l] = if v[l] < mn[l] { v[l] } else { mn[l] };
+                acc[l] += v[l] * 0.0;
+            }
+        }
+        mxs.copy_from_slice(&mx);
+        mns.copy_from_slice(&mn);
+    }
+    let mut ok = acc.iter().sum::<f32>() == 0.0;
+    let tail = blocks * LANES;
+    if let (Some(mxt), Some(mnt)) = (max.get_mut(tail..n), min.get_mut(tail..n)) {
+        for f in frames {
+            if let Some(ft) = f.get(tail..n) {
+                ok &= fold_checked(mxt, mnt, ft);
+            }
+        }
+    }
+    ok
+}
+
 /// Whether every sample is finite, vectorised like [`fold_checked`].
 #[inline]
 pub(crate) fn all_finite(samples: &[f32]) -> bool {
@@ -272,6 +379,56 @@ mod tests {
         fold_max_min_batch(&mut mx, &mut mn, &refs);
         assert_eq!(mx, rmx);
         assert_eq!(mn, rmn);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+        /// The tiled batch fold, starting empty (`init`) or from a state, is bit-identical to
+        /// frame-by-frame folds from −∞/+∞ over several tiles, and flags exactly the frames
+        /// with a non-finite sample.
+        #[test]
+        fn tiled_batch_fold_matches_frame_by_frame(
+            len in 1usize..(3 * BATCH_TILE_SAMPLES + 40),
+            k in 1usize..6,
+            split in 0usize..6,
+            seed in any::<u64>(),
+            bad in prop::option::of((0usize..6, any::<prop::sample::Index>())),
+        ) {
+            let mut s = seed | 1;
+            let frames: Vec<Vec<f32>> = (0..k).map(|j| (0..len).map(|_| {
+                s ^= s << 13; s ^= s >> 7; s ^= s << 17;
+                // Few distinct values, zeros of both signs: ties decide which bits win.
+                [0.0f32, -0.0, 1.5, -2.0, 7.0][(s % 5) as usize] * (j as f32 + 1.0)
+            }).collect()).collect();
+            let mut frames = frames;
+            if let Some((j, at)) = bad {
+                if j < k { frames[j][at.index(len)] = f32::NAN; }
+            }
+            let (mut rmx, mut rmn) = (vec![f32::NEG_INFINITY; len], vec![f32::INFINITY; len]);
+            let mut rok = vec![true; k];
+            for (f, ok) in frames.iter().zip(&mut rok) {
+                *ok = fold_checked(&mut rmx, &mut rmn, f);
+            }
+            let refs: Vec<&[f32]> = frames.iter().map(Vec::as_slice).collect();
+            let split = split.min(k);
+            let (mut mx, mut mn) = (vec![0.0; len], vec![0.0; len]);
+            let mut ok = vec![true; k];
+            if split > 0 {
+                fold_checked_tiles(&mut mx, &mut mn, &refs[..split], &mut ok[..split], true);
+                fold_checked_tiles(&mut mx, &mut mn, &refs[split..], &mut ok[split..], false);
+            } else {
+                mx.fill(f32::NEG_INFINITY);
+                mn.fill(f32::INFINITY);
+                fold_checked_tiles(&mut mx, &mut mn, &refs, &mut ok, false);
+            }
+            prop_assert_eq!(&ok, &rok);
+            if rok.iter().all(|o| *o) {
+                let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                prop_assert_eq!(b(&mx), b(&rmx));
+                prop_assert_eq!(b(&mn), b(&rmn));
+            }
+        }
     }
 
     #[test]

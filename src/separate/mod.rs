@@ -8,6 +8,8 @@
 //! sinusoid sums are all linear in a per-pixel constant (max(f − d) = max(f) − d), so the dark
 //! frame is subtracted once in `finish`, which keeps a frame's fold to a single read.
 
+#[cfg(test)]
+mod batch_tests;
 mod error;
 mod kernel;
 mod settings;
@@ -28,12 +30,21 @@ pub use error::SeparateError;
 pub use kernel::{fold_max_min, fold_max_min_batch};
 pub use settings::{BlackLevel, ClassifySettings, EstimatorKind, NoiseModel, SeparationSettings};
 
-use kernel::{all_finite, fold_checked, max_sample, rows_per_task, Spans};
+use kernel::{all_finite, fold_checked_tiles, max_sample, rows_per_task, Spans};
 use solve::{classify, sinusoid_solve, ClassifyParams, TwoByTwo};
 
 /// Two frames' lit fractions closer than this are the same α (they are usually written as
 /// decimal fractions in a pattern file).
 const LIT_FRACTION_TOLERANCE: f64 = 1e-9;
+
+/// Frames that [`Separator::push_owned`] buffers before folding them as one batch, until
+/// [`Separator::set_batch_frames`] says otherwise. Six frames are where the batch fold's memory
+/// traffic (k + 4 state passes per k frames) is within ~10% of a plain read of the frames.
+pub const DEFAULT_BATCH_FRAMES: usize = 6;
+
+/// Largest batch [`Separator::set_batch_frames`] accepts: beyond this the buffered frames cost
+/// memory for no measurable gain.
+pub const MAX_BATCH_FRAMES: usize = 64;
 
 /// Tolerance on sinusoid phase spacing, in radians.
 const PHASE_TOLERANCE_RAD: f64 = 1e-6;
@@ -190,7 +201,9 @@ enum Accum {
 ///
 /// Push the white and black frames first when there are any: the background they reveal is then
 /// skipped by every later fold. Memory: the max/min (or sinusoid sums) state, the white and
-/// black frames, plus N frames for `classify`.
+/// black frames, up to [`Separator::set_batch_frames`] frames buffered by
+/// [`Separator::push_owned`], plus N frames for `classify`. For throughput hand frames over in
+/// groups ([`Separator::push_batch`] or `push_owned`): see `docs/separation.md`.
 #[derive(Debug)]
 pub struct Separator {
     width: usize,
@@ -209,7 +222,12 @@ pub struct Separator {
     /// α of the run and the label of the frame that set it.
     lit_fraction: Option<(f64, String)>,
     poisoned: Option<String>,
+    /// Frames folded in (not counting `pending`).
     frames_pushed: usize,
+    /// High-frequency frames given to `push_owned`, already validated, not yet folded.
+    pending: Vec<(Image, FrameRole, String)>,
+    /// How many frames `push_owned` buffers before folding them.
+    batch_frames: usize,
 }
 
 impl Separator {
@@ -244,6 +262,8 @@ impl Separator {
             lit_fraction: None,
             poisoned: None,
             frames_pushed: 0,
+            pending: Vec::new(),
+            batch_frames: DEFAULT_BATCH_FRAMES,
         })
     }
 
@@ -252,9 +272,33 @@ impl Separator {
         &self.settings
     }
 
-    /// Frames pushed so far (all roles).
+    /// Frames folded in so far (all roles); frames buffered by [`Self::push_owned`] count once
+    /// they are folded (see [`Self::pending_frames`]).
     pub fn frames_pushed(&self) -> usize {
         self.frames_pushed
+    }
+
+    /// Frames buffered by [`Self::push_owned`] and not yet folded.
+    pub fn pending_frames(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Sets how many frames [`Self::push_owned`] buffers before folding them as one batch
+    /// (1 to [`MAX_BATCH_FRAMES`]; default [`DEFAULT_BATCH_FRAMES`]). Frames already buffered
+    /// are folded first when they reach the new size.
+    pub fn set_batch_frames(&mut self, frames: usize) -> Result<(), SeparateError> {
+        if !(1..=MAX_BATCH_FRAMES).contains(&frames) {
+            return Err(SeparateError::InvalidSetting {
+                key: "batch_frames",
+                value: frames.to_string(),
+                reason: format!("must be between 1 and {MAX_BATCH_FRAMES}"),
+            });
+        }
+        self.batch_frames = frames;
+        if self.pending.len() >= frames {
+            self.flush()?;
+        }
+        Ok(())
     }
 
     /// Pixels that later folds still visit (all of them until a white frame masks background).
@@ -266,6 +310,7 @@ impl Separator {
     /// It must come before the first frame.
     pub fn set_dark(&mut self, dark: &Image) -> Result<(), SeparateError> {
         let label = "dark";
+        self.flush()?;
         self.check_usable()?;
         self.check_shape(dark, label)?;
         if self.dark.is_some() {
@@ -284,7 +329,8 @@ impl Separator {
         Ok(())
     }
 
-    /// Folds one frame in. `label` (a file or frame name) is used in error messages.
+    /// Folds one frame in. `label` (a file or frame name) is used in error messages. Frames
+    /// buffered by [`Self::push_owned`] are folded first (and their error, if any, returned).
     ///
     /// Shape, role and α errors leave the separator unchanged. A NaN/∞ sample in a visited
     /// pixel of a pattern frame is found during the single-pass fold, after part of the frame
@@ -295,13 +341,24 @@ impl Separator {
         role: FrameRole,
         label: &str,
     ) -> Result<(), SeparateError> {
+        self.flush()?;
+        self.push_one(frame, role, label)
+    }
+
+    /// [`Self::push`] without flushing `pending` first.
+    fn push_one(
+        &mut self,
+        frame: &Image,
+        role: FrameRole,
+        label: &str,
+    ) -> Result<(), SeparateError> {
         self.check_usable()?;
         self.check_shape(frame, label)?;
         match role {
             FrameRole::White => self.push_white(frame, label)?,
             FrameRole::Black => self.push_black(frame, label)?,
-            FrameRole::HighFrequency { lit_fraction } => {
-                self.push_high_frequency(frame, role, lit_fraction, label)?
+            FrameRole::HighFrequency { .. } => {
+                return self.push_high_frequency_run(&[(frame, role, label)])
             }
             FrameRole::Sinusoid { phase_rad, phases } => {
                 self.push_sinusoid(frame, role, phase_rad, phases, label)?
@@ -310,6 +367,97 @@ impl Separator {
         self.frames_pushed += 1;
         tracing::debug!(label, role = %role.describe(), "frame folded");
         Ok(())
+    }
+
+    /// Pushes several frames, with the same result as calling [`Self::push`] on each in order
+    /// (bit-identical outputs, the same errors naming the same frame), but runs of consecutive
+    /// high-frequency frames are folded together, tile by tile, so the max/min state is read
+    /// and written once per run instead of once per frame: k frames move k + 4 frame-sizes of
+    /// memory instead of 5k. Memory beyond the state is only what the caller holds.
+    ///
+    /// On an error the frames before the failing one are folded in, as with single pushes: a
+    /// shape, role or α error stops the batch there (that frame and later ones are not pushed);
+    /// a NaN/∞ sample poisons the separator and names the first frame of the batch that has one.
+    pub fn push_batch(
+        &mut self,
+        frames: &[(&Image, FrameRole, &str)],
+    ) -> Result<(), SeparateError> {
+        self.flush()?;
+        let binary = self.settings.estimator.is_binary();
+        let mut rest = frames;
+        while let Some(&(frame, role, label)) = rest.first() {
+            let run = if binary {
+                rest.iter()
+                    .take_while(|(_, r, _)| matches!(r, FrameRole::HighFrequency { .. }))
+                    .count()
+            } else {
+                0
+            };
+            if run == 0 {
+                self.push_one(frame, role, label)?;
+                rest = &rest[1..];
+            } else {
+                self.push_high_frequency_run(&rest[..run])?;
+                rest = &rest[run..];
+            }
+        }
+        Ok(())
+    }
+
+    /// Like [`Self::push`], but takes the frame by value and, for high-frequency frames of the
+    /// `max-min` and `classify` estimators, buffers it until [`Self::set_batch_frames`] frames
+    /// (default [`DEFAULT_BATCH_FRAMES`]) are waiting, then folds them as one batch (see
+    /// [`Self::push_batch`]). Memory is at most that many frames plus the state, whatever the
+    /// number of frames. Every other call (`push`, `push_batch`, `set_dark`, `flush`, `finish`)
+    /// folds the buffered frames first, so the order of frames is kept and the result is
+    /// bit-identical to single pushes.
+    ///
+    /// Shape, role and α errors are returned by this call and leave the separator unchanged.
+    /// A NaN/∞ sample is only found when the batch is folded — by a later `push_owned` or by
+    /// whichever call folds the buffer — and that call returns the error naming the frame.
+    pub fn push_owned(
+        &mut self,
+        frame: Image,
+        role: FrameRole,
+        label: &str,
+    ) -> Result<(), SeparateError> {
+        self.check_usable()?;
+        let FrameRole::HighFrequency { .. } = role else {
+            return self.push(&frame, role, label);
+        };
+        if !self.settings.estimator.is_binary() {
+            return self.push(&frame, role, label);
+        }
+        self.check_shape(&frame, label)?;
+        let first = self
+            .lit_fraction
+            .as_ref()
+            .map(|(a, l)| (*a, l.as_str()))
+            .or_else(|| match self.pending.first() {
+                Some((_, FrameRole::HighFrequency { lit_fraction }, l)) => {
+                    Some((*lit_fraction, l.as_str()))
+                }
+                _ => None,
+            });
+        self.check_high_frequency(role, label, first)?;
+        self.pending.push((frame, role, label.to_string()));
+        if self.pending.len() >= self.batch_frames {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Folds the frames buffered by [`Self::push_owned`] now (every other call does it too).
+    pub fn flush(&mut self) -> Result<(), SeparateError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let pending = std::mem::take(&mut self.pending);
+        let batch: Vec<(&Image, FrameRole, &str)> = pending
+            .iter()
+            .map(|(f, r, l)| (f, *r, l.as_str()))
+            .collect();
+        self.push_high_frequency_run(&batch)
     }
 
     fn check_usable(&self) -> Result<(), SeparateError> {
@@ -500,15 +648,21 @@ impl Separator {
         }
     }
 
-    fn push_high_frequency(
-        &mut self,
-        frame: &Image,
+    /// Checks a high-frequency frame's role and α; `first` is the α of the run and the label of
+    /// the frame that set it, when one did.
+    fn check_high_frequency(
+        &self,
         role: FrameRole,
-        alpha: f64,
         label: &str,
-    ) -> Result<(), SeparateError> {
-        let estimator = self.settings.estimator;
-        if !matches!(estimator, EstimatorKind::MaxMin | EstimatorKind::Classify) {
+        first: Option<(f64, &str)>,
+    ) -> Result<f64, SeparateError> {
+        let FrameRole::HighFrequency {
+            lit_fraction: alpha,
+        } = role
+        else {
+            return Err(self.role_mismatch(role, label));
+        };
+        if !self.settings.estimator.is_binary() {
             return Err(self.role_mismatch(role, label));
         }
         if !alpha.is_finite() || alpha <= 0.0 || alpha >= 1.0 {
@@ -517,22 +671,80 @@ impl Separator {
                 value: alpha,
             });
         }
-        match &self.lit_fraction {
-            Some((a, first)) if (a - alpha).abs() > LIT_FRACTION_TOLERANCE => {
-                return Err(SeparateError::MixedLitFraction {
+        match first {
+            Some((a, first_label)) if (a - alpha).abs() > LIT_FRACTION_TOLERANCE => {
+                Err(SeparateError::MixedLitFraction {
                     label: label.to_string(),
-                    first_label: first.clone(),
-                    expected: *a,
+                    first_label: first_label.to_string(),
+                    expected: a,
                     got: alpha,
-                });
+                })
             }
-            Some(_) => {}
-            None => self.lit_fraction = Some((alpha, label.to_string())),
+            _ => Ok(alpha),
         }
+    }
+
+    /// Validates a run of high-frequency frames in order and folds the valid prefix as one
+    /// batch; returns the first error (a NaN/∞ in the prefix before a later frame's
+    /// validation error, as single pushes would).
+    fn push_high_frequency_run(
+        &mut self,
+        batch: &[(&Image, FrameRole, &str)],
+    ) -> Result<(), SeparateError> {
+        self.check_usable()?;
+        let mut first: Option<(f64, String)> = self.lit_fraction.clone();
+        let mut valid = 0;
+        let mut error = None;
+        for &(frame, role, label) in batch {
+            let checked = self.check_shape(frame, label).and_then(|()| {
+                self.check_high_frequency(
+                    role,
+                    label,
+                    first.as_ref().map(|(a, l)| (*a, l.as_str())),
+                )
+            });
+            match checked {
+                Ok(alpha) => {
+                    first.get_or_insert_with(|| (alpha, label.to_string()));
+                    valid += 1;
+                }
+                Err(e) => {
+                    error = Some(e);
+                    break;
+                }
+            }
+        }
+        if valid > 0 {
+            if self.lit_fraction.is_none() {
+                self.lit_fraction = first;
+            }
+            self.fold_high_frequency(&batch[..valid])?;
+        }
+        match error {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Folds validated high-frequency frames into the max/min state, tile by tile over the
+    /// foreground spans, checking every visited sample for NaN/∞ in the same read.
+    fn fold_high_frequency(
+        &mut self,
+        batch: &[(&Image, FrameRole, &str)],
+    ) -> Result<(), SeparateError> {
+        let Some(&first) = batch.first() else {
+            return Ok(());
+        };
+        let estimator = self.settings.estimator;
         let n = self.width * self.height * self.channels;
+        // The first fold writes every visited sample before reading it (see
+        // `fold_checked_tiles`), so the state needs no fill pass: zeroed pages from the
+        // allocator. Samples outside the spans keep 0; they are background, masked in
+        // `finish`, and never read.
+        let init = self.accum.is_none();
         let accum = self.accum.get_or_insert_with(|| Accum::MaxMin {
-            max: vec![f32::NEG_INFINITY; n],
-            min: vec![f32::INFINITY; n],
+            max: vec![0.0; n],
+            min: vec![0.0; n],
             frames: Vec::new(),
             count: 0,
         });
@@ -544,46 +756,66 @@ impl Separator {
         } = accum
         else {
             // Only max-min/classify reach here, and they only ever create MaxMin state.
-            return Err(self.role_mismatch(role, label));
+            return Err(self.role_mismatch(first.1, first.2));
         };
         let (row_len, c) = (self.width * self.channels, self.channels);
         let rpt = rows_per_task(row_len);
         let spans = &self.spans;
-        let data = frame.data();
-        let ok = max
+        let data: Vec<&[f32]> = batch.iter().map(|(f, _, _)| f.data()).collect();
+        let k = data.len();
+        // One task per block of rows (~1 MiB of state): few, large tasks, so rayon's
+        // scheduling costs nothing per pixel; the tile loop inside keeps the state in cache.
+        let finite = max
             .par_chunks_mut(rpt * row_len)
             .zip(min.par_chunks_mut(rpt * row_len))
             .enumerate()
             .map(|(t, (mx, mn))| {
-                let mut ok = true;
+                let mut finite = vec![true; k];
+                let mut span_frames: Vec<&[f32]> = Vec::with_capacity(k);
                 for (r, (mxr, mnr)) in mx
                     .chunks_mut(row_len)
                     .zip(mn.chunks_mut(row_len))
                     .enumerate()
                 {
                     let y = t * rpt + r;
-                    let Some(fr) = data.get(y * row_len..(y + 1) * row_len) else {
-                        continue;
-                    };
+                    let row0 = y * row_len;
                     for &(x0, x1) in spans.row(y) {
                         let (a, b) = (x0 * c, x1 * c);
-                        if let (Some(m1), Some(m2), Some(f)) =
-                            (mxr.get_mut(a..b), mnr.get_mut(a..b), fr.get(a..b))
-                        {
-                            ok &= fold_checked(m1, m2, f);
-                        }
+                        let (Some(m1), Some(m2)) = (mxr.get_mut(a..b), mnr.get_mut(a..b)) else {
+                            continue;
+                        };
+                        span_frames.clear();
+                        span_frames.extend(
+                            data.iter()
+                                .map(|f| f.get(row0 + a..row0 + b).unwrap_or(&[])),
+                        );
+                        fold_checked_tiles(m1, m2, &span_frames, &mut finite, init);
                     }
                 }
-                ok
+                finite
             })
-            .reduce(|| true, |a, b| a && b);
-        if !ok {
+            .reduce(
+                || vec![true; k],
+                |mut a, b| {
+                    a.iter_mut().zip(b).for_each(|(x, y)| *x &= y);
+                    a
+                },
+            );
+        if let Some(bad) = finite.iter().position(|ok| !ok) {
+            // Frames before `bad` were folded whole, as single pushes would have done.
+            *count += bad;
+            self.frames_pushed += bad;
+            let (frame, _, label) = batch.get(bad).copied().unwrap_or(first);
             self.poisoned = Some(label.to_string());
-            return Err(self.locate_non_finite(data, &self.spans, label));
+            return Err(self.locate_non_finite(frame.data(), &self.spans, label));
         }
-        *count += 1;
+        *count += k;
         if estimator.keeps_frames() {
-            frames.push(data.to_vec());
+            frames.extend(data.iter().map(|d| d.to_vec()));
+        }
+        self.frames_pushed += k;
+        for (_, role, label) in batch {
+            tracing::debug!(label, role = %role.describe(), "frame folded");
         }
         Ok(())
     }
@@ -794,15 +1026,16 @@ impl Separator {
     }
 
     /// Solves every pixel and builds the outputs.
-    pub fn finish(self) -> Result<Separation, SeparateError> {
+    pub fn finish(mut self) -> Result<Separation, SeparateError> {
+        self.flush()?;
         self.check_usable()?;
         let estimator = self.settings.estimator;
-        let Some(accum) = &self.accum else {
+        let Some(mut accum) = self.accum.take() else {
             return Err(SeparateError::NoHighFrequencyFrames { estimator });
         };
         if let Accum::Sinusoid {
             phases_rad, phases, ..
-        } = accum
+        } = &accum
         {
             check_phase_set(phases_rad, *phases)?;
         }
@@ -817,7 +1050,7 @@ impl Separator {
             }
         };
         let mut saturated = self.saturated.clone();
-        if let (Some(sat_dn), Accum::MaxMin { max, .. }) = (self.settings.saturation_dn, accum) {
+        if let (Some(sat_dn), Accum::MaxMin { max, .. }) = (self.settings.saturation_dn, &accum) {
             // The running max is of raw samples, so it answers "did any frame reach sat_dn".
             for ((s, px), &bg) in saturated
                 .iter_mut()
@@ -839,7 +1072,7 @@ impl Separator {
             .map(|(bg, s)| *bg || *s)
             .collect();
 
-        let solver = match (accum, &self.lit_fraction) {
+        let solver = match (&accum, &self.lit_fraction) {
             (Accum::MaxMin { .. }, Some((alpha, _))) => Some(TwoByTwo::new(*alpha, b)),
             _ => None,
         };
@@ -851,8 +1084,16 @@ impl Separator {
         let n = pixels * c;
         let mut direct = vec![0.0f32; n];
         let mut global = vec![0.0f32; n];
-        let mut l_plus = vec![0.0f32; n];
-        let mut l_minus = vec![0.0f32; n];
+        // max-min solves each sample from its own max and min, so the state buffers become the
+        // L+ and L− maps in place: two fewer frame-sized allocations (page faults) and passes.
+        let in_place = !estimator.keeps_frames() && matches!(accum, Accum::MaxMin { .. });
+        let (mut l_plus, mut l_minus) = match &mut accum {
+            Accum::MaxMin { max, min, .. } if in_place => {
+                (std::mem::take(max), std::mem::take(min))
+            }
+            _ => (vec![0.0f32; n], vec![0.0f32; n]),
+        };
+        let accum = &accum;
         let white = self.white.as_ref().map(|(_, v)| v.as_slice());
         let mut closure = white.map(|_| vec![0.0f32; n]);
         let dark = self.dark.as_deref();
@@ -876,89 +1117,177 @@ impl Separator {
                 let mut out = TaskOut::default();
                 let (mut lit, mut unlit, mut samples) = (Vec::new(), Vec::new(), Vec::new());
                 let start = t * task_len;
-                for (k, (dd, gg)) in d_out.iter_mut().zip(g_out.iter_mut()).enumerate() {
-                    let i = start + k;
-                    let p = i / c;
-                    if masked.get(p).copied().unwrap_or(true) {
-                        continue;
-                    }
-                    let d = dark.and_then(|d| d.get(i)).map_or(0.0, |&v| f64::from(v));
-                    let (lp, lm, ld, lg) = match accum {
-                        Accum::MaxMin {
-                            max, min, frames, ..
-                        } => {
-                            let (lp, lm) = if estimator.keeps_frames() {
-                                samples.clear();
-                                samples.extend(
-                                    frames
-                                        .iter()
-                                        .filter_map(|f| f.get(i))
-                                        .map(|&v| (f64::from(v) - d) as f32),
-                                );
-                                let cl = classify(&samples, &params, &mut lit, &mut unlit);
-                                out.used += cl.used;
-                                out.offered += samples.len();
-                                (cl.l_plus, cl.l_minus)
-                            } else {
-                                (
-                                    max.get(i).map_or(0.0, |&v| f64::from(v)) - d,
-                                    min.get(i).map_or(0.0, |&v| f64::from(v)) - d,
-                                )
-                            };
-                            let (ld, lg) = solver.map_or((0.0, 0.0), |s| s.solve(lp, lm));
-                            (lp, lm, ld, lg)
+                // Row, pixel, channel loops: indices by addition, no division per sample.
+                let samples_in_task = d_out.len().min(g_out.len());
+                let pixels_in_task = samples_in_task / c;
+                let p0 = start / c;
+                let task_mask = masked.get(p0..p0 + pixels_in_task).unwrap_or(&[]);
+                if let (true, Some(solver)) = (in_place, solver) {
+                    // max-min: runs of unmasked pixels are solved by a branch-free loop.
+                    let mut q = 0;
+                    while q < task_mask.len() {
+                        let run = task_mask[q..].iter().take_while(|m| !**m).count();
+                        if run == 0 {
+                            let skip = task_mask[q..].iter().take_while(|m| **m).count();
+                            for out in [&mut *p_out, &mut *m_out] {
+                                if let Some(v) = out.get_mut(q * c..(q + skip) * c) {
+                                    v.fill(0.0);
+                                }
+                            }
+                            q += skip;
+                            continue;
                         }
-                        Accum::Sinusoid {
-                            sum,
-                            sum_cos,
-                            sum_sin,
-                            phase_cos,
-                            phase_sin,
-                            phases_rad,
-                            ..
-                        } => {
-                            let nf = phases_rad.len() as f64;
-                            let s = sum.get(i).copied().unwrap_or(0.0);
-                            let sc = sum_cos.get(i).copied().unwrap_or(0.0);
-                            let ss = sum_sin.get(i).copied().unwrap_or(0.0);
-                            let offset = s / nf - d;
-                            let re = 2.0 * (sc - d * phase_cos) / nf;
-                            let im = 2.0 * (ss - d * phase_sin) / nf;
-                            let amp = re.hypot(im);
-                            let (ld, lg) = sinusoid_solve(offset, amp, b);
-                            (offset + amp, offset - amp, ld, lg)
+                        let (a, z) = (q * c, (q + run) * c);
+                        q += run;
+                        let (Some(lp), Some(lm), Some(dd), Some(gg)) = (
+                            p_out.get_mut(a..z),
+                            m_out.get_mut(a..z),
+                            d_out.get_mut(a..z),
+                            g_out.get_mut(a..z),
+                        ) else {
+                            continue;
+                        };
+                        let dk = dark.and_then(|d| d.get(start + a..start + z));
+                        // Closure first, while the slots still hold the raw max and min; the
+                        // levels are recomputed exactly as the solve below computes them.
+                        if let (Some(cl), Some(wh)) = (
+                            cl_out.as_mut(),
+                            white.and_then(|wh| wh.get(start + a..start + z)),
+                        ) {
+                            let slots = cl.get_mut(a..z).unwrap_or(&mut []);
+                            for (j, (slot, &wv)) in slots.iter_mut().zip(wh).enumerate() {
+                                let d = dk.and_then(|d| d.get(j)).map_or(0.0, |&v| f64::from(v));
+                                let lpv = lp.get(j).map_or(0.0, |&v| f64::from(v)) - d;
+                                let lmv = lm.get(j).map_or(0.0, |&v| f64::from(v)) - d;
+                                let wv = f64::from(wv);
+                                if wv > 0.0 {
+                                    let e = (lpv + lmv) / ((1.0 + b) * wv) - 1.0;
+                                    if e.is_finite() {
+                                        *slot = e as f32;
+                                        out.closure_abs.push(e.abs() as f32);
+                                    }
+                                }
+                            }
                         }
-                    };
-                    let (x, y, ch) = ((p % w), (p / w), i % c);
-                    for (what, v) in [("direct", ld), ("global", lg), ("L+", lp), ("L-", lm)] {
-                        if !v.is_finite() || v.abs() > f64::from(f32::MAX) {
+                        if let Err((j, what, value)) =
+                            solve_max_min_run(&solver, lp, lm, dd, gg, dk)
+                        {
+                            let (p, ch) = (p0 + (a + j) / c, (a + j) % c);
                             return Err(SeparateError::NonFiniteResult {
                                 what,
-                                value: v,
-                                x,
-                                y,
+                                value,
+                                x: p % w,
+                                y: p / w,
                                 c: ch,
                             });
                         }
                     }
-                    *dd = ld as f32;
-                    *gg = lg as f32;
-                    if let Some(v) = p_out.get_mut(k) {
-                        *v = lp as f32;
+                    return Ok(out);
+                }
+                for (q, &skip) in masked
+                    .get(p0..p0 + pixels_in_task)
+                    .unwrap_or(&[])
+                    .iter()
+                    .enumerate()
+                {
+                    if skip {
+                        if in_place {
+                            for v in p_out
+                                .get_mut(q * c..(q + 1) * c)
+                                .into_iter()
+                                .chain(m_out.get_mut(q * c..(q + 1) * c))
+                                .flatten()
+                            {
+                                *v = 0.0;
+                            }
+                        }
+                        continue;
                     }
-                    if let Some(v) = m_out.get_mut(k) {
-                        *v = lm as f32;
-                    }
-                    if let (Some(cl), Some(wv)) = (cl_out.as_mut(), white.and_then(|wh| wh.get(i)))
-                    {
-                        let wv = f64::from(*wv);
-                        if wv > 0.0 {
-                            let e = (lp + lm) / ((1.0 + b) * wv) - 1.0;
-                            if e.is_finite() {
-                                if let Some(slot) = cl.get_mut(k) {
-                                    *slot = e as f32;
+                    let p = p0 + q;
+                    let (x, y) = (p % w, p / w);
+                    for ch in 0..c {
+                        let k = q * c + ch;
+                        let i = start + k;
+                        let (Some(dd), Some(gg)) = (d_out.get_mut(k), g_out.get_mut(k)) else {
+                            continue;
+                        };
+                        let d = dark.and_then(|d| d.get(i)).map_or(0.0, |&v| f64::from(v));
+                        let (lp, lm, ld, lg) = match accum {
+                            Accum::MaxMin { frames, .. } => {
+                                let (lp, lm) = if estimator.keeps_frames() {
+                                    samples.clear();
+                                    samples.extend(
+                                        frames
+                                            .iter()
+                                            .filter_map(|f| f.get(i))
+                                            .map(|&v| (f64::from(v) - d) as f32),
+                                    );
+                                    let cl = classify(&samples, &params, &mut lit, &mut unlit);
+                                    out.used += cl.used;
+                                    out.offered += samples.len();
+                                    (cl.l_plus, cl.l_minus)
+                                } else {
+                                    (
+                                        // In place: the slots still hold max and min.
+                                        p_out.get(k).map_or(0.0, |&v| f64::from(v)) - d,
+                                        m_out.get(k).map_or(0.0, |&v| f64::from(v)) - d,
+                                    )
+                                };
+                                let (ld, lg) = solver.map_or((0.0, 0.0), |s| s.solve(lp, lm));
+                                (lp, lm, ld, lg)
+                            }
+                            Accum::Sinusoid {
+                                sum,
+                                sum_cos,
+                                sum_sin,
+                                phase_cos,
+                                phase_sin,
+                                phases_rad,
+                                ..
+                            } => {
+                                let nf = phases_rad.len() as f64;
+                                let s = sum.get(i).copied().unwrap_or(0.0);
+                                let sc = sum_cos.get(i).copied().unwrap_or(0.0);
+                                let ss = sum_sin.get(i).copied().unwrap_or(0.0);
+                                let offset = s / nf - d;
+                                let re = 2.0 * (sc - d * phase_cos) / nf;
+                                let im = 2.0 * (ss - d * phase_sin) / nf;
+                                let amp = re.hypot(im);
+                                let (ld, lg) = sinusoid_solve(offset, amp, b);
+                                (offset + amp, offset - amp, ld, lg)
+                            }
+                        };
+                        for (what, v) in [("direct", ld), ("global", lg), ("L+", lp), ("L-", lm)] {
+                            if !v.is_finite() || v.abs() > f64::from(f32::MAX) {
+                                return Err(SeparateError::NonFiniteResult {
+                                    what,
+                                    value: v,
+                                    x,
+                                    y,
+                                    c: ch,
+                                });
+                            }
+                        }
+                        *dd = ld as f32;
+                        *gg = lg as f32;
+                        if let Some(v) = p_out.get_mut(k) {
+                            *v = lp as f32;
+                        }
+                        if let Some(v) = m_out.get_mut(k) {
+                            *v = lm as f32;
+                        }
+                        if let (Some(cl), Some(wv)) =
+                            (cl_out.as_mut(), white.and_then(|wh| wh.get(i)))
+                        {
+                            let wv = f64::from(*wv);
+                            if wv > 0.0 {
+                                let e = (lp + lm) / ((1.0 + b) * wv) - 1.0;
+                                if e.is_finite() {
+                                    if let Some(slot) = cl.get_mut(k) {
+                                        *slot = e as f32;
+                                    }
+                                    out.closure_abs.push(e.abs() as f32);
                                 }
-                                out.closure_abs.push(e.abs() as f32);
                             }
                         }
                     }
@@ -1038,6 +1367,71 @@ impl Separator {
             stats,
         })
     }
+}
+
+/// Solves a run of unmasked max-min samples: `lp`/`lm` hold the raw max and min on entry and
+/// L+ and L− (dark-subtracted) on return; `direct`/`global` get the solution. The same f64
+/// arithmetic as the generic path (bit-identical results), but with no branch per sample, so
+/// the loop vectorises. On a non-finite or out-of-f32 result returns the first bad sample's
+/// index in the run, which value it was (checked in the order direct, global, L+, L−) and the
+/// value; the outputs are then partly written, and `finish` drops them.
+fn solve_max_min_run(
+    solver: &TwoByTwo,
+    lp: &mut [f32],
+    lm: &mut [f32],
+    direct: &mut [f32],
+    global: &mut [f32],
+    dark: Option<&[f32]>,
+) -> Result<(), (usize, &'static str, f64)> {
+    let lim = f64::from(f32::MAX);
+    let d_at = |j: usize| dark.and_then(|d| d.get(j)).map_or(0.0, |&v| f64::from(v));
+    let levels = |p: f32, m: f32, d: f64| {
+        let (lpv, lmv) = (f64::from(p) - d, f64::from(m) - d);
+        let (ld, lg) = solver.solve(lpv, lmv);
+        (lpv, lmv, ld, lg)
+    };
+    // Pass 1 reads the raw max/min and writes only direct/global, so that on an error the raw
+    // values are still there to name the bad sample exactly as the generic path does.
+    let solve = |p: f32, m: f32, dd: &mut f32, gg: &mut f32, d: f64| {
+        let (lpv, lmv, ld, lg) = levels(p, m, d);
+        *dd = ld as f32;
+        *gg = lg as f32;
+        // `abs() <= lim` is false for NaN and ±∞; `&` keeps the loop free of branches.
+        (ld.abs() <= lim) & (lg.abs() <= lim) & (lpv.abs() <= lim) & (lmv.abs() <= lim)
+    };
+    let pairs = lp
+        .iter()
+        .zip(lm.iter())
+        .zip(direct.iter_mut().zip(global.iter_mut()));
+    let ok = match dark {
+        Some(dk) => pairs.zip(dk).fold(true, |ok, (((&p, &m), (dd, gg)), &d)| {
+            ok & solve(p, m, dd, gg, f64::from(d))
+        }),
+        None => pairs.fold(true, |ok, ((&p, &m), (dd, gg))| {
+            ok & solve(p, m, dd, gg, 0.0)
+        }),
+    };
+    if !ok {
+        for (j, (&p, &m)) in lp.iter().zip(lm.iter()).enumerate() {
+            let (lpv, lmv, ld, lg) = levels(p, m, d_at(j));
+            for (what, v) in [("direct", ld), ("global", lg), ("L+", lpv), ("L-", lmv)] {
+                if !v.is_finite() || v.abs() > lim {
+                    return Err((j, what, v));
+                }
+            }
+        }
+        return Err((0, "direct", f64::NAN));
+    }
+    // Pass 2: the slots become L+ and L− (the run is still in cache). Without a dark frame
+    // they already are: f64::from(v) − 0 rounds back to v.
+    if let Some(dk) = dark {
+        for ((p, m), &d) in lp.iter_mut().zip(lm.iter_mut()).zip(dk) {
+            let d = f64::from(d);
+            *p = (f64::from(*p) - d) as f32;
+            *m = (f64::from(*m) - d) as f32;
+        }
+    }
+    Ok(())
 }
 
 /// What one row block of `finish` reports back.

@@ -38,6 +38,11 @@ impl EstimatorKind {
         }
     }
 
+    /// Whether this estimator takes binary high-frequency frames (max/min state).
+    pub fn is_binary(self) -> bool {
+        matches!(self, Self::MaxMin | Self::Classify)
+    }
+
     /// Whether this estimator keeps every high-frequency frame in memory.
     pub fn keeps_frames(self) -> bool {
         matches!(self, Self::Classify)
