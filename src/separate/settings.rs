@@ -40,7 +40,12 @@ impl EstimatorKind {
 
     /// Whether this estimator takes sinusoid frames (else shifted binary patterns).
     pub fn needs_sinusoids(self) -> bool {
-        matches!(self, Self::Sinusoid)
+        !self.is_binary()
+    }
+
+    /// Whether this estimator takes binary high-frequency frames (max/min state).
+    pub fn is_binary(self) -> bool {
+        matches!(self, Self::MaxMin | Self::Classify)
     }
 
     /// Whether this estimator keeps every high-frequency frame in memory.
