@@ -455,10 +455,9 @@ fn session_missing_config_names_the_file() {
     assert_clean_failure(&out, &["absent.toml", "cannot read config"]);
 }
 
-/// `ConfigError::Read` (and `IoLayerError::Io`, `PatternError`'s read error) put `{source}` in
-/// their message *and* mark it `#[source]`, so `main`'s `{:#}` prints the OS error twice.
+/// Regression: errors that quote their cause in their message and also chain it as `source`
+/// printed the OS error twice; `main` now skips a cause an outer message already quotes.
 #[test]
-#[ignore = "bug: missing-file errors repeat the OS error: `cannot read config X: No such file or directory (os error 2): No such file or directory (os error 2)`"]
 fn missing_file_errors_state_the_cause_once() {
     let t = tempfile::tempdir().unwrap();
     let cfg = t.path().join("absent.toml");
@@ -495,11 +494,10 @@ fn missing_file_errors_state_the_cause_once() {
     );
 }
 
-/// The simulator's errors name keys relative to `[sim]`, and the session config prefixes only
-/// `sim:`, so a `[sim.camera]` mistake reads as `camera.bit_depth`, which is the key path of the
-/// rig's own `[camera]` table (where `bit_depth` is not a key at all).
+/// Regression: the simulator names keys relative to `[sim]`, so a `[sim.camera]` mistake read
+/// as `camera.bit_depth` (the rig's own `[camera]` table); the session config now prefixes
+/// `sim.`.
 #[test]
-#[ignore = "bug: `[sim.camera] bit_depth = 40` is reported as `sim: invalid simulator setting `camera.bit_depth``, not `sim.camera.bit_depth`"]
 fn session_sim_setting_error_names_the_full_key() {
     let t = tempfile::tempdir().unwrap();
     let (out, _) = session_with(t.path(), "[sim.camera]\nbit_depth = 40\n");

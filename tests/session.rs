@@ -91,9 +91,18 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
         .iter()
         .find(|p| p.name.starts_with("checker"))
         .unwrap();
-    assert_eq!(hf.period_px, Some([16.0, 16.0]));
-    let mm = hf.period_mm.unwrap();
-    assert!((mm[0] - 1.6).abs() < 1e-9, "{mm:?}");
+    assert_eq!((hf.period_x_px, hf.period_y_px), (Some(16.0), Some(16.0)));
+    let mm = hf.period_x_mm.unwrap();
+    assert!((mm - 1.6).abs() < 1e-9, "{mm}");
+    // The default kernel is >= 1 mm wide: the 1.6 mm period leaks < 0.1% of it into direct.
+    let leak = r
+        .manifest
+        .sim
+        .as_ref()
+        .unwrap()
+        .kernel_mtf_at_pattern_rgb
+        .unwrap();
+    assert!(leak.iter().all(|&k| (0.0..1e-3).contains(&k)), "{leak:?}");
     // Accuracy within what `skinrig bench separation` reports for this estimator (docs/bench.md).
     let e = r.truth_error.expect("simulated rig reports error vs truth");
     assert!(e.direct_rel_rmse < 0.05, "direct {e:?}");
@@ -105,7 +114,7 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
 #[test]
 fn reseparating_the_folder_reproduces_the_session_output() {
     let (_tmp, r) = default_session();
-    let (sep, manifest) = reseparate(&r.dir, None).unwrap();
+    let (sep, manifest) = reseparate(&r.dir, |_| {}).unwrap();
     assert_eq!(manifest.frames.len(), r.frames);
     let direct = read_image(&r.dir.join("direct.exr")).unwrap();
     let global = read_image(&r.dir.join("global.exr")).unwrap();

@@ -68,6 +68,20 @@ fn synthetic_frame(size: usize, k: usize) -> Vec<f32> {
     v
 }
 
+/// One read of every sample, as fast as the core can consume them: 16 independent f32 lanes
+/// (vectorised), so the pass is bound by memory, not by a serial add chain.
+fn read_pass(chunk: &[f32]) -> f64 {
+    let mut acc = [0f32; 16];
+    let mut it = chunk.chunks_exact(16);
+    for c in &mut it {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    let tail: f32 = it.remainder().iter().sum();
+    f64::from(acc.iter().sum::<f32>() + tail)
+}
+
 fn best_of<F: FnMut() -> anyhow::Result<()>>(reps: usize, mut f: F) -> anyhow::Result<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..reps.max(1) {
@@ -114,11 +128,7 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     let mut sink = 0f64;
     let read_s = best_of(a.reps, || {
         for f in &frames {
-            sink += f
-                .data()
-                .par_chunks(1 << 16)
-                .map(|c| c.iter().map(|&x| f64::from(x)).sum::<f64>())
-                .sum::<f64>();
+            sink += f.data().par_chunks(1 << 16).map(read_pass).sum::<f64>();
         }
         Ok(())
     })?;
@@ -127,12 +137,14 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         sink += f64::from(s.direct.data()[0]);
         Ok(())
     })?;
+    // The fold alone, state allocated (and first touched) outside the timing.
+    let n = a.size * a.size * 3;
+    let mut mx = vec![f32::NEG_INFINITY; n];
+    let mut mn = vec![f32::INFINITY; n];
     let kernel_s = best_of(a.reps, || {
-        let n = a.size * a.size * 3;
-        let mut mx = vec![f32::NEG_INFINITY; n];
-        let mut mn = vec![f32::INFINITY; n];
-        for f in &frames {
-            skinrig::separate::fold_max_min(&mut mx, &mut mn, f.data());
+        for batch in frames.chunks(skinrig::separate::DEFAULT_BATCH_FRAMES) {
+            let slices: Vec<&[f32]> = batch.iter().map(|f| f.data()).collect();
+            skinrig::separate::fold_max_min_batch(&mut mx, &mut mn, &slices);
         }
         sink += f64::from(mx[0] + mn[0]);
         Ok(())
@@ -147,8 +159,14 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     println!("separation_s {sep_s:.4}");
     println!("separation_gb_s {:.2}", gbs(sep_s));
     println!("separation_to_bandwidth {:.2}", read_s / sep_s);
-    println!("fold_kernel_s {kernel_s:.4}");
-    println!("fold_kernel_to_bandwidth {:.2}", read_s / kernel_s);
+    println!("fold_batch_s {kernel_s:.4}");
+    println!("fold_batch_to_bandwidth {:.2}", read_s / kernel_s);
+    println!(
+        "# separation_* = Separator max-min end to end (new, {} frames in batches of {}, finish: \
+         state and outputs allocated inside); fold_batch_* = the batched fold alone",
+        a.frames,
+        skinrig::separate::DEFAULT_BATCH_FRAMES
+    );
     std::hint::black_box(sink);
 
     // Peak heap of streaming separation, frames made one at a time and dropped after the fold.

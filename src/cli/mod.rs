@@ -49,6 +49,23 @@ pub fn init_logging(verbose: u8) {
         .try_init();
 }
 
+/// The error and its causes, joined by ": ", skipping a cause that an outer message already
+/// quotes (library errors say what and where, often with the cause's text in their message).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Session(a) => session::run(a),

@@ -50,38 +50,40 @@ pub struct SeparateArgs {
 }
 
 pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
-    let mut settings = SeparationSettings::default();
-    if let Some(name) = &a.estimator {
-        settings.estimator = name.parse::<EstimatorKind>()?;
-    }
-    if let Some(b) = a.black_level {
-        settings.black_level = BlackLevel::Given(b);
-    } else if a.white.is_none() && a.session.is_none() {
+    let estimator = a
+        .estimator
+        .as_deref()
+        .map(str::parse::<EstimatorKind>)
+        .transpose()?;
+    // Flags override; with --session the rest comes from the recorded settings.
+    let apply = |settings: &mut SeparationSettings| {
+        if let Some(e) = estimator {
+            settings.estimator = e;
+        }
+        if let Some(b) = a.black_level {
+            settings.black_level = BlackLevel::Given(b);
+        }
+        if a.saturation_dn.is_some() {
+            settings.saturation_dn = a.saturation_dn;
+        }
+        if let (Some(g), Some(r)) = (a.gain_dn_per_electron, a.read_noise_dn) {
+            settings.noise = Some(NoiseModel {
+                gain_dn_per_electron: g,
+                read_noise_dn: r,
+            });
+        }
+    };
+    if a.session.is_none() && a.black_level.is_none() && a.white.is_none() {
         bail!("give --black-level B, or --white W --black K to estimate it");
     }
-    if a.saturation_dn.is_some() {
-        settings.saturation_dn = a.saturation_dn;
-    }
-    if let (Some(g), Some(r)) = (a.gain_dn_per_electron, a.read_noise_dn) {
-        settings.noise = Some(NoiseModel {
-            gain_dn_per_electron: g,
-            read_noise_dn: r,
-        });
-    }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
 
     let sep = if let Some(dir) = &a.session {
-        // Flags given with --session override the recorded settings; none keeps them.
-        let overrides = (a.estimator.is_some()
-            || a.black_level.is_some()
-            || a.saturation_dn.is_some()
-            || a.gain_dn_per_electron.is_some())
-        .then_some(settings);
-        let (sep, _) = skinrig::session::reseparate(dir, overrides)
+        let (sep, _) = skinrig::session::reseparate(dir, apply)
             .with_context(|| format!("cannot re-separate session {}", dir.display()))?;
         sep
     } else {
+        let mut settings = SeparationSettings::default();
+        apply(&mut settings);
         settings.validate()?;
         if a.frames.is_empty() {
             bail!("no frames given: list the shifted-pattern frames after the options");
@@ -126,6 +128,9 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         }
         sep.finish()?
     };
+    // Created only now: a failed separation leaves no empty output folder behind.
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
     let files = write_separation(&a.out, &sep, io::ExrCompression::default(), true)?;
     println!(
         "separated with {} (b = {:.4}); wrote {} in {}",

@@ -11,7 +11,7 @@ use thiserror::Error;
 use crate::io::ExrCompression;
 use crate::rig::{CameraSettings, CaptureSettings, RigSettings};
 use crate::separate::SeparationSettings;
-use crate::sim::SimConfig;
+use crate::sim::{SimConfig, SimError};
 
 /// The embedded default config: the simulated rig.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../config/sim.toml");
@@ -171,9 +171,14 @@ impl SessionConfig {
         self.separation
             .validate()
             .map_err(|m| invalid("separation", m.to_string()))?;
-        self.sim
-            .validate()
-            .map_err(|m| invalid("sim", m.to_string()))?;
+        self.sim.validate().map_err(|e| match e {
+            // The simulator names its keys from its own root; in a session config they sit
+            // under [sim].
+            SimError::Setting { key, value, reason } => {
+                invalid(&format!("sim.{key}"), format!("= {value}: {reason}"))
+            }
+            other => invalid("sim", other.to_string()),
+        })?;
         Ok(())
     }
 }

@@ -34,9 +34,13 @@ pub struct PatternEntry {
     pub name: String,
     pub role: RecordedRole,
     pub lit_fraction: f64,
-    /// `[along x, along y]`; absent for flat frames and lines.
-    pub period_px: Option<[f64; 2]>,
-    pub period_mm: Option<[f64; 2]>,
+    /// Period along x and along y in projector pixels; absent for flat frames, lines, and the
+    /// constant axis of stripes.
+    pub period_x_px: Option<f64>,
+    pub period_y_px: Option<f64>,
+    /// The same on the subject, where the projector's pitch is known.
+    pub period_x_mm: Option<f64>,
+    pub period_y_mm: Option<f64>,
 }
 
 /// One captured frame: its file (relative to the session folder) and its timing evidence.
@@ -102,6 +106,9 @@ pub struct TruthError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimRecord {
     pub truth_files: Vec<String>,
+    /// K̂(f) per scene channel (R, G, B) at the finest shifted-pattern frequency: the share of
+    /// each channel's global transport that the pattern leaks into "direct" (0 = ideal).
+    pub kernel_mtf_at_pattern_rgb: Option<[f64; 3]>,
     pub truth: serde_json::Value,
     pub error: Option<TruthError>,
 }

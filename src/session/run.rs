@@ -194,16 +194,21 @@ pub fn run_session(
         .iter()
         .enumerate()
         .map(|(index, p)| {
-            let period_px = p.period_px();
+            let axis = |i: usize| {
+                p.period_px()
+                    .map(|v| v[i])
+                    .filter(|v| v.is_finite() && *v > 0.0)
+            };
+            let mm = |px: Option<f64>| px.zip(pitch_mm_per_px).map(|(px, pitch)| px * pitch);
             PatternEntry {
                 index,
                 name: p.name.clone(),
                 role: recorded_role(p),
                 lit_fraction: p.lit_fraction(),
-                period_px,
-                period_mm: period_px
-                    .zip(pitch_mm_per_px)
-                    .map(|(px, pitch)| [px[0] * pitch, px[1] * pitch]),
+                period_x_px: axis(0),
+                period_y_px: axis(1),
+                period_x_mm: mm(axis(0)),
+                period_y_mm: mm(axis(1)),
             }
         })
         .collect();
@@ -321,7 +326,9 @@ pub fn run_session(
             journal.append(&entry).map_err(io_err(dir))?;
             manifest.frames.push(entry);
             if let Some(fr) = frame_role(&role) {
-                separator.push(&cap.frame.image, fr, &p.name)?;
+                // The frame is on disk; hand its buffer over so the separator can fold
+                // frames in batches without copying them.
+                separator.push_owned(cap.frame.image, fr, &p.name)?;
             }
             order += 1;
             progress.inc(1);
@@ -369,7 +376,18 @@ pub fn run_session(
         )?;
         let err = truth_error_of(&sep, &gt.direct, &gt.global, &gt.background);
         truth_error = err;
+        // The finest pattern period on the subject sets how much global light leaks into direct.
+        let finest_mm = manifest
+            .patterns
+            .iter()
+            .flat_map(|p| [p.period_x_mm, p.period_y_mm])
+            .flatten()
+            .fold(f64::INFINITY, f64::min);
+        let kernel_mtf_at_pattern_rgb = finest_mm
+            .is_finite()
+            .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
         manifest.sim = Some(SimRecord {
+            kernel_mtf_at_pattern_rgb,
             truth_files: vec![
                 "truth/direct.exr".into(),
                 "truth/global.exr".into(),
@@ -523,11 +541,11 @@ pub fn truth_error_of(
     })
 }
 
-/// Re-separates a session folder from its manifest (or journal, if the manifest is missing),
-/// optionally with other separation settings.
+/// Re-separates a session folder from its manifest, with the recorded separation settings
+/// changed by `adjust` (pass `|_| {}` to keep them).
 pub fn reseparate(
     dir: &Path,
-    settings: Option<crate::separate::SeparationSettings>,
+    adjust: impl FnOnce(&mut crate::separate::SeparationSettings),
 ) -> Result<(Separation, Manifest), SessionError> {
     let mpath = dir.join(MANIFEST_FILE);
     let text = std::fs::read_to_string(&mpath).map_err(|source| IoLayerError::Io {
@@ -548,7 +566,9 @@ pub fn reseparate(
             ),
         });
     }
-    let settings = settings.unwrap_or_else(|| manifest.config.separation.clone());
+    let mut settings = manifest.config.separation.clone();
+    adjust(&mut settings);
+    settings.validate()?;
     let c = &manifest.camera;
     let mut sep = Separator::new(c.width, c.height, c.channels, settings)?;
     for f in &manifest.frames {

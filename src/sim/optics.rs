@@ -110,7 +110,7 @@ impl Homography {
         (u.is_finite() && v.is_finite()).then_some((u, v))
     }
 
-    /// The inverse, normalised so that m[2][2] = 1 when possible (sign kept so that w > 0 maps to
+    /// The inverse, normalised so that `m[2][2] = 1` when possible (sign kept so that w > 0 maps to
     /// w > 0); `None` if singular.
     pub fn inverse(&self) -> Option<Self> {
         let m = &self.m;

@@ -376,8 +376,14 @@ fn faults_follow_their_probabilities_deterministically() {
 #[test]
 fn kernel_mtf_matches_the_rendered_transport() {
     // A cosine of period 4 mm through the red kernel on a 256² grid at 0.2 mm/px: the modulation
-    // that survives is K̂(0.25 /mm).
-    let kernel = TransportKernel::default();
+    // that survives is K̂(0.25 /mm). An explicit kernel (with sub-mm terms), so the check does
+    // not drift with the scene defaults.
+    let t = |weight, sigma_mm| GaussianTerm { weight, sigma_mm };
+    let kernel = TransportKernel {
+        red: vec![t(0.5, 1.0), t(0.35, 2.2), t(0.15, 4.0)],
+        green: vec![t(0.6, 0.7), t(0.3, 1.5), t(0.1, 3.0)],
+        blue: vec![t(0.7, 0.5), t(0.25, 1.0), t(0.05, 2.0)],
+    };
     let pitch = 0.2;
     let terms: Vec<(f64, f64)> = kernel
         .red
