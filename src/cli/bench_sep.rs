@@ -12,6 +12,7 @@ use clap::Args;
 use skinrig::image::Image;
 use skinrig::pattern::{PatternRole, PatternSet};
 use skinrig::separate::{EstimatorKind, FrameRole, NoiseModel, SeparationSettings, Separator};
+use skinrig::session::manifest::TruthError;
 use skinrig::session::run::truth_error_of;
 use skinrig::sim::{SimConfig, SimRig};
 
@@ -93,11 +94,25 @@ struct Row {
     direct_bias: f64,
 }
 
+impl Row {
+    fn new(estimator: EstimatorKind, n: usize, noise: f64, ms: f64, e: &TruthError) -> Self {
+        Self {
+            estimator,
+            n,
+            noise,
+            ms,
+            direct: e.direct_rel_rmse,
+            global: e.global_rel_rmse,
+            direct_bias: e.direct_rel_bias,
+        }
+    }
+}
+
 fn separate(
     rig: &SimRig,
     frames: &Frames,
     estimator: EstimatorKind,
-) -> anyhow::Result<(f64, skinrig::session::manifest::TruthError)> {
+) -> anyhow::Result<(f64, TruthError)> {
     let cam = &rig.config().camera;
     let settings = SeparationSettings {
         estimator,
@@ -147,30 +162,20 @@ pub fn run(a: SeparationBenchArgs) -> anyhow::Result<()> {
             let frames = capture(&rig, &set)?;
             for est in [EstimatorKind::MaxMin, EstimatorKind::Classify] {
                 let (ms, e) = separate(&rig, &frames, est)?;
-                rows.push(Row {
-                    estimator: est,
-                    n: frames.hf.len(),
-                    noise,
-                    ms,
-                    direct: e.direct_rel_rmse,
-                    global: e.global_rel_rmse,
-                    direct_bias: e.direct_rel_bias,
-                });
+                rows.push(Row::new(est, frames.hf.len(), noise, ms, &e));
             }
         }
         for name in ["sinusoid-3", "sinusoid-8"] {
             let set = PatternSet::shipped(name)?;
             let frames = capture(&rig, &set)?;
             let (ms, e) = separate(&rig, &frames, EstimatorKind::Sinusoid)?;
-            rows.push(Row {
-                estimator: EstimatorKind::Sinusoid,
-                n: frames.hf.len(),
+            rows.push(Row::new(
+                EstimatorKind::Sinusoid,
+                frames.hf.len(),
                 noise,
                 ms,
-                direct: e.direct_rel_rmse,
-                global: e.global_rel_rmse,
-                direct_bias: e.direct_rel_bias,
-            });
+                &e,
+            ));
         }
     }
     let (cw, chh, cc) = base.camera_shape();

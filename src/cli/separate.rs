@@ -88,8 +88,9 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         if a.frames.is_empty() {
             bail!("no frames given: list the shifted-pattern frames after the options");
         }
-        let first = io::read_image(&a.frames[0])?;
-        let (w, h, c) = first.shape();
+        // The first frame is read once: for its shape here, then pushed in the loop below.
+        let mut first = Some(io::read_image(&a.frames[0])?);
+        let (w, h, c) = first.as_ref().map_or((0, 0, 0), |f| f.shape());
         let mut sep = Separator::new(w, h, c, settings.clone())?;
         if let Some(d) = &a.dark {
             sep.set_dark(&io::read_image(d)?)
@@ -109,10 +110,9 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         }
         let n = a.frames.len();
         for (k, path) in a.frames.iter().enumerate() {
-            let image = if k == 0 {
-                first.clone()
-            } else {
-                io::read_image(path)?
+            let image = match first.take() {
+                Some(f) => f,
+                None => io::read_image(path)?,
             };
             let role = if settings.estimator.needs_sinusoids() {
                 FrameRole::Sinusoid {
@@ -124,7 +124,7 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
                     lit_fraction: a.lit_fraction,
                 }
             };
-            sep.push(&image, role, &path.display().to_string())?;
+            sep.push_owned(image, role, &path.display().to_string())?;
         }
         sep.finish()?
     };

@@ -64,6 +64,48 @@ pub struct FrameEntry {
     pub dropped_frames: u32,
 }
 
+impl FrameEntry {
+    /// An entry for `frame` with no capture-loop timing (a dark frame); the loop's evidence is
+    /// added by [`FrameEntry::with_capture`].
+    pub fn new(
+        order: usize,
+        file: String,
+        pattern_index: Option<usize>,
+        pattern: &str,
+        role: RecordedRole,
+        frame: &crate::rig::Frame,
+    ) -> Self {
+        Self {
+            order,
+            file,
+            pattern_index,
+            pattern: pattern.to_string(),
+            role,
+            sequence: frame.sequence,
+            trigger_id: frame.trigger_id,
+            presented_ns: None,
+            triggered_ns: None,
+            exposure_start_ns: frame.exposure_start_ns,
+            exposure_us: frame.exposure_us,
+            attempt: 0,
+            stale_frames: 0,
+            dropped_frames: 0,
+        }
+    }
+
+    /// Adds what the capture loop saw: present and trigger times, retries, stale and drops.
+    pub fn with_capture(self, cap: &crate::rig::CapturedFrame) -> Self {
+        Self {
+            presented_ns: Some(cap.presented.presented_ns),
+            triggered_ns: Some(cap.triggered_ns),
+            attempt: cap.attempt,
+            stale_frames: cap.stale_frames,
+            dropped_frames: cap.dropped_frames,
+            ..self
+        }
+    }
+}
+
 /// Software that wrote the session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SoftwareInfo {

@@ -257,22 +257,8 @@ pub fn run_session(
                 Ok(Some(frame)) => {
                     let file = store_frame(dir, order, "dark", &frame.image)?;
                     separator.set_dark(&frame.image)?;
-                    let entry = FrameEntry {
-                        order,
-                        file,
-                        pattern_index: None,
-                        pattern: "dark".into(),
-                        role: RecordedRole::Dark,
-                        sequence: frame.sequence,
-                        trigger_id: frame.trigger_id,
-                        presented_ns: None,
-                        triggered_ns: None,
-                        exposure_start_ns: frame.exposure_start_ns,
-                        exposure_us: frame.exposure_us,
-                        attempt: 0,
-                        stale_frames: 0,
-                        dropped_frames: 0,
-                    };
+                    let entry =
+                        FrameEntry::new(order, file, None, "dark", RecordedRole::Dark, &frame);
                     journal.append(&entry).map_err(io_err(dir))?;
                     manifest.frames.push(entry);
                     order += 1;
@@ -307,22 +293,8 @@ pub fn run_session(
             })?;
             let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
             let role = recorded_role(p);
-            let entry = FrameEntry {
-                order,
-                file,
-                pattern_index: Some(pi),
-                pattern: p.name.clone(),
-                role: role.clone(),
-                sequence: cap.frame.sequence,
-                trigger_id: cap.frame.trigger_id,
-                presented_ns: Some(cap.presented.presented_ns),
-                triggered_ns: Some(cap.triggered_ns),
-                exposure_start_ns: cap.frame.exposure_start_ns,
-                exposure_us: cap.frame.exposure_us,
-                attempt: cap.attempt,
-                stale_frames: cap.stale_frames,
-                dropped_frames: cap.dropped_frames,
-            };
+            let entry = FrameEntry::new(order, file, Some(pi), &p.name, role.clone(), &cap.frame)
+                .with_capture(&cap);
             journal.append(&entry).map_err(io_err(dir))?;
             manifest.frames.push(entry);
             if let Some(fr) = frame_role(&role) {
@@ -352,7 +324,7 @@ pub fn run_session(
         }
     };
     let files = write_separation(dir, &sep, cfg.export.exr_compression, cfg.export.previews)?;
-    manifest.separation = Some(separation_record(&sep, files)?);
+    manifest.separation = Some(separation_record(dir, &sep, files)?);
 
     let mut truth_error = None;
     if let Some(sim) = &rig.sim {
@@ -471,6 +443,7 @@ fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), SessionError> {
 }
 
 fn separation_record(
+    dir: &Path,
     sep: &Separation,
     files: Vec<String>,
 ) -> Result<SeparationRecord, SessionError> {
@@ -480,7 +453,7 @@ fn separation_record(
         black_level_source: format!("{:?}", sep.black_level_source),
         files,
         stats: serde_json::to_value(&sep.stats).map_err(|e| SessionError::Manifest {
-            dir: PathBuf::new(),
+            dir: dir.to_path_buf(),
             message: e.to_string(),
         })?,
     })
