@@ -153,6 +153,8 @@ fn separate_command_on_the_session_frames_reproduces_the_session_output() {
         .arg(noise.gain_dn_per_electron.to_string())
         .arg("--read-noise-dn")
         .arg(noise.read_noise_dn.to_string())
+        .arg("--pattern-set")
+        .arg("nayar-checker")
         .arg("--out")
         .arg(&out);
     for f in r

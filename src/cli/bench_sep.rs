@@ -13,7 +13,7 @@ use skinrig::image::Image;
 use skinrig::pattern::{PatternRole, PatternSet};
 use skinrig::separate::{EstimatorKind, FrameRole, NoiseModel, SeparationSettings, Separator};
 use skinrig::session::manifest::TruthError;
-use skinrig::session::run::truth_error_of;
+use skinrig::session::run::{pattern_frame_role, truth_error_of};
 use skinrig::sim::{SimConfig, SimRig};
 
 #[derive(Debug, Args)]
@@ -27,6 +27,14 @@ pub struct SeparationBenchArgs {
     /// Simulator seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Noise levels to run (relative RMS noise of a white frame, comma-separated; 0 is a
+    /// noise-free camera). Default: 0.005,0.01,0.02,0.04 (--quick: 0.01).
+    #[arg(long, value_delimiter = ',')]
+    pub noise: Vec<f64>,
+    /// Shift counts per axis of the checkerboard grid (comma-separated). Default: 3,4,5,6
+    /// (--quick: 3,5).
+    #[arg(long, value_delimiter = ',')]
+    pub shifts: Vec<usize>,
 }
 
 struct Frames {
@@ -64,12 +72,10 @@ fn capture(rig: &SimRig, set: &PatternSet) -> anyhow::Result<Frames> {
         match p.role() {
             PatternRole::White => white = Some(frame),
             PatternRole::Black => black = Some(frame),
-            PatternRole::HighFrequency => hf.push((
-                frame,
-                FrameRole::HighFrequency {
-                    lit_fraction: p.lit_fraction(),
-                },
-            )),
+            PatternRole::HighFrequency => {
+                let role = pattern_frame_role(p).context("a high-frequency pattern has no role")?;
+                hf.push((frame, role));
+            }
             PatternRole::Sinusoid {
                 phases, phase_rad, ..
             } => hf.push((frame, FrameRole::Sinusoid { phase_rad, phases })),
@@ -140,12 +146,25 @@ fn separate(
 }
 
 pub fn run(a: SeparationBenchArgs) -> anyhow::Result<()> {
-    let noises: &[f64] = if a.quick {
-        &[0.01]
-    } else {
-        &[0.005, 0.01, 0.02, 0.04]
+    let noises: &[f64] = match (a.noise.is_empty(), a.quick) {
+        (false, _) => &a.noise,
+        (true, true) => &[0.01],
+        (true, false) => &[0.005, 0.01, 0.02, 0.04],
     };
-    let shifts: &[usize] = if a.quick { &[3, 5] } else { &[3, 4, 5, 6] };
+    let shifts: &[usize] = match (a.shifts.is_empty(), a.quick) {
+        (false, _) => &a.shifts,
+        (true, true) => &[3, 5],
+        (true, false) => &[3, 4, 5, 6],
+    };
+    if let Some(bad) = noises
+        .iter()
+        .find(|n| !n.is_finite() || **n < 0.0 || **n >= 1.0)
+    {
+        anyhow::bail!("--noise {bad}: a noise level must be in [0, 1)");
+    }
+    if let Some(bad) = shifts.iter().find(|s| **s < 1 || **s > 16) {
+        anyhow::bail!("--shifts {bad}: shifts per axis must be in 1..=16");
+    }
     let base_cfg = SimConfig {
         seed: a.seed,
         ..SimConfig::default()
@@ -155,12 +174,20 @@ pub fn run(a: SeparationBenchArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for &noise in noises {
         let mut cfg = base_cfg.clone();
-        cfg.camera = cfg.camera.with_relative_noise(noise, white_dn)?;
+        if noise > 0.0 {
+            cfg.camera = cfg.camera.with_relative_noise(noise, white_dn)?;
+        } else {
+            cfg.camera.noise_free = true;
+        }
         let rig = SimRig::new(&cfg)?;
         for &s in shifts {
             let set = checker_set(s)?;
             let frames = capture(&rig, &set)?;
-            for est in [EstimatorKind::MaxMin, EstimatorKind::Classify] {
+            for est in [
+                EstimatorKind::MaxMin,
+                EstimatorKind::Classify,
+                EstimatorKind::Fit,
+            ] {
                 let (ms, e) = separate(&rig, &frames, est)?;
                 rows.push(Row::new(est, frames.hf.len(), noise, ms, &e));
             }
@@ -222,12 +249,11 @@ pub fn run(a: SeparationBenchArgs) -> anyhow::Result<()> {
                 rows.iter()
                     .find(|r| r.estimator == e && r.n == n && r.noise == noise)
             };
-            if let (Some(mm), Some(cl)) =
-                (find(EstimatorKind::MaxMin), find(EstimatorKind::Classify))
-            {
+            let default = SeparationSettings::default().estimator;
+            if let (Some(mm), Some(cl)) = (find(EstimatorKind::MaxMin), find(default)) {
                 if n == 25 && noise == 0.01 {
                     println!(
-                        "target N=25 noise=1%: classify direct {:.3}% global {:.3}% (≤ 1%: {}); error ratio max-min/classify direct {:.2}x global {:.2}x (≥ 2: {})",
+                        "target N=25 noise=1%: {default} (the default) direct {:.3}% global {:.3}% (≤ 1%: {}); error ratio max-min/{default} direct {:.2}x global {:.2}x (≥ 2: {})",
                         100.0 * cl.direct, 100.0 * cl.global,
                         cl.direct <= 0.01 && cl.global <= 0.01,
                         mm.direct / cl.direct, mm.global / cl.global,

@@ -3,10 +3,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::Args;
 use skinrig::io;
+use skinrig::pattern::{PatternRole, PatternSet};
 use skinrig::separate::{
     BlackLevel, EstimatorKind, FrameRole, NoiseModel, SeparationSettings, Separator,
 };
 use skinrig::session::export::write_separation;
+use skinrig::session::run::pattern_frame_role;
 
 #[derive(Debug, Args)]
 pub struct SeparateArgs {
@@ -32,6 +34,11 @@ pub struct SeparateArgs {
     /// Lit fraction α of the shifted patterns.
     #[arg(long, default_value_t = 0.5)]
     pub lit_fraction: f64,
+    /// The pattern set the frames show (shipped name or TOML path): the FRAMEs are its
+    /// high-frequency patterns in the set's order (`skinrig patterns show SET`), so the `fit`
+    /// estimator knows each checkerboard's offsets. Without it, `fit` falls back to `classify`.
+    #[arg(long)]
+    pub pattern_set: Option<String>,
     /// Saturation level in DN (pixels reaching it in any frame are masked).
     #[arg(long)]
     pub saturation_dn: Option<f32>,
@@ -109,6 +116,26 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
             )?;
         }
         let n = a.frames.len();
+        let set_roles = match &a.pattern_set {
+            Some(name) => {
+                let set = PatternSet::resolve(name)?;
+                let roles: Vec<FrameRole> = set
+                    .patterns
+                    .iter()
+                    .filter(|p| p.role() == PatternRole::HighFrequency)
+                    .filter_map(pattern_frame_role)
+                    .collect();
+                if roles.len() != n {
+                    bail!(
+                        "--pattern-set {name} has {} high-frequency patterns, but {n} frames were \
+                         given; pass them in the set's order (`skinrig patterns show {name}`)",
+                        roles.len()
+                    );
+                }
+                Some(roles)
+            }
+            None => None,
+        };
         for (k, path) in a.frames.iter().enumerate() {
             let image = match first.take() {
                 Some(f) => f,
@@ -119,6 +146,8 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
                     phase_rad: std::f64::consts::TAU * k as f64 / n as f64,
                     phases: n,
                 }
+            } else if let Some(role) = set_roles.as_ref().and_then(|r| r.get(k)) {
+                *role
             } else {
                 FrameRole::HighFrequency {
                     lit_fraction: a.lit_fraction,

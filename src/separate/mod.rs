@@ -11,6 +11,7 @@
 #[cfg(test)]
 mod batch_tests;
 mod error;
+mod fit;
 mod kernel;
 mod settings;
 mod solve;
@@ -27,8 +28,11 @@ use serde::{Deserialize, Serialize};
 use crate::image::{Image, Mask};
 
 pub use error::SeparateError;
+pub use fit::{CheckerShift, FitStats};
 pub use kernel::{fold_max_min, fold_max_min_batch};
-pub use settings::{BlackLevel, ClassifySettings, EstimatorKind, NoiseModel, SeparationSettings};
+pub use settings::{
+    BlackLevel, ClassifySettings, EstimatorKind, FitSettings, NoiseModel, SeparationSettings,
+};
 
 use kernel::{all_finite, fold_checked_tiles, max_sample, rows_per_task, Spans};
 use solve::{classify, sinusoid_solve, ClassifyParams, TwoByTwo};
@@ -60,6 +64,10 @@ pub enum FrameRole {
     /// A binary high-frequency pattern (checkerboard, stripes) with `lit_fraction` = α of
     /// Nayar's model, for `max-min` and `classify`.
     HighFrequency { lit_fraction: f64 },
+    /// A shifted checkerboard (lit fraction ½) whose geometry is known: `fit` models each
+    /// sample's partial coverage from it; the other binary estimators treat it as
+    /// `HighFrequency { lit_fraction: 0.5 }`.
+    Checker(CheckerShift),
     /// One of `phases` equally spaced sinusoid phases; the pattern is `½(1 + cos(φ − phase))`.
     Sinusoid { phase_rad: f64, phases: usize },
     /// Every projector pixel lit.
@@ -69,11 +77,24 @@ pub enum FrameRole {
 }
 
 impl FrameRole {
+    /// α of a binary high-frequency frame (checkerboards: ½); `None` for the other roles.
+    pub fn lit_fraction(&self) -> Option<f64> {
+        match self {
+            Self::HighFrequency { lit_fraction } => Some(*lit_fraction),
+            Self::Checker(_) => Some(0.5),
+            _ => None,
+        }
+    }
+
     fn describe(&self) -> String {
         match self {
             Self::HighFrequency { lit_fraction } => {
                 format!("high-frequency (lit fraction {lit_fraction})")
             }
+            Self::Checker(s) => format!(
+                "checkerboard ({} px squares, offset {}, {})",
+                s.square_px, s.offset_px[0], s.offset_px[1]
+            ),
             Self::Sinusoid { phase_rad, phases } => {
                 format!("sinusoid (phase {phase_rad} rad of {phases})")
             }
@@ -152,8 +173,11 @@ pub struct SeparationStats {
     /// `classify`: fraction of foreground samples used in a class mean (the rest were
     /// ambiguous or rejected as partially lit / outliers).
     pub classify_used_fraction: Option<f64>,
-    /// Bytes held for pattern frames (`classify` keeps N frames; the others none).
+    /// Bytes held for pattern frames (`classify` and `fit` keep N frames; the others none).
     pub frame_memory_bytes: usize,
+    /// `fit`: the learned edge spread and how often the coverage model held.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit: Option<FitStats>,
 }
 
 /// The result of [`Separator::finish`].
@@ -228,6 +252,8 @@ pub struct Separator {
     pending: Vec<(Image, FrameRole, String)>,
     /// How many frames `push_owned` buffers before folding them.
     batch_frames: usize,
+    /// The checkerboard geometry of every kept frame (`fit`), in the order of the frames.
+    checker_shifts: Vec<Option<CheckerShift>>,
 }
 
 impl Separator {
@@ -264,6 +290,7 @@ impl Separator {
             frames_pushed: 0,
             pending: Vec::new(),
             batch_frames: DEFAULT_BATCH_FRAMES,
+            checker_shifts: Vec::new(),
         })
     }
 
@@ -357,7 +384,7 @@ impl Separator {
         match role {
             FrameRole::White => self.push_white(frame, label)?,
             FrameRole::Black => self.push_black(frame, label)?,
-            FrameRole::HighFrequency { .. } => {
+            FrameRole::HighFrequency { .. } | FrameRole::Checker(_) => {
                 return self.push_high_frequency_run(&[(frame, role, label)])
             }
             FrameRole::Sinusoid { phase_rad, phases } => {
@@ -388,7 +415,7 @@ impl Separator {
         while let Some(&(frame, role, label)) = rest.first() {
             let run = if binary {
                 rest.iter()
-                    .take_while(|(_, r, _)| matches!(r, FrameRole::HighFrequency { .. }))
+                    .take_while(|(_, r, _)| r.lit_fraction().is_some())
                     .count()
             } else {
                 0
@@ -422,9 +449,9 @@ impl Separator {
         label: &str,
     ) -> Result<(), SeparateError> {
         self.check_usable()?;
-        let FrameRole::HighFrequency { .. } = role else {
+        if role.lit_fraction().is_none() {
             return self.push(&frame, role, label);
-        };
+        }
         if !self.settings.estimator.is_binary() {
             return self.push(&frame, role, label);
         }
@@ -434,10 +461,8 @@ impl Separator {
             .as_ref()
             .map(|(a, l)| (*a, l.as_str()))
             .or_else(|| match self.pending.first() {
-                Some((_, FrameRole::HighFrequency { lit_fraction }, l)) => {
-                    Some((*lit_fraction, l.as_str()))
-                }
-                _ => None,
+                Some((_, r, l)) => r.lit_fraction().map(|a| (a, l.as_str())),
+                None => None,
             });
         self.check_high_frequency(role, label, first)?;
         self.pending.push((frame, role, label.to_string()));
@@ -656,10 +681,7 @@ impl Separator {
         label: &str,
         first: Option<(f64, &str)>,
     ) -> Result<f64, SeparateError> {
-        let FrameRole::HighFrequency {
-            lit_fraction: alpha,
-        } = role
-        else {
+        let Some(alpha) = role.lit_fraction() else {
             return Err(self.role_mismatch(role, label));
         };
         if !self.settings.estimator.is_binary() {
@@ -812,6 +834,11 @@ impl Separator {
         *count += k;
         if estimator.keeps_frames() {
             frames.extend(data.iter().map(|d| d.to_vec()));
+            self.checker_shifts
+                .extend(batch.iter().map(|(_, role, _)| match role {
+                    FrameRole::Checker(s) => Some(*s),
+                    _ => None,
+                }));
         }
         self.frames_pushed += k;
         for (_, role, label) in batch {
@@ -1029,7 +1056,7 @@ impl Separator {
     pub fn finish(mut self) -> Result<Separation, SeparateError> {
         self.flush()?;
         self.check_usable()?;
-        let estimator = self.settings.estimator;
+        let mut estimator = self.settings.estimator;
         let Some(mut accum) = self.accum.take() else {
             return Err(SeparateError::NoHighFrequencyFrames { estimator });
         };
@@ -1071,6 +1098,30 @@ impl Separator {
             .zip(&saturated)
             .map(|(bg, s)| *bg || *s)
             .collect();
+        if estimator == EstimatorKind::Fit {
+            if let Accum::MaxMin { frames, .. } = &accum {
+                match fit::Grid::new(&self.checker_shifts) {
+                    Ok(grid) => {
+                        let parts = FitParts {
+                            frames,
+                            grid: &grid,
+                            background,
+                            saturated,
+                            masked,
+                            b,
+                            black_level_source,
+                            notes,
+                        };
+                        return self.finish_fit(parts);
+                    }
+                    Err(why) => {
+                        tracing::warn!("fit: {why}; separating by classify instead");
+                        notes.push(format!("fit: {why}; separated by classify instead"));
+                        estimator = EstimatorKind::Classify;
+                    }
+                }
+            }
+        }
 
         let solver = match (&accum, &self.lit_fraction) {
             (Accum::MaxMin { .. }, Some((alpha, _))) => Some(TwoByTwo::new(*alpha, b)),
@@ -1346,6 +1397,7 @@ impl Separator {
             classify_used_fraction: (estimator.keeps_frames() && offered > 0)
                 .then(|| used as f64 / offered as f64),
             frame_memory_bytes,
+            fit: None,
         };
         let img = |what: &'static str, v: Vec<f32>| {
             Image::from_vec(w, h, c, v).map_err(|source| SeparateError::Image { what, source })
@@ -1367,6 +1419,125 @@ impl Separator {
             stats,
         })
     }
+
+    /// `finish` for the `fit` estimator: every sample of a full checkerboard shift grid.
+    fn finish_fit(&self, parts: FitParts<'_>) -> Result<Separation, SeparateError> {
+        let (w, h, c) = (self.width, self.height, self.channels);
+        let white = self.white.as_ref().map(|(_, v)| v.as_slice());
+        let out = fit::fit(&fit::FitInput {
+            width: w,
+            height: h,
+            channels: c,
+            frames: parts.frames,
+            grid: parts.grid,
+            dark: self.dark.as_deref(),
+            white,
+            black: self.black.as_ref().map(|(_, v)| v.as_slice()),
+            masked: &parts.masked,
+            black_level: parts.b,
+            noise: self.settings.noise,
+            settings: &self.settings.fit,
+        });
+        let b = parts.b;
+        for (i, (d, g)) in out.direct.iter().zip(&out.global).enumerate() {
+            if !d.is_finite() || !g.is_finite() {
+                let p = i / c;
+                return Err(SeparateError::NonFiniteResult {
+                    what: if d.is_finite() { "global" } else { "direct" },
+                    value: f64::from(if d.is_finite() { *g } else { *d }),
+                    x: p % w,
+                    y: p / w,
+                    c: i % c,
+                });
+            }
+        }
+        let mut closure_abs = Vec::new();
+        let closure = white.map(|wh| {
+            let mut cl = vec![0.0f32; w * h * c];
+            for (i, slot) in cl.iter_mut().enumerate() {
+                if parts.masked.get(i / c).copied().unwrap_or(true) {
+                    continue;
+                }
+                let wv = wh.get(i).map_or(0.0, |&v| f64::from(v));
+                let lp = out.l_plus.get(i).map_or(0.0, |&v| f64::from(v));
+                let lm = out.l_minus.get(i).map_or(0.0, |&v| f64::from(v));
+                if wv > 0.0 {
+                    let e = (lp + lm) / ((1.0 + b) * wv) - 1.0;
+                    if e.is_finite() {
+                        *slot = e as f32;
+                        closure_abs.push(e.abs() as f32);
+                    }
+                }
+            }
+            cl
+        });
+        let (closure_median_abs, closure_p95_abs) = if closure_abs.is_empty() {
+            (None, None)
+        } else {
+            (
+                Some(f64::from(percentile(&closure_abs, 50.0))),
+                Some(f64::from(percentile(&closure_abs, 95.0))),
+            )
+        };
+        let count = |v: &[bool]| v.iter().filter(|x| **x).count();
+        let stats = SeparationStats {
+            estimator: EstimatorKind::Fit,
+            pattern_frames: parts.frames.len(),
+            white_frame: self.white.is_some(),
+            black_frame: self.black.is_some(),
+            dark_frame: self.dark.is_some(),
+            lit_fraction: Some(0.5),
+            pixels: w * h,
+            foreground_pixels: parts.masked.iter().filter(|m| !**m).count(),
+            background_pixels: count(&parts.background),
+            saturated_pixels: count(&parts.saturated),
+            background_masked: self.background.is_some(),
+            notes: parts.notes,
+            closure_median_abs,
+            closure_p95_abs,
+            closure_samples: closure_abs.len(),
+            classify_used_fraction: None,
+            frame_memory_bytes: parts
+                .frames
+                .iter()
+                .map(|f| f.len() * std::mem::size_of::<f32>())
+                .sum(),
+            fit: Some(out.stats),
+        };
+        let img = |what: &'static str, v: Vec<f32>| {
+            Image::from_vec(w, h, c, v).map_err(|source| SeparateError::Image { what, source })
+        };
+        let qa = QaMaps {
+            closure: closure.map(|v| img("closure", v)).transpose()?,
+            saturation: Mask::from_vec(w, h, parts.saturated)
+                .unwrap_or_else(|| Mask::new(w, h, false)),
+            background: Mask::from_vec(w, h, parts.background)
+                .unwrap_or_else(|| Mask::new(w, h, false)),
+            l_plus: img("L+", out.l_plus)?,
+            l_minus: img("L-", out.l_minus)?,
+        };
+        Ok(Separation {
+            direct: img("direct", out.direct)?,
+            global: img("global", out.global)?,
+            black_level: b,
+            black_level_source: parts.black_level_source,
+            estimator: EstimatorKind::Fit,
+            qa,
+            stats,
+        })
+    }
+}
+
+/// What `finish` has worked out before the `fit` estimator takes over.
+struct FitParts<'a> {
+    frames: &'a [Vec<f32>],
+    grid: &'a fit::Grid,
+    background: Vec<bool>,
+    saturated: Vec<bool>,
+    masked: Vec<bool>,
+    b: f64,
+    black_level_source: BlackLevelSource,
+    notes: Vec<String>,
 }
 
 /// Solves a run of unmasked max-min samples: `lp`/`lm` hold the raw max and min on entry and

@@ -23,11 +23,17 @@ pub enum EstimatorKind {
     Classify,
     /// N-phase sinusoid (N ≥ 3, equally spaced): offset and amplitude by the DFT.
     Sinusoid,
+    /// Shifted checkerboards on a full shift grid: every sample enters a per-pixel weighted
+    /// least squares against a blind rank-1 model of its partial coverage, with the white and
+    /// black frames, and (by default) a guided-filter prior on the smooth global component.
+    /// Uses all samples, partially lit ones included; keeps the frames in memory (N × frame).
+    /// Frames without checker geometry fall back to `classify` (recorded in the notes).
+    Fit,
 }
 
 impl EstimatorKind {
     /// Every estimator, in the order they are listed in messages.
-    pub const ALL: [EstimatorKind; 3] = [Self::MaxMin, Self::Classify, Self::Sinusoid];
+    pub const ALL: [EstimatorKind; 4] = [Self::Fit, Self::MaxMin, Self::Classify, Self::Sinusoid];
 
     /// The name used in configs and on the command line.
     pub fn name(self) -> &'static str {
@@ -35,6 +41,7 @@ impl EstimatorKind {
             Self::MaxMin => "max-min",
             Self::Classify => "classify",
             Self::Sinusoid => "sinusoid",
+            Self::Fit => "fit",
         }
     }
 
@@ -45,12 +52,12 @@ impl EstimatorKind {
 
     /// Whether this estimator takes binary high-frequency frames (max/min state).
     pub fn is_binary(self) -> bool {
-        matches!(self, Self::MaxMin | Self::Classify)
+        matches!(self, Self::MaxMin | Self::Classify | Self::Fit)
     }
 
     /// Whether this estimator keeps every high-frequency frame in memory.
     pub fn keeps_frames(self) -> bool {
-        matches!(self, Self::Classify)
+        matches!(self, Self::Classify | Self::Fit)
     }
 }
 
@@ -141,6 +148,56 @@ impl NoiseModel {
     }
 }
 
+/// Tuning of the `fit` estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FitSettings {
+    /// Radius in camera pixels of the guided filter that smooths the global component before D
+    /// is refitted; 0 keeps the per-pixel estimate. Keep it well below the global kernel's
+    /// width on the subject (millimetres) in pixels.
+    pub global_smoothing_px: usize,
+    /// Regularisation ε of that guided filter, relative to the squared mean white level: the
+    /// local slope of global against white is shrunk where the white level varies less than
+    /// about √ε of its mean.
+    pub smoothing_eps: f64,
+    /// A sample is on a plateau (fully lit or unlit along that axis) where the learned edge
+    /// spread function reaches this fraction of its plateau; those samples set the scale of
+    /// the pixel's coverage.
+    pub plateau_level: f64,
+}
+
+impl Default for FitSettings {
+    fn default() -> Self {
+        Self {
+            global_smoothing_px: 4,
+            smoothing_eps: 1e-5,
+            plateau_level: 0.99,
+        }
+    }
+}
+
+impl FitSettings {
+    /// Checks the radius and the plateau level.
+    pub fn validate(&self) -> Result<(), SeparateError> {
+        if self.global_smoothing_px > 64 {
+            return Err(invalid(
+                "fit.global_smoothing_px",
+                self.global_smoothing_px,
+                "must be at most 64 (camera pixels)",
+            ));
+        }
+        let e = self.smoothing_eps;
+        if !e.is_finite() || e <= 0.0 || e > 1.0 {
+            return Err(invalid("fit.smoothing_eps", e, "must be in (0, 1]"));
+        }
+        let l = self.plateau_level;
+        if !l.is_finite() || !(0.5..1.0).contains(&l) {
+            return Err(invalid("fit.plateau_level", l, "must be in [0.5, 1)"));
+        }
+        Ok(())
+    }
+}
+
 /// Tuning of the `classify` estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -204,18 +261,21 @@ pub struct SeparationSettings {
     pub noise: Option<NoiseModel>,
     /// Tuning of the `classify` estimator.
     pub classify: ClassifySettings,
+    /// Tuning of the `fit` estimator.
+    pub fit: FitSettings,
 }
 
 impl Default for SeparationSettings {
     fn default() -> Self {
         Self {
-            estimator: EstimatorKind::Classify,
+            estimator: EstimatorKind::Fit,
             black_level: BlackLevel::default(),
             background_threshold: 0.05,
             background_percentile: 99.0,
             saturation_dn: None,
             noise: None,
             classify: ClassifySettings::default(),
+            fit: FitSettings::default(),
         }
     }
 }
@@ -244,7 +304,8 @@ impl SeparationSettings {
         if let Some(n) = &self.noise {
             n.validate()?;
         }
-        self.classify.validate()
+        self.classify.validate()?;
+        self.fit.validate()
     }
 }
 
@@ -288,7 +349,7 @@ mod tests {
     fn defaults_validate_and_serde_round_trip() {
         let s = SeparationSettings::default();
         s.validate().unwrap();
-        assert_eq!(s.estimator, EstimatorKind::Classify);
+        assert_eq!(s.estimator, EstimatorKind::Fit);
         let text = toml::to_string(&s).unwrap();
         let back: SeparationSettings = toml::from_str(&text).unwrap();
         assert_eq!(back, s);

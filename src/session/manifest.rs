@@ -19,8 +19,18 @@ pub const JOURNAL_FILE: &str = "journal.jsonl";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", tag = "kind")]
 pub enum RecordedRole {
-    HighFrequency { lit_fraction: f64 },
-    Sinusoid { phase_rad: f64, phases: usize },
+    HighFrequency {
+        lit_fraction: f64,
+    },
+    /// A shifted checkerboard (lit fraction ½), with the geometry the `fit` estimator models.
+    Checker {
+        square_px: u32,
+        offset_px: [u32; 2],
+    },
+    Sinusoid {
+        phase_rad: f64,
+        phases: usize,
+    },
     White,
     Black,
     Line,

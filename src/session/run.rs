@@ -15,9 +15,9 @@ use super::manifest::{
 };
 use crate::image::{Image, Mask};
 use crate::io::{self, IoLayerError};
-use crate::pattern::{Pattern, PatternError, PatternRole, PatternSet};
+use crate::pattern::{Pattern, PatternError, PatternKind, PatternRole, PatternSet};
 use crate::rig::{self, CaptureError, DeviceError, PatternRaster};
-use crate::separate::{FrameRole, NoiseModel, SeparateError, Separation, Separator};
+use crate::separate::{CheckerShift, FrameRole, NoiseModel, SeparateError, Separation, Separator};
 
 /// Why a session stopped. Frames captured before the failure stay on disk, listed in the
 /// journal and in a manifest marked `incomplete`.
@@ -70,6 +70,16 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
 }
 
 fn recorded_role(p: &Pattern) -> RecordedRole {
+    if let PatternKind::Checker {
+        square_px,
+        offset_px,
+    } = p.kind
+    {
+        return RecordedRole::Checker {
+            square_px,
+            offset_px,
+        };
+    }
     match p.role() {
         PatternRole::HighFrequency => RecordedRole::HighFrequency {
             lit_fraction: p.lit_fraction(),
@@ -83,12 +93,24 @@ fn recorded_role(p: &Pattern) -> RecordedRole {
     }
 }
 
+/// The separator's view of a pattern; `None` for frames it does not take (lines).
+pub fn pattern_frame_role(p: &Pattern) -> Option<FrameRole> {
+    frame_role(&recorded_role(p))
+}
+
 /// The separator's view of a recorded role; `None` for frames it does not take (lines, dark).
 pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
     match *role {
         RecordedRole::HighFrequency { lit_fraction } => {
             Some(FrameRole::HighFrequency { lit_fraction })
         }
+        RecordedRole::Checker {
+            square_px,
+            offset_px,
+        } => Some(FrameRole::Checker(CheckerShift {
+            square_px,
+            offset_px,
+        })),
         RecordedRole::Sinusoid { phase_rad, phases } => {
             Some(FrameRole::Sinusoid { phase_rad, phases })
         }
