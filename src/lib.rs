@@ -11,6 +11,7 @@
 
 pub mod image;
 pub mod io;
+pub mod model;
 pub mod pattern;
 pub mod rig;
 pub mod separate;

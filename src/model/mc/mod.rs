@@ -1,0 +1,159 @@
+//! Monte Carlo reference for light transport in layered media (MCML-style), the ground truth the
+//! diffusion models are checked against. Pure math: no I/O; deterministic for a given seed.
+//!
+//! What is simulated (details, units and validation in `docs/mc.md`):
+//! - a normally incident pencil beam of unit power at `r = 0` on a stack of homogeneous layers
+//!   (σa, σs, Henyey–Greenstein g, refractive index n, thickness; the last may be
+//!   semi-infinite) between ambient media of index `n_above` and `n_below`;
+//! - photon packets with weight: step `s = −ln ξ / σt` (spent across layers exactly), weight
+//!   deposition `σa/σt` at each interaction (implicit capture), HG scattering, exact unpolarised
+//!   Fresnel reflection (total internal reflection included) at every index step, Russian
+//!   roulette below weight 10⁻⁴ with survival 1/10;
+//! - tallies: specular reflectance (first surface, exact), diffuse reflectance R, transmittance
+//!   T (unscattered parts also reported), absorption per layer, R(r) and T(r) in 1/mm², and the
+//!   line-source profiles L_R(x), L_T(x) in 1/mm from the same photons, each with a standard
+//!   error from ≥ 16 independent batches.
+//!
+//! [`run`] uses the current rayon pool; the result does not depend on its size, because every
+//! batch has its own stream keyed by `(seed, batch)` and batches are reduced in index order.
+
+mod bench;
+mod config;
+mod error;
+mod fresnel;
+mod photon;
+mod rng;
+mod tally;
+
+#[cfg(test)]
+mod tests;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+pub use bench::{skin_like, throughput, Throughput};
+pub use config::{Grid, Layer, McConfig, MIN_BATCHES};
+pub use error::McError;
+pub use photon::{MAX_STEPS_PER_PHOTON, ROULETTE_CHANCE, ROULETTE_THRESHOLD};
+pub use tally::{Estimate, Profile};
+
+use photon::Medium;
+use rng::Xoshiro256pp;
+use tally::{BatchTally, Binner, Binners, Reducer};
+
+/// Everything a run measured. Totals are fractions of the incident power; every estimate
+/// carries its standard error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct McResult {
+    /// Photons launched.
+    pub photons: u64,
+    /// Batches the photons were split into.
+    pub batches: u32,
+    /// The run's seed.
+    pub seed: u64,
+    /// Specular reflectance at the first surface, `((n_above − n₁)/(n_above + n₁))²`; exact, not
+    /// part of [`McResult::diffuse_reflectance`].
+    pub specular: f64,
+    /// Total diffuse reflectance R: all weight that re-emerges through the top surface.
+    pub diffuse_reflectance: Estimate,
+    /// The part of R that never scattered (reflected at a deeper index step only).
+    pub unscattered_reflectance: Estimate,
+    /// Total transmittance T through the bottom surface (unscattered part included).
+    pub transmittance: Estimate,
+    /// The part of T that never scattered (the collimated, ballistic transmission).
+    pub unscattered_transmittance: Estimate,
+    /// Absorbed fraction A, all layers.
+    pub absorbed: Estimate,
+    /// Absorbed fraction per layer, top first.
+    pub absorbed_by_layer: Vec<Estimate>,
+    /// Weight dropped by [`MAX_STEPS_PER_PHOTON`] (0 in any sane configuration).
+    pub lost: Estimate,
+    /// `specular + R + T + A + lost`: 1 in expectation (Russian roulette makes it fluctuate).
+    pub balance: Estimate,
+    /// R(r), 1/mm²: reflected power per unit area at distance `r` from the beam, per unit
+    /// incident power. `∫R(r) 2πr dr = R` ([`Profile::integral`]).
+    pub reflectance_profile: Profile,
+    /// T(r), 1/mm², likewise through the bottom surface.
+    pub transmittance_profile: Profile,
+    /// L_R(x), 1/mm: reflected power per mm of `|x|` for an infinitely long line source along
+    /// `y` of unit power per mm; `∫L_R dx` over all x `= R`.
+    pub reflectance_line: Profile,
+    /// L_T(x), 1/mm, likewise through the bottom surface.
+    pub transmittance_line: Profile,
+    /// Transport steps taken (moves to an interaction or to a boundary), for throughput.
+    pub steps: u64,
+}
+
+/// Runs the simulation on the current rayon pool. Bit-identical for a given configuration,
+/// whatever the pool's size.
+pub fn run(config: &McConfig) -> Result<McResult, McError> {
+    config.validate()?;
+    let medium = Medium::new(config);
+    let binners = Binners {
+        radial: Binner::new(&config.radial_grid),
+        line: Binner::new(&config.line_grid),
+    };
+    let nb = u64::from(config.batches);
+    let per = config.photons / nb;
+    let extra = config.photons % nb;
+    let layers = config.layers.len();
+    let (rb, lb) = (config.radial_grid.bins(), config.line_grid.bins());
+    // `collect` into a Vec keeps batch order, so the reduction below is sequential and fixed.
+    let batches: Vec<BatchTally> = (0..nb)
+        .into_par_iter()
+        .map(|b| {
+            let n = per + u64::from(b < extra);
+            let mut rng = Xoshiro256pp::for_batch(config.seed, b);
+            let mut t = BatchTally::new(layers, rb, lb);
+            for _ in 0..n {
+                medium.trace(&mut rng, &binners, &mut t);
+            }
+            t
+        })
+        .collect();
+    Ok(reduce(config, &medium, &batches))
+}
+
+/// Runs the simulation on a dedicated pool of `threads` threads (the result is the same as
+/// [`run`]'s; only the time differs).
+pub fn run_with_threads(config: &McConfig, threads: usize) -> Result<McResult, McError> {
+    config.validate()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| McError::ThreadPool {
+            threads,
+            message: e.to_string(),
+        })?;
+    pool.install(|| run(config))
+}
+
+fn reduce(config: &McConfig, medium: &Medium, batches: &[BatchTally]) -> McResult {
+    let red = Reducer::new(batches);
+    let spec = medium.specular;
+    let absorbed_by_layer = (0..config.layers.len())
+        .map(|i| red.estimate(|b| b.absorbed[i]))
+        .collect();
+    let absorbed_sum = |b: &BatchTally| b.absorbed.iter().sum::<f64>();
+    McResult {
+        photons: config.photons,
+        batches: config.batches,
+        seed: config.seed,
+        specular: spec,
+        diffuse_reflectance: red.estimate(|b| b.reflected),
+        unscattered_reflectance: red.estimate(|b| b.reflected_unscattered),
+        transmittance: red.estimate(|b| b.transmitted),
+        unscattered_transmittance: red.estimate(|b| b.transmitted_unscattered),
+        absorbed: red.estimate(absorbed_sum),
+        absorbed_by_layer,
+        lost: red.estimate(|b| b.lost),
+        balance: red.estimate(|b| {
+            spec * b.photons as f64 + b.reflected + b.transmitted + absorbed_sum(b) + b.lost
+        }),
+        reflectance_profile: red.profile(&config.radial_grid, true, |b| &b.r_radial),
+        transmittance_profile: red.profile(&config.radial_grid, true, |b| &b.t_radial),
+        reflectance_line: red.profile(&config.line_grid, false, |b| &b.r_line),
+        transmittance_line: red.profile(&config.line_grid, false, |b| &b.t_line),
+        steps: batches.iter().map(|b| b.steps).sum(),
+    }
+}

@@ -1,0 +1,2 @@
+//! Light-transport models of layered skin: analytic diffusion models and a Monte Carlo reference ([`mc`]).
+pub mod mc;
