@@ -117,6 +117,43 @@ fn separate_without_frames_says_so() {
 }
 
 #[test]
+fn separate_pattern_set_with_the_wrong_frame_count_says_how_many() {
+    let t = tempfile::tempdir().unwrap();
+    let a = write_png(t.path(), "a.png", &gray(8, 8, |x, _| 100.0 + x as f32));
+    let b = write_png(t.path(), "b.png", &gray(8, 8, |x, _| 200.0 + x as f32));
+    let out = run(&[
+        "separate",
+        "--black-level",
+        "0.02",
+        "--pattern-set",
+        "nayar-checker",
+        "--out",
+        s(&t.path().join("o")),
+        s(&a),
+        s(&b),
+    ]);
+    assert_clean_failure(&out, &["nayar-checker", "25 high-frequency patterns", "2 frames"]);
+    assert!(!t.path().join("o").exists(), "no output folder on failure");
+}
+
+#[test]
+fn separate_unknown_pattern_set_names_it() {
+    let t = tempfile::tempdir().unwrap();
+    let a = write_png(t.path(), "a.png", &gray(8, 8, |x, _| 100.0 + x as f32));
+    let out = run(&[
+        "separate",
+        "--black-level",
+        "0.02",
+        "--pattern-set",
+        "no-such-set",
+        "--out",
+        s(&t.path().join("o")),
+        s(&a),
+    ]);
+    assert_clean_failure(&out, &["no-such-set"]);
+}
+
+#[test]
 fn separate_frames_of_different_sizes_names_the_frame_and_both_shapes() {
     let t = tempfile::tempdir().unwrap();
     let a = write_png(t.path(), "a.png", &gray(8, 8, |x, _| 100.0 + x as f32));
