@@ -5,12 +5,14 @@
 //! - [`pattern`]: pattern definitions, shipped sets and exact rasterisation;
 //! - [`separate`]: streaming direct/global separation estimators and QA maps;
 //! - [`sim`]: the simulated scene, projector optics and camera sensor;
+//! - [`model`]: diffusion models (Fresnel, dipole, multipole, Kubelka–Munk layering), inversions;
 //! - [`rig`]: device traits (`Projector`, `Camera`), backends and the capture loop;
 //! - [`session`]: config, capture plan, session store, manifest;
 //! - [`io`]: image readers and writers, atomic files.
 
 pub mod image;
 pub mod io;
+pub mod model;
 pub mod pattern;
 pub mod rig;
 pub mod separate;

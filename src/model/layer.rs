@@ -1,0 +1,297 @@
+//! Kubelka–Munk layering of totals and of profiles (pointwise in Hankel space).
+//!
+//! Totals, for a top layer with reflectance/transmittance R1, T1 seen from above and R1', T1'
+//! seen from below, over a bottom layer R2, T2:
+//!   R12 = R1 + T1·R2·T1'/(1 − R2·R1'),    T12 = T1·T2/(1 − R2·R1').
+//! The multipole slab has equal boundaries, so R1' = R1 and T1' = T1.
+//! Profiles: the same formula holds for every k of the Hankel transforms (convolutions become
+//! products). The two-layer profile is R12(r) = R1(r) + I(r), with R1(r) from the slab's image sum
+//! and I(r) the inverse Hankel transform of Î(k) = T̂1²R̂2/(1 − R̂1R̂2), which decays in k like
+//! e^{−(2(d − z_s) + l2)k}; the line profile likewise with the cosine transform.
+
+use super::dipole::Dipole;
+use super::error::{check_within, InputError, ModelError};
+use super::hankel::HankelQuadrature;
+use super::multipole::Slab;
+
+/// Totals of one layer for light arriving from above and from below.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LayerTotals {
+    /// Reflectance for light incident from above.
+    pub reflectance: f64,
+    /// Transmittance for light incident from above.
+    pub transmittance: f64,
+    /// Reflectance for light incident from below (R').
+    pub reflectance_from_below: f64,
+    /// Transmittance for light incident from below (T').
+    pub transmittance_from_below: f64,
+}
+
+impl LayerTotals {
+    /// A layer that looks the same from both sides.
+    pub fn symmetric(reflectance: f64, transmittance: f64) -> Self {
+        LayerTotals {
+            reflectance,
+            transmittance,
+            reflectance_from_below: reflectance,
+            transmittance_from_below: transmittance,
+        }
+    }
+
+    fn validate(&self, prefix: &'static str) -> Result<(), ModelError> {
+        let names: [&'static str; 4] = match prefix {
+            "top" => [
+                "top.reflectance",
+                "top.transmittance",
+                "top.reflectance_from_below",
+                "top.transmittance_from_below",
+            ],
+            _ => [
+                "bottom.reflectance",
+                "bottom.transmittance",
+                "bottom.reflectance_from_below",
+                "bottom.transmittance_from_below",
+            ],
+        };
+        let vals = [
+            self.reflectance,
+            self.transmittance,
+            self.reflectance_from_below,
+            self.transmittance_from_below,
+        ];
+        for (n, v) in names.iter().zip(vals) {
+            check_within(n, v, 0.0, 1.0)?;
+        }
+        Ok(())
+    }
+}
+
+/// Kubelka–Munk combination of `top` over `bottom` (bottom seen from above):
+/// returns (R12, T12). Fails if a value is outside [0, 1] or R2·R1' = 1 (no energy can leave).
+pub fn combine_totals(top: &LayerTotals, bottom: &LayerTotals) -> Result<(f64, f64), ModelError> {
+    top.validate("top")?;
+    bottom.validate("bottom")?;
+    let den = 1.0 - bottom.reflectance * top.reflectance_from_below;
+    if den <= 0.0 {
+        return Err(InputError::OutOfRange {
+            name: "bottom.reflectance * top.reflectance_from_below",
+            value: 1.0 - den,
+            bound_kind: "less than",
+            bound: 1.0,
+        }
+        .into());
+    }
+    let r = top.reflectance
+        + top.transmittance * bottom.reflectance * top.transmittance_from_below / den;
+    let t = top.transmittance * bottom.transmittance / den;
+    Ok((r, t))
+}
+
+/// Pointwise layering in Hankel space (also valid at k = 0 for totals), symmetric top layer.
+#[inline]
+pub fn layer_hankel(r1: f64, t1: f64, r2: f64) -> f64 {
+    r1 + t1 * t1 * r2 / (1.0 - r1 * r2)
+}
+
+/// The two-layer model the fitter matches: a multipole slab over a semi-infinite dipole.
+#[derive(Debug, Clone)]
+pub struct TwoLayer {
+    top: Slab,
+    bottom: Dipole,
+}
+
+impl TwoLayer {
+    /// Layers `top` (finite thickness) over `bottom`.
+    pub fn new(top: Slab, bottom: Dipole) -> Result<Self, ModelError> {
+        if !top.thickness_mm().is_finite() {
+            return Err(InputError::NotFinite {
+                name: "top.thickness_mm",
+                value: top.thickness_mm(),
+            }
+            .into());
+        }
+        Ok(TwoLayer { top, bottom })
+    }
+
+    /// The top slab.
+    pub fn top(&self) -> &Slab {
+        &self.top
+    }
+
+    /// The bottom dipole.
+    pub fn bottom(&self) -> &Dipole {
+        &self.bottom
+    }
+
+    /// R̂12(k).
+    pub fn hankel(&self, k_per_mm: f64) -> f64 {
+        let r1 = self.top.hankel_reflectance(k_per_mm);
+        r1 + self.indirect_hankel(k_per_mm)
+    }
+
+    /// Î(k) = T̂1²R̂2/(1 − R̂1R̂2), the light that passed the top layer.
+    pub fn indirect_hankel(&self, k_per_mm: f64) -> f64 {
+        let r1 = self.top.hankel_reflectance(k_per_mm);
+        let t1 = self.top.hankel_transmittance(k_per_mm);
+        let r2 = self.bottom.hankel(k_per_mm);
+        t1 * t1 * r2 / (1.0 - r1 * r2)
+    }
+
+    /// R1: the top layer's total reflectance (the seed method's R_direct).
+    pub fn direct_reflectance(&self) -> f64 {
+        self.top.total_reflectance()
+    }
+
+    /// T1²R2/(1 − R2R1) (the seed method's R_indirect).
+    pub fn indirect_reflectance(&self) -> f64 {
+        self.indirect_hankel(0.0)
+    }
+
+    /// Total reflectance R12 = R1 + T1²R2/(1 − R2R1).
+    pub fn total_reflectance(&self) -> f64 {
+        self.hankel(0.0).clamp(0.0, 1.0)
+    }
+
+    fn indirect_decay_length(&self) -> f64 {
+        2.0 * self.top.transmittance_decay_length_mm() + self.bottom.hankel_decay_length_mm()
+    }
+
+    /// The indirect part I(r) of the profile (1/mm²), by the inverse Hankel transform.
+    pub fn indirect_profile_with(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        q.inverse_2d(
+            |k| self.indirect_hankel(k),
+            self.indirect_decay_length(),
+            r_mm,
+        )
+    }
+
+    /// Two-layer profile R12(r) (1/mm²) = R1(r) (image sum) + I(r) (transform).
+    pub fn profile(&self, r_mm: f64) -> f64 {
+        self.top.reflectance_r(r_mm)
+            + self.indirect_profile_with(r_mm, HankelQuadrature::standard())
+    }
+
+    /// R12(r) with a caller's quadrature (a different Ogata step).
+    pub fn profile_with(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        self.top.reflectance_r(r_mm) + self.indirect_profile_with(r_mm, q)
+    }
+
+    /// Two-layer line profile (1/mm) = L1(x) + (1/π)∫Î(k)cos(kx)dk.
+    pub fn line_profile(&self, x_mm: f64) -> f64 {
+        let q = HankelQuadrature::standard();
+        self.top.line_reflectance(x_mm)
+            + q.inverse_cosine(
+                |k| self.indirect_hankel(k),
+                self.indirect_decay_length(),
+                x_mm,
+            )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Boundary, Medium};
+
+    fn skin(b: Boundary) -> TwoLayer {
+        // A 0.5 mm epidermis-like slab over a dermis-like dipole.
+        let top = Slab::new(Medium::new(0.3, 4.0, 1.4).unwrap(), 0.5, b).unwrap();
+        let bottom = Dipole::new(Medium::new(0.02, 1.5, 1.4).unwrap(), b).unwrap();
+        TwoLayer::new(top, bottom).unwrap()
+    }
+
+    #[test]
+    fn totals_follow_kubelka_munk() {
+        let (r, t) = combine_totals(
+            &LayerTotals::symmetric(0.3, 0.5),
+            &LayerTotals::symmetric(0.6, 0.2),
+        )
+        .unwrap();
+        assert!((r - (0.3 + 0.25 * 0.6 / (1.0 - 0.18))).abs() < 1e-15);
+        assert!((t - 0.5 * 0.2 / 0.82).abs() < 1e-15);
+        // Asymmetric top layer uses T1·T1' and R1'.
+        let top = LayerTotals {
+            reflectance: 0.3,
+            transmittance: 0.5,
+            reflectance_from_below: 0.1,
+            transmittance_from_below: 0.4,
+        };
+        let (r, _) = combine_totals(&top, &LayerTotals::symmetric(0.6, 0.0)).unwrap();
+        assert!((r - (0.3 + 0.5 * 0.6 * 0.4 / (1.0 - 0.06))).abs() < 1e-15);
+        let e = combine_totals(&LayerTotals::symmetric(1.5, 0.0), &top).unwrap_err();
+        assert!(e.to_string().contains("top.reflectance"), "{e}");
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let m = skin(b);
+            let (r1, t1, r2) = (
+                m.top().total_reflectance(),
+                m.top().total_transmittance(),
+                m.bottom().total_reflectance(),
+            );
+            let (r, _) = combine_totals(
+                &LayerTotals::symmetric(r1, t1),
+                &LayerTotals::symmetric(r2, 0.0),
+            )
+            .unwrap();
+            assert!((m.total_reflectance() - r).abs() < 1e-15);
+            assert!((m.direct_reflectance() + m.indirect_reflectance() - r).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn two_layer_profile_integrates_to_its_total_and_agrees_across_steps() {
+        let fine = HankelQuadrature::new(0.001);
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let m = skin(b);
+            for r in [0.05, 0.2, 1.0, 3.0, 10.0] {
+                let a = m.profile(r);
+                let c = m.profile_with(r, &fine);
+                assert!(((a - c) / c).abs() < 1e-7, "{b:?} r {r}: {a} {c}");
+                assert!(a > 0.0);
+            }
+            // Integrating the indirect profile recovers Î(0).
+            let h = 1.0 / 32.0;
+            let mut sum = 0.0;
+            let mut t: f64 = -5.0;
+            while t <= 4.0 {
+                let u = std::f64::consts::FRAC_PI_2 * t.sinh();
+                let r = 0.5 * u.exp();
+                let w = r * std::f64::consts::FRAC_PI_2 * t.cosh();
+                sum += m.indirect_profile_with(r, HankelQuadrature::standard())
+                    * 2.0
+                    * std::f64::consts::PI
+                    * r
+                    * w;
+                t += h;
+            }
+            let want = m.indirect_reflectance();
+            assert!(
+                ((sum * h - want) / want).abs() < 1e-6,
+                "{b:?}: {} {want}",
+                sum * h
+            );
+        }
+    }
+
+    #[test]
+    fn profile_decreases_and_line_profile_integrates_to_the_total() {
+        let m = skin(Boundary::Classical);
+        let mut prev = f64::INFINITY;
+        for i in 0..40 {
+            let r = 0.05 * 1.2f64.powi(i);
+            let v = m.profile(r);
+            assert!(v < prev, "not decreasing at r = {r}");
+            prev = v;
+        }
+        let h = 1.0 / 32.0;
+        let mut sum = 0.0;
+        let mut t: f64 = -5.0;
+        while t <= 4.0 {
+            let u = std::f64::consts::FRAC_PI_2 * t.sinh();
+            let x = 0.5 * u.exp();
+            sum += 2.0 * m.line_profile(x) * x * std::f64::consts::FRAC_PI_2 * t.cosh();
+            t += h;
+        }
+        let want = m.total_reflectance();
+        assert!(((sum * h - want) / want).abs() < 1e-6, "{} {want}", sum * h);
+    }
+}

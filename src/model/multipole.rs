@@ -1,0 +1,872 @@
+//! The multipole model of a slab (Donner & Jensen 2005), thickness d, equal boundaries.
+//!
+//! Images of the source at depth z_s with period P = 2(d + 2z_b), i = −n…n:
+//!   real    z_{r,i} = iP + z_s,          virtual z_{v,i} = iP − z_s − 2z_b
+//! R(r) sums the dipole kernels of all of them on the top face; T(r) the same with depths
+//! measured from the bottom face (z → d − z). i = 0 alone is the dipole.
+//!
+//! Hankel space and totals use the exact infinite sum, which is the Dirichlet Green's function of
+//! the extrapolated slab [−z_b, d + z_b]; written with negative exponents only (no sinh/cosh),
+//! with L = d + 2z_b, w_R = d + z_b − z_s, w_T = z_s + z_b, s = √(σtr² + k²):
+//!   Ĵ_R = (α'/2)e^{−s z_s}(1 + e^{−2sz_b})·M(w_R),   φ̂_R = (α'/2D)e^{−s z_s}(1 − e^{−2sz_b})/s·M(w_R)
+//!   Ĵ_T = (α'/2)e^{−s(d−z_s)}(1 + e^{−2sz_b})·M(w_T), φ̂_T likewise,
+//!   M(w) = (1 − e^{−2sw})/(1 − e^{−2sL}).
+//! Every factor is positive, so R̂, T̂ > 0 and totals lie in [0, 1].
+//!
+//! Number of pairs. The spatial sums are cut at the smallest n for which a rigorous bound on
+//! the remaining terms, for every r, is at most `tolerance`·S with S the dipole peak R_dip(0) of the
+//! same medium (see [`Slab::truncation_bound`] and `docs/models.md` for the bound).
+//!
+//! Thin slabs (l = 1/σ't > d). The real source would lie below the bottom face and the standard
+//! model gives T < 0 (its total T jumps by −α' when l crosses d). Here the source depth is
+//! z_s = min(l, d): identical to Donner & Jensen for l <= d, continuous in every parameter, and the
+//! source stays inside the slab so that R̂, T̂ > 0 and R + T = 1 without absorption. For l > d the
+//! source sits on the bottom face: part of T is then an on-axis delta (weight
+//! [`Slab::transmittance_on_axis`], included in totals, Hankel forms and layering, excluded from
+//! T(r) and line profiles at r, x > 0), and with the partial-current boundary T(r) has an
+//! integrable 1/r singularity at r = 0 (T(0) = +∞). Diffusion theory does not hold there; the
+//! rule only keeps the model defined and continuous. [`Slab::is_thin`] reports the regime.
+
+use super::dipole::Dipole;
+use super::error::{check_above, check_within, ModelError, NumericalError};
+use super::fresnel::BoundaryTerms;
+use super::hankel::HankelQuadrature;
+use super::kernel;
+use super::special::one_minus_exp_over;
+use super::{Boundary, Medium};
+use std::f64::consts::PI;
+
+/// Default tolerance of [`Slab::new`].
+pub const DEFAULT_TOLERANCE: f64 = 1e-6;
+/// Most image pairs a slab may need.
+pub const MAX_PAIRS: usize = 10_000_000;
+
+/// Which face of the slab a quantity refers to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Face {
+    Top,
+    Bottom,
+}
+
+/// A validated slab with its image geometry and pair count precomputed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Slab {
+    medium: Medium,
+    terms: BoundaryTerms,
+    thickness: f64,
+    tolerance: f64,
+    pairs: usize,
+    bound: f64,
+    albedo: f64,
+    sigma_tr: f64,
+    diffusion: f64,
+    z_s: f64,
+    z_b: f64,
+    period: f64,
+    scale: f64,
+}
+
+impl Slab {
+    /// A slab of `thickness_mm` (> 0, may be +∞) with [`DEFAULT_TOLERANCE`].
+    pub fn new(medium: Medium, thickness_mm: f64, boundary: Boundary) -> Result<Self, ModelError> {
+        Self::with_tolerance(medium, thickness_mm, boundary, DEFAULT_TOLERANCE)
+    }
+
+    /// A slab whose spatial profiles are truncated at `tolerance` ∈ [1e-15, 0.1] (relative to the
+    /// dipole peak R_dip(0), for every r).
+    pub fn with_tolerance(
+        medium: Medium,
+        thickness_mm: f64,
+        boundary: Boundary,
+        tolerance: f64,
+    ) -> Result<Self, ModelError> {
+        medium.validate()?;
+        let terms = BoundaryTerms::new(boundary, medium.eta)?;
+        Self::with_terms(medium, thickness_mm, terms, tolerance)
+    }
+
+    pub(crate) fn with_terms(
+        medium: Medium,
+        thickness_mm: f64,
+        terms: BoundaryTerms,
+        tolerance: f64,
+    ) -> Result<Self, ModelError> {
+        Self::build(medium, thickness_mm, terms, tolerance, true)
+    }
+
+    /// The slab's closed forms only (totals, Hankel): no pair search; spatial sums would use
+    /// the dipole alone. For the inversions, which evaluate totals many times.
+    pub(crate) fn closed_form_only(
+        medium: Medium,
+        thickness_mm: f64,
+        terms: BoundaryTerms,
+    ) -> Result<Self, ModelError> {
+        Self::build(medium, thickness_mm, terms, 0.1, false)
+    }
+
+    fn build(
+        medium: Medium,
+        thickness_mm: f64,
+        terms: BoundaryTerms,
+        tolerance: f64,
+        count_pairs: bool,
+    ) -> Result<Self, ModelError> {
+        let d = check_above("thickness_mm", thickness_mm, 0.0, true)?;
+        let tolerance = check_within("tolerance", tolerance, 1e-15, 0.1)?;
+        let diffusion = medium.diffusion_mm();
+        let z_b = 2.0 * terms.a * diffusion;
+        let l = medium.mean_free_path_mm();
+        let z_s = l.min(d);
+        let albedo = medium.albedo();
+        let sigma_tr = medium.sigma_tr_per_mm();
+        let mut slab = Slab {
+            medium,
+            terms,
+            thickness: d,
+            tolerance,
+            pairs: 0,
+            bound: 0.0,
+            albedo,
+            sigma_tr,
+            diffusion,
+            z_s,
+            z_b,
+            period: 2.0 * (d + 2.0 * z_b),
+            scale: 0.0,
+        };
+        let zv = z_s + 2.0 * z_b;
+        let s = sigma_tr;
+        slab.scale = albedo / (4.0 * PI)
+            * (terms.c_flux * (kernel::flux(z_s, 0.0, s) + kernel::flux(zv, 0.0, s))
+                + terms.c_phi / diffusion * kernel::fluence_difference(z_s, zv, 0.0, s));
+        if !count_pairs || d.is_infinite() || slab.scale == 0.0 {
+            return Ok(slab);
+        }
+        let target = tolerance * slab.scale;
+        if slab.tail_bound(0) <= target {
+            slab.bound = slab.tail_bound(0);
+            return Ok(slab);
+        }
+        // Exponential search, then bisection, on the monotone bound.
+        let mut hi = 1usize;
+        while slab.tail_bound(hi) > target {
+            if hi >= MAX_PAIRS {
+                return Err(NumericalError::TooManyImagePairs {
+                    cap: MAX_PAIRS,
+                    tolerance,
+                    thickness_mm: d,
+                    sigma_tr_per_mm: sigma_tr,
+                }
+                .into());
+            }
+            hi = (hi * 2).min(MAX_PAIRS);
+        }
+        let mut lo = hi / 2; // bound(lo) > target (or lo = 0, checked above)
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            if slab.tail_bound(mid) > target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        slab.pairs = hi;
+        slab.bound = slab.tail_bound(hi);
+        Ok(slab)
+    }
+
+    /// Bound on |R_n(r) − R_∞(r)| and |T_n(r) − T_∞(r)| over all r for n pairs.
+    ///
+    /// Grouping the terms of i and −i, each group is a first difference of the flux kernel f
+    /// (or a second difference of the fluence kernel g) across the offsets c1, c2 of the face;
+    /// |∂f/∂z| and |∂²g/∂z²| are both at most B(ρ) = e^{−σρ}(3 + 3σρ + σ²ρ²)/ρ³, decreasing, and
+    /// ρ >= iP − c_max. The sum over i > n is at most B(z1) + ∫_{z1}^∞ B/P with
+    /// z1 = (n+1)P − c_max and ∫_{z1}^∞ B <= e^{−σz1}(2 + σz1)/z1².
+    fn tail_bound(&self, n: usize) -> f64 {
+        let mut worst: f64 = 0.0;
+        for face in [Face::Top, Face::Bottom] {
+            let (c1, c2) = self.offsets(face);
+            let cmax = c1.abs().max(c2.abs());
+            let z1 = (n as f64 + 1.0) * self.period - cmax;
+            let s = self.sigma_tr;
+            let sz = s * z1;
+            let e = (-sz).exp();
+            let b = e * (3.0 + 3.0 * sz + sz * sz) / (z1 * z1 * z1);
+            let integral = e * (2.0 + sz) / (z1 * z1) / self.period;
+            let sum = b + integral;
+            let flux = self.albedo / (4.0 * PI) * 2.0 * (c1.abs() + c2.abs()) * sum;
+            let fluence = self.albedo / (4.0 * PI * self.diffusion) * (c1 * c1 + c2 * c2) * sum;
+            worst = worst.max(self.terms.c_flux * flux + self.terms.c_phi * fluence);
+        }
+        worst
+    }
+
+    /// Offsets (real, virtual) of the image lattice seen from a face, depths positive inwards.
+    fn offsets(&self, face: Face) -> (f64, f64) {
+        match face {
+            Face::Top => (self.z_s, -self.z_s - 2.0 * self.z_b),
+            Face::Bottom => (
+                self.thickness - self.z_s,
+                self.thickness + self.z_s + 2.0 * self.z_b,
+            ),
+        }
+    }
+
+    /// The medium.
+    pub fn medium(&self) -> &Medium {
+        &self.medium
+    }
+
+    /// The boundary terms in use.
+    pub fn boundary_terms(&self) -> &BoundaryTerms {
+        &self.terms
+    }
+
+    /// Thickness d (mm).
+    pub fn thickness_mm(&self) -> f64 {
+        self.thickness
+    }
+
+    /// The requested tolerance.
+    pub fn tolerance(&self) -> f64 {
+        self.tolerance
+    }
+
+    /// Number of image pairs n used by the spatial profiles (i = −n…n).
+    pub fn pairs(&self) -> usize {
+        self.pairs
+    }
+
+    /// The certified bound on the truncation error of R(r) and T(r) (1/mm², absolute), at most
+    /// `tolerance`·[`Slab::scale`].
+    pub fn truncation_bound(&self) -> f64 {
+        self.bound
+    }
+
+    /// The scale S = R_dip(0) the tolerance is relative to (1/mm²).
+    pub fn scale(&self) -> f64 {
+        self.scale
+    }
+
+    /// Reduced albedo α'.
+    pub fn albedo(&self) -> f64 {
+        self.albedo
+    }
+
+    /// σtr (1/mm).
+    pub fn sigma_tr_per_mm(&self) -> f64 {
+        self.sigma_tr
+    }
+
+    /// Depth of the real source, min(l, d) (mm).
+    pub fn source_depth_mm(&self) -> f64 {
+        self.z_s
+    }
+
+    /// Extrapolation distance z_b (mm).
+    pub fn z_b_mm(&self) -> f64 {
+        self.z_b
+    }
+
+    /// Whether the slab is in the thin regime l > d (see the module docs).
+    pub fn is_thin(&self) -> bool {
+        self.medium.mean_free_path_mm() > self.thickness
+    }
+
+    /// Weight of the on-axis delta in T (a source on the bottom face): nonzero only when thin.
+    pub fn transmittance_on_axis(&self) -> f64 {
+        if self.thickness.is_finite() && self.thickness - self.z_s == 0.0 {
+            0.5 * self.albedo * self.terms.c_flux
+        } else {
+            0.0
+        }
+    }
+
+    fn image_sum(&self, face: Face, r: f64, n: usize) -> f64 {
+        if self.thickness.is_infinite() && face == Face::Bottom {
+            return 0.0;
+        }
+        let (c1, c2) = self.offsets(face);
+        let s = self.sigma_tr;
+        let p = self.period;
+        let use_flux = self.terms.c_flux != 0.0;
+        let use_phi = self.terms.c_phi != 0.0;
+        let term = |z1: f64, z2: f64| -> (f64, f64) {
+            let j = if use_flux {
+                kernel::flux(z1, r, s) - kernel::flux(z2, r, s)
+            } else {
+                0.0
+            };
+            let g = if use_phi {
+                kernel::fluence_difference(z1, z2, r, s)
+            } else {
+                0.0
+            };
+            (j, g)
+        };
+        let (mut j, mut g) = term(c1, c2);
+        let (mut jt, mut gt) = (0.0, 0.0);
+        if self.thickness.is_finite() {
+            for i in 1..=n {
+                let a = i as f64 * p;
+                let (j1, g1) = term(a + c1, a + c2);
+                let (j2, g2) = term(-a + c1, -a + c2);
+                jt += j1 + j2;
+                gt += g1 + g2;
+            }
+        }
+        j += jt;
+        g += gt;
+        let mut out = 0.0;
+        if use_flux {
+            out += self.terms.c_flux * self.albedo / (4.0 * PI) * j;
+        }
+        if use_phi {
+            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g;
+        }
+        out
+    }
+
+    /// Reflectance profile R(r) (1/mm²), truncated at [`Slab::pairs`] pairs. Not clamped: within
+    /// the truncation bound of the exact (positive) series.
+    pub fn reflectance_r(&self, r_mm: f64) -> f64 {
+        self.image_sum(Face::Top, r_mm.abs(), self.pairs)
+    }
+
+    /// Transmittance profile T(r) (1/mm²) at the bottom face, [`Slab::pairs`] pairs; excludes the
+    /// on-axis delta of the thin regime.
+    pub fn transmittance_r(&self, r_mm: f64) -> f64 {
+        self.image_sum(Face::Bottom, r_mm.abs(), self.pairs)
+    }
+
+    /// R(r) with an explicit number of pairs (for convergence checks).
+    pub fn reflectance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.image_sum(Face::Top, r_mm.abs(), pairs)
+    }
+
+    /// T(r) with an explicit number of pairs.
+    pub fn transmittance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.image_sum(Face::Bottom, r_mm.abs(), pairs)
+    }
+
+    /// M(w)-type factor of the closed form: everything but the leading e^{−s c}(…) dipole part.
+    fn hankel_factor(&self, face: Face, s: f64) -> f64 {
+        if self.thickness.is_infinite() {
+            return match face {
+                Face::Top => 1.0,
+                Face::Bottom => 0.0,
+            };
+        }
+        let l = self.thickness + 2.0 * self.z_b;
+        let w = match face {
+            Face::Top => self.thickness + self.z_b - self.z_s,
+            Face::Bottom => self.z_s + self.z_b,
+        };
+        (w * one_minus_exp_over(2.0 * s * w)) / (l * one_minus_exp_over(2.0 * s * l))
+    }
+
+    /// The semi-infinite dipole part seen from a face (source depth c, image c + 2z_b) in Hankel
+    /// space, boundary weights applied.
+    fn hankel_leading(&self, face: Face, s: f64) -> f64 {
+        let c = self.offsets(face).0;
+        let e = (-c * s).exp();
+        let x = 2.0 * self.z_b * s;
+        let mut out = 0.0;
+        if self.terms.c_flux != 0.0 {
+            out += self.terms.c_flux * 0.5 * self.albedo * e * (1.0 + (-x).exp());
+        }
+        if self.terms.c_phi != 0.0 {
+            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion
+                * e
+                * 2.0
+                * self.z_b
+                * one_minus_exp_over(x);
+        }
+        out
+    }
+
+    fn hankel_face(&self, face: Face, k: f64) -> f64 {
+        if self.thickness.is_infinite() && face == Face::Bottom {
+            return 0.0;
+        }
+        let s = self.sigma_tr.hypot(k);
+        self.hankel_leading(face, s) * self.hankel_factor(face, s)
+    }
+
+    /// Hankel part minus its leading dipole: leading·(M − 1), M − 1 written without cancellation.
+    fn hankel_remainder(&self, face: Face, k: f64) -> f64 {
+        if self.thickness.is_infinite() {
+            return 0.0;
+        }
+        let s = self.sigma_tr.hypot(k);
+        let l = self.thickness + 2.0 * self.z_b;
+        let w_r = self.thickness + self.z_b - self.z_s;
+        let w_t = self.z_s + self.z_b;
+        // M_R − 1 = −e^{−2s w_R}(1 − e^{−2s w_T})/(1 − e^{−2sL}); M_T − 1 swaps w_R and w_T.
+        let (w_exp, w_num) = match face {
+            Face::Top => (w_r, w_t),
+            Face::Bottom => (w_t, w_r),
+        };
+        let m1 = -(-2.0 * s * w_exp).exp() * (w_num * one_minus_exp_over(2.0 * s * w_num))
+            / (l * one_minus_exp_over(2.0 * s * l));
+        self.hankel_leading(face, s) * m1
+    }
+
+    /// Decay length (in k) of [`Self::hankel_remainder`]: the nearest image not in the leading
+    /// dipole.
+    fn remainder_decay_length(&self, face: Face) -> f64 {
+        match face {
+            Face::Top => 2.0 * self.thickness + 2.0 * self.z_b - self.z_s,
+            Face::Bottom => self.thickness + self.z_s + 2.0 * self.z_b,
+        }
+    }
+
+    /// R̂(k) (exact infinite series); R̂(0) is the total reflectance.
+    pub fn hankel_reflectance(&self, k_per_mm: f64) -> f64 {
+        self.hankel_face(Face::Top, k_per_mm)
+    }
+
+    /// T̂(k) (exact, including the thin regime's on-axis part); T̂(0) is the total transmittance.
+    pub fn hankel_transmittance(&self, k_per_mm: f64) -> f64 {
+        self.hankel_face(Face::Bottom, k_per_mm)
+    }
+
+    /// R̂(k) summed over i = −n…n images in Hankel space (for convergence checks; the sum
+    /// converges slowly for thin weakly absorbing slabs, which is why the totals use the
+    /// closed form).
+    pub fn hankel_reflectance_with_pairs(&self, k_per_mm: f64, pairs: usize) -> f64 {
+        let s = self.sigma_tr.hypot(k_per_mm);
+        let (c1, c2) = self.offsets(Face::Top);
+        let p = if self.thickness.is_finite() {
+            self.period
+        } else {
+            f64::INFINITY
+        };
+        let signed = |z: f64| -> f64 {
+            if z >= 0.0 {
+                (-z * s).exp()
+            } else {
+                -(z * s).exp()
+            }
+        };
+        let fl = |z: f64| -> f64 { (-z.abs() * s).exp() };
+        let mut j = 0.0;
+        let mut g = 0.0;
+        let n = if p.is_finite() { pairs as i64 } else { 0 };
+        for i in -n..=n {
+            let a = i as f64 * p;
+            j += signed(a + c1) - signed(a + c2);
+            g += fl(a + c1) - fl(a + c2);
+        }
+        let mut out = self.terms.c_flux * 0.5 * self.albedo * j;
+        if self.terms.c_phi != 0.0 {
+            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion * g / s;
+        }
+        out
+    }
+
+    /// Total reflectance (closed form), in [0, 1].
+    pub fn total_reflectance(&self) -> f64 {
+        self.hankel_reflectance(0.0).clamp(0.0, 1.0)
+    }
+
+    /// Total transmittance (closed form, diffuse part including the thin regime's on-axis
+    /// part), in [0, 1].
+    pub fn total_transmittance(&self) -> f64 {
+        self.hankel_transmittance(0.0).clamp(0.0, 1.0)
+    }
+
+    fn leading_line(&self, face: Face, x: f64) -> f64 {
+        let c = self.offsets(face).0;
+        let zv = c + 2.0 * self.z_b;
+        let s = self.sigma_tr;
+        let mut out = 0.0;
+        if self.terms.c_flux != 0.0 {
+            out += self.terms.c_flux * self.albedo / (4.0 * PI)
+                * (kernel::line_flux(c, x, s) + kernel::line_flux(zv, x, s));
+        }
+        if self.terms.c_phi != 0.0 {
+            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
+                * kernel::line_fluence_difference(c, zv, x, s);
+        }
+        out
+    }
+
+    fn line_face(&self, face: Face, x: f64, q: &HankelQuadrature) -> f64 {
+        if self.thickness.is_infinite() && face == Face::Bottom {
+            return 0.0;
+        }
+        let lead = self.leading_line(face, x);
+        if self.thickness.is_infinite() {
+            return lead;
+        }
+        let len = self.remainder_decay_length(face);
+        lead + q.inverse_cosine(|k| self.hankel_remainder(face, k), len, x)
+    }
+
+    /// R(r) from the exact (untruncated) series: the leading dipole in closed form plus the
+    /// inverse Hankel transform of the remainder. Independent of the pair count; used as the
+    /// reference for the image sum.
+    pub fn reflectance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        let r = r_mm.abs();
+        let lead = self.as_dipole_leading_r(Face::Top, r);
+        if self.thickness.is_infinite() {
+            return lead;
+        }
+        lead + q.inverse_2d(
+            |k| self.hankel_remainder(Face::Top, k),
+            self.remainder_decay_length(Face::Top),
+            r,
+        )
+    }
+
+    /// T(r) from the exact series (see [`Slab::reflectance_r_via_transform`]).
+    pub fn transmittance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        if self.thickness.is_infinite() {
+            return 0.0;
+        }
+        let r = r_mm.abs();
+        let lead = self.as_dipole_leading_r(Face::Bottom, r);
+        lead + q.inverse_2d(
+            |k| self.hankel_remainder(Face::Bottom, k),
+            self.remainder_decay_length(Face::Bottom),
+            r,
+        )
+    }
+
+    fn as_dipole_leading_r(&self, face: Face, r: f64) -> f64 {
+        let c = self.offsets(face).0;
+        let zv = c + 2.0 * self.z_b;
+        let s = self.sigma_tr;
+        let mut out = 0.0;
+        if self.terms.c_flux != 0.0 {
+            out += self.terms.c_flux * self.albedo / (4.0 * PI)
+                * (kernel::flux(c, r, s) + kernel::flux(zv, r, s));
+        }
+        if self.terms.c_phi != 0.0 {
+            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
+                * kernel::fluence_difference(c, zv, r, s);
+        }
+        out
+    }
+
+    /// Line reflectance profile L_R(x) (1/mm): the leading dipole in closed form (K1, K0) plus
+    /// the cosine transform of the exact remainder of the series (no truncation).
+    pub fn line_reflectance(&self, x_mm: f64) -> f64 {
+        self.line_face(Face::Top, x_mm.abs(), HankelQuadrature::standard())
+    }
+
+    /// Line transmittance profile L_T(x) (1/mm), same method; excludes the on-axis delta.
+    pub fn line_transmittance(&self, x_mm: f64) -> f64 {
+        self.line_face(Face::Bottom, x_mm.abs(), HankelQuadrature::standard())
+    }
+
+    fn line_images(&self, face: Face, x: f64, n: usize) -> f64 {
+        let (c1, c2) = self.offsets(face);
+        let s = self.sigma_tr;
+        let p = self.period;
+        let nn = if self.thickness.is_finite() {
+            n as i64
+        } else {
+            0
+        };
+        if self.thickness.is_infinite() && face == Face::Bottom {
+            return 0.0;
+        }
+        let mut j = 0.0;
+        let mut g = 0.0;
+        for i in -nn..=nn {
+            let a = i as f64 * p;
+            if self.terms.c_flux != 0.0 {
+                j += kernel::line_flux(a + c1, x, s) - kernel::line_flux(a + c2, x, s);
+            }
+            if self.terms.c_phi != 0.0 {
+                g += kernel::line_fluence_difference(a + c1, a + c2, x, s);
+            }
+        }
+        self.terms.c_flux * self.albedo / (4.0 * PI) * j
+            + self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g
+    }
+
+    /// Line reflectance from the image sum with `pairs` pairs (slowly convergent: the tail falls
+    /// as 1/n for weak absorption; for checks only).
+    pub fn line_reflectance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.line_images(Face::Top, x_mm.abs(), pairs)
+    }
+
+    /// Line transmittance from the image sum with `pairs` pairs (for checks only).
+    pub fn line_transmittance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.line_images(Face::Bottom, x_mm.abs(), pairs)
+    }
+
+    /// The semi-infinite dipole of the same medium and boundary.
+    pub fn as_dipole(&self) -> Dipole {
+        Dipole::with_terms(self.medium, self.terms)
+    }
+
+    /// Decay length of T̂(k) in k (mm); 0 on the thin regime's on-axis source.
+    pub(crate) fn transmittance_decay_length_mm(&self) -> f64 {
+        self.thickness - self.z_s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn slab(sa: f64, ss: f64, eta: f64, d: f64, b: Boundary) -> Slab {
+        Slab::new(Medium::new(sa, ss, eta).unwrap(), d, b).unwrap()
+    }
+
+    #[test]
+    fn notes_pitfall_totals_with_truncated_pairs() {
+        // d = 0.5 mm, σ's = 2, eta = 1.4, σa = 0.001: 0.887 / 0.466 / 0.413 / 0.405.
+        let s = slab(0.001, 2.0, 1.4, 0.5, Boundary::Classical);
+        let got: Vec<String> = [0, 5, 10, 50]
+            .iter()
+            .map(|&n| format!("{:.3}", s.hankel_reflectance_with_pairs(0.0, n)))
+            .collect();
+        assert_eq!(got, ["0.887", "0.466", "0.413", "0.405"]);
+        // The closed form is the limit.
+        let many = s.hankel_reflectance_with_pairs(0.0, 200_000);
+        assert!(
+            (many - s.total_reflectance()).abs() < 1e-6,
+            "{many} {}",
+            s.total_reflectance()
+        );
+        assert!(!s.is_thin());
+    }
+
+    #[test]
+    fn closed_form_equals_long_image_sums_in_hankel_space() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let s = slab(0.3, 3.0, 1.4, 0.7, b);
+            for k in [0.0, 0.5, 3.0, 20.0] {
+                let a = s.hankel_reflectance(k);
+                let c = s.hankel_reflectance_with_pairs(k, 2000);
+                assert!(((a - c) / a).abs() < 1e-12, "{b:?} k {k}: {a} {c}");
+            }
+        }
+    }
+
+    #[test]
+    fn thick_slab_reduces_to_the_dipole() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let m = Medium::new(0.05, 1.5, 1.4).unwrap();
+            let d = Dipole::new(m, b).unwrap();
+            let thick = Slab::new(m, 400.0, b).unwrap();
+            let inf = Slab::new(m, f64::INFINITY, b).unwrap();
+            for r in [0.0, 0.5, 3.0, 20.0] {
+                let want = d.reflectance_r(r);
+                assert!(
+                    ((thick.reflectance_r(r) - want) / want).abs() < 1e-9,
+                    "{b:?} r {r}"
+                );
+                assert_eq!(inf.reflectance_r(r), want);
+                assert!(
+                    ((inf.line_reflectance(r) - d.line_profile(r)) / d.line_profile(r)).abs()
+                        < 1e-14
+                );
+            }
+            assert!(
+                ((thick.total_reflectance() - d.total_reflectance()) / d.total_reflectance()).abs()
+                    < 1e-12
+            );
+            assert_eq!(inf.total_transmittance(), 0.0);
+            assert!(thick.total_transmittance() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn no_absorption_conserves_energy() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(ss, d, eta) in &[
+                (2.0, 0.5, 1.4),
+                (1.0, 0.1, 1.0),
+                (10.0, 3.0, 1.3),
+                (0.5, 0.2, 2.0),
+            ] {
+                let s = slab(0.0, ss, eta, d, b);
+                let sum = s.total_reflectance() + s.total_transmittance();
+                assert!((sum - 1.0).abs() < 1e-13, "{b:?} σ's {ss} d {d}: {sum}");
+                let s = slab(1e-9, ss, eta, d, b);
+                let sum = s.total_reflectance() + s.total_transmittance();
+                assert!((sum - 1.0).abs() < 1e-6, "{b:?} σ's {ss} d {d}: {sum}");
+            }
+        }
+    }
+
+    #[test]
+    fn pair_count_follows_the_tolerance_and_the_bound_holds() {
+        let m = Medium::new(0.001, 2.0, 1.4).unwrap();
+        let mut last = 0;
+        for tol in [1e-2, 1e-4, 1e-6, 1e-8] {
+            let s = Slab::with_tolerance(m, 0.5, Boundary::Classical, tol).unwrap();
+            assert!(s.pairs() >= last);
+            last = s.pairs();
+            assert!(s.truncation_bound() <= tol * s.scale());
+            for r in [0.0, 0.2, 1.0, 5.0] {
+                let reference = s.reflectance_r_with_pairs(r, 20 * s.pairs() + 200);
+                let err = (s.reflectance_r(r) - reference).abs();
+                assert!(
+                    err <= s.truncation_bound(),
+                    "tol {tol} r {r}: {err} > {}",
+                    s.truncation_bound()
+                );
+                let reference = s.transmittance_r_with_pairs(r, 20 * s.pairs() + 200);
+                let err = (s.transmittance_r(r) - reference).abs();
+                assert!(err <= s.truncation_bound(), "T tol {tol} r {r}");
+            }
+        }
+        // Strong absorption needs few pairs.
+        let s = Slab::new(
+            Medium::new(5.0, 20.0, 1.4).unwrap(),
+            1.0,
+            Boundary::PartialCurrent,
+        )
+        .unwrap();
+        assert!(s.pairs() <= 2, "{}", s.pairs());
+    }
+
+    #[test]
+    fn spatial_profiles_integrate_to_the_closed_form_totals() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(sa, ss, d) in &[(0.1, 2.0, 0.5), (0.02, 5.0, 1.0), (1.0, 1.0, 0.3)] {
+                // Pointwise truncation error is bounded; the mass of the far images is not (it
+                // sits at r ≳ nP), so integrate a tightly truncated series.
+                let s =
+                    Slab::with_tolerance(Medium::new(sa, ss, 1.4).unwrap(), d, b, 1e-13).unwrap();
+                let integrate = |f: &dyn Fn(f64) -> f64| -> f64 {
+                    let h = 1.0 / 64.0;
+                    let mut sum = 0.0;
+                    let mut t: f64 = -6.0;
+                    while t <= 6.0 {
+                        let u = std::f64::consts::FRAC_PI_2 * t.sinh();
+                        let r = 0.3 * u.exp();
+                        sum += f(r) * 2.0 * PI * r * r * std::f64::consts::FRAC_PI_2 * t.cosh();
+                        t += h;
+                    }
+                    sum * h
+                };
+                let rt = integrate(&|r| s.reflectance_r(r));
+                let tt = integrate(&|r| s.transmittance_r(r));
+                let tt = tt + s.transmittance_on_axis();
+                let (rw, tw) = (s.total_reflectance(), s.total_transmittance());
+                assert!(((rt - rw) / rw).abs() < 1e-6, "{b:?} R {rt} {rw}");
+                assert!(((tt - tw) / tw).abs() < 1e-6, "{b:?} T {tt} {tw}");
+            }
+        }
+    }
+
+    #[test]
+    fn line_profiles_by_transform_match_long_image_sums() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let s = slab(0.5, 3.0, 1.4, 0.6, b);
+            for x in [0.0, 0.1, 0.5, 2.0, 8.0] {
+                let floor = 1e-15 * s.line_reflectance(0.0);
+                let t = s.line_reflectance(x);
+                let i = s.line_reflectance_with_pairs(x, 400);
+                assert!((t - i).abs() < 1e-9 * i + floor, "{b:?} R x {x}: {t} {i}");
+                let t = s.line_transmittance(x);
+                let i = s.line_transmittance_with_pairs(x, 400);
+                assert!((t - i).abs() < 1e-9 * i + floor, "{b:?} T x {x}: {t} {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn image_sums_match_the_transformed_green_function() {
+        // Independent routes to the same profile: tightly truncated images against the
+        // closed-form leading dipole plus the inverse Hankel transform of the exact remainder.
+        let q = HankelQuadrature::standard();
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(sa, ss, d) in &[
+                (0.3, 4.0, 0.5),
+                (0.001, 2.0, 0.5),
+                (0.05, 20.0, 2.0),
+                (0.01, 0.2, 0.5),
+            ] {
+                let s =
+                    Slab::with_tolerance(Medium::new(sa, ss, 1.4).unwrap(), d, b, 1e-13).unwrap();
+                for r in [0.01, 0.1, 0.5, 2.0, 10.0, 50.0] {
+                    let e = (s.reflectance_r(r) - s.reflectance_r_via_transform(r, q)).abs()
+                        / s.scale();
+                    assert!(
+                        e < 1e-12,
+                        "{b:?} σa {sa} σ's {ss} d {d} r {r}: R err/S {e:e}"
+                    );
+                    let e = (s.transmittance_r(r) - s.transmittance_r_via_transform(r, q)).abs()
+                        / s.scale();
+                    assert!(
+                        e < 1e-12,
+                        "{b:?} σa {sa} σ's {ss} d {d} r {r}: T err/S {e:e}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn thin_regime_is_continuous_and_non_negative() {
+        // l crosses d = 0.5 mm at σ't = 2.
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let below = slab(0.01, 2.0 - 0.01 + 1e-9, 1.4, 0.5, b);
+            let above = slab(0.01, 2.0 - 0.01 - 1e-9, 1.4, 0.5, b);
+            assert!(!below.is_thin() && above.is_thin());
+            assert!((below.total_reflectance() - above.total_reflectance()).abs() < 1e-8);
+            assert!((below.total_transmittance() - above.total_transmittance()).abs() < 1e-8);
+            let thin =
+                Slab::with_tolerance(Medium::new(0.01, 0.2, 1.4).unwrap(), 0.5, b, 1e-14).unwrap();
+            assert!(thin.is_thin());
+            assert!(thin.transmittance_on_axis() > 0.0);
+            for r in [1e-3, 0.01, 0.1, 1.0, 10.0] {
+                assert!(
+                    thin.transmittance_r(r) >= 0.0,
+                    "{b:?} r {r}: {}",
+                    thin.transmittance_r(r)
+                );
+                assert!(thin.reflectance_r(r) >= 0.0);
+            }
+            let (r, t) = (thin.total_reflectance(), thin.total_transmittance());
+            assert!(r > 0.0 && t > 0.0 && r + t <= 1.0);
+            // Delta plus the spatial part integrates to the total T.
+            let h = 1.0 / 64.0;
+            let mut sum = 0.0;
+            let mut tt: f64 = -6.0;
+            while tt <= 6.0 {
+                let u = std::f64::consts::FRAC_PI_2 * tt.sinh();
+                let rr = 0.5 * u.exp();
+                sum += thin.transmittance_r(rr)
+                    * 2.0
+                    * PI
+                    * rr
+                    * rr
+                    * std::f64::consts::FRAC_PI_2
+                    * tt.cosh();
+                tt += h;
+            }
+            let total = sum * h + thin.transmittance_on_axis();
+            assert!(((total - t) / t).abs() < 1e-6, "{b:?}: {total} vs {t}");
+        }
+    }
+
+    #[test]
+    fn parameters_are_validated() {
+        let m = Medium::new(0.1, 1.0, 1.4).unwrap();
+        assert!(Slab::new(m, 0.0, Boundary::Classical).is_err());
+        assert!(Slab::new(m, f64::NAN, Boundary::Classical).is_err());
+        assert!(Slab::new(m, -1.0, Boundary::Classical).is_err());
+        let e = Slab::with_tolerance(m, 1.0, Boundary::Classical, 0.0).unwrap_err();
+        assert!(e.to_string().contains("tolerance"));
+        let e = Slab::new(
+            Medium {
+                sigma_a_per_mm: -1.0,
+                ..m
+            },
+            1.0,
+            Boundary::Classical,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("`sigma_a_per_mm` = -1"), "{e}");
+    }
+}
