@@ -449,18 +449,26 @@ impl Slab {
                 -(z * s).exp()
             }
         };
-        let fl = |z: f64| -> f64 { (-z.abs() * s).exp() };
+        // (e^{−|z1|s} − e^{−|z2|s})/s without the 0/0 at s = 0.
+        let fl_diff_over_s = |z1: f64, z2: f64| -> f64 {
+            let (a, b) = (z1.abs(), z2.abs());
+            if a <= b {
+                (-a * s).exp() * (b - a) * one_minus_exp_over((b - a) * s)
+            } else {
+                -(-b * s).exp() * (a - b) * one_minus_exp_over((a - b) * s)
+            }
+        };
         let mut j = 0.0;
         let mut g = 0.0;
         let n = if p.is_finite() { pairs as i64 } else { 0 };
         for i in -n..=n {
             let a = i as f64 * p;
             j += signed(a + c1) - signed(a + c2);
-            g += fl(a + c1) - fl(a + c2);
+            g += fl_diff_over_s(a + c1, a + c2);
         }
         let mut out = self.terms.c_flux * 0.5 * self.albedo * j;
         if self.terms.c_phi != 0.0 {
-            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion * g / s;
+            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion * g;
         }
         out
     }
@@ -635,6 +643,17 @@ mod tests {
             s.total_reflectance()
         );
         assert!(!s.is_thin());
+    }
+
+    #[test]
+    fn truncated_hankel_sum_is_finite_without_absorption() {
+        let s = slab(0.0, 2.0, 1.4, 0.5, Boundary::PartialCurrent);
+        // At s = 0 each image term is ±1 and the truncated sum does not converge to the closed
+        // form (the limits s → 0 and n → ∞ do not commute); it must still be a number.
+        let v = s.hankel_reflectance_with_pairs(0.0, 10);
+        assert!(v.is_finite(), "{v}");
+        let near = s.hankel_reflectance_with_pairs(1e-300, 10);
+        assert!((v - near).abs() < 1e-12, "{v} {near}");
     }
 
     #[test]
