@@ -5,6 +5,7 @@
 //! - [`pattern`]: pattern definitions, shipped sets and exact rasterisation;
 //! - [`separate`]: streaming direct/global separation estimators and QA maps;
 //! - [`sim`]: the simulated scene, projector optics and camera sensor;
+//! - [`model`]: diffusion models (Fresnel, dipole, multipole, Kubelka–Munk layering), inversions;
 //! - [`rig`]: device traits (`Projector`, `Camera`), backends and the capture loop;
 //! - [`session`]: config, capture plan, session store, manifest;
 //! - [`io`]: image readers and writers, atomic files.
