@@ -1,5 +1,6 @@
-//! Batched pushes (`push_batch`, `push_owned`) against single pushes: bit-identical results and
-//! the same errors.
+//! Batched pushes (`push_batch`, `push_owned`) against single pushes, and a reused separator
+//! (`finish_and_reset`, `recycle`) against fresh ones: bit-identical results and the same
+//! errors.
 
 use proptest::prelude::*;
 
@@ -381,5 +382,189 @@ fn push_owned_checks_at_once_and_reports_non_finite_samples_when_folding() {
     for bad in [0, MAX_BATCH_FRAMES + 1] {
         let e = sep.set_batch_frames(bad).unwrap_err();
         assert!(e.to_string().contains("batch_frames"), "{e}");
+    }
+}
+
+/// One session on a long-lived separator: dark (when given), `frames` through `push_owned` in
+/// batches of `k`, then `finish_and_reset`. An error before the finish resets it too, as the
+/// daemon does when it abandons a session.
+fn session(
+    sep: &mut Separator,
+    dark: Option<&Image>,
+    frames: &[Frame],
+    k: usize,
+) -> Result<Separation, SeparateError> {
+    let pushed = (|| {
+        if let Some(d) = dark {
+            sep.set_dark(d)?;
+        }
+        sep.set_batch_frames(k)?;
+        for (f, r, l) in frames {
+            sep.push_owned(f.clone(), *r, l)?;
+        }
+        Ok(())
+    })();
+    match pushed {
+        Ok(()) => sep.finish_and_reset(),
+        Err(e) => {
+            sep.reset();
+            Err(e)
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+
+    /// Sessions of different kinds (with and without white/black, background, dark frame) one
+    /// after another on one separator, each output handed back with `recycle`, give exactly
+    /// what a fresh separator gives: stale samples in the reused buffers never leak out.
+    #[test]
+    fn reused_separator_matches_fresh_ones(
+        seed in any::<u64>(),
+        width in 8usize..40,
+        height in 1usize..6,
+        channels in prop_oneof![Just(1usize), Just(3usize)],
+        runs in prop::collection::vec(
+            (0usize..5, any::<bool>(), any::<bool>(), 1usize..12, 1usize..8),
+            1..5,
+        ),
+        classify_est in any::<bool>(),
+        saturate in any::<bool>(),
+    ) {
+        let shape = (width, height, channels);
+        let s = SeparationSettings {
+            estimator: if classify_est { EstimatorKind::Classify } else { EstimatorKind::MaxMin },
+            black_level: BlackLevel::Given(0.05),
+            saturation_dn: saturate.then_some(1000.0),
+            ..SeparationSettings::default()
+        };
+        let mut reused = Separator::new(width, height, channels, s.clone()).unwrap();
+        for (r, &(dark_cols, with_white, with_dark, n_frames, k)) in runs.iter().enumerate() {
+            let (frames, cap) =
+                case(width, height, channels, dark_cols, with_white, n_frames, seed ^ r as u64);
+            let d = Image::filled(width, height, channels, cap.dark_dn as f32).unwrap();
+            let dark = with_dark.then_some(&d);
+            let fresh = feed(shape, &s, dark, &frames, Feed::Owned(k));
+            let again = session(&mut reused, dark, &frames, k);
+            match (&fresh, &again) {
+                (Ok(a), Ok(b)) => assert_identical(a, b, &format!("run {r}")),
+                (a, b) => prop_assert_eq!(a.as_ref().err(), b.as_ref().err(), "run {}", r),
+            }
+            if let Ok(out) = again {
+                reused.recycle(out);
+            }
+            prop_assert!(reused.pooled_buffers() <= MAX_POOLED_BUFFERS);
+            prop_assert_eq!(reused.frames_pushed(), 0);
+        }
+    }
+}
+
+/// A run with background after one without: the recycled maps held solved values on what is
+/// now background, and must come out 0 there. The pool fills to its bound, errors reset the
+/// separator, and buffers of another shape are not kept.
+#[test]
+fn reuse_zeroes_stale_samples_and_survives_errors() {
+    let (w, h, c) = (1400, 64, 3);
+    let s = SeparationSettings {
+        estimator: EstimatorKind::MaxMin,
+        black_level: BlackLevel::Given(0.05),
+        // Checked, but above every sample: every pixel of the first run is solved.
+        saturation_dn: Some(5000.0),
+        ..SeparationSettings::default()
+    };
+    let (plain, _) = case(w, h, c, 0, false, 5, 1);
+    let (masked, cap) = case(w, h, c, 9, true, 5, 2);
+    let d = Image::filled(w, h, c, cap.dark_dn as f32).unwrap();
+    let mut sep = Separator::new(w, h, c, s.clone()).unwrap();
+
+    let first = session(&mut sep, None, &plain, 3).unwrap();
+    assert!(first.direct.data().iter().all(|v| *v != 0.0));
+    sep.recycle(first);
+    // direct, global, L+, L− (no closure without a white frame).
+    assert_eq!(sep.pooled_buffers(), 4);
+
+    let second = session(&mut sep, Some(&d), &masked, 3).unwrap();
+    let fresh = feed((w, h, c), &s, Some(&d), &masked, Feed::Owned(3)).unwrap();
+    assert_identical(&fresh, &second, "background after a run without");
+    assert!(second.qa.background.count() > 0);
+    // dark, white and black went back on reset, the five maps now.
+    sep.recycle(second);
+    assert_eq!(sep.pooled_buffers(), MAX_POOLED_BUFFERS);
+
+    // Errors: nothing to finish; a NaN poisons the run. Each leaves a usable separator.
+    assert!(matches!(
+        sep.finish_and_reset().unwrap_err(),
+        SeparateError::NoHighFrequencyFrames { .. }
+    ));
+    let mut bad = plain.clone();
+    bad[1].0.set(5, 5, 1, f32::NAN);
+    assert!(session(&mut sep, None, &bad, 2).is_err());
+    assert!(matches!(
+        sep.finish_and_reset().unwrap_err(),
+        SeparateError::NoHighFrequencyFrames { .. }
+    ));
+    let third = session(&mut sep, None, &plain, 2).unwrap();
+    let fresh = feed((w, h, c), &s, None, &plain, Feed::Owned(2)).unwrap();
+    assert_identical(&fresh, &third, "after errors");
+
+    // A separation of another shape gives nothing to the pool.
+    let mut small = Separator::new(8, 8, 3, s).unwrap();
+    small.recycle(third);
+    assert_eq!(small.pooled_buffers(), 0);
+}
+
+/// The sinusoid estimator's outputs are zero-filled buffers from the pool: a reused separator
+/// matches a fresh one after a run without background.
+#[test]
+fn reused_sinusoid_separator_matches_fresh_ones() {
+    let (w, h, c) = (40, 12, 3);
+    let s = SeparationSettings {
+        estimator: EstimatorKind::Sinusoid,
+        black_level: BlackLevel::Given(0.05),
+        ..SeparationSettings::default()
+    };
+    let phases: Vec<f64> = (0..3)
+        .map(|k| k as f64 * std::f64::consts::TAU / 3.0)
+        .collect();
+    let run = |sep: &mut Separator, dark_cols: usize, with_white: bool, seed: u64| {
+        let mut rng = SynthRng::new(seed);
+        let mut scene = Scene::random(w, h, c, (100.0, 900.0), (100.0, 900.0), &mut rng);
+        for i in 0..scene.ld.len() {
+            if (i / c) % w < dark_cols {
+                scene.ld[i] = 0.0;
+                scene.lg[i] = 0.0;
+            }
+        }
+        let cap = Capture {
+            alpha: 0.5,
+            b: 0.05,
+            noise_rel: 0.01,
+            dark_dn: 0.0,
+        };
+        if with_white {
+            sep.push(&white(&scene, &cap, &mut rng), FrameRole::White, "white")?;
+            sep.push(&black(&scene, &cap, &mut rng), FrameRole::Black, "black")?;
+        }
+        let frames = sinusoid_frames(&scene, &phases, 9.0, &cap, &mut rng);
+        for (f, &phase_rad) in frames.iter().zip(&phases) {
+            let role = FrameRole::Sinusoid {
+                phase_rad,
+                phases: 3,
+            };
+            sep.push(f, role, "sin")?;
+        }
+        sep.finish_and_reset()
+    };
+    let mut reused = Separator::new(w, h, c, s.clone()).unwrap();
+    for (r, (dark_cols, with_white)) in [(0, false), (6, true), (3, true), (0, false)]
+        .into_iter()
+        .enumerate()
+    {
+        let mut fresh = Separator::new(w, h, c, s.clone()).unwrap();
+        let a = run(&mut fresh, dark_cols, with_white, r as u64).unwrap();
+        let b = run(&mut reused, dark_cols, with_white, r as u64).unwrap();
+        assert_identical(&a, &b, &format!("run {r}"));
+        reused.recycle(b);
     }
 }

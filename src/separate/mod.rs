@@ -46,6 +46,12 @@ pub const DEFAULT_BATCH_FRAMES: usize = 6;
 /// memory for no measurable gain.
 pub const MAX_BATCH_FRAMES: usize = 64;
 
+/// Frame-sized buffers a separator keeps for its next run (see [`Separator::recycle`]): a
+/// max-min run with dark, white and black frames and a closure map uses eight (max and min,
+/// which become L+ and L−, dark, white, black, direct, global, closure). More would only hold
+/// memory, e.g. the N frames `classify` keeps.
+pub const MAX_POOLED_BUFFERS: usize = 8;
+
 /// Tolerance on sinusoid phase spacing, in radians.
 const PHASE_TOLERANCE_RAD: f64 = 1e-6;
 
@@ -228,6 +234,10 @@ pub struct Separator {
     pending: Vec<(Image, FrameRole, String)>,
     /// How many frames `push_owned` buffers before folding them.
     batch_frames: usize,
+    /// Frame-sized buffers from earlier runs ([`Separator::recycle`], [`Separator::reset`]),
+    /// each `width × height × channels` long, contents stale: reusing them saves the first-touch
+    /// page faults of fresh allocations (a third of a cold run's time, docs/bench.md).
+    pool: Vec<Vec<f32>>,
 }
 
 impl Separator {
@@ -264,7 +274,87 @@ impl Separator {
             frames_pushed: 0,
             pending: Vec::new(),
             batch_frames: DEFAULT_BATCH_FRAMES,
+            pool: Vec::new(),
         })
+    }
+
+    /// Forgets every frame (dark, white, black, pattern frames, frames buffered by
+    /// [`Self::push_owned`]) and a poisoned state: the separator is as [`Self::new`] made it,
+    /// with the same shape, settings and batch size, but it keeps its frame-sized buffers (up
+    /// to [`MAX_POOLED_BUFFERS`]) for the next run.
+    pub fn reset(&mut self) {
+        let pixels = self.width * self.height;
+        let dark = self.dark.take();
+        let white = self.white.take().map(|(_, v)| v);
+        let black = self.black.take().map(|(_, v)| v);
+        for v in dark.into_iter().chain(white).chain(black) {
+            self.stash(v);
+        }
+        if let Some(Accum::MaxMin {
+            max, min, frames, ..
+        }) = self.accum.take()
+        {
+            for v in [max, min].into_iter().chain(frames) {
+                self.stash(v);
+            }
+        }
+        self.background = None;
+        if self.saturated.len() == pixels {
+            self.saturated.fill(false);
+        } else {
+            self.saturated = vec![false; pixels];
+        }
+        self.spans = Spans::full(self.width, self.height);
+        self.lit_fraction = None;
+        self.poisoned = None;
+        self.frames_pushed = 0;
+        self.pending.clear();
+    }
+
+    /// Hands back the frame-sized maps of a finished separation (direct, global, L+, L−,
+    /// closure) so that later runs of this separator fill them instead of allocating fresh
+    /// ones: with [`Self::finish_and_reset`], a long-lived caller (a daemon, one run per
+    /// session) allocates nothing frame-sized after its first run. Maps of another shape, and
+    /// any beyond [`MAX_POOLED_BUFFERS`], are dropped. Results are bit-identical either way.
+    pub fn recycle(&mut self, done: Separation) {
+        let qa = done.qa;
+        let maps = [done.direct, done.global, qa.l_plus, qa.l_minus];
+        for map in maps.into_iter().chain(qa.closure) {
+            self.stash(map.into_vec());
+        }
+    }
+
+    /// Frame-sized buffers held for the next run.
+    pub fn pooled_buffers(&self) -> usize {
+        self.pool.len()
+    }
+
+    fn sample_count(&self) -> usize {
+        self.width * self.height * self.channels
+    }
+
+    fn stash(&mut self, v: Vec<f32>) {
+        if v.len() == self.sample_count() && self.pool.len() < MAX_POOLED_BUFFERS {
+            self.pool.push(v);
+        }
+    }
+
+    /// A frame-sized buffer with arbitrary contents, for callers that write every sample.
+    fn sample_buffer(&mut self) -> Vec<f32> {
+        let n = self.sample_count();
+        take_buffer(&mut self.pool, n)
+    }
+
+    /// A frame-sized buffer of zeros.
+    fn zeroed_buffer(&mut self) -> Vec<f32> {
+        let n = self.sample_count();
+        match self.pool.pop() {
+            Some(mut v) => {
+                v.par_chunks_mut(1 << 18).for_each(|c| c.fill(0.0));
+                v
+            }
+            None => vec![0.0; n],
+        }
     }
 
     /// The settings in use.
@@ -325,7 +415,9 @@ impl Separator {
             });
         }
         self.check_finite(dark.data(), &Spans::full(self.width, self.height), label)?;
-        self.dark = Some(dark.data().to_vec());
+        let mut d = self.sample_buffer();
+        copy_parallel(&mut d, dark.data());
+        self.dark = Some(d);
         Ok(())
     }
 
@@ -548,38 +640,30 @@ impl Separator {
         let Some(sat_dn) = self.settings.saturation_dn else {
             return;
         };
-        let (w, c) = (self.width, self.channels);
-        let row_len = w * c;
-        let spans = &self.spans;
-        self.saturated
-            .par_chunks_mut(w)
-            .zip(data.par_chunks(row_len))
-            .enumerate()
-            .with_min_len(rows_per_task(row_len))
-            .for_each(|(y, (sat_row, row))| {
-                for &(x0, x1) in spans.row(y) {
-                    let Some(run) = row.get(x0 * c..x1 * c) else {
-                        continue;
-                    };
-                    // Most runs hold no saturated sample: one vectorised max decides that.
-                    if max_sample(run) < sat_dn {
-                        continue;
-                    }
-                    for (px, s) in run.chunks_exact(c).zip(sat_row[x0..x1].iter_mut()) {
-                        if px.iter().any(|&v| v >= sat_dn) {
-                            *s = true;
-                        }
-                    }
-                }
-            });
+        mark_saturated(
+            &mut self.saturated,
+            data,
+            &self.spans,
+            (self.width, self.channels),
+            sat_dn,
+        );
     }
 
-    /// `data − dark`, a fresh vector.
-    fn dark_subtracted(&self, data: &[f32]) -> Vec<f32> {
+    /// `data − dark`, in a buffer from the pool when there is one.
+    fn dark_subtracted(&mut self, data: &[f32]) -> Vec<f32> {
+        let mut out = self.sample_buffer();
         match &self.dark {
-            Some(d) => data.iter().zip(d).map(|(v, d)| v - d).collect(),
-            None => data.to_vec(),
+            Some(d) => out
+                .par_chunks_mut(1 << 18)
+                .zip(data.par_chunks(1 << 18).zip(d.par_chunks(1 << 18)))
+                .for_each(|(o, (v, d))| {
+                    for ((o, &v), &d) in o.iter_mut().zip(v).zip(d) {
+                        *o = v - d;
+                    }
+                }),
+            None => copy_parallel(&mut out, data),
         }
+        out
     }
 
     fn push_white(&mut self, frame: &Image, label: &str) -> Result<(), SeparateError> {
@@ -636,7 +720,8 @@ impl Separator {
         }
         self.check_finite(frame.data(), &self.spans, label)?;
         self.mark_saturated(frame.data());
-        self.black = Some((label.to_string(), self.dark_subtracted(frame.data())));
+        let black = self.dark_subtracted(frame.data());
+        self.black = Some((label.to_string(), black));
         Ok(())
     }
 
@@ -736,24 +821,27 @@ impl Separator {
             return Ok(());
         };
         let estimator = self.settings.estimator;
-        let n = self.width * self.height * self.channels;
+        let n = self.sample_count();
         // The first fold writes every visited sample before reading it (see
-        // `fold_checked_tiles`), so the state needs no fill pass: zeroed pages from the
-        // allocator. Samples outside the spans keep 0; they are background, masked in
-        // `finish`, and never read.
+        // `fold_checked_tiles`), so the state needs no fill pass: recycled buffers as they
+        // are, or zeroed pages from the allocator. Samples outside the spans keep whatever
+        // they held; they are background, never read, and `finish` writes 0 to them.
         let init = self.accum.is_none();
-        let accum = self.accum.get_or_insert_with(|| Accum::MaxMin {
-            max: vec![0.0; n],
-            min: vec![0.0; n],
-            frames: Vec::new(),
-            count: 0,
-        });
-        let Accum::MaxMin {
+        if init {
+            let (max, min) = (self.sample_buffer(), self.sample_buffer());
+            self.accum = Some(Accum::MaxMin {
+                max,
+                min,
+                frames: Vec::new(),
+                count: 0,
+            });
+        }
+        let Some(Accum::MaxMin {
             max,
             min,
             frames,
             count,
-        } = accum
+        }) = self.accum.as_mut()
         else {
             // Only max-min/classify reach here, and they only ever create MaxMin state.
             return Err(self.role_mismatch(first.1, first.2));
@@ -811,7 +899,11 @@ impl Separator {
         }
         *count += k;
         if estimator.keeps_frames() {
-            frames.extend(data.iter().map(|d| d.to_vec()));
+            for d in &data {
+                let mut v = take_buffer(&mut self.pool, n);
+                copy_parallel(&mut v, d);
+                frames.push(v);
+            }
         }
         self.frames_pushed += k;
         for (_, role, label) in batch {
@@ -1027,52 +1119,279 @@ impl Separator {
 
     /// Solves every pixel and builds the outputs.
     pub fn finish(mut self) -> Result<Separation, SeparateError> {
+        self.solve()
+    }
+
+    /// [`Self::finish`] for a long-lived separator (e.g. a daemon running one session after
+    /// another): solves every pixel, then [`Self::reset`]s, whether or not the solve succeeded,
+    /// keeping the frame-sized buffers. Hand the result to [`Self::recycle`] once done with it,
+    /// and the next run allocates no frame-sized buffer and pays none of their first-touch page
+    /// faults. The result is bit-identical to [`Self::finish`]'s.
+    pub fn finish_and_reset(&mut self) -> Result<Separation, SeparateError> {
+        let out = self.solve();
+        self.reset();
+        out
+    }
+
+    /// The work of `finish`: takes the state out of `self`; what the solve does not turn into
+    /// outputs goes back to the pool.
+    fn solve(&mut self) -> Result<Separation, SeparateError> {
         self.flush()?;
         self.check_usable()?;
         let estimator = self.settings.estimator;
         let Some(mut accum) = self.accum.take() else {
             return Err(SeparateError::NoHighFrequencyFrames { estimator });
         };
+        let out = self.solve_state(&mut accum);
+        // max-min moved its max/min into the outputs (the empty vectors left are not pooled);
+        // classify leaves its frames, and an error before the solve all of the state.
+        if let Accum::MaxMin {
+            max, min, frames, ..
+        } = accum
+        {
+            for v in [max, min].into_iter().chain(frames) {
+                self.stash(v);
+            }
+        }
+        out
+    }
+
+    fn solve_state(&mut self, accum: &mut Accum) -> Result<Separation, SeparateError> {
+        let estimator = self.settings.estimator;
         if let Accum::Sinusoid {
             phases_rad, phases, ..
-        } = &accum
+        } = &*accum
         {
             check_phase_set(phases_rad, *phases)?;
         }
         let (w, h, c) = (self.width, self.height, self.channels);
         let pixels = w * h;
         let mut notes = Vec::new();
-        let background = match &self.background {
-            Some(b) => b.clone(),
+        let background_masked = self.background.is_some();
+        let background = match self.background.take() {
+            Some(b) => b,
             None => {
                 notes.push("no white frame: background not masked, no closure check".to_string());
                 vec![false; pixels]
             }
         };
-        let mut saturated = self.saturated.clone();
-        if let (Some(sat_dn), Accum::MaxMin { max, .. }) = (self.settings.saturation_dn, &accum) {
-            // The running max is of raw samples, so it answers "did any frame reach sat_dn".
-            for ((s, px), &bg) in saturated
-                .iter_mut()
-                .zip(max.chunks_exact(c))
-                .zip(&background)
-            {
-                if !bg && px.iter().any(|&v| v >= sat_dn) {
-                    *s = true;
-                }
-            }
+        let mut saturated = std::mem::take(&mut self.saturated);
+        if let (Some(sat_dn), Accum::MaxMin { max, .. }) = (self.settings.saturation_dn, &*accum) {
+            // The running max is of raw samples, so it answers "did any frame reach sat_dn";
+            // the spans are exactly the pixels that are not background.
+            mark_saturated(&mut saturated, max, &self.spans, (w, c), sat_dn);
         }
         if self.settings.saturation_dn.is_none() {
             notes.push("no saturation_dn: saturation not checked".to_string());
         }
         let (b, black_level_source) = self.black_level(&background, &saturated)?;
-        let masked: Vec<bool> = background
+
+        let alpha = self.lit_fraction.as_ref().map(|(a, _)| *a);
+        let mut maps = match (&mut *accum, alpha) {
+            (Accum::MaxMin { max, min, .. }, Some(alpha)) if !estimator.keeps_frames() => {
+                // Each sample is solved from its own max and min, so the state buffers become
+                // the L+ and L− maps in place: two fewer frame-sized buffers and passes.
+                let (l_plus, l_minus) = (std::mem::take(max), std::mem::take(min));
+                let solver = TwoByTwo::new(alpha, b);
+                self.solve_max_min(l_plus, l_minus, &background, &saturated, b, &solver)?
+            }
+            // max-min state exists only once a high-frequency frame (and so α) was folded.
+            (Accum::MaxMin { .. }, None) => {
+                return Err(SeparateError::NoHighFrequencyFrames { estimator })
+            }
+            (accum, _) => self.solve_generic(accum, &background, &saturated, b)?,
+        };
+
+        let count = |v: &[bool]| v.iter().filter(|x| **x).count();
+        let background_pixels = count(&background);
+        let saturated_pixels = count(&saturated);
+        let foreground_pixels = background
             .iter()
             .zip(&saturated)
+            .filter(|(bg, s)| !(**bg || **s))
+            .count();
+        let closure_samples = maps.closure_abs.len();
+        let (closure_median_abs, closure_p95_abs) = match median_and_p95(&mut maps.closure_abs) {
+            Some((m, p)) => (Some(f64::from(m)), Some(f64::from(p))),
+            None => (None, None),
+        };
+        let (pattern_frames, frame_memory_bytes) = match &*accum {
+            Accum::MaxMin { frames, count, .. } => (
+                *count,
+                frames
+                    .iter()
+                    .map(|f| f.len() * std::mem::size_of::<f32>())
+                    .sum(),
+            ),
+            Accum::Sinusoid { phases_rad, .. } => (phases_rad.len(), 0),
+        };
+        let (used, offered) = (maps.used, maps.offered);
+        let stats = SeparationStats {
+            estimator,
+            pattern_frames,
+            white_frame: self.white.is_some(),
+            black_frame: self.black.is_some(),
+            dark_frame: self.dark.is_some(),
+            lit_fraction: alpha,
+            pixels,
+            foreground_pixels,
+            background_pixels,
+            saturated_pixels,
+            background_masked,
+            notes,
+            closure_median_abs,
+            closure_p95_abs,
+            closure_samples,
+            classify_used_fraction: (estimator.keeps_frames() && offered > 0)
+                .then(|| used as f64 / offered as f64),
+            frame_memory_bytes,
+        };
+        let img = |what: &'static str, v: Vec<f32>| {
+            Image::from_vec(w, h, c, v).map_err(|source| SeparateError::Image { what, source })
+        };
+        let qa = QaMaps {
+            closure: maps.closure.map(|v| img("closure", v)).transpose()?,
+            saturation: Mask::from_vec(w, h, saturated).unwrap_or_else(|| Mask::new(w, h, false)),
+            background: Mask::from_vec(w, h, background).unwrap_or_else(|| Mask::new(w, h, false)),
+            l_plus: img("L+", maps.l_plus)?,
+            l_minus: img("L-", maps.l_minus)?,
+        };
+        Ok(Separation {
+            direct: img("direct", maps.direct)?,
+            global: img("global", maps.global)?,
+            black_level: b,
+            black_level_source,
+            estimator,
+            qa,
+            stats,
+        })
+    }
+
+    /// max-min: one parallel pass over row blocks turns the raw max/min (`l_plus`, `l_minus`)
+    /// into L+ and L− in place and writes direct, global and the closure map, so each output
+    /// sample is written once and each state sample read once. Every sample of every map is
+    /// written (0 on masked pixels), which is what lets the buffers come from the pool with
+    /// stale contents, and fresh ones skip a fill.
+    fn solve_max_min(
+        &mut self,
+        mut l_plus: Vec<f32>,
+        mut l_minus: Vec<f32>,
+        background: &[bool],
+        saturated: &[bool],
+        b: f64,
+        solver: &TwoByTwo,
+    ) -> Result<Maps, SeparateError> {
+        let mut direct = self.sample_buffer();
+        let mut global = self.sample_buffer();
+        let mut closure = self.white.is_some().then(|| self.sample_buffer());
+        let (w, c, n) = (self.width, self.channels, self.sample_count());
+        let dark = self.dark.as_deref();
+        let white = self.white.as_ref().map(|(_, v)| v.as_slice());
+        let task_len = rows_per_task(w * c) * w * c;
+        let mut closure_chunks: Vec<Option<&mut [f32]>> = match closure.as_mut() {
+            Some(v) => v.chunks_mut(task_len).map(Some).collect(),
+            None => (0..n.div_ceil(task_len)).map(|_| None).collect(),
+        };
+        let results: Vec<Result<Vec<f32>, SeparateError>> = direct
+            .par_chunks_mut(task_len)
+            .zip(global.par_chunks_mut(task_len))
+            .zip(l_plus.par_chunks_mut(task_len))
+            .zip(l_minus.par_chunks_mut(task_len))
+            .zip(closure_chunks.par_iter_mut())
+            .enumerate()
+            .map(|(t, ((((dd, gg), lp), lm), cl))| {
+                let start = t * task_len;
+                let p0 = start / c;
+                let px = dd.len() / c;
+                let masked = |q: usize| {
+                    background.get(p0 + q).copied().unwrap_or(true)
+                        | saturated.get(p0 + q).copied().unwrap_or(true)
+                };
+                let mut closure_abs = Vec::new();
+                let mut q = 0;
+                // Runs of pixels with the same mask flag: unmasked runs go to the branch-free
+                // solve, masked ones are zero-filled.
+                while q < px {
+                    let skip = masked(q);
+                    let end = (q + 1..px).find(|&e| masked(e) != skip).unwrap_or(px);
+                    let (a, z) = (q * c, end * c);
+                    q = end;
+                    if skip {
+                        let maps = [&mut *dd, &mut *gg, &mut *lp, &mut *lm];
+                        for map in maps.into_iter().chain(cl.as_deref_mut()) {
+                            if let Some(v) = map.get_mut(a..z) {
+                                v.fill(0.0);
+                            }
+                        }
+                        continue;
+                    }
+                    let (Some(lpr), Some(lmr), Some(ddr), Some(ggr)) = (
+                        lp.get_mut(a..z),
+                        lm.get_mut(a..z),
+                        dd.get_mut(a..z),
+                        gg.get_mut(a..z),
+                    ) else {
+                        continue;
+                    };
+                    let dk = dark.and_then(|d| d.get(start + a..start + z));
+                    // Closure first, while the slots still hold the raw max and min.
+                    if let (Some(clr), Some(wh)) = (
+                        cl.as_deref_mut().and_then(|v| v.get_mut(a..z)),
+                        white.and_then(|wh| wh.get(start + a..start + z)),
+                    ) {
+                        closure_run(clr, lpr, lmr, wh, dk, b, &mut closure_abs);
+                    }
+                    if let Err((j, what, value)) = solve_max_min_run(solver, lpr, lmr, ddr, ggr, dk)
+                    {
+                        let (p, ch) = (p0 + (a + j) / c, (a + j) % c);
+                        return Err(SeparateError::NonFiniteResult {
+                            what,
+                            value,
+                            x: p % w,
+                            y: p / w,
+                            c: ch,
+                        });
+                    }
+                }
+                Ok(closure_abs)
+            })
+            .collect();
+        drop(closure_chunks);
+        let mut parts = Vec::with_capacity(results.len());
+        for r in results {
+            parts.push(r?);
+        }
+        let mut closure_abs = Vec::with_capacity(parts.iter().map(Vec::len).sum());
+        for part in &parts {
+            closure_abs.extend_from_slice(part);
+        }
+        Ok(Maps {
+            direct,
+            global,
+            l_plus,
+            l_minus,
+            closure,
+            closure_abs,
+            used: 0,
+            offered: 0,
+        })
+    }
+
+    /// `classify` and `sinusoid`: every unmasked sample is solved from its own state (N
+    /// samples or three sums), per row block in parallel; masked samples stay 0.
+    fn solve_generic(
+        &mut self,
+        accum: &Accum,
+        background: &[bool],
+        saturated: &[bool],
+        b: f64,
+    ) -> Result<Maps, SeparateError> {
+        let masked: Vec<bool> = background
+            .iter()
+            .zip(saturated)
             .map(|(bg, s)| *bg || *s)
             .collect();
-
-        let solver = match (&accum, &self.lit_fraction) {
+        let solver = match (accum, &self.lit_fraction) {
             (Accum::MaxMin { .. }, Some((alpha, _))) => Some(TwoByTwo::new(*alpha, b)),
             _ => None,
         };
@@ -1081,25 +1400,15 @@ impl Separator {
             reject_sigma: self.settings.classify.reject_sigma,
             noise: self.settings.noise,
         };
-        let n = pixels * c;
-        let mut direct = vec![0.0f32; n];
-        let mut global = vec![0.0f32; n];
-        // max-min solves each sample from its own max and min, so the state buffers become the
-        // L+ and L− maps in place: two fewer frame-sized allocations (page faults) and passes.
-        let in_place = !estimator.keeps_frames() && matches!(accum, Accum::MaxMin { .. });
-        let (mut l_plus, mut l_minus) = match &mut accum {
-            Accum::MaxMin { max, min, .. } if in_place => {
-                (std::mem::take(max), std::mem::take(min))
-            }
-            _ => (vec![0.0f32; n], vec![0.0f32; n]),
-        };
-        let accum = &accum;
+        let mut direct = self.zeroed_buffer();
+        let mut global = self.zeroed_buffer();
+        let mut l_plus = self.zeroed_buffer();
+        let mut l_minus = self.zeroed_buffer();
+        let mut closure = self.white.is_some().then(|| self.zeroed_buffer());
+        let (w, c, n) = (self.width, self.channels, self.sample_count());
         let white = self.white.as_ref().map(|(_, v)| v.as_slice());
-        let mut closure = white.map(|_| vec![0.0f32; n]);
         let dark = self.dark.as_deref();
-        let row_len = w * c;
-        let rpt = rows_per_task(row_len);
-        let task_len = rpt * row_len;
+        let task_len = rows_per_task(w * c) * w * c;
 
         // One task per block of rows; each returns its closure samples and classify counts.
         let mut closure_chunks: Vec<Option<&mut [f32]>> = match closure.as_mut() {
@@ -1118,72 +1427,8 @@ impl Separator {
                 let (mut lit, mut unlit, mut samples) = (Vec::new(), Vec::new(), Vec::new());
                 let start = t * task_len;
                 // Row, pixel, channel loops: indices by addition, no division per sample.
-                let samples_in_task = d_out.len().min(g_out.len());
-                let pixels_in_task = samples_in_task / c;
+                let pixels_in_task = d_out.len().min(g_out.len()) / c;
                 let p0 = start / c;
-                let task_mask = masked.get(p0..p0 + pixels_in_task).unwrap_or(&[]);
-                if let (true, Some(solver)) = (in_place, solver) {
-                    // max-min: runs of unmasked pixels are solved by a branch-free loop.
-                    let mut q = 0;
-                    while q < task_mask.len() {
-                        let run = task_mask[q..].iter().take_while(|m| !**m).count();
-                        if run == 0 {
-                            let skip = task_mask[q..].iter().take_while(|m| **m).count();
-                            for out in [&mut *p_out, &mut *m_out] {
-                                if let Some(v) = out.get_mut(q * c..(q + skip) * c) {
-                                    v.fill(0.0);
-                                }
-                            }
-                            q += skip;
-                            continue;
-                        }
-                        let (a, z) = (q * c, (q + run) * c);
-                        q += run;
-                        let (Some(lp), Some(lm), Some(dd), Some(gg)) = (
-                            p_out.get_mut(a..z),
-                            m_out.get_mut(a..z),
-                            d_out.get_mut(a..z),
-                            g_out.get_mut(a..z),
-                        ) else {
-                            continue;
-                        };
-                        let dk = dark.and_then(|d| d.get(start + a..start + z));
-                        // Closure first, while the slots still hold the raw max and min; the
-                        // levels are recomputed exactly as the solve below computes them.
-                        if let (Some(cl), Some(wh)) = (
-                            cl_out.as_mut(),
-                            white.and_then(|wh| wh.get(start + a..start + z)),
-                        ) {
-                            let slots = cl.get_mut(a..z).unwrap_or(&mut []);
-                            for (j, (slot, &wv)) in slots.iter_mut().zip(wh).enumerate() {
-                                let d = dk.and_then(|d| d.get(j)).map_or(0.0, |&v| f64::from(v));
-                                let lpv = lp.get(j).map_or(0.0, |&v| f64::from(v)) - d;
-                                let lmv = lm.get(j).map_or(0.0, |&v| f64::from(v)) - d;
-                                let wv = f64::from(wv);
-                                if wv > 0.0 {
-                                    let e = (lpv + lmv) / ((1.0 + b) * wv) - 1.0;
-                                    if e.is_finite() {
-                                        *slot = e as f32;
-                                        out.closure_abs.push(e.abs() as f32);
-                                    }
-                                }
-                            }
-                        }
-                        if let Err((j, what, value)) =
-                            solve_max_min_run(&solver, lp, lm, dd, gg, dk)
-                        {
-                            let (p, ch) = (p0 + (a + j) / c, (a + j) % c);
-                            return Err(SeparateError::NonFiniteResult {
-                                what,
-                                value,
-                                x: p % w,
-                                y: p / w,
-                                c: ch,
-                            });
-                        }
-                    }
-                    return Ok(out);
-                }
                 for (q, &skip) in masked
                     .get(p0..p0 + pixels_in_task)
                     .unwrap_or(&[])
@@ -1191,16 +1436,6 @@ impl Separator {
                     .enumerate()
                 {
                     if skip {
-                        if in_place {
-                            for v in p_out
-                                .get_mut(q * c..(q + 1) * c)
-                                .into_iter()
-                                .chain(m_out.get_mut(q * c..(q + 1) * c))
-                                .flatten()
-                            {
-                                *v = 0.0;
-                            }
-                        }
                         continue;
                     }
                     let p = p0 + q;
@@ -1214,27 +1449,19 @@ impl Separator {
                         let d = dark.and_then(|d| d.get(i)).map_or(0.0, |&v| f64::from(v));
                         let (lp, lm, ld, lg) = match accum {
                             Accum::MaxMin { frames, .. } => {
-                                let (lp, lm) = if estimator.keeps_frames() {
-                                    samples.clear();
-                                    samples.extend(
-                                        frames
-                                            .iter()
-                                            .filter_map(|f| f.get(i))
-                                            .map(|&v| (f64::from(v) - d) as f32),
-                                    );
-                                    let cl = classify(&samples, &params, &mut lit, &mut unlit);
-                                    out.used += cl.used;
-                                    out.offered += samples.len();
-                                    (cl.l_plus, cl.l_minus)
-                                } else {
-                                    (
-                                        // In place: the slots still hold max and min.
-                                        p_out.get(k).map_or(0.0, |&v| f64::from(v)) - d,
-                                        m_out.get(k).map_or(0.0, |&v| f64::from(v)) - d,
-                                    )
-                                };
-                                let (ld, lg) = solver.map_or((0.0, 0.0), |s| s.solve(lp, lm));
-                                (lp, lm, ld, lg)
+                                samples.clear();
+                                samples.extend(
+                                    frames
+                                        .iter()
+                                        .filter_map(|f| f.get(i))
+                                        .map(|&v| (f64::from(v) - d) as f32),
+                                );
+                                let cl = classify(&samples, &params, &mut lit, &mut unlit);
+                                out.used += cl.used;
+                                out.offered += samples.len();
+                                let (ld, lg) =
+                                    solver.map_or((0.0, 0.0), |s| s.solve(cl.l_plus, cl.l_minus));
+                                (cl.l_plus, cl.l_minus, ld, lg)
                             }
                             Accum::Sinusoid {
                                 sum,
@@ -1295,6 +1522,7 @@ impl Separator {
                 Ok(out)
             })
             .collect();
+        drop(closure_chunks);
         let mut closure_abs = Vec::new();
         let (mut used, mut offered) = (0usize, 0usize);
         for r in results {
@@ -1303,68 +1531,15 @@ impl Separator {
             used += r.used;
             offered += r.offered;
         }
-        drop(closure_chunks);
-
-        let background_pixels = background.iter().filter(|b| **b).count();
-        let saturated_pixels = saturated.iter().filter(|s| **s).count();
-        let foreground_pixels = masked.iter().filter(|m| !**m).count();
-        let closure_samples = closure_abs.len();
-        let (closure_median_abs, closure_p95_abs) = if closure_abs.is_empty() {
-            (None, None)
-        } else {
-            (
-                Some(f64::from(percentile(&closure_abs, 50.0))),
-                Some(f64::from(percentile(&closure_abs, 95.0))),
-            )
-        };
-        let (pattern_frames, frame_memory_bytes) = match accum {
-            Accum::MaxMin { frames, count, .. } => (
-                *count,
-                frames
-                    .iter()
-                    .map(|f| f.len() * std::mem::size_of::<f32>())
-                    .sum(),
-            ),
-            Accum::Sinusoid { phases_rad, .. } => (phases_rad.len(), 0),
-        };
-        let stats = SeparationStats {
-            estimator,
-            pattern_frames,
-            white_frame: self.white.is_some(),
-            black_frame: self.black.is_some(),
-            dark_frame: self.dark.is_some(),
-            lit_fraction: self.lit_fraction.as_ref().map(|(a, _)| *a),
-            pixels,
-            foreground_pixels,
-            background_pixels,
-            saturated_pixels,
-            background_masked: self.background.is_some(),
-            notes,
-            closure_median_abs,
-            closure_p95_abs,
-            closure_samples,
-            classify_used_fraction: (estimator.keeps_frames() && offered > 0)
-                .then(|| used as f64 / offered as f64),
-            frame_memory_bytes,
-        };
-        let img = |what: &'static str, v: Vec<f32>| {
-            Image::from_vec(w, h, c, v).map_err(|source| SeparateError::Image { what, source })
-        };
-        let qa = QaMaps {
-            closure: closure.map(|v| img("closure", v)).transpose()?,
-            saturation: Mask::from_vec(w, h, saturated).unwrap_or_else(|| Mask::new(w, h, false)),
-            background: Mask::from_vec(w, h, background).unwrap_or_else(|| Mask::new(w, h, false)),
-            l_plus: img("L+", l_plus)?,
-            l_minus: img("L-", l_minus)?,
-        };
-        Ok(Separation {
-            direct: img("direct", direct)?,
-            global: img("global", global)?,
-            black_level: b,
-            black_level_source,
-            estimator,
-            qa,
-            stats,
+        Ok(Maps {
+            direct,
+            global,
+            l_plus,
+            l_minus,
+            closure,
+            closure_abs,
+            used,
+            offered,
         })
     }
 }
@@ -1432,6 +1607,118 @@ fn solve_max_min_run(
         }
     }
     Ok(())
+}
+
+/// Sets `saturated[p]` for the pixels within `spans` where a sample of `data` reaches `sat_dn`
+/// (parallel over rows); `data` has `w` pixels of `c` channels per row.
+fn mark_saturated(
+    saturated: &mut [bool],
+    data: &[f32],
+    spans: &Spans,
+    (w, c): (usize, usize),
+    sat_dn: f32,
+) {
+    let row_len = w * c;
+    saturated
+        .par_chunks_mut(w)
+        .zip(data.par_chunks(row_len))
+        .enumerate()
+        .with_min_len(rows_per_task(row_len))
+        .for_each(|(y, (sat_row, row))| {
+            for &(x0, x1) in spans.row(y) {
+                let Some(run) = row.get(x0 * c..x1 * c) else {
+                    continue;
+                };
+                // Most runs hold no saturated sample: one vectorised max decides that.
+                if max_sample(run) < sat_dn {
+                    continue;
+                }
+                for (px, s) in run.chunks_exact(c).zip(sat_row[x0..x1].iter_mut()) {
+                    if px.iter().any(|&v| v >= sat_dn) {
+                        *s = true;
+                    }
+                }
+            }
+        });
+}
+
+/// A buffer of `n` samples: one from `pool` (stale contents) or fresh zeroed pages.
+fn take_buffer(pool: &mut Vec<Vec<f32>>, n: usize) -> Vec<f32> {
+    match pool.pop() {
+        Some(mut v) => {
+            // Only same-length buffers are pooled; resize keeps that true if it ever is not.
+            v.resize(n, 0.0);
+            v
+        }
+        None => vec![0.0; n],
+    }
+}
+
+/// `dst.copy_from_slice(src)` over the common length, parallel for frame-sized copies.
+fn copy_parallel(dst: &mut [f32], src: &[f32]) {
+    dst.par_chunks_mut(1 << 18)
+        .zip(src.par_chunks(1 << 18))
+        .for_each(|(d, s)| {
+            let k = d.len().min(s.len());
+            d[..k].copy_from_slice(&s[..k]);
+        });
+}
+
+/// The frame-sized outputs of a solve, and what the QA statistics need.
+struct Maps {
+    direct: Vec<f32>,
+    global: Vec<f32>,
+    l_plus: Vec<f32>,
+    l_minus: Vec<f32>,
+    closure: Option<Vec<f32>>,
+    /// |closure| of every foreground sample where it is defined.
+    closure_abs: Vec<f32>,
+    used: usize,
+    offered: usize,
+}
+
+/// The closure `(L+ + L−)/((1+b)·W) − 1` of a run of unmasked max-min samples, from the raw max
+/// and min (`lp`, `lm`, dark not yet subtracted) with the f64 levels the solve computes; 0 where
+/// it is undefined (W ≤ 0) or not finite. |closure| of each defined sample goes onto `abs`.
+fn closure_run(
+    out: &mut [f32],
+    lp: &[f32],
+    lm: &[f32],
+    white: &[f32],
+    dark: Option<&[f32]>,
+    b: f64,
+    abs: &mut Vec<f32>,
+) {
+    for (j, (((slot, &p), &m), &wv)) in out.iter_mut().zip(lp).zip(lm).zip(white).enumerate() {
+        let d = dark.and_then(|d| d.get(j)).map_or(0.0, |&v| f64::from(v));
+        let (lpv, lmv, wv) = (f64::from(p) - d, f64::from(m) - d, f64::from(wv));
+        *slot = 0.0;
+        if wv > 0.0 {
+            let e = (lpv + lmv) / ((1.0 + b) * wv) - 1.0;
+            if e.is_finite() {
+                *slot = e as f32;
+                abs.push(e.abs() as f32);
+            }
+        }
+    }
+}
+
+/// Nearest-rank median and 95th percentile of `values` (reordered in place, NaN sorted last):
+/// one selection each, the second on the part above the median, and no copy.
+fn median_and_p95(values: &mut [f32]) -> Option<(f32, f32)> {
+    let rank = |p: f64| ((p / 100.0) * values.len() as f64).ceil() as usize;
+    let last = values.len().checked_sub(1)?;
+    let (k50, k95) = (
+        rank(50.0).clamp(1, last + 1) - 1,
+        rank(95.0).clamp(1, last + 1) - 1,
+    );
+    let (_, &mut m, above) = values.select_nth_unstable_by(k50, f32::total_cmp);
+    let p = match k95.checked_sub(k50 + 1) {
+        // Everything above the median sorts after it, so the k95-th overall is this one.
+        Some(j) => *above.select_nth_unstable_by(j, f32::total_cmp).1,
+        None => m,
+    };
+    Some((m, p))
 }
 
 /// What one row block of `finish` reports back.
