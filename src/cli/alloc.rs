@@ -19,6 +19,18 @@ unsafe impl GlobalAlloc for Counting {
         }
         p
     }
+    // Without this the default `alloc_zeroed` is `alloc` plus a memset: every `vec![0.0; n]`
+    // would write (and page-fault) the whole buffer up front instead of getting the system's
+    // lazily zeroed pages, which the separator relies on.
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        // SAFETY: forwarded unchanged to the system allocator.
+        let p = unsafe { System.alloc_zeroed(layout) };
+        if !p.is_null() {
+            let now = CURRENT.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         // SAFETY: `ptr` came from `alloc` above with this layout.
         unsafe { System.dealloc(ptr, layout) };

@@ -9,7 +9,10 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use rayon::prelude::*;
 use skinrig::image::Image;
-use skinrig::separate::{BlackLevel, EstimatorKind, FrameRole, SeparationSettings, Separator};
+use skinrig::separate::{
+    BlackLevel, EstimatorKind, FrameRole, Separation, SeparationSettings, Separator,
+    DEFAULT_BATCH_FRAMES,
+};
 
 use super::alloc;
 
@@ -92,21 +95,30 @@ fn best_of<F: FnMut() -> anyhow::Result<()>>(reps: usize, mut f: F) -> anyhow::R
     Ok(best)
 }
 
-fn separate_stream(size: usize, frames: &[Image]) -> anyhow::Result<skinrig::separate::Separation> {
-    let settings = SeparationSettings {
+const HF: FrameRole = FrameRole::HighFrequency { lit_fraction: 0.5 };
+
+fn stream_settings() -> SeparationSettings {
+    SeparationSettings {
         estimator: EstimatorKind::MaxMin,
         black_level: BlackLevel::Given(0.02),
         ..SeparationSettings::default()
-    };
-    let mut sep = Separator::new(size, size, 3, settings)?;
-    for f in frames {
-        sep.push(
-            f,
-            FrameRole::HighFrequency { lit_fraction: 0.5 },
-            "synthetic",
-        )?;
     }
-    Ok(sep.finish()?)
+}
+
+/// Pushes `frames` in groups of `batch`, as `push_owned` buffers a camera stream (memory stays
+/// `batch` frames whatever N is).
+fn push_stream(sep: &mut Separator, frames: &[Image], batch: usize) -> anyhow::Result<()> {
+    for group in frames.chunks(batch.max(1)) {
+        let group: Vec<(&Image, FrameRole, &str)> =
+            group.iter().map(|f| (f, HF, "synthetic")).collect();
+        sep.push_batch(&group)?;
+    }
+    Ok(())
+}
+
+/// A separation that was computed, so the optimiser cannot drop the work.
+fn touch(s: &Separation) -> f64 {
+    f64::from(s.direct.data().first().copied().unwrap_or(0.0))
 }
 
 fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
@@ -124,6 +136,7 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         .map(|k| Image::from_vec(a.size, a.size, 3, synthetic_frame(a.size, k)))
         .collect::<Result<Vec<_>, _>>()?;
     let bytes = (a.frames * a.size * a.size * 3 * 4) as f64;
+    let batch = DEFAULT_BATCH_FRAMES;
 
     let mut sink = 0f64;
     let read_s = best_of(a.reps, || {
@@ -132,18 +145,40 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })?;
-    let sep_s = best_of(a.reps, || {
-        let s = separate_stream(a.size, &frames)?;
-        sink += f64::from(s.direct.data()[0]);
+    // Cold: a fresh separator per run, so the state and the outputs are fresh allocations whose
+    // pages are faulted in (and freed) inside the timing, as for a one-shot CLI run.
+    let cold_s = best_of(a.reps, || {
+        let mut sep = Separator::new(a.size, a.size, 3, stream_settings())?;
+        push_stream(&mut sep, &frames, batch)?;
+        sink += touch(&sep.finish()?);
         Ok(())
     })?;
+    // Steady state: one long-lived separator, outputs handed back after each run, as a daemon
+    // running session after session would; one untimed run first fills its buffer pool.
+    let mut sep = Separator::new(a.size, a.size, 3, stream_settings())?;
+    let mut finish_s = f64::INFINITY;
+    let mut warm_run = |sep: &mut Separator, batch: usize| -> anyhow::Result<()> {
+        push_stream(sep, &frames, batch)?;
+        let t = Instant::now();
+        let s = sep.finish_and_reset()?;
+        finish_s = finish_s.min(t.elapsed().as_secs_f64());
+        sink += touch(&s);
+        sep.recycle(s);
+        Ok(())
+    };
+    warm_run(&mut sep, batch)?;
+    let warm_s = best_of(a.reps, || warm_run(&mut sep, batch))?;
+    // The same with all frames in one batch: a caller that holds them all (as the NumPy code
+    // does) moves the state once instead of once per batch.
+    let whole_s = best_of(a.reps, || warm_run(&mut sep, frames.len()))?;
+    drop(sep);
     // The fold alone, state allocated (and first touched) outside the timing.
     let n = a.size * a.size * 3;
     let mut mx = vec![f32::NEG_INFINITY; n];
     let mut mn = vec![f32::INFINITY; n];
     let kernel_s = best_of(a.reps, || {
-        for batch in frames.chunks(skinrig::separate::DEFAULT_BATCH_FRAMES) {
-            let slices: Vec<&[f32]> = batch.iter().map(|f| f.data()).collect();
+        for group in frames.chunks(batch) {
+            let slices: Vec<&[f32]> = group.iter().map(|f| f.data()).collect();
             skinrig::separate::fold_max_min_batch(&mut mx, &mut mn, &slices);
         }
         sink += f64::from(mx[0] + mn[0]);
@@ -156,16 +191,26 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
     );
     println!("read_bandwidth_gb_s {:.2}", gbs(read_s));
     println!("read_s {read_s:.4}");
-    println!("separation_s {sep_s:.4}");
-    println!("separation_gb_s {:.2}", gbs(sep_s));
-    println!("separation_to_bandwidth {:.2}", read_s / sep_s);
+    for (name, t) in [
+        ("cold", cold_s),
+        ("warm", warm_s),
+        ("warm_one_batch", whole_s),
+    ] {
+        println!("separation_{name}_s {t:.4}");
+        println!("separation_{name}_gb_s {:.2}", gbs(t));
+        println!("separation_{name}_to_bandwidth {:.2}", read_s / t);
+    }
+    println!("finish_warm_s {finish_s:.4}");
     println!("fold_batch_s {kernel_s:.4}");
     println!("fold_batch_to_bandwidth {:.2}", read_s / kernel_s);
     println!(
-        "# separation_* = Separator max-min end to end (new, {} frames in batches of {}, finish: \
-         state and outputs allocated inside); fold_batch_* = the batched fold alone",
-        a.frames,
-        skinrig::separate::DEFAULT_BATCH_FRAMES
+        "# separation_* = Separator max-min end to end ({} frames pushed in batches of {batch}, \
+         finish): cold = a new separator per run (state and outputs freshly allocated and \
+         page-faulted inside the timing); warm = one separator reused via finish_and_reset + \
+         recycle (no frame-sized allocation); warm_one_batch = warm with all {} frames in one \
+         push_batch; finish_warm_s = the best finish_and_reset within the warm runs; fold_batch_* = \
+         the batched fold alone (batches of {batch}, state allocated outside the timing)",
+        a.frames, a.frames
     );
     std::hint::black_box(sink);
 
@@ -201,19 +246,10 @@ fn throughput(a: ThroughputArgs) -> anyhow::Result<()> {
 }
 
 fn frames_peak(side: usize, n: usize) -> anyhow::Result<Image> {
-    let settings = SeparationSettings {
-        estimator: EstimatorKind::MaxMin,
-        black_level: BlackLevel::Given(0.02),
-        ..SeparationSettings::default()
-    };
-    let mut sep = Separator::new(side, side, 3, settings)?;
+    let mut sep = Separator::new(side, side, 3, stream_settings())?;
     for k in 0..n {
         let im = Image::from_vec(side, side, 3, synthetic_frame(side, k))?;
-        sep.push(
-            &im,
-            FrameRole::HighFrequency { lit_fraction: 0.5 },
-            "synthetic",
-        )?;
+        sep.push(&im, HF, "synthetic")?;
     }
     Ok(sep.finish()?.direct)
 }
