@@ -132,7 +132,10 @@ fn separate_pattern_set_with_the_wrong_frame_count_says_how_many() {
         s(&a),
         s(&b),
     ]);
-    assert_clean_failure(&out, &["nayar-checker", "25 high-frequency patterns", "2 frames"]);
+    assert_clean_failure(
+        &out,
+        &["nayar-checker", "25 high-frequency patterns", "2 frames"],
+    );
     assert!(!t.path().join("o").exists(), "no output folder on failure");
 }
 

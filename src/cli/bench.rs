@@ -25,6 +25,8 @@ pub enum BenchCommand {
     Separation(super::bench_sep::SeparationBenchArgs),
     /// Streaming max/min throughput against single-pass read bandwidth, and peak memory vs N.
     Throughput(ThroughputArgs),
+    /// Model cost per sample/total, inverse tables, Monte Carlo photons/s per core.
+    Models(super::bench_models::BenchModelsArgs),
 }
 
 #[derive(Debug, Args)]
@@ -47,6 +49,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     match a.command {
         BenchCommand::Separation(s) => super::bench_sep::run(s),
         BenchCommand::Throughput(t) => throughput(t),
+        BenchCommand::Models(m) => super::bench_models::run(m),
     }
 }
 

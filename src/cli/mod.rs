@@ -2,7 +2,9 @@
 
 pub mod alloc;
 mod bench;
+mod bench_models;
 mod bench_sep;
+mod model;
 mod patterns;
 mod separate;
 mod session;
@@ -33,6 +35,8 @@ pub enum Command {
     Config(session::ConfigArgs),
     /// Benchmarks that print tables: run time against error, throughput against bandwidth.
     Bench(bench::BenchArgs),
+    /// Diffusion models and the Monte Carlo: profiles, totals, inversions, stress, comparison.
+    Model(model::ModelArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -73,5 +77,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Patterns(a) => patterns::run(a),
         Command::Config(a) => session::config(a),
         Command::Bench(a) => bench::run(a),
+        Command::Model(a) => model::run(a),
     }
 }
