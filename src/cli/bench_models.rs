@@ -2,12 +2,14 @@
 //! multipole tolerance, two-layer, inverse tables with their measured error) and Monte Carlo
 //! photons per second per core.
 
+use std::fmt::Write as _;
+
 use anyhow::{ensure, Result};
 use clap::Args;
 use skinrig::model::bench::bench_models;
 use skinrig::model::mc::{skin_like, throughput};
 
-use super::model::print_table;
+use super::model::{emit, print_table};
 
 #[derive(Debug, Args)]
 pub struct BenchModelsArgs {
@@ -43,11 +45,13 @@ pub fn run(a: BenchModelsArgs) -> Result<()> {
         a.photons
     );
     let rows = bench_models(a.samples)?;
-    println!(
+    let mut o = String::new();
+    writeln!(
+        o,
         "# skinrig bench models: {} calls per row (table builds: one call), skin-like media \
          (0.5 mm slab σa = 0.3, σ's = 4 /mm over σa = 0.02, σ's = 1.5 /mm), η = 1.4",
         a.samples
-    );
+    )?;
     let mut t = vec![vec![
         "operation".to_string(),
         "time per call".into(),
@@ -57,15 +61,16 @@ pub fn run(a: BenchModelsArgs) -> Result<()> {
         rows.iter()
             .map(|r| vec![r.name.clone(), fmt_ns(r.ns_per_call), r.detail.clone()]),
     );
-    print_table(&t, a.markdown);
+    print_table(&mut o, &t, a.markdown)?;
 
     let all = rayon::current_num_threads();
-    println!();
-    println!(
+    writeln!(o)?;
+    writeln!(
+        o,
         "# Monte Carlo throughput: skin_like medium (semi-infinite, σa = 0.032, σs = 7.4 /mm, \
          g = 0.9, n = 1.4), {} photons, seed {}",
         a.photons, a.seed
-    );
+    )?;
     let mut t = vec![vec![
         "threads".to_string(),
         "wall s".into(),
@@ -92,7 +97,10 @@ pub fn run(a: BenchModelsArgs) -> Result<()> {
             ),
         ]);
     }
-    print_table(&t, a.markdown);
-    println!("# per-thread rates equal per-core rates only when each thread has a core to itself");
-    Ok(())
+    print_table(&mut o, &t, a.markdown)?;
+    writeln!(
+        o,
+        "# per-thread rates equal per-core rates only when each thread has a core to itself"
+    )?;
+    emit(&o)
 }

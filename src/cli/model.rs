@@ -2,6 +2,9 @@
 //! line (profiles as CSV, totals and inversions as JSON), run the stress sweep, and compare the
 //! diffusion models against the Monte Carlo on the published skin parameters.
 
+use std::fmt::Write as _;
+use std::io::Write as _;
+
 use anyhow::{bail, ensure, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{json, Value};
@@ -453,7 +456,6 @@ fn profile(a: ProfileArgs) -> Result<()> {
     let unit = if line { "per_mm" } else { "per_mm2" };
     let rv = if line { "L" } else { "R" };
     let mut out = String::new();
-    use std::fmt::Write as _;
     match built {
         Built::Dipole(d) => {
             writeln!(out, "{pos},{rv}_{unit}")?;
@@ -514,8 +516,7 @@ fn profile(a: ProfileArgs) -> Result<()> {
             }
         }
     }
-    print!("{out}");
-    Ok(())
+    emit(&out)
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -554,8 +555,7 @@ fn total(a: TotalArgs) -> Result<()> {
             })
         }
     };
-    println!("{}", serde_json::to_string_pretty(&v)?);
-    Ok(())
+    emit(&(serde_json::to_string_pretty(&v)? + "\n"))
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -601,8 +601,7 @@ fn invert(a: InvertArgs) -> Result<()> {
             })
         }
     };
-    println!("{}", serde_json::to_string_pretty(&v)?);
-    Ok(())
+    emit(&(serde_json::to_string_pretty(&v)? + "\n"))
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -620,6 +619,7 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
         ..StressConfig::default()
     };
     let rep = stress(&cfg)?;
+    let mut o = String::new();
     let checks: [(&str, &str, &WorstCase); 7] = [
         (
             "dipole_total_vs_integral",
@@ -682,10 +682,10 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
             "config".into(),
             json!({"points_per_axis": cfg.points_per_axis, "tolerance": cfg.tolerance}),
         );
-        println!("{}", serde_json::to_string_pretty(&Value::Object(m))?);
-        return Ok(());
+        return emit(&(serde_json::to_string_pretty(&Value::Object(m))? + "\n"));
     }
-    println!(
+    writeln!(
+ o,
         "# skinrig model stress: {} points per axis, tolerance {:e}; σa {:e}…{:e} /mm, σ's {:e}…{:e} /mm, η {}…{}, d {:e}…{:e} mm and ∞",
         cfg.points_per_axis,
         cfg.tolerance,
@@ -697,11 +697,12 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
         cfg.eta_range.1,
         cfg.thickness_range_mm.0,
         cfg.thickness_range_mm.1
-    );
-    println!(
+    )?;
+    writeln!(
+        o,
         "{:<27} {:>9} {:>8}  {:<40} unit",
         "check", "worst", "samples", "at"
-    );
+    )?;
     for (name, unit, w) in checks {
         let at = w.at.map_or("-".to_string(), |p| {
             let mut s = format!(
@@ -719,17 +720,18 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
             }
             s
         });
-        println!(
+        writeln!(
+            o,
             "{name:<27} {:>9.2e} {:>8}  {at:<40} {unit}",
             w.error, w.samples
-        );
+        )?;
     }
-    println!("max_pairs {}", rep.max_pairs);
-    println!("violations {}", rep.violations);
+    writeln!(o, "max_pairs {}", rep.max_pairs)?;
+    writeln!(o, "violations {}", rep.violations)?;
     if let Some(v) = &rep.first_violation {
-        println!("first_violation {v}");
+        writeln!(o, "first_violation {v}")?;
     }
-    Ok(())
+    emit(&o)
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -864,6 +866,7 @@ fn compare(a: CompareArgs) -> Result<()> {
         }
     }
     let secs = t0.elapsed().as_secs_f64();
+    let mut o = String::new();
 
     let mut header = vec![
         "case".to_string(),
@@ -894,36 +897,50 @@ fn compare(a: CompareArgs) -> Result<()> {
             rows.push(r);
         }
     }
-    println!(
+    writeln!(
+ o,
         "# skinrig model compare: diffusion vs Monte Carlo, η = {} (every layer, under air), MC g = {} with σ's fixed (σs = σ's/(1 − g)), {} photons per case, seed {}",
         a.eta, a.g, a.photons, a.seed
-    );
-    println!(
+    )?;
+    writeln!(
+ o,
         "# model rows: (model − MC)/MC of the reflectance integrated over the band (total: R), ± the MC standard error relative to MC, in %"
-    );
-    println!(
+    )?;
+    writeln!(
+ o,
         "# epi/Skin1: a {TOP_THICKNESS_MM} mm epidermis-like top layer (σa = {TOP_SIGMA_A}, σ's = {TOP_SIGMA_S_PRIME} /mm, all channels) over Skin1"
-    );
-    println!(
+    )?;
+    writeln!(
+        o,
         "# MC: {} runs, {:.1} s, {:.2e} steps",
         cases.len(),
         secs,
         steps as f64
-    );
-    print_table(&rows, a.markdown);
-    Ok(())
+    )?;
+    print_table(&mut o, &rows, a.markdown)?;
+    emit(&o)
+}
+
+/// Writes `text` to stdout; a closed pipe (`| head`) ends the output quietly instead of
+/// panicking.
+pub fn emit(text: &str) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.context("cannot write to stdout"),
+    }
 }
 
 /// Prints `rows` (the first is the header) aligned, or as a Markdown table.
-pub fn print_table(rows: &[Vec<String>], markdown: bool) {
+pub fn print_table(o: &mut String, rows: &[Vec<String>], markdown: bool) -> std::fmt::Result {
     if markdown {
         for (i, r) in rows.iter().enumerate() {
-            println!("| {} |", r.join(" | "));
+            writeln!(o, "| {} |", r.join(" | "))?;
             if i == 0 {
-                println!("|{}", "---|".repeat(r.len()));
+                writeln!(o, "|{}", "---|".repeat(r.len()))?;
             }
         }
-        return;
+        return Ok(());
     }
     let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
     let widths: Vec<usize> = (0..cols)
@@ -941,8 +958,9 @@ pub fn print_table(rows: &[Vec<String>], markdown: bool) {
             .zip(&widths)
             .map(|(s, &w)| format!("{s}{}", " ".repeat(w - s.chars().count())))
             .collect();
-        println!("{}", line.join("  ").trim_end());
+        writeln!(o, "{}", line.join("  ").trim_end())?;
     }
+    Ok(())
 }
 
 #[cfg(test)]
