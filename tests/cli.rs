@@ -659,3 +659,365 @@ fn patterns_render_flat_writes_white_and_black_at_the_asked_size() {
     levels.sort_by(f32::total_cmp);
     assert_eq!(levels, [0.0, 255.0], "one black and one white pattern");
 }
+
+// ----------------------------------------------------------------------------------------------
+// skinrig model / bench models
+
+const SKIN1_RED: [&str; 6] = [
+    "--sigma-a-per-mm",
+    "0.032",
+    "--sigma-s-prime-per-mm",
+    "0.74",
+    "--eta",
+    "1.3",
+];
+
+fn model(sub: &str, extra: &[&str]) -> Output {
+    let mut args = vec!["model", sub];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn json_of(out: &Output) -> serde_json::Value {
+    assert_success(out);
+    serde_json::from_str(&stdout(out)).expect("stdout is JSON")
+}
+
+/// Rows of a CSV on stdout, after checking its header.
+fn csv_rows(out: &Output, header: &str) -> Vec<Vec<f64>> {
+    assert_success(out);
+    let text = stdout(out);
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some(header), "CSV header; stdout:\n{text}");
+    lines
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().expect("CSV number"))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn model_total_dipole_reproduces_published_skin1_red() {
+    let mut a = vec!["--model", "dipole"];
+    a.extend_from_slice(&SKIN1_RED);
+    let v = json_of(&model("total", &a));
+    let r = v["R"].as_f64().unwrap();
+    // Jensen et al. 2001: Rd(Skin1, red) = 0.44 at η = 1.3, classical boundary.
+    assert_eq!(format!("{r:.2}"), "0.44", "R = {r}");
+    assert!(v["T"].is_null(), "semi-infinite: no T");
+}
+
+#[test]
+fn model_profile_dipole_csv_matches_the_closed_form_at_r0() {
+    let mut a = vec!["--model", "dipole", "--r-mm", "0:2:0.5"];
+    a.extend_from_slice(&SKIN1_RED);
+    let rows = csv_rows(&model("profile", &a), "r_mm,R_per_mm2");
+    assert_eq!(rows.len(), 5);
+    assert_eq!(rows[4][0], 2.0);
+    // R(0) = α'/(4π)[z_r(1+σtr z_r)e^{-σtr z_r}/z_r³ + z_v(1+σtr z_v)e^{-σtr z_v}/z_v³].
+    let (sa, sp, eta): (f64, f64, f64) = (0.032, 0.74, 1.3);
+    let st = sa + sp;
+    let alpha = sp / st;
+    let tr = (3.0 * sa * st).sqrt();
+    let fdr = -1.440 / (eta * eta) + 0.710 / eta + 0.668 + 0.0636 * eta;
+    let big_a = (1.0 + fdr) / (1.0 - fdr);
+    let zr = 1.0 / st;
+    let zv = zr + 4.0 * big_a / (3.0 * st);
+    let term = |z: f64| (1.0 + tr * z) * (-tr * z).exp() / (z * z);
+    let want = alpha / (4.0 * std::f64::consts::PI) * (term(zr) + term(zv));
+    assert!(
+        (rows[0][1] - want).abs() < 1e-12 * want,
+        "R(0) = {} vs {want}",
+        rows[0][1]
+    );
+    assert!(rows.windows(2).all(|w| w[1][1] < w[0][1]), "decreasing");
+}
+
+#[test]
+fn model_profile_multipole_line_has_t_column_and_two_layer_works() {
+    let slab = [
+        "--sigma-a-per-mm",
+        "0.3",
+        "--sigma-s-prime-per-mm",
+        "4",
+        "--eta",
+        "1.4",
+        "--thickness-mm",
+        "0.5",
+    ];
+    let mut a = vec![
+        "--model",
+        "multipole",
+        "--r-mm",
+        "0:1:0.5",
+        "--geometry",
+        "line",
+    ];
+    a.extend_from_slice(&slab);
+    let rows = csv_rows(&model("profile", &a), "x_mm,L_per_mm,T_per_mm");
+    assert_eq!(rows.len(), 3);
+    assert!(rows.iter().all(|r| r[1] > 0.0 && r[2] > 0.0));
+
+    let mut a = vec!["--model", "multipole", "--r-mm", "0:1:0.5"];
+    a.extend_from_slice(&slab);
+    csv_rows(&model("profile", &a), "r_mm,R_per_mm2,T_per_mm2");
+
+    let mut a = vec![
+        "--model",
+        "two-layer",
+        "--r-mm",
+        "0.5:1:0.5",
+        "--layer2-sigma-a-per-mm",
+        "0.02",
+        "--layer2-sigma-s-prime-per-mm",
+        "1.5",
+    ];
+    a.extend_from_slice(&slab);
+    let rows = csv_rows(&model("profile", &a), "r_mm,R_per_mm2");
+    assert_eq!(rows.len(), 2);
+    assert!(rows[0][1] > rows[1][1] && rows[1][1] > 0.0);
+}
+
+#[test]
+fn model_mc_profile_and_total_agree_with_the_dipole_roughly() {
+    let mut a = vec![
+        "--model",
+        "mc",
+        "--r-mm",
+        "1:3:1",
+        "--photons",
+        "4000",
+        "--seed",
+        "3",
+    ];
+    a.extend_from_slice(&SKIN1_RED);
+    let rows = csv_rows(&model("profile", &a), "r_mm,R_per_mm2,stderr");
+    assert_eq!(rows.len(), 3);
+    assert!(rows.iter().all(|r| r[1] > 0.0 && r[2] > 0.0 && r[2] < r[1]));
+
+    let mut a = vec!["--model", "mc", "--photons", "4000"];
+    a.extend_from_slice(&SKIN1_RED);
+    let v = json_of(&model("total", &a));
+    let (r, se) = (v["R"].as_f64().unwrap(), v["R_stderr"].as_f64().unwrap());
+    assert!(se > 0.0 && se < 0.02, "stderr {se}");
+    // Transport vs diffusion for Skin1 red at g = 0.9: within a few percent (docs/models.md).
+    assert!((r - 0.436).abs() < 0.03, "MC R = {r}");
+    assert!(v["T"].is_null());
+}
+
+#[test]
+fn model_invert_round_trips_the_dipole_total() {
+    let mut a = vec!["--model", "dipole"];
+    a.extend_from_slice(&SKIN1_RED);
+    let r = json_of(&model("total", &a))["R"].as_f64().unwrap();
+    let rs = r.to_string();
+    let v = json_of(&model(
+        "invert",
+        &[
+            "--model",
+            "dipole",
+            "--total-r",
+            &rs,
+            "--eta",
+            "1.3",
+            "--sigma-t-prime-per-mm",
+            "0.772",
+        ],
+    ));
+    let alpha = v["albedo"].as_f64().unwrap();
+    assert!((alpha - 0.74 / 0.772).abs() < 1e-10, "albedo {alpha}");
+    assert!((v["sigma_a_per_mm"].as_f64().unwrap() - 0.032).abs() < 1e-10);
+
+    let v = json_of(&model(
+        "invert",
+        &[
+            "--model",
+            "multipole",
+            "--total-r",
+            "0.3",
+            "--eta",
+            "1.4",
+            "--sigma-t-prime-per-mm",
+            "4.3",
+            "--thickness-mm",
+            "0.5",
+        ],
+    ));
+    let t = v["T"].as_f64().unwrap();
+    assert!(t > 0.0 && t < 0.7, "T = {t}");
+}
+
+#[test]
+fn model_stress_prints_table_and_json() {
+    let out = model("stress", &["--points-per-axis", "2"]);
+    assert_success(&out);
+    let text = stdout(&out);
+    assert!(text.contains("slab_pairs_vs_more_pairs") && text.contains("violations 0"));
+    let v = json_of(&model("stress", &["--points-per-axis", "2", "--json"]));
+    let e = v["slab_pairs_vs_more_pairs"]["error"].as_f64().unwrap();
+    assert!(e <= 1.0, "certified bound violated: {e}");
+    assert_eq!(v["violations"].as_u64(), Some(0));
+}
+
+#[test]
+fn bench_models_prints_rows_and_mc_throughput() {
+    let out = run(&["bench", "models", "--samples", "20", "--photons", "1000"]);
+    assert_success(&out);
+    let text = stdout(&out);
+    for needle in [
+        "dipole R(r)",
+        "two-layer R12(r)",
+        "inverse table build",
+        "photons/s per thread",
+    ] {
+        assert!(text.contains(needle), "missing {needle:?}:\n{text}");
+    }
+}
+
+#[test]
+fn model_compare_runs_with_few_photons() {
+    let out = model("compare", &["--photons", "1000", "--markdown"]);
+    assert_success(&out);
+    let text = stdout(&out);
+    assert!(text.contains("| Skin1 | R | dipole classical |"), "{text}");
+    assert!(text.contains("two-layer partial-current"));
+    assert!(text.contains("5–10 mm"));
+}
+
+#[test]
+fn model_bad_flags_give_clear_errors() {
+    let base = |m: &str| {
+        let mut a = vec!["--model".to_string(), m.to_string()];
+        a.extend(SKIN1_RED.iter().map(|s| s.to_string()));
+        a
+    };
+    let with = |mut a: Vec<String>, extra: &[&str]| {
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let go = |sub: &str, a: Vec<String>| {
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        model(sub, &refs)
+    };
+    // Negative coefficient: the parameter and value are named.
+    let out = model(
+        "total",
+        &[
+            "--model",
+            "dipole",
+            "--sigma-a-per-mm",
+            "-1",
+            "--sigma-s-prime-per-mm",
+            "1",
+            "--eta",
+            "1.3",
+        ],
+    );
+    assert_clean_failure(&out, &["sigma_a_per_mm", "-1", "at least 0"]);
+    // η out of range.
+    let out = model(
+        "total",
+        &[
+            "--model",
+            "dipole",
+            "--sigma-a-per-mm",
+            "0.1",
+            "--sigma-s-prime-per-mm",
+            "1",
+            "--eta",
+            "3",
+        ],
+    );
+    assert_clean_failure(&out, &["eta", "3", "at most 2.5"]);
+    // Layer 2 negative.
+    let out = go(
+        "total",
+        with(
+            base("two-layer"),
+            &[
+                "--thickness-mm",
+                "0.5",
+                "--layer2-sigma-a-per-mm",
+                "0.1",
+                "--layer2-sigma-s-prime-per-mm",
+                "-2",
+            ],
+        ),
+    );
+    assert_clean_failure(&out, &["layer 2", "sigma_s_prime_per_mm", "-2"]);
+    // START:STOP:STEP malformed, inverted, zero step.
+    for (range, needle) in [
+        ("0:1", "START:STOP:STEP"),
+        ("2:1:0.5", "inverted"),
+        ("0:1:0", "STEP"),
+        ("0:x:1", "STOP"),
+    ] {
+        let out = go("profile", with(base("dipole"), &["--r-mm", range]));
+        assert_clean_failure(&out, &["--r-mm", needle]);
+    }
+    // Multipole without thickness; two-layer without layer 2; dipole with thickness.
+    let out = go("total", base("multipole"));
+    assert_clean_failure(&out, &["multipole", "--thickness-mm"]);
+    let out = go("total", with(base("two-layer"), &["--thickness-mm", "0.5"]));
+    assert_clean_failure(&out, &["two-layer", "--layer2-sigma-a-per-mm"]);
+    let out = go("total", with(base("dipole"), &["--thickness-mm", "0.5"]));
+    assert_clean_failure(&out, &["--thickness-mm", "dipole"]);
+    let out = go(
+        "total",
+        with(base("multipole"), &["--thickness-mm", "-0.5"]),
+    );
+    assert_clean_failure(&out, &["--thickness-mm", "-0.5"]);
+    // Half a layer 2; MC-only flags on a diffusion model.
+    let out = go(
+        "total",
+        with(
+            base("two-layer"),
+            &["--thickness-mm", "0.5", "--layer2-sigma-a-per-mm", "0.1"],
+        ),
+    );
+    assert_clean_failure(&out, &["--layer2-sigma-s-prime-per-mm"]);
+    let out = go("total", with(base("dipole"), &["--photons", "100"]));
+    assert_clean_failure(&out, &["--photons", "mc"]);
+    // Unknown model lists the valid ones.
+    let out = go("total", base("diploe"));
+    assert_clean_failure(&out, &["diploe", "dipole", "multipole", "two-layer", "mc"]);
+    // MC: a bad g, and a non-absorbing half-space.
+    let out = go("total", with(base("mc"), &["--g", "1"]));
+    assert_clean_failure(&out, &["g", "(-1, 1)"]);
+    let out = model(
+        "total",
+        &[
+            "--model",
+            "mc",
+            "--sigma-a-per-mm",
+            "0",
+            "--sigma-s-prime-per-mm",
+            "1",
+            "--eta",
+            "1.3",
+        ],
+    );
+    assert_clean_failure(&out, &["sigma_a_per_mm"]);
+    // Unattainable total; multipole inversion without σ't.
+    let out = model(
+        "invert",
+        &["--model", "dipole", "--total-r", "1.5", "--eta", "1.3"],
+    );
+    assert_clean_failure(&out, &["total_reflectance", "1.5", "not attainable"]);
+    let out = model(
+        "invert",
+        &[
+            "--model",
+            "multipole",
+            "--total-r",
+            "0.3",
+            "--eta",
+            "1.3",
+            "--thickness-mm",
+            "0.5",
+        ],
+    );
+    assert_clean_failure(&out, &["--sigma-t-prime-per-mm"]);
+}
