@@ -935,7 +935,9 @@ pub fn emit(text: &str) -> Result<()> {
 pub fn print_table(o: &mut String, rows: &[Vec<String>], markdown: bool) -> std::fmt::Result {
     if markdown {
         for (i, r) in rows.iter().enumerate() {
-            writeln!(o, "| {} |", r.join(" | "))?;
+            // A `|` inside a cell (|Δα'|) would end the cell.
+            let cells: Vec<String> = r.iter().map(|c| c.replace('|', "\\|")).collect();
+            writeln!(o, "| {} |", cells.join(" | "))?;
             if i == 0 {
                 writeln!(o, "|{}", "---|".repeat(r.len()))?;
             }
