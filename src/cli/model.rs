@@ -283,7 +283,7 @@ fn parse_range(s: &str) -> std::result::Result<RangeSpec, String> {
 enum Built {
     Dipole(Dipole),
     Slab(Slab),
-    TwoLayer(TwoLayer),
+    TwoLayer(Box<TwoLayer>),
     Mc { config: McConfig, shape: McShape },
 }
 
@@ -364,11 +364,13 @@ fn build(a: &MediumArgs) -> Result<Built> {
             let m2 = bottom.context(
                 "--model two-layer needs layer 2: --layer2-sigma-a-per-mm and --layer2-sigma-s-prime-per-mm",
             )?;
-            let slab = Slab::new(top, check_thickness(d)?, boundary)?;
-            Ok(Built::TwoLayer(TwoLayer::new(
-                slab,
-                Dipole::new(m2, boundary)?,
-            )?))
+            // Tissue on tissue: the interface sees η1/η2, not air.
+            Ok(Built::TwoLayer(Box::new(TwoLayer::index_matched(
+                top,
+                check_thickness(d)?,
+                m2,
+                boundary,
+            )?)))
         }
         ModelKind::Mc => {
             let g = a.g.unwrap_or(0.9);
@@ -790,7 +792,7 @@ struct CompareCase {
     name: String,
     channel: &'static str,
     mc: Vec<(f64, f64)>,
-    models: Vec<(Boundary, Vec<f64>)>,
+    models: Vec<(String, Vec<f64>)>,
 }
 
 fn compare(a: CompareArgs) -> Result<()> {
@@ -834,23 +836,40 @@ fn compare(a: CompareArgs) -> Result<()> {
                 let mut mcv = vec![(res.diffuse_reflectance.mean, res.diffuse_reflectance.stderr)];
                 mcv.extend(mc_bands(&res.reflectance_profile));
                 let mut models = Vec::new();
-                for b in [Boundary::Classical, Boundary::PartialCurrent] {
-                    let mut vals = Vec::new();
-                    if two_layer {
-                        let slab = Slab::new(top, TOP_THICKNESS_MM, b)?;
-                        let tl = TwoLayer::new(slab, Dipole::new(m, b)?)?;
-                        vals.push(tl.total_reflectance());
-                        for &(lo, hi) in &BANDS_MM {
-                            vals.push(band_integral(&|r| tl.profile(r), lo, hi, &gl));
-                        }
-                    } else {
-                        let d = Dipole::new(m, b)?;
-                        vals.push(d.total_reflectance());
-                        for &(lo, hi) in &BANDS_MM {
-                            vals.push(band_integral(&|r| d.reflectance_r(r), lo, hi, &gl));
-                        }
+                // Two-layer: the index-matched interface (both layers n = 1.3, as in the Monte
+                // Carlo), then, for reference, every face against air as before.
+                for air_faces in [false, true] {
+                    if air_faces && !two_layer {
+                        continue;
                     }
-                    models.push((b, vals));
+                    for b in [Boundary::Classical, Boundary::PartialCurrent] {
+                        let mut vals = Vec::new();
+                        let label = if two_layer {
+                            let tl = if air_faces {
+                                let slab = Slab::new(top, TOP_THICKNESS_MM, b)?;
+                                TwoLayer::new(slab, Dipole::new(m, b)?)?
+                            } else {
+                                TwoLayer::index_matched(top, TOP_THICKNESS_MM, m, b)?
+                            };
+                            vals.push(tl.total_reflectance());
+                            for &(lo, hi) in &BANDS_MM {
+                                vals.push(band_integral(&|r| tl.profile(r), lo, hi, &gl));
+                            }
+                            if air_faces {
+                                format!("two-layer {} (air-faced interface)", boundary_name(b))
+                            } else {
+                                format!("two-layer {}", boundary_name(b))
+                            }
+                        } else {
+                            let d = Dipole::new(m, b)?;
+                            vals.push(d.total_reflectance());
+                            for &(lo, hi) in &BANDS_MM {
+                                vals.push(band_integral(&|r| d.reflectance_r(r), lo, hi, &gl));
+                            }
+                            format!("dipole {}", boundary_name(b))
+                        };
+                        models.push((label, vals));
+                    }
                 }
                 cases.push(CompareCase {
                     name: if two_layer {
@@ -880,17 +899,8 @@ fn compare(a: CompareArgs) -> Result<()> {
         let mut r = vec![c.name.clone(), c.channel.into(), "MC R ± SE".into()];
         r.extend(c.mc.iter().map(|(v, se)| format!("{v:.4} ±{se:.4}")));
         rows.push(r);
-        for (b, vals) in &c.models {
-            let model = if c.name.starts_with("epi") {
-                "two-layer"
-            } else {
-                "dipole"
-            };
-            let mut r = vec![
-                c.name.clone(),
-                c.channel.into(),
-                format!("{model} {}", boundary_name(*b)),
-            ];
+        for (label, vals) in &c.models {
+            let mut r = vec![c.name.clone(), c.channel.into(), label.clone()];
             r.extend(vals.iter().zip(&c.mc).map(|(m, (v, se))| {
                 format!("{:+.1}% ±{:.1}", 100.0 * (m - v) / v, 100.0 * se / v)
             }));

@@ -3,16 +3,26 @@
 //! Totals, for a top layer with reflectance/transmittance R1, T1 seen from above and R1', T1'
 //! seen from below, over a bottom layer R2, T2:
 //!   R12 = R1 + T1·R2·T1'/(1 − R2·R1'),    T12 = T1·T2/(1 − R2·R1').
-//! The multipole slab has equal boundaries, so R1' = R1 and T1' = T1.
+//! R1', T1' are those of the slab with its faces swapped (a source entering through its bottom
+//! face); for a slab with equal faces R1' = R1 and T1' = T1.
 //! Profiles: the same formula holds for every k of the Hankel transforms (convolutions become
 //! products). The two-layer profile is R12(r) = R1(r) + I(r), with R1(r) from the slab's image sum
-//! and I(r) the inverse Hankel transform of Î(k) = T̂1²R̂2/(1 − R̂1R̂2), which decays in k like
+//! and I(r) the inverse Hankel transform of Î(k) = T̂1T̂1'R̂2/(1 − R̂1'R̂2), which decays in k like
 //! e^{−(2(d − z_s) + l2)k}; the line profile likewise with the cosine transform.
+//!
+//! Internal interface. Between two tissue layers the relevant index step is n1/n2, not the
+//! skin/air one: [`TwoLayer::index_matched`] gives the slab's bottom face `eta` = η1/η2 and the
+//! bottom dipole's top face η2/η1 (each `Medium::eta` is against air), so two layers of equal
+//! index meet at η = 1 (partial-current: A = 1, c_phi = 1/4, c_flux = 1/2, no Fresnel
+//! reflection; classical: A from the polynomial Fdr(1) = 0.0016, i.e. 1.003).
+//! [`TwoLayer::new`] layers whatever it is given.
 
 use super::dipole::Dipole;
 use super::error::{check_within, InputError, ModelError};
+use super::fresnel::BoundaryTerms;
 use super::hankel::HankelQuadrature;
 use super::multipole::Slab;
+use super::{Boundary, Medium};
 
 /// Totals of one layer for light arriving from above and from below.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,11 +107,14 @@ pub fn layer_hankel(r1: f64, t1: f64, r2: f64) -> f64 {
 #[derive(Debug, Clone)]
 pub struct TwoLayer {
     top: Slab,
+    // The top slab seen from below (closed forms only): R1', T1'.
+    top_from_below: Slab,
     bottom: Dipole,
 }
 
 impl TwoLayer {
-    /// Layers `top` (finite thickness) over `bottom`.
+    /// Layers `top` (finite thickness) over `bottom` as given: the faces that meet keep the
+    /// boundaries they were built with (see [`TwoLayer::index_matched`] for tissue on tissue).
     pub fn new(top: Slab, bottom: Dipole) -> Result<Self, ModelError> {
         if !top.thickness_mm().is_finite() {
             return Err(InputError::NotFinite {
@@ -110,7 +123,34 @@ impl TwoLayer {
             }
             .into());
         }
-        Ok(TwoLayer { top, bottom })
+        let top_from_below = top.flipped_closed_form()?;
+        Ok(TwoLayer {
+            top,
+            top_from_below,
+            bottom,
+        })
+    }
+
+    /// A slab of `top` over semi-infinite `bottom`, each `eta` against air: the top face sees
+    /// air (η1), the interface between them the relative index η1/η2 from above and η2/η1 from
+    /// below (index-matched, η = 1, when the two are equal), all with `boundary`.
+    pub fn index_matched(
+        top: Medium,
+        thickness_mm: f64,
+        bottom: Medium,
+        boundary: Boundary,
+    ) -> Result<Self, ModelError> {
+        top.validate()?;
+        bottom.validate()?;
+        let slab = Slab::with_bottom_eta(
+            top,
+            thickness_mm,
+            boundary,
+            top.eta / bottom.eta,
+            super::multipole::DEFAULT_TOLERANCE,
+        )?;
+        let terms = BoundaryTerms::new(boundary, bottom.eta / top.eta)?;
+        Self::new(slab, Dipole::with_terms(bottom, terms))
     }
 
     /// The top slab.
@@ -129,12 +169,13 @@ impl TwoLayer {
         r1 + self.indirect_hankel(k_per_mm)
     }
 
-    /// Î(k) = T̂1²R̂2/(1 − R̂1R̂2), the light that passed the top layer.
+    /// Î(k) = T̂1T̂1'R̂2/(1 − R̂1'R̂2), the light that passed the top layer.
     pub fn indirect_hankel(&self, k_per_mm: f64) -> f64 {
-        let r1 = self.top.hankel_reflectance(k_per_mm);
         let t1 = self.top.hankel_transmittance(k_per_mm);
+        let r1b = self.top_from_below.hankel_reflectance(k_per_mm);
+        let t1b = self.top_from_below.hankel_transmittance(k_per_mm);
         let r2 = self.bottom.hankel(k_per_mm);
-        t1 * t1 * r2 / (1.0 - r1 * r2)
+        t1 * t1b * r2 / (1.0 - r1b * r2)
     }
 
     /// R1: the top layer's total reflectance (the seed method's R_direct).
@@ -142,12 +183,12 @@ impl TwoLayer {
         self.top.total_reflectance()
     }
 
-    /// T1²R2/(1 − R2R1) (the seed method's R_indirect).
+    /// T1T1'R2/(1 − R2R1') (the seed method's R_indirect).
     pub fn indirect_reflectance(&self) -> f64 {
         self.indirect_hankel(0.0)
     }
 
-    /// Total reflectance R12 = R1 + T1²R2/(1 − R2R1).
+    /// Total reflectance R12 = R1 + T1T1'R2/(1 − R2R1').
     pub fn total_reflectance(&self) -> f64 {
         self.hankel(0.0).clamp(0.0, 1.0)
     }
@@ -191,7 +232,6 @@ impl TwoLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{Boundary, Medium};
 
     fn skin(b: Boundary) -> TwoLayer {
         // A 0.5 mm epidermis-like slab over a dermis-like dipole.
@@ -292,6 +332,67 @@ mod tests {
             t += h;
         }
         let want = m.total_reflectance();
+        assert!(((sum * h - want) / want).abs() < 1e-6, "{} {want}", sum * h);
+    }
+
+    #[test]
+    fn identical_media_index_matched_is_close_to_the_dipole_in_total_only() {
+        // Kubelka–Munk layering of diffusion profiles is not exact even for identical media:
+        // light crossing the interface re-enters layer 2 as a pencil source at depth l2 and the
+        // slab's extrapolated bottom face acts as a sink. With the matched interface the total
+        // is within 3.5 % of the dipole (air-faced: up to +28 %), but the profile beyond 2 mm
+        // stays 4…63 % low (see docs/models.md), so only the total is asserted here.
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(sa, ss, d) in &[
+                (0.032, 0.74, 0.5),
+                (0.3, 4.0, 0.5),
+                (0.02, 1.5, 1.0),
+                (0.1, 2.0, 0.2),
+            ] {
+                let m = Medium::new(sa, ss, 1.3).unwrap();
+                let tl = TwoLayer::index_matched(m, d, m, b).unwrap();
+                assert_eq!(tl.top().bottom_boundary_terms().eta, 1.0);
+                assert_eq!(tl.bottom().boundary_terms().eta, 1.0);
+                // The air-faced layering (`TwoLayer::new` of two `::new` layers) is +1…+28 %
+                // off here, so this bound fails for it in six of the eight cases.
+                let w = Dipole::new(m, b).unwrap().total_reflectance();
+                let matched = (tl.total_reflectance() - w) / w;
+                assert!(matched.abs() < 0.035, "{b:?} {sa} {ss} {d}: {matched}");
+            }
+        }
+    }
+
+    #[test]
+    fn index_matched_interface_uses_the_relative_index() {
+        let top = Medium::new(0.3, 4.0, 1.4).unwrap();
+        let bottom = Medium::new(0.02, 1.5, 1.3).unwrap();
+        let tl = TwoLayer::index_matched(top, 0.5, bottom, Boundary::PartialCurrent).unwrap();
+        assert!((tl.top().bottom_boundary_terms().eta - 1.4 / 1.3).abs() < 1e-15);
+        assert!((tl.bottom().boundary_terms().eta - 1.3 / 1.4).abs() < 1e-15);
+        assert_eq!(tl.top().boundary_terms().eta, 1.4);
+        // Equal faces: R1' = R1, T1' = T1, so Î is T̂1²R̂2/(1 − R̂1R̂2) as before.
+        let m = skin(Boundary::PartialCurrent);
+        for k in [0.0, 1.0, 10.0] {
+            let (r1, t1, r2) = (
+                m.top().hankel_reflectance(k),
+                m.top().hankel_transmittance(k),
+                m.bottom().hankel(k),
+            );
+            assert_eq!(m.hankel(k), r1 + t1 * t1 * r2 / (1.0 - r1 * r2));
+        }
+        // The indirect profile still integrates to Î(0) with unequal faces.
+        let q = HankelQuadrature::standard();
+        let h = 1.0 / 32.0;
+        let mut sum = 0.0;
+        let mut t: f64 = -5.0;
+        while t <= 4.0 {
+            let u = std::f64::consts::FRAC_PI_2 * t.sinh();
+            let r = 0.5 * u.exp();
+            let w = r * std::f64::consts::FRAC_PI_2 * t.cosh();
+            sum += tl.indirect_profile_with(r, q) * 2.0 * std::f64::consts::PI * r * w;
+            t += h;
+        }
+        let want = tl.indirect_reflectance();
         assert!(((sum * h - want) / want).abs() < 1e-6, "{} {want}", sum * h);
     }
 }

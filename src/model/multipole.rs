@@ -1,17 +1,24 @@
-//! The multipole model of a slab (Donner & Jensen 2005), thickness d, equal boundaries.
+//! The multipole model of a slab (Donner & Jensen 2005), thickness d, with its own boundary on
+//! each face: the top face has the medium's `eta` against what lies above, the bottom face a
+//! `bottom_eta` against what lies below (equal to `eta` for a free slab; 1 for an index-matched
+//! interface to a further tissue layer). Each face has its own extrapolation distance z_b,top,
+//! z_b,bot (and its own exitance weights c_phi, c_flux).
 //!
-//! Images of the source at depth z_s with period P = 2(d + 2z_b), i = −n…n:
-//!   real    z_{r,i} = iP + z_s,          virtual z_{v,i} = iP − z_s − 2z_b
+//! Images of the source at depth z_s with period P = 2(d + z_b,top + z_b,bot), i = −n…n:
+//!   real    z_{r,i} = iP + z_s,          virtual z_{v,i} = iP − z_s − 2z_b,top
 //! R(r) sums the dipole kernels of all of them on the top face; T(r) the same with depths
 //! measured from the bottom face (z → d − z). i = 0 alone is the dipole.
 //!
 //! Hankel space and totals use the exact infinite sum, which is the Dirichlet Green's function of
-//! the extrapolated slab [−z_b, d + z_b]; written with negative exponents only (no sinh/cosh),
-//! with L = d + 2z_b, w_R = d + z_b − z_s, w_T = z_s + z_b, s = √(σtr² + k²):
-//!   Ĵ_R = (α'/2)e^{−s z_s}(1 + e^{−2sz_b})·M(w_R),   φ̂_R = (α'/2D)e^{−s z_s}(1 − e^{−2sz_b})/s·M(w_R)
-//!   Ĵ_T = (α'/2)e^{−s(d−z_s)}(1 + e^{−2sz_b})·M(w_T), φ̂_T likewise,
+//! the extrapolated slab [−z_b,top, d + z_b,bot]; written with negative exponents only (no
+//! sinh/cosh), with L = d + z_b,top + z_b,bot, w_R = d + z_b,bot − z_s, w_T = z_s + z_b,top,
+//! s = √(σtr² + k²):
+//!   Ĵ_R = (α'/2)e^{−s z_s}(1 + e^{−2sz_b,top})·M(w_R),
+//!   φ̂_R = (α'/2D)e^{−s z_s}(1 − e^{−2sz_b,top})/s·M(w_R),
+//!   Ĵ_T = (α'/2)e^{−s(d−z_s)}(1 + e^{−2sz_b,bot})·M(w_T), φ̂_T likewise with z_b,bot,
 //!   M(w) = (1 − e^{−2sw})/(1 − e^{−2sL}).
-//! Every factor is positive, so R̂, T̂ > 0 and totals lie in [0, 1].
+//! Every factor is positive, so R̂, T̂ > 0 and totals lie in [0, 1]; without absorption
+//! R + T = (w_R + w_T)/L = 1 whatever the two faces.
 //!
 //! Number of pairs. The spatial sums are cut at the smallest n for which a rigorous bound on
 //! the remaining terms, for every r, is at most `tolerance`·S with S the dipole peak R_dip(0) of the
@@ -53,6 +60,7 @@ enum Face {
 pub struct Slab {
     medium: Medium,
     terms: BoundaryTerms,
+    terms_bottom: BoundaryTerms,
     thickness: f64,
     tolerance: f64,
     pairs: usize,
@@ -62,6 +70,7 @@ pub struct Slab {
     diffusion: f64,
     z_s: f64,
     z_b: f64,
+    z_b_bottom: f64,
     period: f64,
     scale: f64,
 }
@@ -85,13 +94,48 @@ impl Slab {
         Self::with_terms(medium, thickness_mm, terms, tolerance)
     }
 
+    /// A slab whose bottom face has its own relative index `bottom_eta` = n_slab/n_below
+    /// (same boundary variant as the top): 1.0 for an index-matched interface to a further
+    /// layer. [`Slab::new`] is this with `bottom_eta` = `medium.eta`.
+    pub fn with_bottom_eta(
+        medium: Medium,
+        thickness_mm: f64,
+        boundary: Boundary,
+        bottom_eta: f64,
+        tolerance: f64,
+    ) -> Result<Self, ModelError> {
+        medium.validate()?;
+        let terms = BoundaryTerms::new(boundary, medium.eta)?;
+        let bottom_eta = check_within(
+            "bottom_eta",
+            bottom_eta,
+            super::fresnel::ETA_MIN,
+            super::fresnel::ETA_MAX,
+        )?;
+        let bottom = BoundaryTerms::new(boundary, bottom_eta)?;
+        Self::build(medium, thickness_mm, terms, bottom, tolerance, true)
+    }
+
     pub(crate) fn with_terms(
         medium: Medium,
         thickness_mm: f64,
         terms: BoundaryTerms,
         tolerance: f64,
     ) -> Result<Self, ModelError> {
-        Self::build(medium, thickness_mm, terms, tolerance, true)
+        Self::build(medium, thickness_mm, terms, terms, tolerance, true)
+    }
+
+    /// The same slab seen from below: faces swapped (the source then enters through the old
+    /// bottom face). Closed forms only; for layering light that comes back up into the slab.
+    pub(crate) fn flipped_closed_form(&self) -> Result<Self, ModelError> {
+        Self::build(
+            self.medium,
+            self.thickness,
+            self.terms_bottom,
+            self.terms,
+            0.1,
+            false,
+        )
     }
 
     /// The slab's closed forms only (totals, Hankel): no pair search; spatial sums would use
@@ -101,13 +145,14 @@ impl Slab {
         thickness_mm: f64,
         terms: BoundaryTerms,
     ) -> Result<Self, ModelError> {
-        Self::build(medium, thickness_mm, terms, 0.1, false)
+        Self::build(medium, thickness_mm, terms, terms, 0.1, false)
     }
 
     fn build(
         medium: Medium,
         thickness_mm: f64,
         terms: BoundaryTerms,
+        terms_bottom: BoundaryTerms,
         tolerance: f64,
         count_pairs: bool,
     ) -> Result<Self, ModelError> {
@@ -115,6 +160,7 @@ impl Slab {
         let tolerance = check_within("tolerance", tolerance, 1e-15, 0.1)?;
         let diffusion = medium.diffusion_mm();
         let z_b = 2.0 * terms.a * diffusion;
+        let z_b_bottom = 2.0 * terms_bottom.a * diffusion;
         let l = medium.mean_free_path_mm();
         let z_s = l.min(d);
         let albedo = medium.albedo();
@@ -122,6 +168,7 @@ impl Slab {
         let mut slab = Slab {
             medium,
             terms,
+            terms_bottom,
             thickness: d,
             tolerance,
             pairs: 0,
@@ -131,7 +178,8 @@ impl Slab {
             diffusion,
             z_s,
             z_b,
-            period: 2.0 * (d + 2.0 * z_b),
+            z_b_bottom,
+            period: 2.0 * (d + z_b + z_b_bottom),
             scale: 0.0,
         };
         let zv = z_s + 2.0 * z_b;
@@ -196,12 +244,31 @@ impl Slab {
             let sum = b + integral;
             let flux = self.albedo / (4.0 * PI) * 2.0 * (c1.abs() + c2.abs()) * sum;
             let fluence = self.albedo / (4.0 * PI * self.diffusion) * (c1 * c1 + c2 * c2) * sum;
-            worst = worst.max(self.terms.c_flux * flux + self.terms.c_phi * fluence);
+            let t = self.face_terms(face);
+            worst = worst.max(t.c_flux * flux + t.c_phi * fluence);
         }
         worst
     }
 
+    /// The exitance weights of a face.
+    fn face_terms(&self, face: Face) -> &BoundaryTerms {
+        match face {
+            Face::Top => &self.terms,
+            Face::Bottom => &self.terms_bottom,
+        }
+    }
+
+    /// The extrapolation distance of a face (mm).
+    fn face_z_b(&self, face: Face) -> f64 {
+        match face {
+            Face::Top => self.z_b,
+            Face::Bottom => self.z_b_bottom,
+        }
+    }
+
     /// Offsets (real, virtual) of the image lattice seen from a face, depths positive inwards.
+    /// From the bottom the lattice is the same (z → d − z), so both virtual offsets carry
+    /// z_b,top; the bottom's own z_b,bot enters through the period.
     fn offsets(&self, face: Face) -> (f64, f64) {
         match face {
             Face::Top => (self.z_s, -self.z_s - 2.0 * self.z_b),
@@ -217,9 +284,15 @@ impl Slab {
         &self.medium
     }
 
-    /// The boundary terms in use.
+    /// The boundary terms of the top face.
     pub fn boundary_terms(&self) -> &BoundaryTerms {
         &self.terms
+    }
+
+    /// The boundary terms of the bottom face (equal to the top's unless built with
+    /// [`Slab::with_bottom_eta`]).
+    pub fn bottom_boundary_terms(&self) -> &BoundaryTerms {
+        &self.terms_bottom
     }
 
     /// Thickness d (mm).
@@ -263,9 +336,14 @@ impl Slab {
         self.z_s
     }
 
-    /// Extrapolation distance z_b (mm).
+    /// Extrapolation distance z_b of the top face (mm).
     pub fn z_b_mm(&self) -> f64 {
         self.z_b
+    }
+
+    /// Extrapolation distance z_b of the bottom face (mm).
+    pub fn z_b_bottom_mm(&self) -> f64 {
+        self.z_b_bottom
     }
 
     /// Whether the slab is in the thin regime l > d (see the module docs).
@@ -276,7 +354,7 @@ impl Slab {
     /// Weight of the on-axis delta in T (a source on the bottom face): nonzero only when thin.
     pub fn transmittance_on_axis(&self) -> f64 {
         if self.thickness.is_finite() && self.thickness - self.z_s == 0.0 {
-            0.5 * self.albedo * self.terms.c_flux
+            0.5 * self.albedo * self.terms_bottom.c_flux
         } else {
             0.0
         }
@@ -289,8 +367,9 @@ impl Slab {
         let (c1, c2) = self.offsets(face);
         let s = self.sigma_tr;
         let p = self.period;
-        let use_flux = self.terms.c_flux != 0.0;
-        let use_phi = self.terms.c_phi != 0.0;
+        let terms = self.face_terms(face);
+        let use_flux = terms.c_flux != 0.0;
+        let use_phi = terms.c_phi != 0.0;
         let term = |z1: f64, z2: f64| -> (f64, f64) {
             let j = if use_flux {
                 kernel::flux(z1, r, s) - kernel::flux(z2, r, s)
@@ -319,10 +398,10 @@ impl Slab {
         g += gt;
         let mut out = 0.0;
         if use_flux {
-            out += self.terms.c_flux * self.albedo / (4.0 * PI) * j;
+            out += terms.c_flux * self.albedo / (4.0 * PI) * j;
         }
         if use_phi {
-            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g;
+            out += terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g;
         }
         out
     }
@@ -357,29 +436,31 @@ impl Slab {
                 Face::Bottom => 0.0,
             };
         }
-        let l = self.thickness + 2.0 * self.z_b;
+        let l = self.thickness + self.z_b + self.z_b_bottom;
         let w = match face {
-            Face::Top => self.thickness + self.z_b - self.z_s,
+            Face::Top => self.thickness + self.z_b_bottom - self.z_s,
             Face::Bottom => self.z_s + self.z_b,
         };
         (w * one_minus_exp_over(2.0 * s * w)) / (l * one_minus_exp_over(2.0 * s * l))
     }
 
-    /// The semi-infinite dipole part seen from a face (source depth c, image c + 2z_b) in Hankel
-    /// space, boundary weights applied.
+    /// The semi-infinite dipole part seen from a face (source depth c, image c + 2z_b of that
+    /// face) in Hankel space, that face's boundary weights applied.
     fn hankel_leading(&self, face: Face, s: f64) -> f64 {
         let c = self.offsets(face).0;
         let e = (-c * s).exp();
-        let x = 2.0 * self.z_b * s;
+        let z_b = self.face_z_b(face);
+        let terms = self.face_terms(face);
+        let x = 2.0 * z_b * s;
         let mut out = 0.0;
-        if self.terms.c_flux != 0.0 {
-            out += self.terms.c_flux * 0.5 * self.albedo * e * (1.0 + (-x).exp());
+        if terms.c_flux != 0.0 {
+            out += terms.c_flux * 0.5 * self.albedo * e * (1.0 + (-x).exp());
         }
-        if self.terms.c_phi != 0.0 {
-            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion
+        if terms.c_phi != 0.0 {
+            out += terms.c_phi * 0.5 * self.albedo / self.diffusion
                 * e
                 * 2.0
-                * self.z_b
+                * z_b
                 * one_minus_exp_over(x);
         }
         out
@@ -399,8 +480,8 @@ impl Slab {
             return 0.0;
         }
         let s = self.sigma_tr.hypot(k);
-        let l = self.thickness + 2.0 * self.z_b;
-        let w_r = self.thickness + self.z_b - self.z_s;
+        let l = self.thickness + self.z_b + self.z_b_bottom;
+        let w_r = self.thickness + self.z_b_bottom - self.z_s;
         let w_t = self.z_s + self.z_b;
         // M_R − 1 = −e^{−2s w_R}(1 − e^{−2s w_T})/(1 − e^{−2sL}); M_T − 1 swaps w_R and w_T.
         let (w_exp, w_num) = match face {
@@ -416,7 +497,7 @@ impl Slab {
     /// dipole.
     fn remainder_decay_length(&self, face: Face) -> f64 {
         match face {
-            Face::Top => 2.0 * self.thickness + 2.0 * self.z_b - self.z_s,
+            Face::Top => 2.0 * self.thickness + 2.0 * self.z_b_bottom - self.z_s,
             Face::Bottom => self.thickness + self.z_s + 2.0 * self.z_b,
         }
     }
@@ -486,15 +567,16 @@ impl Slab {
 
     fn leading_line(&self, face: Face, x: f64) -> f64 {
         let c = self.offsets(face).0;
-        let zv = c + 2.0 * self.z_b;
+        let zv = c + 2.0 * self.face_z_b(face);
         let s = self.sigma_tr;
+        let terms = self.face_terms(face);
         let mut out = 0.0;
-        if self.terms.c_flux != 0.0 {
-            out += self.terms.c_flux * self.albedo / (4.0 * PI)
+        if terms.c_flux != 0.0 {
+            out += terms.c_flux * self.albedo / (4.0 * PI)
                 * (kernel::line_flux(c, x, s) + kernel::line_flux(zv, x, s));
         }
-        if self.terms.c_phi != 0.0 {
-            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
+        if terms.c_phi != 0.0 {
+            out += terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
                 * kernel::line_fluence_difference(c, zv, x, s);
         }
         out
@@ -544,15 +626,16 @@ impl Slab {
 
     fn as_dipole_leading_r(&self, face: Face, r: f64) -> f64 {
         let c = self.offsets(face).0;
-        let zv = c + 2.0 * self.z_b;
+        let zv = c + 2.0 * self.face_z_b(face);
         let s = self.sigma_tr;
+        let terms = self.face_terms(face);
         let mut out = 0.0;
-        if self.terms.c_flux != 0.0 {
-            out += self.terms.c_flux * self.albedo / (4.0 * PI)
+        if terms.c_flux != 0.0 {
+            out += terms.c_flux * self.albedo / (4.0 * PI)
                 * (kernel::flux(c, r, s) + kernel::flux(zv, r, s));
         }
-        if self.terms.c_phi != 0.0 {
-            out += self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
+        if terms.c_phi != 0.0 {
+            out += terms.c_phi * self.albedo / (4.0 * PI * self.diffusion)
                 * kernel::fluence_difference(c, zv, r, s);
         }
         out
@@ -581,19 +664,20 @@ impl Slab {
         if self.thickness.is_infinite() && face == Face::Bottom {
             return 0.0;
         }
+        let terms = self.face_terms(face);
         let mut j = 0.0;
         let mut g = 0.0;
         for i in -nn..=nn {
             let a = i as f64 * p;
-            if self.terms.c_flux != 0.0 {
+            if terms.c_flux != 0.0 {
                 j += kernel::line_flux(a + c1, x, s) - kernel::line_flux(a + c2, x, s);
             }
-            if self.terms.c_phi != 0.0 {
+            if terms.c_phi != 0.0 {
                 g += kernel::line_fluence_difference(a + c1, a + c2, x, s);
             }
         }
-        self.terms.c_flux * self.albedo / (4.0 * PI) * j
-            + self.terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g
+        terms.c_flux * self.albedo / (4.0 * PI) * j
+            + terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g
     }
 
     /// Line reflectance from the image sum with `pairs` pairs (slowly convergent: the tail falls
@@ -607,7 +691,7 @@ impl Slab {
         self.line_images(Face::Bottom, x_mm.abs(), pairs)
     }
 
-    /// The semi-infinite dipole of the same medium and boundary.
+    /// The semi-infinite dipole of the same medium and top boundary.
     pub fn as_dipole(&self) -> Dipole {
         Dipole::with_terms(self.medium, self.terms)
     }
@@ -887,5 +971,83 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("`sigma_a_per_mm` = -1"), "{e}");
+    }
+
+    #[test]
+    fn equal_faces_are_the_old_slab() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let m = Medium::new(0.3, 4.0, 1.3).unwrap();
+            let a = Slab::with_bottom_eta(m, 0.5, b, 1.3, 1e-8).unwrap();
+            let c = Slab::with_tolerance(m, 0.5, b, 1e-8).unwrap();
+            assert_eq!(a, c);
+        }
+        let m = Medium::new(0.3, 4.0, 1.3).unwrap();
+        let e = Slab::with_bottom_eta(m, 0.5, Boundary::Classical, 3.0, 1e-6).unwrap_err();
+        assert!(e.to_string().contains("`bottom_eta` = 3"), "{e}");
+    }
+
+    fn unequal(sa: f64, ss: f64, d: f64, bottom_eta: f64, b: Boundary, tol: f64) -> Slab {
+        Slab::with_bottom_eta(Medium::new(sa, ss, 1.4).unwrap(), d, b, bottom_eta, tol).unwrap()
+    }
+
+    #[test]
+    fn unequal_faces_conserve_energy_and_match_their_image_sums() {
+        let q = HankelQuadrature::standard();
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for bottom_eta in [1.0, 0.8, 1.6] {
+                for &(ss, d) in &[(2.0, 0.5), (10.0, 3.0), (0.5, 0.2)] {
+                    let s = unequal(0.0, ss, d, bottom_eta, b, 1e-6);
+                    assert!(s.z_b_bottom_mm() != s.z_b_mm());
+                    let sum = s.total_reflectance() + s.total_transmittance();
+                    assert!(
+                        (sum - 1.0).abs() < 1e-13,
+                        "{b:?} {bottom_eta} {ss} {d}: {sum}"
+                    );
+                    let f = s.flipped_closed_form().unwrap();
+                    let sum = f.total_reflectance() + f.total_transmittance();
+                    assert!(
+                        (sum - 1.0).abs() < 1e-13,
+                        "flipped {b:?} {bottom_eta}: {sum}"
+                    );
+                }
+                let s = unequal(0.3, 3.0, 0.7, bottom_eta, b, 1e-6);
+                for k in [0.0, 0.5, 3.0, 20.0] {
+                    let a = s.hankel_reflectance(k);
+                    let c = s.hankel_reflectance_with_pairs(k, 2000);
+                    assert!(
+                        ((a - c) / a).abs() < 1e-12,
+                        "{b:?} {bottom_eta} k {k}: {a} {c}"
+                    );
+                }
+                for &(sa, ss, d) in &[(0.3, 4.0, 0.5), (0.001, 2.0, 0.5), (0.05, 20.0, 2.0)] {
+                    let s = unequal(sa, ss, d, bottom_eta, b, 1e-13);
+                    for r in [0.01, 0.1, 0.5, 2.0, 10.0] {
+                        let e = (s.reflectance_r(r) - s.reflectance_r_via_transform(r, q)).abs()
+                            / s.scale();
+                        assert!(e < 1e-12, "{b:?} {bottom_eta} {sa} {ss} {d} r {r}: R {e:e}");
+                        let e = (s.transmittance_r(r) - s.transmittance_r_via_transform(r, q))
+                            .abs()
+                            / s.scale();
+                        assert!(e < 1e-12, "{b:?} {bottom_eta} {sa} {ss} {d} r {r}: T {e:e}");
+                    }
+                    for x in [0.0, 0.5, 2.0] {
+                        let t = s.line_transmittance(x);
+                        let i = s.line_transmittance_with_pairs(x, 400);
+                        let floor = 1e-15 * s.line_reflectance(0.0);
+                        assert!((t - i).abs() < 1e-8 * i + floor, "{b:?} line T x {x}");
+                    }
+                }
+                // The certified truncation bound still holds with unequal faces.
+                let s = unequal(0.001, 2.0, 0.5, bottom_eta, b, 1e-6);
+                for r in [0.0, 0.2, 1.0, 5.0] {
+                    let reference = s.transmittance_r_with_pairs(r, 20 * s.pairs() + 200);
+                    let err = (s.transmittance_r(r) - reference).abs();
+                    assert!(err <= s.truncation_bound(), "{b:?} T bound r {r}");
+                    let reference = s.reflectance_r_with_pairs(r, 20 * s.pairs() + 200);
+                    let err = (s.reflectance_r(r) - reference).abs();
+                    assert!(err <= s.truncation_bound(), "{b:?} R bound r {r}");
+                }
+            }
+        }
     }
 }
