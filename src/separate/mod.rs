@@ -1634,21 +1634,20 @@ impl Separator {
             }
         }
         let mut closure_abs = Vec::new();
+        // The fitted levels are already dark-subtracted: the max-min closure with no dark.
         let closure = white.map(|wh| {
             let mut cl = vec![0.0f32; out.direct.len()];
-            for (i, slot) in cl.iter_mut().enumerate() {
-                if masked.get(i / c).copied().unwrap_or(true) {
+            for (p, slots) in cl.chunks_mut(c).enumerate() {
+                if masked.get(p).copied().unwrap_or(true) {
                     continue;
                 }
-                let wv = wh.get(i).map_or(0.0, |&v| f64::from(v));
-                let lp = out.l_plus.get(i).map_or(0.0, |&v| f64::from(v));
-                let lm = out.l_minus.get(i).map_or(0.0, |&v| f64::from(v));
-                if wv > 0.0 {
-                    let e = (lp + lm) / ((1.0 + b) * wv) - 1.0;
-                    if e.is_finite() {
-                        *slot = e as f32;
-                        closure_abs.push(e.abs() as f32);
-                    }
+                let r = p * c..(p + 1) * c;
+                if let (Some(lp), Some(lm), Some(wv)) = (
+                    out.l_plus.get(r.clone()),
+                    out.l_minus.get(r.clone()),
+                    wh.get(r),
+                ) {
+                    closure_run(slots, lp, lm, wv, None, b, &mut closure_abs);
                 }
             }
             cl
