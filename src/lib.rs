@@ -12,6 +12,7 @@
 
 pub mod image;
 pub mod io;
+mod mem;
 pub mod model;
 pub mod pattern;
 pub mod rig;

@@ -381,7 +381,7 @@ impl Separator {
                 v.par_chunks_mut(1 << 18).for_each(|c| c.fill(0.0));
                 v
             }
-            None => vec![0.0; n],
+            None => crate::mem::zeroed_f32(n),
         }
     }
 
@@ -1772,7 +1772,7 @@ fn take_buffer(pool: &mut Vec<Vec<f32>>, n: usize) -> Vec<f32> {
             v.resize(n, 0.0);
             v
         }
-        None => vec![0.0; n],
+        None => crate::mem::zeroed_f32(n),
     }
 }
 
