@@ -6,10 +6,12 @@
 //! - [`separate`]: streaming direct/global separation estimators and QA maps;
 //! - [`sim`]: the simulated scene, projector optics and camera sensor;
 //! - [`model`]: diffusion models (Fresnel, dipole, multipole, Kubelka–Munk layering), inversions;
+//! - [`fit`]: the two-layer fitter (profile, seed procedure, refinement, per-pixel maps);
 //! - [`rig`]: device traits (`Projector`, `Camera`), backends and the capture loop;
 //! - [`session`]: config, capture plan, session store, manifest;
 //! - [`io`]: image readers and writers, atomic files.
 
+pub mod fit;
 pub mod image;
 pub mod io;
 mod mem;

@@ -1,0 +1,12 @@
+//! The two-layer fitter — pure math, f64, no I/O: from separated reflectances and a measured
+//! scattering profile to the parameters of a two-layer skin model (`docs/fit.md`).
+//!
+//! - [`profile`]: the measured profile (line or point geometry, per-sample uncertainty) and its
+//!   CSV form (`profile.csv`, the format `skinrig fit --profile` reads).
+//! - [`error`]: the layer's errors, split by whose fault they are.
+
+pub mod error;
+pub mod profile;
+
+pub use error::FitError;
+pub use profile::{Geometry, Profile, ProfileSample};
