@@ -30,6 +30,9 @@ pub enum BenchCommand {
     Throughput(ThroughputArgs),
     /// Model cost per sample/total, inverse tables, Monte Carlo photons/s per core.
     Models(super::bench_models::BenchModelsArgs),
+    /// Two-layer fit recovery: seed and refined bias/spread and time by far region and sample
+    /// count on noisy forward-model profiles; --mc adds Monte Carlo profiles.
+    Fit(super::bench_fit::BenchFitArgs),
 }
 
 #[derive(Debug, Args)]
@@ -53,6 +56,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Separation(s) => super::bench_sep::run(s),
         BenchCommand::Throughput(t) => throughput(t),
         BenchCommand::Models(m) => super::bench_models::run(m),
+        BenchCommand::Fit(f) => super::bench_fit::run(f),
     }
 }
 

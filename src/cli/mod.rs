@@ -2,8 +2,10 @@
 
 pub mod alloc;
 mod bench;
+mod bench_fit;
 mod bench_models;
 mod bench_sep;
+mod fit;
 mod model;
 mod patterns;
 mod separate;
@@ -37,6 +39,9 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Diffusion models and the Monte Carlo: profiles, totals, inversions, stress, comparison.
     Model(model::ModelArgs),
+    /// Fit a two-layer model to one measured profile (`--profile`): the seed procedure step by
+    /// step, then the joint refinement; prints fit.json, writes fit.json and fit.svg.
+    Fit(fit::FitArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -78,5 +83,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Config(a) => session::config(a),
         Command::Bench(a) => bench::run(a),
         Command::Model(a) => model::run(a),
+        Command::Fit(a) => fit::run(a),
     }
 }

@@ -31,6 +31,33 @@ pub enum FitError {
         value: f64,
         why: &'static str,
     },
+    /// A setting given as text (a command-line value) could not be understood.
+    #[error("setting `{name}` = `{text}`: {why}")]
+    BadSetting {
+        /// The setting's name.
+        name: &'static str,
+        /// The text as given.
+        text: String,
+        /// What is wrong and what is expected.
+        why: String,
+    },
+    /// A region of the profile that a fit stage needs holds too few usable samples.
+    #[error(
+        "the {region} region of the profile has {found} usable samples ({rule}); the fit needs at least {needed}"
+    )]
+    TooFewSamples {
+        /// Which region ("far", "near", "whole").
+        region: &'static str,
+        /// Usable (positive) samples found.
+        found: usize,
+        /// Samples needed.
+        needed: usize,
+        /// The rule that selected the region, in words.
+        rule: String,
+    },
+    /// The Monte Carlo reference (used by the fit bench) rejected its configuration.
+    #[error(transparent)]
+    MonteCarlo(#[from] crate::model::mc::McError),
     /// A diffusion model rejected its input or failed numerically.
     #[error(transparent)]
     Model(#[from] ModelError),

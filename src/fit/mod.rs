@@ -4,9 +4,17 @@
 //! - [`profile`]: the measured profile (line or point geometry, per-sample uncertainty) and its
 //!   CSV form (`profile.csv`, the format `skinrig fit --profile` reads).
 //! - [`error`]: the layer's errors, split by whose fault they are.
+//! - [`lm`], [`seed`], [`refine`], [`report`], [`mod@bench`]: a small Levenberg–Marquardt solver;
+//!   the seed procedure, step by step; the joint two-layer refinement; `fit.json` and `fit.svg`;
+//!   the recovery benchmarks of `skinrig bench fit`.
 
+pub mod bench;
 pub mod error;
+pub mod lm;
 pub mod profile;
+pub mod refine;
+pub mod report;
+pub mod seed;
 
 pub use error::FitError;
 pub use profile::{Geometry, Profile, ProfileSample};

@@ -1,0 +1,131 @@
+//! `skinrig fit --profile FILE …`: the seed procedure and the joint two-layer refinement on one
+//! measured profile; prints fit.json to stdout and writes fit.json and fit.svg into --out.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use skinrig::fit::refine::refine;
+use skinrig::fit::report::{svg, FitReport};
+use skinrig::fit::seed::{seed, FarRegion, SeedSettings, Totals};
+use skinrig::fit::{Geometry, Profile};
+
+use super::model::{emit, BoundaryArg};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GeometryArg {
+    /// A projected line: `x_mm,L[,stderr]`.
+    Line,
+    /// A pencil beam: `r_mm,R_per_mm2[,stderr]`.
+    Point,
+}
+
+impl From<GeometryArg> for Geometry {
+    fn from(g: GeometryArg) -> Self {
+        match g {
+            GeometryArg::Line => Geometry::Line,
+            GeometryArg::Point => Geometry::Point,
+        }
+    }
+}
+
+/// Fit a two-layer model (a slab of --thickness-mm over a semi-infinite layer) to one profile.
+#[derive(Debug, Args)]
+pub struct FitArgs {
+    /// The profile CSV (`x_mm,L[,stderr]` or `r_mm,R_per_mm2[,stderr]`; the header gives the
+    /// geometry).
+    #[arg(long, value_name = "FILE")]
+    pub profile: PathBuf,
+    /// The profile's geometry; must agree with the file's header if given.
+    #[arg(long, value_enum)]
+    pub geometry: Option<GeometryArg>,
+    /// R_direct: the top layer's total reflectance (from the separation).
+    #[arg(long = "direct", value_name = "R1")]
+    pub direct: f64,
+    /// R_indirect: the light that crossed the top layer (from the separation).
+    #[arg(long = "indirect", value_name = "RIND")]
+    pub indirect: f64,
+    /// Relative refractive index of both layers against air (skin ≈ 1.4).
+    #[arg(long, value_name = "N")]
+    pub eta: f64,
+    /// Thickness of the top layer, mm.
+    #[arg(long, default_value_t = 0.5, value_name = "D")]
+    pub thickness_mm: f64,
+    /// The pattern period on the subject, mm (recorded in fit.json).
+    #[arg(long, value_name = "P")]
+    pub period_mm: Option<f64>,
+    /// Boundary model of every dipole and slab.
+    #[arg(long, value_enum, default_value_t = BoundaryArg::Classical)]
+    pub boundary: BoundaryArg,
+    /// Far region of the seed: outer:F (|x| beyond (1 − F)·extent; default outer:0.6667),
+    /// below-peak:F (value ≤ F·peak), decades:F (the lower F of the decades spanned),
+    /// beyond-mm:X.
+    #[arg(long, value_name = "SPEC")]
+    pub far_region: Option<String>,
+    /// Extra passes of seed steps 2–5 towards their fixed point (0: the plain seed).
+    #[arg(long, value_name = "N")]
+    pub fixed_point_iterations: Option<usize>,
+    /// Skip the joint refinement (report the seed only).
+    #[arg(long)]
+    pub no_refine: bool,
+    /// Folder for fit.json and fit.svg (created if needed); without it only stdout is written.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+pub fn run(a: FitArgs) -> Result<()> {
+    let name = a.profile.display().to_string();
+    let text = std::fs::read_to_string(&a.profile)
+        .with_context(|| format!("cannot read profile {name}"))?;
+    let profile =
+        Profile::parse_csv(&text, &name).with_context(|| format!("profile {name}"))?;
+    if let Some(g) = a.geometry {
+        let g = Geometry::from(g);
+        if g != profile.geometry() {
+            bail!(
+                "--geometry {} disagrees with {name}, whose header `{}` makes it a {} profile",
+                g.name(),
+                {
+                    let (p, v) = profile.geometry().columns();
+                    format!("{p},{v}")
+                },
+                profile.geometry().name()
+            );
+        }
+    }
+    let totals = Totals::new(a.direct, a.indirect).context("--direct / --indirect")?;
+    let mut settings = SeedSettings {
+        eta: a.eta,
+        thickness_mm: a.thickness_mm,
+        boundary: a.boundary.into(),
+        period_mm: a.period_mm,
+        ..SeedSettings::default()
+    };
+    if let Some(f) = &a.far_region {
+        settings.far_region = f.parse::<FarRegion>().context("--far-region")?;
+    }
+    if let Some(n) = a.fixed_point_iterations {
+        settings.max_fixed_point_iterations = n;
+    }
+    settings.validate().context("fit settings")?;
+    let sd = seed(&profile, totals, &settings)
+        .with_context(|| format!("seed procedure on {name}"))?;
+    let rf = if a.no_refine {
+        None
+    } else {
+        Some(refine(&profile, totals, &sd, &settings).with_context(|| format!("refinement on {name}"))?)
+    };
+    let report = FitReport::new(&profile, &settings, &sd, rf.as_ref());
+    let plot = svg(&profile, &settings, &sd, rf.as_ref());
+    let mut json = serde_json::to_string_pretty(&report).context("cannot serialise fit.json")?;
+    json.push('\n');
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create output folder {}", dir.display()))?;
+        let jp = dir.join("fit.json");
+        skinrig::io::write_text(&jp, &json).with_context(|| format!("cannot write {}", jp.display()))?;
+        let sp = dir.join("fit.svg");
+        skinrig::io::write_text(&sp, &plot).with_context(|| format!("cannot write {}", sp.display()))?;
+    }
+    emit(&json)
+}

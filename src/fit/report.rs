@@ -1,0 +1,542 @@
+//! What `skinrig fit --profile` writes: the serialisable [`FitReport`] (`fit.json`) and a
+//! hand-written SVG plot of the measured profile against every model stage (`fit.svg`).
+//!
+//! The report's `layer1`/`layer2` are the refined estimate when the refinement converged,
+//! else the seed's (`layers_from` says which); both estimates are in `seed` and `refined`.
+//! Non-finite numbers never appear: a value that does not exist is `null`.
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use super::lm::StopReason;
+use super::profile::{Geometry, Profile};
+use super::refine::{two_layer_model, LayerUncertainty, Refined};
+use super::seed::{
+    slab_value, two_layer_value, FarRegion, LayerEstimate, SeedResult, SeedSettings, StageFit,
+};
+use crate::model::Boundary;
+
+/// One layer's parameters with their uncertainties (one sigma; `null` where unknown).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LayerReport {
+    /// σa (1/mm).
+    pub sigma_a_per_mm: f64,
+    /// Uncertainty of σa (1/mm).
+    pub sigma_a_per_mm_stderr: Option<f64>,
+    /// σ's (1/mm).
+    pub sigma_s_prime_per_mm: f64,
+    /// Uncertainty of σ's (1/mm).
+    pub sigma_s_prime_per_mm_stderr: Option<f64>,
+    /// σ't (1/mm).
+    pub sigma_t_prime_per_mm: f64,
+    /// Uncertainty of σ't (1/mm).
+    pub sigma_t_prime_per_mm_stderr: Option<f64>,
+    /// α'.
+    pub albedo: f64,
+    /// Uncertainty of α'.
+    pub albedo_stderr: Option<f64>,
+    /// The layer's total reflectance (R1 = R_direct, measured; R2, derived).
+    pub reflectance: f64,
+    /// Uncertainty of the reflectance (R2 only).
+    pub reflectance_stderr: Option<f64>,
+    /// The layer's total transmittance (T1; `null` for the semi-infinite layer 2).
+    pub transmittance: Option<f64>,
+    /// Thickness (mm; `null` = semi-infinite).
+    pub thickness_mm: Option<f64>,
+}
+
+impl LayerReport {
+    fn new(e: &LayerEstimate, u: Option<&LayerUncertainty>, is_top: bool) -> Self {
+        Self {
+            sigma_a_per_mm: e.sigma_a_per_mm,
+            sigma_a_per_mm_stderr: u.map(|u| u.sigma_a_per_mm),
+            sigma_s_prime_per_mm: e.sigma_s_prime_per_mm,
+            sigma_s_prime_per_mm_stderr: u.map(|u| u.sigma_s_prime_per_mm),
+            sigma_t_prime_per_mm: e.sigma_t_prime_per_mm,
+            sigma_t_prime_per_mm_stderr: u.map(|u| u.sigma_t_prime_per_mm),
+            albedo: e.albedo,
+            albedo_stderr: u.map(|u| u.albedo),
+            reflectance: e.reflectance,
+            reflectance_stderr: if is_top { None } else { u.map(|u| u.reflectance) },
+            transmittance: e.transmittance,
+            thickness_mm: e.thickness_mm,
+        }
+    }
+}
+
+/// Diagnostics of one fit stage.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StageReport {
+    /// The stage ("far_dipole", "near_slab", "refit_dipole", "refined").
+    pub stage: &'static str,
+    /// Fitted parameter names (with units).
+    pub names: Vec<&'static str>,
+    /// Fitted values.
+    pub params: Vec<f64>,
+    /// Their one-sigma uncertainties.
+    pub params_stderr: Option<Vec<f64>>,
+    /// ½Σ r² at the end.
+    pub cost: Option<f64>,
+    /// Reduced χ².
+    pub reduced_chi2: f64,
+    /// Solver iterations.
+    pub iterations: usize,
+    /// Model evaluations.
+    pub evaluations: usize,
+    /// Why the solver stopped.
+    pub stop: StopReason,
+    /// Whether it converged.
+    pub converged: bool,
+    /// Samples used.
+    pub samples_used: usize,
+    /// Samples skipped as non-positive (log space).
+    pub samples_nonpositive: usize,
+    /// Samples dropped within the source exclusion.
+    pub samples_excluded_near_source: usize,
+    /// The exclusion radius (mm).
+    pub exclusion_mm: f64,
+}
+
+impl StageReport {
+    fn new(stage: &'static str, f: &StageFit) -> Self {
+        let o = &f.outcome;
+        Self {
+            stage,
+            names: o.names.clone(),
+            params: o.params.clone(),
+            params_stderr: o.uncertainties.clone(),
+            cost: o.cost.is_finite().then_some(o.cost),
+            reduced_chi2: o.reduced_chi2,
+            iterations: o.iterations,
+            evaluations: o.evaluations,
+            stop: o.stop,
+            converged: o.stop.converged(),
+            samples_used: f.samples_used,
+            samples_nonpositive: f.samples_nonpositive,
+            samples_excluded_near_source: f.samples_excluded_near_source,
+            exclusion_mm: f.exclusion_mm,
+        }
+    }
+}
+
+/// The seed's part of the report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SeedReport {
+    /// Whether every step succeeded.
+    pub valid: bool,
+    /// What went wrong.
+    pub problems: Vec<String>,
+    /// Layer 1 (`null` if the seed is invalid).
+    pub layer1: Option<LayerReport>,
+    /// Layer 2.
+    pub layer2: Option<LayerReport>,
+    /// Step 3: T1 (light from above), R1' and T1' (from below).
+    pub t1: Option<f64>,
+    /// R1' (from below).
+    pub r1_from_below: Option<f64>,
+    /// T1' (from below).
+    pub t1_from_below: Option<f64>,
+    /// Step 4: R2.
+    pub r2: Option<f64>,
+    /// Step 4: whether R_indirect(1 − R1') ≤ T1T1'.
+    pub r2_valid: Option<bool>,
+    /// Passes of steps 2–5.
+    pub fixed_point_passes: usize,
+    /// Whether they reached the fixed point (`null`: not requested).
+    pub fixed_point_converged: Option<bool>,
+    /// Per-stage diagnostics: far_dipole, near_slab, refit_dipole (of the last pass).
+    pub stages: Vec<StageReport>,
+}
+
+/// The refinement's part of the report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefinedReport {
+    /// Whether it converged with an estimate.
+    pub valid: bool,
+    /// What went wrong.
+    pub problems: Vec<String>,
+    /// Whether the top layer ended in the thin-slab regime.
+    pub thin_top: bool,
+    /// Layer 1.
+    pub layer1: Option<LayerReport>,
+    /// Layer 2.
+    pub layer2: Option<LayerReport>,
+    /// Diagnostics.
+    pub stage: StageReport,
+}
+
+/// `fit.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FitReport {
+    /// "line" or "point".
+    pub geometry: &'static str,
+    /// Relative index of both layers against air.
+    pub eta: f64,
+    /// "classical" or "partial-current".
+    pub boundary: &'static str,
+    /// Top layer thickness (mm).
+    pub thickness_mm: f64,
+    /// The measured R_direct (= R1).
+    pub r_direct: f64,
+    /// The measured R_indirect.
+    pub r_indirect: f64,
+    /// The pattern period on the subject (mm), as given; recorded, not used by the fit.
+    pub period_mm: Option<f64>,
+    /// The far region of the seed.
+    pub far_region: FarRegion,
+    /// Samples in the profile.
+    pub samples: usize,
+    /// Non-positive samples in the profile (never fitted in log space).
+    pub samples_nonpositive: usize,
+    /// Whether the profile carried per-sample stderr (absolute weights) or not (unit weights,
+    /// uncertainties scaled by the reduced χ²).
+    pub has_stderr: bool,
+    /// "refined" or "seed": where `layer1`/`layer2` come from ("none" if neither is valid).
+    pub layers_from: &'static str,
+    /// Layer 1 (top).
+    pub layer1: Option<LayerReport>,
+    /// Layer 2 (bottom, semi-infinite).
+    pub layer2: Option<LayerReport>,
+    /// The seed procedure.
+    pub seed: SeedReport,
+    /// The joint refinement (`null` if not run).
+    pub refined: Option<RefinedReport>,
+}
+
+/// "classical" or "partial-current".
+pub fn boundary_name(b: Boundary) -> &'static str {
+    match b {
+        Boundary::Classical => "classical",
+        Boundary::PartialCurrent => "partial-current",
+    }
+}
+
+/// Serialises a [`Boundary`] by [`boundary_name`] (for `#[serde(serialize_with)]`).
+pub fn serialize_boundary<S: serde::Serializer>(b: &Boundary, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(boundary_name(*b))
+}
+
+/// Serialises a [`Geometry`] by its name (for `#[serde(serialize_with)]`).
+pub fn serialize_geometry<S: serde::Serializer>(g: &Geometry, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(g.name())
+}
+
+impl FitReport {
+    /// Collects the report.
+    pub fn new(
+        profile: &Profile,
+        settings: &SeedSettings,
+        seed: &SeedResult,
+        refined: Option<&Refined>,
+    ) -> Self {
+        let mut stages = vec![StageReport::new("far_dipole", &seed.far_dipole.fit)];
+        if let Some(s) = &seed.slab {
+            stages.push(StageReport::new("near_slab", &s.fit));
+        }
+        if let Some(r) = &seed.refit {
+            stages.push(StageReport::new("refit_dipole", &r.fit));
+        }
+        let seed_l1 = seed.estimate.map(|e| LayerReport::new(&e.top, None, true));
+        let seed_l2 = seed
+            .estimate
+            .map(|e| LayerReport::new(&e.bottom, None, false));
+        let seed_report = SeedReport {
+            valid: seed.valid,
+            problems: seed.problems.clone(),
+            layer1: seed_l1,
+            layer2: seed_l2,
+            t1: seed.slab.as_ref().map(|s| s.transmittance),
+            r1_from_below: seed.slab.as_ref().map(|s| s.reflectance_from_below),
+            t1_from_below: seed.slab.as_ref().map(|s| s.transmittance_from_below),
+            r2: seed.r2.map(|r| r.r2),
+            r2_valid: seed.r2.map(|r| r.valid),
+            fixed_point_passes: seed.fixed_point.passes,
+            fixed_point_converged: seed.fixed_point.converged,
+            stages,
+        };
+        let refined_report = refined.map(|r| {
+            let u = r.uncertainties.as_ref();
+            RefinedReport {
+                valid: r.valid,
+                problems: r.problems.clone(),
+                thin_top: r.thin_top,
+                layer1: r
+                    .estimate
+                    .map(|e| LayerReport::new(&e.top, u.map(|u| &u.0), true)),
+                layer2: r
+                    .estimate
+                    .map(|e| LayerReport::new(&e.bottom, u.map(|u| &u.1), false)),
+                stage: StageReport::new("refined", &r.fit),
+            }
+        });
+        let (layers_from, layer1, layer2) = match &refined_report {
+            Some(r) if r.valid => ("refined", r.layer1, r.layer2),
+            _ if seed.valid => ("seed", seed_l1, seed_l2),
+            _ => ("none", None, None),
+        };
+        Self {
+            geometry: profile.geometry().name(),
+            eta: settings.eta,
+            boundary: boundary_name(settings.boundary),
+            thickness_mm: settings.thickness_mm,
+            r_direct: seed.totals.r_direct,
+            r_indirect: seed.totals.r_indirect,
+            period_mm: settings.period_mm,
+            far_region: settings.far_region,
+            samples: profile.samples().len(),
+            samples_nonpositive: profile.samples().iter().filter(|s| s.value <= 0.0).count(),
+            has_stderr: profile.has_stderr(),
+            layers_from,
+            layer1,
+            layer2,
+            seed: seed_report,
+            refined: refined_report,
+        }
+    }
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// The SVG plot: log-y against position, measured samples with error bars, the far dipole
+/// stage (the final far model), the near slab stage, the seed's sum and the refined model.
+/// A curve that cannot be evaluated is left out; the plot itself always exists.
+pub fn svg(
+    profile: &Profile,
+    settings: &SeedSettings,
+    seed: &SeedResult,
+    refined: Option<&Refined>,
+) -> String {
+    let g = profile.geometry();
+    let b = settings.boundary;
+    let s = profile.samples();
+    let (w, h) = (820.0f64, 560.0f64);
+    let (ml, mr, mt, mb) = (80.0, 200.0, 40.0, 60.0);
+    let x0 = s.first().map_or(0.0, |p| p.pos_mm);
+    let x1 = s.last().map_or(1.0, |p| p.pos_mm);
+    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    let n_curve = 200;
+    let xs: Vec<f64> = (0..=n_curve)
+        .map(|i| x0 + (x1 - x0) * i as f64 / n_curve as f64)
+        .collect();
+    let eval = |f: &dyn Fn(f64) -> Option<f64>| -> Vec<Option<f64>> {
+        xs.iter()
+            .map(|&x| f(x).filter(|v| v.is_finite() && *v > 0.0))
+            .collect()
+    };
+    let far = seed.far_model();
+    let far_curve = eval(&|x| far.value(b, g, x).ok());
+    let slab = seed
+        .slab
+        .as_ref()
+        .and_then(|st| st.slab(settings.eta, b).ok());
+    let slab_curve = slab.as_ref().map(|sl| eval(&|x| Some(slab_value(sl, g, x))));
+    let sum_curve = slab.as_ref().map(|sl| {
+        eval(&|x| {
+            let f = far.value(b, g, x).ok()?;
+            Some(f + slab_value(sl, g, x))
+        })
+    });
+    let refined_model = refined
+        .and_then(|r| r.estimate.as_ref())
+        .and_then(|e| two_layer_model(e, settings).ok());
+    let refined_curve = refined_model
+        .as_ref()
+        .map(|m| eval(&|x| Some(two_layer_value(m, g, x))));
+
+    // The y range: the measured positive values (and their bars), at least one decade.
+    let mut ymax = f64::MIN_POSITIVE;
+    let mut ymin = f64::INFINITY;
+    for p in s {
+        if p.value > 0.0 {
+            ymax = ymax.max(p.value + p.stderr.unwrap_or(0.0));
+            ymin = ymin.min(p.value);
+        }
+    }
+    if !ymin.is_finite() {
+        ymin = ymax * 1e-3;
+    }
+    let mut lmax = ymax.log10().ceil();
+    let mut lmin = ymin.log10().floor();
+    if !(lmax.is_finite() && lmin.is_finite()) {
+        (lmin, lmax) = (-6.0, 0.0);
+    }
+    if lmax - lmin < 1.0 {
+        lmin = lmax - 1.0;
+    }
+    let pw = w - ml - mr;
+    let ph = h - mt - mb;
+    let px = |x: f64| ml + (x - x0) / (x1 - x0) * pw;
+    let py = |y: f64| {
+        let l = y.max(10f64.powf(lmin)).log10();
+        mt + (lmax - l) / (lmax - lmin) * ph
+    };
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(o, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
+    let _ = writeln!(
+        o,
+        r##"<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" fill="none" stroke="#333"/>"##
+    );
+    // Decade grid and labels.
+    let mut l = lmin;
+    while l <= lmax + 1e-9 {
+        let y = py(10f64.powf(l));
+        let _ = writeln!(
+            o,
+            r##"<line x1="{ml}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">1e{}</text>"##,
+            ml + pw,
+            ml - 6.0,
+            y + 4.0,
+            l as i64
+        );
+        l += 1.0;
+    }
+    for i in 0..=5 {
+        let x = x0 + (x1 - x0) * i as f64 / 5.0;
+        let xp = px(x);
+        let _ = writeln!(
+            o,
+            r##"<line x1="{xp:.1}" y1="{:.1}" x2="{xp:.1}" y2="{:.1}" stroke="#333"/><text x="{xp:.1}" y="{:.1}" text-anchor="middle">{x:.2}</text>"##,
+            mt + ph,
+            mt + ph + 5.0,
+            mt + ph + 20.0
+        );
+    }
+    let (pname, vname) = match g {
+        Geometry::Line => ("x (mm)", "L (1/mm)"),
+        Geometry::Point => ("r (mm)", "R (1/mm²)"),
+    };
+    let _ = writeln!(
+        o,
+        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{pname}</text>"#,
+        ml + pw / 2.0,
+        h - 15.0
+    );
+    let _ = writeln!(
+        o,
+        r#"<text x="18" y="{:.1}" text-anchor="middle" transform="rotate(-90 18 {:.1})">{vname}</text>"#,
+        mt + ph / 2.0,
+        mt + ph / 2.0
+    );
+    let title = format!(
+        "skinrig fit: {} profile, η = {}, d = {} mm, {} boundary",
+        g.name(),
+        settings.eta,
+        settings.thickness_mm,
+        boundary_name(b)
+    );
+    let _ = writeln!(
+        o,
+        r#"<text x="{ml}" y="24" font-size="14">{}</text>"#,
+        xml_escape(&title)
+    );
+    // Measured samples with error bars.
+    let _ = writeln!(o, r##"<g stroke="#000" fill="#000">"##);
+    for p in s.iter().filter(|p| p.value > 0.0) {
+        let (x, y) = (px(p.pos_mm), py(p.value));
+        if let Some(e) = p.stderr {
+            let (lo, hi) = (py((p.value - e).max(0.0)), py(p.value + e));
+            let _ = writeln!(
+                o,
+                r#"<line x1="{x:.1}" y1="{lo:.1}" x2="{x:.1}" y2="{hi:.1}" stroke-width="0.8"/>"#
+            );
+        }
+        let _ = writeln!(o, r#"<circle cx="{x:.1}" cy="{y:.1}" r="2"/>"#);
+    }
+    let _ = writeln!(o, "</g>");
+    let mut legend: Vec<(&str, &str, &str)> = vec![("measured", "#000", "")];
+    let path = |o: &mut String, c: &[Option<f64>], color: &str, dash: &str| {
+        let mut d = String::new();
+        let mut pen = false;
+        for (x, v) in xs.iter().zip(c) {
+            match v {
+                Some(v) if 10f64.powf(lmin) <= *v => {
+                    let _ = write!(d, "{}{:.1},{:.1} ", if pen { "L" } else { "M" }, px(*x), py(*v));
+                    pen = true;
+                }
+                _ => pen = false,
+            }
+        }
+        if !d.is_empty() {
+            let _ = writeln!(
+                o,
+                r#"<path d="{d}" fill="none" stroke="{color}" stroke-width="1.6" stroke-dasharray="{dash}" clip-path="url(#plot)"/>"#
+            );
+        }
+    };
+    let _ = writeln!(
+        o,
+        r#"<clipPath id="plot"><rect x="{ml}" y="{mt}" width="{pw}" height="{ph}"/></clipPath>"#
+    );
+    let far_label = if seed.refit.is_some() {
+        "dipole (step 5)"
+    } else {
+        "dipole (step 1)"
+    };
+    path(&mut o, &far_curve, "#1f77b4", "6 3");
+    legend.push((far_label, "#1f77b4", "6 3"));
+    if let Some(c) = &slab_curve {
+        path(&mut o, c, "#2ca02c", "2 3");
+        legend.push(("slab (step 2)", "#2ca02c", "2 3"));
+    }
+    if let Some(c) = &sum_curve {
+        path(&mut o, c, "#ff7f0e", "");
+        legend.push(("seed sum", "#ff7f0e", ""));
+    }
+    if let Some(c) = &refined_curve {
+        path(&mut o, c, "#d62728", "");
+        legend.push(("refined two-layer", "#d62728", ""));
+    }
+    let lx = ml + pw + 15.0;
+    for (i, (name, color, dash)) in legend.iter().enumerate() {
+        let y = mt + 15.0 + 20.0 * i as f64;
+        if i == 0 {
+            let _ = writeln!(
+                o,
+                r#"<circle cx="{:.1}" cy="{y:.1}" r="2.5" fill="{color}"/>"#,
+                lx + 12.0
+            );
+        } else {
+            let _ = writeln!(
+                o,
+                r#"<line x1="{lx:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="{color}" stroke-width="1.6" stroke-dasharray="{dash}"/>"#,
+                lx + 24.0
+            );
+        }
+        let _ = writeln!(
+            o,
+            r#"<text x="{:.1}" y="{:.1}">{}</text>"#,
+            lx + 30.0,
+            y + 4.0,
+            xml_escape(name)
+        );
+    }
+    let status = match refined {
+        Some(r) if r.valid => "refined: converged".to_string(),
+        Some(r) => format!("refined: {:?}", r.fit.outcome.stop),
+        None => "refined: not run".to_string(),
+    };
+    let seed_status = if seed.valid {
+        "seed: valid".to_string()
+    } else {
+        "seed: INVALID".to_string()
+    };
+    for (i, t) in [seed_status, status].iter().enumerate() {
+        let _ = writeln!(
+            o,
+            r#"<text x="{lx:.1}" y="{:.1}">{}</text>"#,
+            mt + 15.0 + 20.0 * (legend.len() + 1 + i) as f64,
+            xml_escape(t)
+        );
+    }
+    o.push_str("</svg>\n");
+    o
+}
