@@ -6,9 +6,7 @@ use std::fmt::Write as _;
 
 use anyhow::{ensure, Context, Result};
 use clap::Args;
-use skinrig::fit::bench::{
-    bench_forward, bench_mc, ErrorStats, ForwardBenchConfig, McBenchConfig,
-};
+use skinrig::fit::bench::{bench_forward, bench_mc, ErrorStats, ForwardBenchConfig, McBenchConfig};
 use skinrig::fit::report::boundary_name;
 use skinrig::fit::seed::FarRegion;
 use skinrig::model::Boundary;

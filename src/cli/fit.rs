@@ -77,8 +77,7 @@ pub fn run(a: FitArgs) -> Result<()> {
     let name = a.profile.display().to_string();
     let text = std::fs::read_to_string(&a.profile)
         .with_context(|| format!("cannot read profile {name}"))?;
-    let profile =
-        Profile::parse_csv(&text, &name).with_context(|| format!("profile {name}"))?;
+    let profile = Profile::parse_csv(&text, &name).with_context(|| format!("profile {name}"))?;
     if let Some(g) = a.geometry {
         let g = Geometry::from(g);
         if g != profile.geometry() {
@@ -108,12 +107,15 @@ pub fn run(a: FitArgs) -> Result<()> {
         settings.max_fixed_point_iterations = n;
     }
     settings.validate().context("fit settings")?;
-    let sd = seed(&profile, totals, &settings)
-        .with_context(|| format!("seed procedure on {name}"))?;
+    let sd =
+        seed(&profile, totals, &settings).with_context(|| format!("seed procedure on {name}"))?;
     let rf = if a.no_refine {
         None
     } else {
-        Some(refine(&profile, totals, &sd, &settings).with_context(|| format!("refinement on {name}"))?)
+        Some(
+            refine(&profile, totals, &sd, &settings)
+                .with_context(|| format!("refinement on {name}"))?,
+        )
     };
     let report = FitReport::new(&profile, &settings, &sd, rf.as_ref());
     let plot = svg(&profile, &settings, &sd, rf.as_ref());
@@ -123,9 +125,11 @@ pub fn run(a: FitArgs) -> Result<()> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create output folder {}", dir.display()))?;
         let jp = dir.join("fit.json");
-        skinrig::io::write_text(&jp, &json).with_context(|| format!("cannot write {}", jp.display()))?;
+        skinrig::io::write_text(&jp, &json)
+            .with_context(|| format!("cannot write {}", jp.display()))?;
         let sp = dir.join("fit.svg");
-        skinrig::io::write_text(&sp, &plot).with_context(|| format!("cannot write {}", sp.display()))?;
+        skinrig::io::write_text(&sp, &plot)
+            .with_context(|| format!("cannot write {}", sp.display()))?;
     }
     emit(&json)
 }

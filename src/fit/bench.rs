@@ -71,7 +71,10 @@ impl Truth {
             r(e.top.sigma_a_per_mm, self.top_sigma_a_per_mm),
             r(e.top.sigma_s_prime_per_mm, self.top_sigma_s_prime_per_mm),
             r(e.bottom.sigma_a_per_mm, self.bottom_sigma_a_per_mm),
-            r(e.bottom.sigma_s_prime_per_mm, self.bottom_sigma_s_prime_per_mm),
+            r(
+                e.bottom.sigma_s_prime_per_mm,
+                self.bottom_sigma_s_prime_per_mm,
+            ),
         ]
     }
 }
@@ -153,10 +156,9 @@ pub fn synthetic_profile(
                 .iter()
                 .zip(&clean)
                 .map(|(&x, &v)| {
-                    let sd = ((n.relative * v).powi(2)
-                        + (n.floor_relative_to_peak * peak).powi(2))
-                    .sqrt()
-                    .max(f64::MIN_POSITIVE);
+                    let sd = ((n.relative * v).powi(2) + (n.floor_relative_to_peak * peak).powi(2))
+                        .sqrt()
+                        .max(f64::MIN_POSITIVE);
                     ProfileSample {
                         pos_mm: x,
                         value: v + sd * rng.sample(),

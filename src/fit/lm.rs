@@ -23,6 +23,9 @@ use serde::Serialize;
 /// Most parameters the solver handles (the normal equations are solved densely).
 pub const MAX_PARAMS: usize = 6;
 
+/// The gradient cosine below which a step shrunk by rejections still counts as converged.
+const LOOSE_GTOL: f64 = 1e-3;
+
 /// The coordinate a parameter is fitted in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -193,7 +196,12 @@ pub struct FitOutcome {
 /// `m`, cleared by the caller's closure or overwritten) and returns false when the model cannot
 /// be evaluated at p. Parameters beyond [`MAX_PARAMS`] or an empty list give
 /// [`StopReason::InvalidStart`].
-pub fn minimize<F>(params: &[ParamSpec], m: usize, settings: &LmSettings, mut residuals: F) -> FitOutcome
+pub fn minimize<F>(
+    params: &[ParamSpec],
+    m: usize,
+    settings: &LmSettings,
+    mut residuals: F,
+) -> FitOutcome
 where
     F: FnMut(&[f64], &mut [f64]) -> bool,
 {
@@ -234,40 +242,48 @@ where
     } else {
         eval(&t, &mut r, &mut evaluations)
     };
-    let finish = |t: &[f64], cost: f64, iterations, evaluations, stop, cov: Option<Vec<Vec<f64>>>| {
-        let p = to_p(t);
-        let at_bound = t
-            .iter()
-            .zip(&bounds)
-            .map(|(&x, &(lo, hi))| x <= lo || x >= hi)
-            .collect();
-        let reduced_chi2 = if m > n && cost.is_finite() {
-            2.0 * cost / (m - n) as f64
-        } else {
-            0.0
+    let finish =
+        |t: &[f64], cost: f64, iterations, evaluations, stop, cov: Option<Vec<Vec<f64>>>| {
+            let p = to_p(t);
+            let at_bound = t
+                .iter()
+                .zip(&bounds)
+                .map(|(&x, &(lo, hi))| x <= lo || x >= hi)
+                .collect();
+            let reduced_chi2 = if m > n && cost.is_finite() {
+                2.0 * cost / (m - n) as f64
+            } else {
+                0.0
+            };
+            let uncertainties = cov.as_ref().map(|c| {
+                (0..c.len())
+                    .map(|i| c[i][i].max(0.0).sqrt())
+                    .collect::<Vec<f64>>()
+            });
+            FitOutcome {
+                names: names.clone(),
+                params: p,
+                uncertainties,
+                covariance: cov,
+                cost,
+                initial_cost,
+                reduced_chi2,
+                iterations,
+                evaluations,
+                stop,
+                at_bound,
+                residuals: m,
+            }
         };
-        let uncertainties = cov.as_ref().map(|c| {
-            (0..c.len())
-                .map(|i| c[i][i].max(0.0).sqrt())
-                .collect::<Vec<f64>>()
-        });
-        FitOutcome {
-            names: names.clone(),
-            params: p,
-            uncertainties,
-            covariance: cov,
-            cost,
-            initial_cost,
-            reduced_chi2,
-            iterations,
-            evaluations,
-            stop,
-            at_bound,
-            residuals: m,
-        }
-    };
     if !initial_cost.is_finite() {
-        return finish(&t, f64::INFINITY, 0, evaluations, StopReason::InvalidStart, None);
+        return finish(
+            &t,
+            f64::INFINITY,
+            0,
+            evaluations,
+            StopReason::InvalidStart,
+            None,
+        );
     }
     let mut cost = initial_cost;
     let mut jac = vec![vec![0.0; m]; n];
@@ -314,6 +330,7 @@ where
         if lambda < 0.0 {
             lambda = settings.initial_damping * max_diag;
         }
+        let mut rejected = 0usize;
         loop {
             let mut mtx = a.clone();
             for (j, row) in mtx.iter_mut().enumerate() {
@@ -334,7 +351,15 @@ where
             let delta: Vec<f64> = t_new.iter().zip(&t).map(|(a, b)| a - b).collect();
             let dnorm = norm(&delta);
             if dnorm <= settings.xtol * (norm(&t) + settings.xtol) {
-                stop = StopReason::Converged(Criterion::Step);
+                // A step that is small only because rejections raised the damping is no sign
+                // of a minimum (an infeasible region next to the point does the same), unless
+                // the gradient is nearly orthogonal to the residual anyway.
+                let nearly_flat = (0..n).all(|j| g[j].abs() <= LOOSE_GTOL * a[j][j].sqrt() * rnorm);
+                stop = if rejected == 0 || nearly_flat {
+                    StopReason::Converged(Criterion::Step)
+                } else {
+                    StopReason::Stalled
+                };
                 break 'outer;
             }
             let c_new = eval(&t_new, &mut r_new, &mut evaluations);
@@ -356,6 +381,7 @@ where
                 }
                 break;
             }
+            rejected += 1;
             lambda *= nu;
             nu *= 2.0;
             if lambda > 1e20 * max_diag {

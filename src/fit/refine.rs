@@ -56,13 +56,16 @@ pub struct LayerUncertainty {
 pub struct Refined {
     /// Where the solver started (σ't1, σ't2), 1/mm.
     pub start_sigma_t_prime_per_mm: (f64, f64),
+    /// Whether the given start could not be evaluated and a grid search chose it instead.
+    pub start_searched: bool,
     /// The estimate at the end; `None` if the model could not be evaluated there.
     pub estimate: Option<TwoLayerEstimate>,
     /// Uncertainties of [`Refined::estimate`] (top, bottom); `None` where the covariance is.
     pub uncertainties: Option<(LayerUncertainty, LayerUncertainty)>,
     /// The fit (`params` = σ't1, σ't2).
     pub fit: StageFit,
-    /// Whether the solver converged and the estimate exists.
+    /// Whether the solver converged, off the σ't box, outside the thin-slab regime, with an
+    /// estimate that can be evaluated.
     pub valid: bool,
     /// Whether l1 = 1/σ't1 > d (the thin-slab regime, where diffusion does not hold).
     pub thin_top: bool,
@@ -117,11 +120,7 @@ pub fn two_layer_model(
     settings: &SeedSettings,
 ) -> Result<TwoLayer, FitError> {
     let top = Medium::from_albedo(e.top.albedo, e.top.sigma_t_prime_per_mm, settings.eta)?;
-    let bottom = Medium::from_albedo(
-        e.bottom.albedo,
-        e.bottom.sigma_t_prime_per_mm,
-        settings.eta,
-    )?;
+    let bottom = Medium::from_albedo(e.bottom.albedo, e.bottom.sigma_t_prime_per_mm, settings.eta)?;
     Ok(TwoLayer::index_matched(
         top,
         settings.thickness_mm,
@@ -199,7 +198,108 @@ pub fn refine_from(
             rule: format!("positive samples beyond {excl:.3} mm of the source"),
         });
     }
-    let mut out = solve(&data.pos, &data.ln_y, &data.sigma, start);
+    // A start where the model cannot be evaluated (R_direct unattainable for the slab, or
+    // R2 > 1: the seed flags the latter) is replaced by the best point of a log grid, first
+    // over σ't1 alone, then over both.
+    let cost = |p: (f64, f64)| -> f64 {
+        let Ok(e) = layers_at(p.0, p.1, totals, settings) else {
+            return f64::INFINITY;
+        };
+        let Ok(model) = two_layer_model(&e, settings) else {
+            return f64::INFINITY;
+        };
+        let mut c = 0.0;
+        for i in 0..data.pos.len() {
+            let v = two_layer_value(&model, g, data.pos[i]);
+            if !(v > 0.0 && v.is_finite()) {
+                return f64::INFINITY;
+            }
+            c += ((v.ln() - data.ln_y[i]) / data.sigma[i]).powi(2);
+        }
+        0.5 * c
+    };
+    // σ't1 values where both totals can be met (R_direct attainable, R2 ≤ 1): this depends on
+    // σ't1 alone, and the window can be narrow (weakly absorbing bottom layers).
+    let n_scan = 97;
+    let valid_t1: Vec<f64> = (0..n_scan)
+        .map(|j| lo * (hi / lo).powf(j as f64 / (n_scan - 1) as f64))
+        .filter(|&a| layers_at(a, 1.0, totals, settings).is_ok())
+        .collect();
+    let n = settings.grid_points.clamp(2, 9);
+    let pick = |v: &[f64]| -> Vec<f64> {
+        if v.len() <= n {
+            return v.to_vec();
+        }
+        (0..n).map(|j| v[j * (v.len() - 1) / (n - 1)]).collect()
+    };
+    let grid2: Vec<f64> = (0..n)
+        .map(|j| lo * (hi / lo).powf(j as f64 / (n - 1) as f64))
+        .collect();
+    // Thin-slab σ't1 (l1 > d) are tried last: diffusion does not hold there, and a second,
+    // spurious minimum can lie in that regime.
+    let thick_t1: Vec<f64> = valid_t1
+        .iter()
+        .copied()
+        .filter(|&a| a * settings.thickness_mm >= 1.0)
+        .collect();
+    let grid_start = |around2: f64, both: bool| -> Option<(f64, f64)> {
+        let mut best = (f64::INFINITY, None);
+        let t1s = if thick_t1.is_empty() {
+            &valid_t1
+        } else {
+            &thick_t1
+        };
+        for &a in &pick(t1s) {
+            let c = cost((a, around2));
+            if c < best.0 {
+                best = (c, Some((a, around2)));
+            }
+            if both {
+                for &b2 in &grid2 {
+                    let c = cost((a, b2));
+                    if c < best.0 {
+                        best = (c, Some((a, b2)));
+                    }
+                }
+            }
+        }
+        best.1
+    };
+    let mut start_searched = false;
+    let mut p0 = (start.0.clamp(lo, hi), start.1.clamp(lo, hi));
+    if !cost(p0).is_finite() {
+        start_searched = true;
+        if let Some(p) = grid_start(p0.1, false).or_else(|| grid_start(p0.1, true)) {
+            p0 = p;
+        }
+    }
+    let mut out = solve(&data.pos, &data.ln_y, &data.sigma, p0);
+    // A solve that stalls or ends on the box is restarted once from the best point of a grid
+    // over both σ't (the valid σ't1 window × a log grid of σ't2); the better end is kept.
+    let mut restarted = false;
+    let d = settings.thickness_mm;
+    // Ranked by: converged off the box, outside the thin-slab regime, lower cost.
+    let rank = |o: &FitOutcome| {
+        (
+            o.stop.converged() && !o.at_bound.iter().any(|&b| b),
+            o.params[0] * d >= 1.0,
+            -o.cost,
+        )
+    };
+    let (ok, thick, _) = rank(&out);
+    if !ok || !thick {
+        if let Some(p) = grid_start(p0.1, true) {
+            restarted = true;
+            let mut again = solve(&data.pos, &data.ln_y, &data.sigma, p);
+            again.evaluations += out.evaluations;
+            let better = rank(&again).partial_cmp(&rank(&out)) == Some(std::cmp::Ordering::Greater);
+            if better {
+                out = again;
+            } else {
+                out.evaluations = again.evaluations;
+            }
+        }
+    }
     for _ in 0..2 {
         let e = k / out.params[0];
         let (d2, n2, x2) = log_data(profile, &all, &observed, e);
@@ -233,7 +333,9 @@ pub fn refine_from(
     let estimate = match layers_at(st1, st2, totals, settings) {
         Ok(e) => Some(e),
         Err(e) => {
-            problems.push(format!("refinement: the end point cannot be evaluated: {e}"));
+            problems.push(format!(
+                "refinement: the end point cannot be evaluated: {e}"
+            ));
             None
         }
     };
@@ -249,9 +351,33 @@ pub fn refine_from(
             settings.thickness_mm
         ));
     }
+    if valid_t1.is_empty() {
+        problems.push(format!(
+            "refinement: no σ't1 in [{lo}, {hi}] /mm reproduces both totals (R_direct attainable and R2 ≤ 1)"
+        ));
+    }
+    if restarted {
+        problems.push(
+            "refinement: the first solve did not converge; restarted from a grid point".into(),
+        );
+    }
+    if let Some(e) = &estimate {
+        if e.bottom.albedo >= 1.0 - 1e-9 {
+            problems.push("refinement: layer 2's albedo reached 1 (R2 at its limit)".into());
+        }
+    }
+    if start_searched {
+        problems.push(format!(
+            "refinement: the model cannot be evaluated at the start {start:?}; started from the grid point {p0:?}"
+        ));
+    }
     Ok(Refined {
-        start_sigma_t_prime_per_mm: start,
-        valid: estimate.is_some() && out.stop.converged(),
+        start_sigma_t_prime_per_mm: p0,
+        start_searched,
+        valid: estimate.is_some()
+            && out.stop.converged()
+            && !out.at_bound.iter().any(|&b| b)
+            && !thin_top,
         estimate,
         uncertainties,
         thin_top,
@@ -306,7 +432,8 @@ fn propagate(
     }
     let var = |i: usize| -> f64 {
         let gi = grad[i];
-        let v = gi[0] * gi[0] * cov[0][0] + 2.0 * gi[0] * gi[1] * cov[0][1] + gi[1] * gi[1] * cov[1][1];
+        let v =
+            gi[0] * gi[0] * cov[0][0] + 2.0 * gi[0] * gi[1] * cov[0][1] + gi[1] * gi[1] * cov[1][1];
         v.max(0.0).sqrt()
     };
     let sd: Vec<f64> = (0..9).map(var).collect();
@@ -386,9 +513,18 @@ mod tests {
                 let (p, totals) = synthetic_profile(&truth, b, g, &pos, None).unwrap();
                 let sd = seed(&p, totals, &settings).unwrap();
                 let rf = refine(&p, totals, &sd, &settings).unwrap();
-                let e = rf.estimate.expect("refined estimate");
+                let Some(e) = rf.estimate else {
+                    panic!(
+                        "{b:?} {g:?} {truth:?}: no refined estimate: {:?} / seed {:?}",
+                        rf.problems, sd.problems
+                    );
+                };
                 let err = errors(&e, &truth);
                 let seed_err = sd.estimate.map(|s| errors(&s, &truth));
+                println!(
+                    "  seed problems: {:?}; far dipole σ't = {:.4}, {:?}",
+                    sd.problems, sd.far_dipole.sigma_t_prime_per_mm, sd.far_dipole.fit.outcome.stop
+                );
                 println!(
                     "{b:?} {g:?} {truth:?}\n  seed bias (σa1, σ's1, σa2, σ's2) {seed_err:?}, passes {}\n  refined {err:?}, {:?}, {} iterations",
                     sd.fixed_point.passes, rf.fit.outcome.stop, rf.fit.outcome.iterations

@@ -58,7 +58,11 @@ impl LayerReport {
             albedo: e.albedo,
             albedo_stderr: u.map(|u| u.albedo),
             reflectance: e.reflectance,
-            reflectance_stderr: if is_top { None } else { u.map(|u| u.reflectance) },
+            reflectance_stderr: if is_top {
+                None
+            } else {
+                u.map(|u| u.reflectance)
+            },
             transmittance: e.transmittance,
             thickness_mm: e.thickness_mm,
         }
@@ -334,7 +338,9 @@ pub fn svg(
         .slab
         .as_ref()
         .and_then(|st| st.slab(settings.eta, b).ok());
-    let slab_curve = slab.as_ref().map(|sl| eval(&|x| Some(slab_value(sl, g, x))));
+    let slab_curve = slab
+        .as_ref()
+        .map(|sl| eval(&|x| Some(slab_value(sl, g, x))));
     let sum_curve = slab.as_ref().map(|sl| {
         eval(&|x| {
             let f = far.value(b, g, x).ok()?;
@@ -459,7 +465,13 @@ pub fn svg(
         for (x, v) in xs.iter().zip(c) {
             match v {
                 Some(v) if 10f64.powf(lmin) <= *v => {
-                    let _ = write!(d, "{}{:.1},{:.1} ", if pen { "L" } else { "M" }, px(*x), py(*v));
+                    let _ = write!(
+                        d,
+                        "{}{:.1},{:.1} ",
+                        if pen { "L" } else { "M" },
+                        px(*x),
+                        py(*v)
+                    );
                     pen = true;
                 }
                 _ => pen = false,

@@ -631,7 +631,11 @@ pub(crate) fn r2_from(r_indirect: f64, top: &TopTotals) -> R2Stage {
     let tt = top.t1 * top.t1_below;
     let margin = tt - r_indirect * (1.0 - top.r1_below);
     let den = tt + top.r1_below * r_indirect;
-    let r2 = if den > 0.0 { r_indirect / den } else { f64::INFINITY };
+    let r2 = if den > 0.0 {
+        r_indirect / den
+    } else {
+        f64::INFINITY
+    };
     R2Stage {
         r2: if r2.is_finite() { r2 } else { f64::MAX },
         valid: margin >= 0.0 && r2.is_finite(),
@@ -805,7 +809,10 @@ pub fn seed(
             region: "near",
             found: near_pos,
             needed: 2,
-            rule: format!("every sample outside the far region {}", settings.far_region),
+            rule: format!(
+                "every sample outside the far region {}",
+                settings.far_region
+            ),
         });
     }
     let mut problems = Vec::new();
@@ -1066,7 +1073,13 @@ mod tests {
             "decades:0.66".parse::<FarRegion>().unwrap(),
             FarRegion::LowerDecades(0.66)
         );
-        for bad in ["outer", "outer:1.5", "near:0.3", "below-peak:x", "beyond-mm:-1"] {
+        for bad in [
+            "outer",
+            "outer:1.5",
+            "near:0.3",
+            "below-peak:x",
+            "beyond-mm:-1",
+        ] {
             let e = bad.parse::<FarRegion>().unwrap_err().to_string();
             assert!(e.contains("far_region") && e.contains(bad), "{e}");
         }

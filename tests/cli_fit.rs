@@ -1,0 +1,123 @@
+//! End-to-end tests of `skinrig fit --profile`: a forward-model profile is fitted and its
+//! parameters come back in fit.json; fit.svg is written; bad input names the file or flag.
+
+use std::process::{Command, Output};
+
+use skinrig::fit::bench::{synthetic_profile, uniform_positions, Truth};
+use skinrig::fit::Geometry;
+use skinrig::model::Boundary;
+
+const BIN: &str = env!("CARGO_BIN_EXE_skinrig");
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env_remove("RUST_LOG")
+        .output()
+        .expect("the skinrig binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn fit_recovers_a_forward_model_profile_and_writes_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = Truth::skin();
+    let pos = uniform_positions(8.0, 48);
+    let (p, totals) =
+        synthetic_profile(&truth, Boundary::Classical, Geometry::Line, &pos, None).unwrap();
+    let csv = dir.path().join("profile.csv");
+    std::fs::write(&csv, p.to_csv()).unwrap();
+    let out_dir = dir.path().join("out");
+    let (d, i) = (totals.r_direct.to_string(), totals.r_indirect.to_string());
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv.to_str().unwrap(),
+        "--direct",
+        &d,
+        "--indirect",
+        &i,
+        "--eta",
+        "1.4",
+        "--period-mm",
+        "2.5",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let printed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let file = std::fs::read_to_string(out_dir.join("fit.json")).unwrap();
+    let written: serde_json::Value = serde_json::from_str(&file).unwrap();
+    assert_eq!(printed, written);
+    assert_eq!(written["layers_from"], "refined");
+    assert_eq!(written["period_mm"], 2.5);
+    let rel = |v: &serde_json::Value, t: f64| (v.as_f64().unwrap() - t).abs() / t;
+    assert!(
+        rel(&written["layer1"]["sigma_a_per_mm"], 0.3) < 0.01,
+        "{file}"
+    );
+    assert!(rel(&written["layer1"]["sigma_s_prime_per_mm"], 4.0) < 0.01);
+    assert!(rel(&written["layer2"]["sigma_a_per_mm"], 0.03) < 0.01);
+    assert!(rel(&written["layer2"]["sigma_s_prime_per_mm"], 1.5) < 0.01);
+    let svg = std::fs::read_to_string(out_dir.join("fit.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("refined two-layer"));
+}
+
+#[test]
+fn bad_input_names_the_file_or_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.csv");
+    let o = run(&[
+        "fit",
+        "--profile",
+        missing.to_str().unwrap(),
+        "--direct",
+        "0.2",
+        "--indirect",
+        "0.1",
+        "--eta",
+        "1.4",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("nope.csv"), "{}", stderr(&o));
+
+    let csv = dir.path().join("p.csv");
+    std::fs::write(&csv, "x_mm,L\n0,1\n1,0.5\n2,0.2\n3,0.1\n4,0.05\n5,0.02\n").unwrap();
+    let base = |extra: &[&str]| {
+        let mut a = vec!["fit", "--profile", csv.to_str().unwrap(), "--eta", "1.4"];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let o = base(&[
+        "--direct",
+        "0.2",
+        "--indirect",
+        "0.1",
+        "--geometry",
+        "point",
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("--geometry point") && e.contains("p.csv"), "{e}");
+    let o = base(&["--direct", "1.2", "--indirect", "0.1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("r_direct"), "{}", stderr(&o));
+    let o = base(&[
+        "--direct",
+        "0.2",
+        "--indirect",
+        "0.1",
+        "--far-region",
+        "outer:2",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("far_region"), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"));
+
+    let o = run(&["fit", "--help"]);
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("--far-region"));
+}
