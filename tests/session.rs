@@ -60,8 +60,9 @@ fn max_abs_diff(a: &Path, b: &Path) -> f32 {
 #[test]
 fn default_session_writes_every_file_and_matches_ground_truth() {
     let (_tmp, r) = default_session();
-    // dark + white + black + 25 checkerboards
-    assert_eq!(r.frames, 28);
+    // dark + white + black + 25 checkerboards, then the profile bracket (4 exposures × black +
+    // line) and the white reference (white, black, dark)
+    assert_eq!(r.frames, 39);
     for f in [
         "direct.exr",
         "global.exr",
@@ -74,6 +75,12 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
         "truth/direct.exr",
         "truth/global.exr",
         "truth/background.exr",
+        "r_direct.exr",
+        "r_indirect.exr",
+        "profile.csv",
+        "profile-R.csv",
+        "profile-G.csv",
+        "profile-B.csv",
     ] {
         assert!(r.dir.join(f).is_file(), "missing {f}");
     }
@@ -109,6 +116,61 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
     assert!(e.global_rel_rmse < 0.025, "global {e:?}");
     assert!(e.direct_rel_bias.abs() < 0.02, "direct bias {e:?}");
     assert!(e.pixels > 50_000);
+}
+
+#[test]
+fn default_session_measures_a_calibrated_line_profile() {
+    let (_tmp, r) = default_session();
+    // profile.csv is what `skinrig fit --profile` reads: it parses, spans the configured
+    // ±8 mm (less what sank into the noise floor) and carries a stderr per sample.
+    let text = std::fs::read_to_string(r.dir.join("profile.csv")).unwrap();
+    let p = skinrig::fit::Profile::parse_csv(&text, "profile.csv").unwrap();
+    assert_eq!(p.geometry(), skinrig::fit::Geometry::Line);
+    assert!(p.has_stderr());
+    let s = p.samples();
+    assert!(s.len() > 100, "{} samples", s.len());
+    assert!(s[0].pos_mm < -4.0 && s[s.len() - 1].pos_mm > 4.0);
+    // Peak at the line, falling off to both sides.
+    let peak = s.iter().max_by(|a, b| a.value.total_cmp(&b.value)).unwrap();
+    assert!(peak.pos_mm.abs() < 0.2, "peak at {} mm", peak.pos_mm);
+    let m = r
+        .measurement
+        .as_ref()
+        .expect("the session returns its measurement");
+    assert_eq!(m.profiles.len(), 3);
+    let rec = r.manifest.measurement.as_ref().unwrap();
+    let prof = rec.profile.as_ref().unwrap();
+    assert_eq!(prof.mm_per_camera_px_source, "simulated geometry");
+    assert!((prof.line_width_mm - 0.2).abs() < 1e-12);
+    assert_eq!(prof.exposures_us.len(), 4);
+    // The HDR bracket reaches well beyond what one exposure could.
+    for c in &prof.channels {
+        let dr = c.dynamic_range_decades.unwrap();
+        assert!(dr > 2.0, "{}: {dr} decades", c.channel);
+        assert!(c.exposures.iter().all(|e| e.samples_used > 0), "{c:?}");
+    }
+    // Calibrated reflectance: the region's mean direct reflectance is the truth's, which the
+    // simulator gives in DN per unit radiance.
+    let truth: serde_json::Value = r.manifest.sim.as_ref().unwrap().truth.clone();
+    let dn: Vec<f64> = serde_json::from_value(truth["dn_per_unit_radiance"].clone()).unwrap();
+    let gt = read_image(&r.dir.join("truth/direct.exr")).unwrap();
+    let region = skinrig::fit::measure::PixelRect::from_array(rec.region_px);
+    let gt_mean = skinrig::fit::measure::region_mean(&gt, &region, None).unwrap();
+    for c in 0..3 {
+        let want = gt_mean[c] / dn[c];
+        let got = m.region_mean_direct[c];
+        assert!(
+            (got / want - 1.0).abs() < 0.03,
+            "channel {c}: {got} vs {want}"
+        );
+        assert!(
+            m.region_mean_indirect[c] > 0.05,
+            "{:?}",
+            m.region_mean_indirect
+        );
+    }
+    let rd = read_image(&r.dir.join("r_direct.exr")).unwrap();
+    assert_eq!(rd.shape(), gt.shape());
 }
 
 #[test]
@@ -184,7 +246,7 @@ fn dropped_and_stale_frames_are_noticed_and_retried() {
     );
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
-    assert_eq!(r.frames, 28);
+    assert_eq!(r.frames, 39);
     assert!(r.dropped_frames > 0, "no drop seen: {r:?}");
     assert!(r.stale_frames > 0, "no stale frame seen: {r:?}");
     assert!(r.retries > 0);
@@ -238,7 +300,7 @@ fn settle_shorter_than_projector_lag_is_caught_and_the_frames_are_kept() {
     assert!(matches!(err, SessionError::Separate(_)), "{msg}");
     assert!(msg.contains("settle latency"), "{msg}");
     let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
-    assert_eq!(journal.len(), 28);
+    assert_eq!(journal.len(), 39);
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     assert!(
         manifest.contains("incomplete: separation failed"),

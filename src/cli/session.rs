@@ -88,8 +88,35 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             e.pixels
         );
     }
+    if let Some(m) = &report.measurement {
+        let fmt = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.3}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        println!(
+            "reflectance region mean R_direct [{}], R_indirect [{}] (white reference)",
+            fmt(&m.region_mean_direct),
+            fmt(&m.region_mean_indirect)
+        );
+        for p in &m.profiles {
+            println!(
+                "profile     channel {}: {} samples, {:.2} decades, ∫L dx = {:.3}",
+                p.channel,
+                p.profile.samples().len(),
+                p.dynamic_range_decades.unwrap_or(0.0),
+                p.total_reflectance
+            );
+        }
+    }
+    let extra = if report.measurement.is_some() {
+        " r_direct.exr r_indirect.exr profile.csv"
+    } else {
+        ""
+    };
     println!(
-        "outputs     direct.exr global.exr qa.exr previews/ frames/ manifest.json in {}",
+        "outputs     direct.exr global.exr qa.exr{extra} previews/ frames/ manifest.json in {}",
         report.dir.display()
     );
     Ok(())

@@ -31,6 +31,57 @@ pub enum FitError {
         value: f64,
         why: &'static str,
     },
+    /// A measurement needs the white reference capture and none was given (caller's input).
+    #[error("{what} needs a white reference capture (the [calibration] step); none was given")]
+    NoWhiteReference { what: &'static str },
+    /// An image that must match another in shape does not (caller's input).
+    #[error("{what}: image is {got:?} (width, height, channels), {reference} is {expected:?}")]
+    ImageShape {
+        what: String,
+        reference: String,
+        expected: (usize, usize, usize),
+        got: (usize, usize, usize),
+    },
+    /// The white reference cannot be divided by: too dark (or zero), saturated or not finite
+    /// (caller's input: capture it again).
+    #[error(
+        "white reference: {count} unusable samples, the first at pixel ({x}, {y}) channel \
+         {channel}: {why}"
+    )]
+    BadReference {
+        count: usize,
+        x: usize,
+        y: usize,
+        channel: usize,
+        why: String,
+    },
+    /// The averaging region is empty or not inside the frame (caller's config).
+    #[error(
+        "profile region x {x0}..{x1}, y {y0}..{y1} (camera px, ends exclusive) in the \
+         {width}x{height} frame: {why}"
+    )]
+    RegionOutsideFrame {
+        x0: usize,
+        y0: usize,
+        x1: usize,
+        y1: usize,
+        width: usize,
+        height: usize,
+        why: &'static str,
+    },
+    /// A profile sample is saturated in every exposure of the bracket (caller's capture).
+    #[error(
+        "line profile, channel {channel}, x = {pos_mm:.3} mm: saturated in every exposure of \
+         the bracket (shortest {shortest_exposure_us} µs); add a shorter exposure"
+    )]
+    SaturatedBracket {
+        channel: usize,
+        pos_mm: f64,
+        shortest_exposure_us: f64,
+    },
+    /// The line could not be located in the region (caller's capture or region).
+    #[error("line profile: {why}")]
+    LineNotFound { why: String },
     /// A diffusion model rejected its input or failed numerically.
     #[error(transparent)]
     Model(#[from] ModelError),

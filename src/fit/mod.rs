@@ -4,8 +4,11 @@
 //! - [`profile`]: the measured profile (line or point geometry, per-sample uncertainty) and its
 //!   CSV form (`profile.csv`, the format `skinrig fit --profile` reads).
 //! - [`error`]: the layer's errors, split by whose fault they are.
+//! - [`measure`]: albedo calibration against a white reference and the line profile measured
+//!   from an exposure bracket of line frames (HDR).
 
 pub mod error;
+pub mod measure;
 pub mod profile;
 
 pub use error::FitError;

@@ -22,6 +22,7 @@ const SHIPPED_NAMES: &[&str] = &[
     "sinusoid-3",
     "sinusoid-8",
     "profile-line",
+    "profile-centre",
     "flat",
 ];
 
@@ -43,6 +44,10 @@ const SHIPPED: &[(&str, &str)] = &[
     (
         "profile-line",
         include_str!("../../patterns/profile-line.toml"),
+    ),
+    (
+        "profile-centre",
+        include_str!("../../patterns/profile-centre.toml"),
     ),
     ("flat", include_str!("../../patterns/flat.toml")),
 ];

@@ -88,6 +88,9 @@ pub struct Rig {
     pub clock: Arc<dyn Clock>,
     /// Ground truth and true parameters when the rig is simulated.
     pub sim: Option<Arc<crate::sim::SimRig>>,
+    /// The simulated world, where the session swaps the subject for the white reference target
+    /// (on a real rig the operator does it).
+    pub sim_world: Option<camera::sim::SimWorld>,
 }
 
 /// Opens the devices a config names. A backend that is not compiled in gives
@@ -101,6 +104,7 @@ pub fn open(settings: &RigSettings, sim: &crate::sim::SimConfig) -> Result<Rig, 
                 camera: Box::new(camera::sim::SimCamera::new(world.clone())),
                 clock: world.clock(),
                 sim: Some(world.rig()),
+                sim_world: Some(world.clone()),
             })
         }
         (ProjectorBackend::Window, _) => Err(DeviceError::Unsupported {

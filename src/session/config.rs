@@ -99,6 +99,78 @@ impl Default for ExportSettings {
     }
 }
 
+/// The `[calibration]` table: the white reference target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationSettings {
+    /// Capture a white diffuse reference target after the subject (the simulated rig swaps it
+    /// in; a real rig asks the operator).
+    pub white_reference: bool,
+    /// The target's diffuse reflectance (Spectralon-like: 0.99).
+    pub reflectance: f64,
+    /// Exposure of the target frames, µs: shorter than the subject's, as the target is about
+    /// twice as bright as skin. Must not saturate.
+    pub exposure_us: f64,
+}
+
+impl Default for CalibrationSettings {
+    fn default() -> Self {
+        Self {
+            white_reference: true,
+            reflectance: 0.99,
+            exposure_us: 2500.0,
+        }
+    }
+}
+
+/// The `[profile]` table: the scattering profile across a projected thin line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProfileConfig {
+    /// Measure the profile (needs `calibration.white_reference`).
+    pub enabled: bool,
+    /// A set with line frames and a black frame (shipped name or path).
+    pub pattern_set: String,
+    /// Which of the set's line frames to use (0 = the first).
+    pub line_index: usize,
+    /// The exposure bracket, µs: each gets a dark, a black and a line frame.
+    pub exposures_us: Vec<f64>,
+    /// Rectangle of camera pixels `[x0, y0, x1, y1]` (ends exclusive) to average over: the line
+    /// runs through it and it reaches `half_width_mm` to both sides.
+    pub region_px: [usize; 4],
+    /// The line's direction in the camera image.
+    pub axis: crate::fit::measure::LineAxis,
+    /// Profile extent to each side of the line, mm.
+    pub half_width_mm: f64,
+    /// Sample spacing, mm (default: one camera pixel).
+    pub bin_mm: Option<f64>,
+    /// Size of a camera pixel on the subject, mm, as the rig's geometric calibration measured
+    /// it; the simulated rig knows its own.
+    pub mm_per_camera_px: Option<f64>,
+    /// An exposure contributes to a sample only above this mean signal, DN.
+    pub noise_floor_dn: f64,
+    /// Channel written as `profile.csv` (all channels go to `profile-<channel>.csv`).
+    pub primary_channel: usize,
+}
+
+impl Default for ProfileConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            pattern_set: "profile-centre".into(),
+            line_index: 0,
+            exposures_us: vec![10_000.0, 40_000.0, 160_000.0, 640_000.0],
+            region_px: [168, 148, 345, 186],
+            axis: crate::fit::measure::LineAxis::Vertical,
+            half_width_mm: 8.0,
+            bin_mm: None,
+            mm_per_camera_px: None,
+            noise_floor_dn: 2.0,
+            primary_channel: 0,
+        }
+    }
+}
+
 /// A whole session config file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -109,6 +181,8 @@ pub struct SessionConfig {
     pub capture: CaptureSettings,
     pub separation: SeparationSettings,
     pub export: ExportSettings,
+    pub calibration: CalibrationSettings,
+    pub profile: ProfileConfig,
     pub sim: SimConfig,
 }
 
@@ -168,6 +242,73 @@ impl SessionConfig {
             ));
         }
         self.capture.validate().map_err(|m| invalid("capture", m))?;
+        let cal = &self.calibration;
+        if !(cal.reflectance.is_finite() && cal.reflectance > 0.0 && cal.reflectance <= 1.0) {
+            return Err(invalid(
+                "calibration.reflectance",
+                format!("must be in (0, 1], got {}", cal.reflectance),
+            ));
+        }
+        if !(cal.exposure_us.is_finite() && cal.exposure_us > 0.0) {
+            return Err(invalid(
+                "calibration.exposure_us",
+                format!("must be > 0 µs, got {}", cal.exposure_us),
+            ));
+        }
+        let pr = &self.profile;
+        if pr.enabled {
+            if !cal.white_reference {
+                return Err(invalid(
+                    "profile.enabled",
+                    "the profile is normalised by the white reference: set \
+                     calibration.white_reference = true or profile.enabled = false"
+                        .into(),
+                ));
+            }
+            if pr.pattern_set.trim().is_empty() {
+                return Err(invalid("profile.pattern_set", "must name a set".into()));
+            }
+            if pr.exposures_us.is_empty() {
+                return Err(invalid(
+                    "profile.exposures_us",
+                    "needs at least one exposure".into(),
+                ));
+            }
+            if let Some(e) = pr
+                .exposures_us
+                .iter()
+                .find(|e| !(e.is_finite() && **e > 0.0))
+            {
+                return Err(invalid(
+                    "profile.exposures_us",
+                    format!("every exposure must be > 0 µs, got {e}"),
+                ));
+            }
+            let [x0, y0, x1, y1] = pr.region_px;
+            if x0 >= x1 || y0 >= y1 {
+                return Err(invalid(
+                    "profile.region_px",
+                    format!("[{x0}, {y0}, {x1}, {y1}] is empty: needs x0 < x1 and y0 < y1"),
+                ));
+            }
+            for (key, v) in [
+                ("profile.half_width_mm", Some(pr.half_width_mm)),
+                ("profile.bin_mm", pr.bin_mm),
+                ("profile.mm_per_camera_px", pr.mm_per_camera_px),
+            ] {
+                if let Some(v) = v {
+                    if !(v.is_finite() && v > 0.0) {
+                        return Err(invalid(key, format!("must be > 0 mm, got {v}")));
+                    }
+                }
+            }
+            if !(pr.noise_floor_dn.is_finite() && pr.noise_floor_dn >= 0.0) {
+                return Err(invalid(
+                    "profile.noise_floor_dn",
+                    format!("must be ≥ 0 DN, got {}", pr.noise_floor_dn),
+                ));
+            }
+        }
         self.separation
             .validate()
             .map_err(|m| invalid("separation", m.to_string()))?;

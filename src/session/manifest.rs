@@ -35,6 +35,16 @@ pub enum RecordedRole {
     Black,
     Line,
     Dark,
+    /// The profile's line frame at one exposure of the bracket (subject in place).
+    ProfileLine,
+    /// The subject under the projector's black frame at one exposure of the bracket.
+    ProfileBlack,
+    /// The white reference target under full white.
+    ReferenceWhite,
+    /// The white reference target under the projector's black frame.
+    ReferenceBlack,
+    /// Camera dark frame at the white reference's exposure.
+    ReferenceDark,
 }
 
 /// One pattern of the set, with its period in projector pixels and on the subject.
@@ -184,6 +194,77 @@ pub struct Manifest {
     pub separation: Option<SeparationRecord>,
     pub sim: Option<SimRecord>,
     pub capture_wall_s: f64,
+    /// Albedo calibration and the line profile (absent in sessions without them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measurement: Option<MeasurementRecord>,
+}
+
+/// The white reference as captured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WhiteReferenceRecord {
+    /// The target's diffuse reflectance ρ_ref.
+    pub reflectance: f64,
+    pub exposure_us: f64,
+    /// Mean white − dark per channel, DN.
+    pub mean_response_dn: Vec<f64>,
+    /// Frames (relative paths): white, black, dark.
+    pub frames: Vec<String>,
+}
+
+/// One channel of the measured line profile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProfileChannelRecord {
+    /// Channel name (`R`, `G`, `B` or `Y`).
+    pub channel: String,
+    pub file: String,
+    pub samples: usize,
+    /// ∫L dx over the samples: the total diffuse reflectance seen within ±half_width_mm.
+    pub total_reflectance: f64,
+    /// Decades between the largest and smallest sample at SNR ≥ 3.
+    pub dynamic_range_decades: Option<f64>,
+    /// Bins cut at the ends, below the noise floor in every exposure.
+    pub dropped_below_floor: usize,
+    pub exposures: Vec<crate::fit::measure::ExposureUse>,
+}
+
+/// How the line profile was measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProfileRecord {
+    /// `line` (the CSV's geometry).
+    pub geometry: String,
+    /// The primary channel's copy, what `skinrig fit --profile` reads by default.
+    pub file: String,
+    pub pattern: String,
+    pub line_width_px: f64,
+    /// Line width on the subject: `line_width_px · pitch_mm_per_px`.
+    pub line_width_mm: f64,
+    pub mm_per_camera_px: f64,
+    /// Where `mm_per_camera_px` came from: `config` or `simulated geometry`.
+    pub mm_per_camera_px_source: String,
+    pub bin_mm: f64,
+    pub half_width_mm: f64,
+    pub region_px: [usize; 4],
+    pub exposures_us: Vec<f64>,
+    pub noise_floor_dn: f64,
+    /// Optical blur the profile still contains (σ, projector px and camera px), where known.
+    pub projector_blur_sigma_px: Option<f64>,
+    pub camera_blur_sigma_px: Option<f64>,
+    pub line_fit: crate::fit::measure::LineFit,
+    pub channels: Vec<ProfileChannelRecord>,
+}
+
+/// Albedo calibration and profile measurement of a session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeasurementRecord {
+    pub white_reference: WhiteReferenceRecord,
+    /// `r_direct.exr`, `r_indirect.exr`: the separated images as reflectance.
+    pub reflectance_files: Vec<String>,
+    /// Mean calibrated direct and indirect reflectance per channel over the profile region
+    /// (background pixels skipped).
+    pub region_px: [usize; 4],
+    pub region_mean_direct: Vec<f64>,
+    pub region_mean_indirect: Vec<f64>,
+    pub profile: Option<ProfileRecord>,
 }
 
 /// Append-only journal: one JSON line per frame, written after the frame's file is in place,

@@ -8,8 +8,10 @@
 pub mod config;
 pub mod export;
 pub mod manifest;
+pub mod measure;
 pub mod run;
 
 pub use config::{ConfigError, SessionConfig};
 pub use manifest::{FrameEntry, Manifest, RecordedRole};
+pub use measure::Measurement;
 pub use run::{reseparate, run_session, SessionError, SessionReport};

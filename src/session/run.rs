@@ -44,6 +44,12 @@ pub enum SessionError {
     FolderInUse(PathBuf),
     #[error("session {dir}: {message}")]
     Manifest { dir: PathBuf, message: String },
+    /// A plan step needs a person at the rig, and this build cannot prompt for it.
+    #[error("this step needs the operator: {message} (interactive prompts for hardware rigs are not implemented in this build)")]
+    Operator { message: String },
+    /// Albedo calibration or profile measurement failed on the captured frames.
+    #[error("measurement: {0}")]
+    Fit(#[from] crate::fit::FitError),
 }
 
 /// What a finished session reports.
@@ -59,6 +65,9 @@ pub struct SessionReport {
     pub black_level: f64,
     pub truth_error: Option<TruthError>,
     pub manifest: Manifest,
+    /// The albedo calibration and line profile, for the fit step (absent when the config
+    /// turns them off).
+    pub measurement: Option<super::measure::Measurement>,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
@@ -116,7 +125,13 @@ pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
         }
         RecordedRole::White => Some(FrameRole::White),
         RecordedRole::Black => Some(FrameRole::Black),
-        RecordedRole::Line | RecordedRole::Dark => None,
+        RecordedRole::Line
+        | RecordedRole::Dark
+        | RecordedRole::ProfileLine
+        | RecordedRole::ProfileBlack
+        | RecordedRole::ReferenceWhite
+        | RecordedRole::ReferenceBlack
+        | RecordedRole::ReferenceDark => None,
     }
 }
 
@@ -194,7 +209,8 @@ pub fn run_session(
         None => cfg.session.pitch_mm_per_px,
     };
 
-    let rasters: Vec<PatternRaster> = set
+    let profile_line = super::measure::resolve_line(cfg)?;
+    let mut rasters: Vec<PatternRaster> = set
         .patterns
         .iter()
         .map(|p| PatternRaster {
@@ -204,6 +220,11 @@ pub fn run_session(
             data: p.render_u8(pinfo.width, pinfo.height, &set.gamma),
         })
         .collect();
+    // The measurement stage's line, white and black go after the set's patterns.
+    let extras_base = rasters.len();
+    let extras = super::measure::extra_rasters(profile_line.as_ref(), pinfo.width, pinfo.height);
+    let extra_names: Vec<String> = extras.iter().map(|r| r.name.clone()).collect();
+    rasters.extend(extras);
     rig.projector.upload(&rasters)?;
     let accepted = rig.camera.configure(&cfg.camera)?;
     info!(exposure_us = accepted.exposure_us, "camera configured");
@@ -251,6 +272,7 @@ pub fn run_session(
         separation: None,
         sim: None,
         capture_wall_s: 0.0,
+        measurement: None,
     };
 
     // The separator's noise model: the config's, else what the simulated camera knows.
@@ -270,7 +292,17 @@ pub fn run_session(
     let mut separator = Separator::new(cinfo.width, cinfo.height, cinfo.channels, separation)?;
 
     let plan = capture_plan(&set, cfg.session.capture_order, cfg.session.shuffle_seed);
-    progress.set_length(plan.len() as u64 + u64::from(cfg.session.dark_frame));
+    let measurement_steps = super::measure::measurement_plan(cfg)
+        .iter()
+        .filter(|s| {
+            matches!(
+                s,
+                super::measure::MeasurementStep::Capture { .. }
+                    | super::measure::MeasurementStep::Dark
+            )
+        })
+        .count() as u64;
+    progress.set_length(plan.len() as u64 + u64::from(cfg.session.dark_frame) + measurement_steps);
 
     let mut order = 0usize;
     let capture_result = (|| -> Result<(), SessionError> {
@@ -329,12 +361,30 @@ pub fn run_session(
         }
         Ok(())
     })();
+    // The profile bracket and the white reference, after the subject's separation patterns.
+    let capture_result = capture_result.and_then(|()| {
+        super::measure::capture_measurement(
+            cfg,
+            &mut rig,
+            extras_base,
+            &extra_names,
+            dir,
+            &journal,
+            &mut manifest.frames,
+            &mut order,
+            progress,
+            &store_frame,
+        )
+    });
     manifest.capture_wall_s = started.elapsed().as_secs_f64();
-    if let Err(e) = capture_result {
-        manifest.status = format!("incomplete: {e}");
-        write_manifest(dir, &manifest)?;
-        return Err(e);
-    }
+    let measurement_frames = match capture_result {
+        Ok(f) => f,
+        Err(e) => {
+            manifest.status = format!("incomplete: {e}");
+            write_manifest(dir, &manifest)?;
+            return Err(e);
+        }
+    };
 
     progress.set_message("separating");
     let sep = match separator.finish() {
@@ -347,6 +397,41 @@ pub fn run_session(
     };
     let files = write_separation(dir, &sep, cfg.export.exr_compression, cfg.export.previews)?;
     manifest.separation = Some(separation_record(dir, &sep, files)?);
+
+    let mut measurement = None;
+    if cfg.calibration.white_reference {
+        progress.set_message("measuring the profile");
+        let geo = super::measure::ProfileGeometry {
+            pitch_mm_per_px,
+            sim_mm_per_camera_px: rig
+                .sim
+                .as_ref()
+                .map(|s| s.ground_truth().params.pitch_mm_per_camera_px),
+            projector_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().projector.blur_sigma_px),
+            camera_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().camera.blur_sigma_px),
+            full_scale_dn: ((1u64 << cinfo.bit_depth.min(32)) - 1) as f64,
+        };
+        match super::measure::process_measurement(
+            cfg,
+            dir,
+            measurement_frames,
+            profile_line.as_ref(),
+            &sep,
+            accepted.exposure_us,
+            &geo,
+            cfg.export.exr_compression,
+        ) {
+            Ok((record, m)) => {
+                manifest.measurement = Some(record);
+                measurement = Some(m);
+            }
+            Err(e) => {
+                manifest.status = format!("incomplete: measurement failed: {e}");
+                write_manifest(dir, &manifest)?;
+                return Err(e);
+            }
+        }
+    }
 
     let mut truth_error = None;
     if let Some(sim) = &rig.sim {
@@ -412,6 +497,7 @@ pub fn run_session(
         black_level: sep.black_level,
         truth_error,
         manifest,
+        measurement,
     })
 }
 

@@ -18,6 +18,7 @@ pub mod rng;
 pub mod scene;
 pub mod sensor;
 pub mod settings;
+pub mod skin;
 pub mod transport;
 
 use rayon::prelude::*;
@@ -30,12 +31,14 @@ pub use settings::{
     FaultSettings, GaussianTerm, GeometrySettings, SceneChannel, SceneSettings, SimCameraSettings,
     SimProjectorSettings, SkinParams, TransportKernel,
 };
+pub use skin::{SkinBoundary, TwoLayerChannel, TwoLayerSkin, TwoLayerTruth};
 
 use optics::{blur_plane, gaussian_kernel_1d, Edge, Homography, Warp, PAD};
 use rng::{Rng, Stream};
 use scene::SceneMaps;
 use sensor::Sensor;
-use transport::Transport;
+use skin::ChannelSkin;
+use transport::{SampledKernel, Transport};
 
 /// Errors of the simulator.
 #[derive(Debug, Error)]
@@ -157,6 +160,10 @@ pub struct SimTruth {
     pub full_scale_dn: f64,
     /// Padded FFT grid used for the transport.
     pub fft_size: (usize, usize),
+    /// Two-layer mode: the true layer parameters per channel (R, G, B), the totals the scene was
+    /// scaled to and the sampled kernels' extent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub two_layer: Option<Vec<TwoLayerTruth>>,
 }
 
 impl SimTruth {
@@ -167,8 +174,51 @@ impl SimTruth {
 
     /// Fraction of channel `channel`'s global transport a pattern of spatial frequency
     /// `freq_per_mm` (cycles/mm on the subject) leaks into "direct": K̂(f).
+    ///
+    /// In two-layer mode this is the continuous indirect kernel's Î(2πf)/Î(0) (the model is
+    /// rebuilt from the recorded settings; NaN if that fails, which it cannot for a rig that was
+    /// built from this configuration).
     pub fn kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
-        self.config.scene.kernel.mtf(channel, freq_per_mm)
+        match &self.config.scene.two_layer {
+            Some(t) => match t.model(channel) {
+                Ok(m) => {
+                    let i0 = m.indirect_reflectance();
+                    m.indirect_hankel(2.0 * std::f64::consts::PI * freq_per_mm) / i0
+                }
+                Err(_) => f64::NAN,
+            },
+            None => self.config.scene.kernel.mtf(channel, freq_per_mm),
+        }
+    }
+}
+
+/// What stands in front of the rig.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum Subject {
+    /// The simulated face.
+    Scene,
+    /// A white diffuse reference target filling the view: purely local reflectance
+    /// `reflectance` (no subsurface transport), like a Spectralon tile.
+    WhiteTarget { reflectance: f64 },
+}
+
+impl Subject {
+    fn validate(&self) -> Result<(), SimError> {
+        match *self {
+            Subject::Scene => Ok(()),
+            Subject::WhiteTarget { reflectance } => {
+                if reflectance.is_finite() && reflectance > 0.0 && reflectance <= 1.0 {
+                    Ok(())
+                } else {
+                    Err(SimError::Setting {
+                        key: "white_target.reflectance".into(),
+                        value: reflectance.to_string(),
+                        reason: "must be in (0, 1]".into(),
+                    })
+                }
+            }
+        }
     }
 }
 
@@ -204,6 +254,8 @@ pub struct SimRig {
     dn_scale: Vec<f64>,
     sensor: Sensor,
     truth: GroundTruth,
+    /// Two-layer mode: each channel's model and sampled kernel.
+    skin: Option<[ChannelSkin; 3]>,
 }
 
 /// Which light paths to render (ground truth needs them apart).
@@ -229,26 +281,68 @@ impl SimRig {
             *e = (p.black_level + (1.0 - p.black_level) * g) as f32;
         }
         let pitch = cfg.scene.pitch_mm_per_px;
-        let kernels_px: Vec<Vec<(f64, f64)>> = SceneChannel::ALL
-            .iter()
-            .map(|&chn| {
-                cfg.scene
-                    .kernel
-                    .channel(chn)
-                    .iter()
-                    .map(|t| (t.weight, t.sigma_mm / pitch))
-                    .collect()
-            })
-            .collect();
-        let transport =
-            Transport::new(pw, ph, &kernels_px).map_err(|(nx, ny)| SimError::Setting {
-                key: "scene.kernel".into(),
-                value: format!("widest sigma at pitch {pitch} mm/px"),
-                reason: format!(
-                    "needs a {nx}x{ny} FFT grid (limit {}); use a coarser pitch or narrower kernel",
-                    transport::MAX_FFT_AXIS
-                ),
-            })?;
+        let skin = match &cfg.scene.two_layer {
+            Some(t) => Some(skin::build(t, &cfg.scene, pitch)?),
+            None => None,
+        };
+        let too_wide = |(nx, ny): (usize, usize)| SimError::Setting {
+            key: if skin.is_some() {
+                "scene.two_layer.max_radius_mm".into()
+            } else {
+                "scene.kernel".into()
+            },
+            value: format!("widest kernel at pitch {pitch} mm/px"),
+            reason: format!(
+                "needs a {nx}x{ny} FFT grid (limit {}); use a coarser pitch or narrower kernel",
+                transport::MAX_FFT_AXIS
+            ),
+        };
+        // Check the grid before sampling: a too-wide kernel would also be huge to sample.
+        let radius_px = match &skin {
+            Some(chans) => chans.iter().map(|c| c.radius_px).max().unwrap_or(1),
+            None => SceneChannel::ALL
+                .iter()
+                .map(|&chn| {
+                    let terms: Vec<(f64, f64)> = cfg
+                        .scene
+                        .kernel
+                        .channel(chn)
+                        .iter()
+                        .map(|t| (t.weight, t.sigma_mm / pitch))
+                        .collect();
+                    transport::kernel_radius_px(&terms)
+                })
+                .max()
+                .unwrap_or(1),
+        };
+        transport::padded_size_for(pw, ph, radius_px).map_err(too_wide)?;
+        let kernels: Vec<SampledKernel> = match &skin {
+            Some(chans) => chans
+                .iter()
+                .map(|c| SampledKernel {
+                    radius_px: c.radius_px,
+                    taps: c.taps.clone(),
+                })
+                .collect(),
+            None => SceneChannel::ALL
+                .iter()
+                .map(|&chn| {
+                    let terms: Vec<(f64, f64)> = cfg
+                        .scene
+                        .kernel
+                        .channel(chn)
+                        .iter()
+                        .map(|t| (t.weight, t.sigma_mm / pitch))
+                        .collect();
+                    let r = transport::kernel_radius_px(&terms);
+                    SampledKernel {
+                        radius_px: r,
+                        taps: transport::sampled_kernel(&terms, r),
+                    }
+                })
+                .collect(),
+        };
+        let transport = Transport::from_sampled(pw, ph, &kernels).map_err(too_wide)?;
         let cfp = Homography::new(cfg.geometry.camera_from_projector);
         let pfc = cfp.inverse().ok_or_else(|| SimError::Setting {
             key: "geometry.camera_from_projector".into(),
@@ -262,7 +356,10 @@ impl SimRig {
         } else {
             vec![base]
         };
-        let scene = SceneMaps::new(&cfg.scene, pw, ph, cfg.seed);
+        let scene = match &skin {
+            Some(chans) => SceneMaps::new(&skin::scaled_scene(&cfg.scene, chans), pw, ph, cfg.seed),
+            None => SceneMaps::new(&cfg.scene, pw, ph, cfg.seed),
+        };
         let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
         let cam_area_per_proj = pfc
             .apply(cx, cy)
@@ -277,6 +374,9 @@ impl SimRig {
             dn_per_unit_radiance: dn_scale.clone(),
             full_scale_dn: c.full_scale_dn(),
             fft_size: transport.padded_size(),
+            two_layer: skin
+                .as_ref()
+                .map(|c| c.iter().map(|c| c.truth.clone()).collect()),
         };
         let placeholder = GroundTruth {
             direct: Image::zeros(cw, ch, cc)?,
@@ -300,6 +400,7 @@ impl SimRig {
             dn_scale,
             sensor: Sensor::new(c),
             truth: placeholder,
+            skin,
         };
         rig.truth = rig.compute_ground_truth()?;
         tracing::debug!(
@@ -331,8 +432,30 @@ impl SimRig {
     }
 
     /// K̂(f) of a scene channel's transport kernel at `freq_per_mm` cycles per mm on the subject.
+    /// In two-layer mode, of the continuous normalised indirect kernel.
     pub fn kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
-        self.cfg.scene.kernel.mtf(channel, freq_per_mm)
+        match &self.skin {
+            Some(chans) => chans[channel.index()].mtf(freq_per_mm),
+            None => self.cfg.scene.kernel.mtf(channel, freq_per_mm),
+        }
+    }
+
+    /// Two-layer mode: the sampled kernel's line profile `Σ_y K(x, y)/pitch` (1/mm, unit
+    /// area) at offsets `x = (i − r)·pitch`, `i = 0..2r+1`, and `r`; else `None`. This is the
+    /// simulator's exact transport across a line, truncation included.
+    pub fn two_layer_line_kernel(&self, channel: SceneChannel) -> Option<(Vec<f64>, usize)> {
+        let c = &self.skin.as_ref()?[channel.index()];
+        let side = 2 * c.radius_px + 1;
+        let pitch = self.cfg.scene.pitch_mm_per_px;
+        let line = (0..side)
+            .map(|i| (0..side).map(|j| c.taps[j * side + i]).sum::<f64>() / pitch)
+            .collect();
+        Some((line, c.radius_px))
+    }
+
+    /// Two-layer mode: the model of a scene channel (for true profiles), else `None`.
+    pub fn two_layer_model(&self, channel: SceneChannel) -> Option<&crate::model::TwoLayer> {
+        self.skin.as_ref().map(|c| &c[channel.index()].model)
     }
 
     /// Mean noise-free white level (direct + global) over the face, DN above offset, averaged over
@@ -363,8 +486,14 @@ impl SimRig {
     /// Noise-free camera image of `drive` at the configured exposure, DN above the black offset
     /// (not quantised, no nonlinearity, no saturation).
     pub fn render_radiance(&self, drive: &[u8]) -> Result<Image, SimError> {
+        self.render_radiance_of(Subject::Scene, drive)
+    }
+
+    /// [`SimRig::render_radiance`] of another subject (the white reference target).
+    pub fn render_radiance_of(&self, subject: Subject, drive: &[u8]) -> Result<Image, SimError> {
+        subject.validate()?;
         let emission = self.emission(drive, "render")?;
-        self.render_emission(&emission, Paths::Both)
+        self.render_subject(subject, &emission, Paths::Both)
     }
 
     /// A camera frame of `drive`: noise from stream `(seed, capture_index)`, black offset,
@@ -376,9 +505,22 @@ impl SimRig {
         exposure_us: f64,
         capture_index: u64,
     ) -> Result<Image, SimError> {
+        self.capture_of(Subject::Scene, drive, exposure_us, capture_index)
+    }
+
+    /// [`SimRig::capture`] with `subject` in front of the rig (the white reference target
+    /// replaces the face; camera, projector and noise stay the same).
+    pub fn capture_of(
+        &self,
+        subject: Subject,
+        drive: &[u8],
+        exposure_us: f64,
+        capture_index: u64,
+    ) -> Result<Image, SimError> {
+        subject.validate()?;
         self.check_exposure(exposure_us, capture_index)?;
         let emission = self.emission(drive, &format!("capture {capture_index}"))?;
-        let mut img = self.render_emission(&emission, Paths::Both)?;
+        let mut img = self.render_subject(subject, &emission, Paths::Both)?;
         let ratio = (exposure_us / self.cfg.camera.exposure_us) as f32;
         if ratio != 1.0 {
             img.data_mut().par_iter_mut().for_each(|v| *v *= ratio);
@@ -544,6 +686,43 @@ impl SimRig {
     fn render_emission(&self, emission: &[f32], paths: Paths) -> Result<Image, SimError> {
         let planes = self.subject_radiance(emission, paths);
         self.camera_image(&planes)
+    }
+
+    fn render_subject(
+        &self,
+        subject: Subject,
+        emission: &[f32],
+        paths: Paths,
+    ) -> Result<Image, SimError> {
+        match subject {
+            Subject::Scene => self.render_emission(emission, paths),
+            Subject::WhiteTarget { reflectance } => {
+                let planes = self.target_radiance(emission, reflectance as f32);
+                self.camera_image(&planes)
+            }
+        }
+    }
+
+    /// A purely local diffuser: `ρ·gain_c·E`, one padded plane per scene channel.
+    fn target_radiance(&self, emission: &[f32], reflectance: f32) -> Vec<Vec<f32>> {
+        let (pw, ph) = (self.pw, self.ph);
+        let ppw = pw + 2 * PAD;
+        (0..3)
+            .map(|c| {
+                let g = self.cfg.projector.colour_gain_rgb[c] as f32 * reflectance;
+                let mut plane = vec![0f32; self.warp.padded_len()];
+                plane[PAD * ppw..(PAD + ph) * ppw]
+                    .par_chunks_mut(ppw)
+                    .enumerate()
+                    .for_each(|(y, row)| {
+                        let e = &emission[y * pw..(y + 1) * pw];
+                        for (d, &e) in row[PAD..PAD + pw].iter_mut().zip(e) {
+                            *d = g * e;
+                        }
+                    });
+                plane
+            })
+            .collect()
     }
 
     fn compute_ground_truth(&self) -> Result<GroundTruth, SimError> {

@@ -224,8 +224,12 @@ pub struct SceneSettings {
     pub lips: SkinParams,
     pub eyebrows: SkinParams,
     pub mole: SkinParams,
-    /// Long-range transport kernel.
+    /// Long-range transport kernel (replaced per channel in two-layer mode).
     pub kernel: TransportKernel,
+    /// Physically based two-layer skin, opt-in: when present, each channel's kernel, the plain
+    /// skin's direct reflectance and global albedo come from it (see [`super::skin`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub two_layer: Option<super::skin::TwoLayerSkin>,
 }
 
 impl Default for SceneSettings {
@@ -241,6 +245,7 @@ impl Default for SceneSettings {
             eyebrows: SkinParams::new([0.05, 0.035, 0.03], [0.06, 0.04, 0.03]),
             mole: SkinParams::new([0.07, 0.045, 0.035], [0.14, 0.07, 0.05]),
             kernel: TransportKernel::default(),
+            two_layer: None,
         }
     }
 }
@@ -275,6 +280,9 @@ impl SceneSettings {
                     "the background must be dark (direct + global ≤ 0.02) to end up in the mask",
                 ));
             }
+        }
+        if let Some(t) = &self.two_layer {
+            t.validate()?;
         }
         self.kernel.validate()
     }

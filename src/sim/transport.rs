@@ -69,6 +69,27 @@ pub fn sampled_kernel(terms_px: &[(f64, f64)], r: usize) -> Vec<f64> {
     k
 }
 
+/// The padded FFT size for `w`×`h` images and a kernel radius of `r` px, or that size as the
+/// error when an axis exceeds [`MAX_FFT_AXIS`]. Check this before sampling a kernel: a radius
+/// that is too large would also make the sampled kernel itself huge.
+pub fn padded_size_for(w: usize, h: usize, r: usize) -> Result<(usize, usize), (usize, usize)> {
+    let nx = smooth_size_at_least(w + r);
+    let ny = smooth_size_at_least(h + r);
+    if nx > MAX_FFT_AXIS || ny > MAX_FFT_AXIS {
+        return Err((nx, ny));
+    }
+    Ok((nx, ny))
+}
+
+/// A kernel sampled on the pixel grid: `(2·radius_px + 1)²` taps, row-major, centred.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampledKernel {
+    /// Half-size in pixels.
+    pub radius_px: usize,
+    /// The taps (they should sum to 1 for a normalised transport).
+    pub taps: Vec<f64>,
+}
+
 /// Per-frame complex buffers.
 struct Workspace {
     /// `ny` rows of `nx` (image rows, then their row spectra).
@@ -112,11 +133,34 @@ impl Transport {
             .map(|k| kernel_radius_px(k))
             .max()
             .unwrap_or(1);
-        let nx = smooth_size_at_least(w + r);
-        let ny = smooth_size_at_least(h + r);
-        if nx > MAX_FFT_AXIS || ny > MAX_FFT_AXIS {
-            return Err((nx, ny));
-        }
+        padded_size_for(w, h, r)?;
+        let sampled: Vec<SampledKernel> = kernels_px
+            .iter()
+            .map(|k| {
+                let r = kernel_radius_px(k);
+                SampledKernel {
+                    radius_px: r,
+                    taps: sampled_kernel(k, r),
+                }
+            })
+            .collect();
+        Self::from_sampled(w, h, &sampled)
+    }
+
+    /// Like [`Transport::new`] for kernels already sampled on the pixel grid (the two-layer
+    /// skin's radial profiles). The padding follows the largest radius.
+    pub fn from_sampled(
+        w: usize,
+        h: usize,
+        kernels: &[SampledKernel],
+    ) -> Result<Self, (usize, usize)> {
+        let r = kernels
+            .iter()
+            .map(|k| k.radius_px)
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let (nx, ny) = padded_size_for(w, h, r)?;
         let mut planner = FftPlanner::<f32>::new();
         let row_fwd = planner.plan_fft_forward(nx);
         let row_inv = planner.plan_fft_inverse(nx);
@@ -134,7 +178,10 @@ impl Transport {
             spectra: Vec::new(),
             pool: Mutex::new(Vec::new()),
         };
-        me.spectra = kernels_px.iter().map(|k| me.kernel_spectrum(k)).collect();
+        me.spectra = kernels
+            .iter()
+            .map(|k| me.kernel_spectrum(&k.taps, k.radius_px))
+            .collect();
         Ok(me)
     }
 
@@ -143,11 +190,13 @@ impl Transport {
         (self.nx, self.ny)
     }
 
-    fn kernel_spectrum(&self, terms_px: &[(f64, f64)]) -> Vec<f32> {
+    fn kernel_spectrum(&self, k: &[f64], r: usize) -> Vec<f32> {
         let (nx, ny) = (self.nx, self.ny);
-        let r = kernel_radius_px(terms_px);
-        let k = sampled_kernel(terms_px, r);
         let n = 2 * r + 1;
+        if k.len() != n * n {
+            // A malformed kernel transports nothing rather than reading out of bounds.
+            return vec![0.0; nx * ny];
+        }
         // Spectrum in f64 (one-off), centred kernel placed at wrapped offsets.
         let mut planner = FftPlanner::<f64>::new();
         let fx = planner.plan_fft_forward(nx);

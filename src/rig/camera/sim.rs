@@ -13,7 +13,7 @@ use super::{AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, Frame};
 use crate::rig::clock::{ms_to_ns, Clock, VirtualClock};
 use crate::rig::projector::{PatternRaster, ProjectorInfo};
 use crate::rig::DeviceError;
-use crate::sim::{Fault, SimConfig, SimRig};
+use crate::sim::{Fault, SimConfig, SimRig, Subject};
 
 /// Time from end of exposure until the frame is delivered.
 const READOUT_NS: u64 = 2_000_000;
@@ -24,6 +24,8 @@ struct WorldState {
     patterns: Vec<PatternRaster>,
     /// (visible_from_ns, pattern index), in the order shown.
     timeline: Vec<(u64, usize)>,
+    /// What stands in front of the rig (the face, or the white reference target).
+    subject: Subject,
 }
 
 struct WorldInner {
@@ -60,6 +62,7 @@ impl SimWorld {
                 state: Mutex::new(WorldState {
                     patterns: Vec::new(),
                     timeline: Vec::new(),
+                    subject: Subject::Scene,
                 }),
             }),
         }
@@ -100,6 +103,17 @@ impl SimWorld {
         let mut st = self.state();
         st.patterns = patterns;
         st.timeline.clear();
+    }
+
+    /// Puts `subject` in front of the rig (what an operator does by hand on a real rig); every
+    /// later exposure sees it.
+    pub fn set_subject(&self, subject: Subject) {
+        self.state().subject = subject;
+    }
+
+    /// What stands in front of the rig now.
+    pub fn subject(&self) -> Subject {
+        self.state().subject
     }
 
     pub(crate) fn pattern_count(&self) -> usize {
@@ -210,8 +224,9 @@ impl Camera for SimCamera {
                     .world
                     .visible_at(start_ns + exposure_ns / 2)
                     .unwrap_or_else(|| vec![0u8; w as usize * h as usize]);
+                let subject = self.world.subject();
                 let image = rig
-                    .capture(&drive, self.exposure_us, capture_index)
+                    .capture_of(subject, &drive, self.exposure_us, capture_index)
                     .map_err(Self::sim_error)?;
                 self.delivered += 1;
                 Some(Frame {

@@ -1,0 +1,540 @@
+//! The session's measurement stage: the line-profile exposure bracket and the white reference
+//! target, captured after the separation patterns, then turned into reflectance images and a
+//! line profile by [`crate::fit::measure`].
+//!
+//! The plan is a list of [`MeasurementStep`]s. An [`MeasurementStep::Operator`] step is what a
+//! person does on a real rig (put the white target in place, take it away); the simulated rig
+//! does it itself, a hardware session stops with the step's message.
+
+use std::path::Path;
+
+use tracing::info;
+
+use super::config::{ConfigError, SessionConfig};
+use super::manifest::{
+    FrameEntry, Journal, MeasurementRecord, ProfileChannelRecord, ProfileRecord, RecordedRole,
+    WhiteReferenceRecord,
+};
+use super::run::SessionError;
+use crate::fit::measure::{
+    measure_line_profile, region_mean, BracketFrame, LineProfileSettings, MeasuredProfile,
+    PixelRect, ReferenceLimits, WhiteReference,
+};
+use crate::image::Image;
+use crate::io::{self, ExrCompression};
+use crate::pattern::{Pattern, PatternKind, PatternRole, PatternSet};
+use crate::rig::{self, CameraSettings, PatternRaster, Rig};
+use crate::separate::Separation;
+use crate::sim::Subject;
+
+/// Calibrated reflectance images, written beside `direct.exr` / `global.exr`.
+pub const R_DIRECT_FILE: &str = "r_direct.exr";
+/// The calibrated global (indirect) image.
+pub const R_INDIRECT_FILE: &str = "r_indirect.exr";
+/// The primary channel's line profile.
+pub const PROFILE_FILE: &str = "profile.csv";
+
+/// Extra rasters the measurement stage uploads after the pattern set's: line, white, black.
+pub const EXTRA_LINE: usize = 0;
+/// Index (among the extras) of the full-white raster.
+pub const EXTRA_WHITE: usize = 1;
+/// Index (among the extras) of the full-black raster.
+pub const EXTRA_BLACK: usize = 2;
+
+/// What the operator does between captures.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OperatorAction {
+    /// Replace the subject by the white reference target.
+    PlaceWhiteReference { reflectance: f64 },
+    /// Take the target away (the subject may leave).
+    RemoveWhiteReference,
+}
+
+/// One step of the measurement stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MeasurementStep {
+    /// Set the camera's exposure.
+    Exposure { exposure_us: f64 },
+    /// Show extra raster `extra` (see `EXTRA_*`) and capture it with this role.
+    Capture { extra: usize, role: RecordedRole },
+    /// A camera dark frame at the current exposure.
+    Dark,
+    /// A person's action, with the message a real rig shows them.
+    Operator {
+        action: OperatorAction,
+        message: String,
+    },
+}
+
+/// The measurement stage of `cfg`: for each bracket exposure a black and a line frame of the
+/// subject, then the white target (placed by the operator) under white and black at
+/// `calibration.exposure_us`, and a dark frame there.
+pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
+    let mut plan = Vec::new();
+    if cfg.profile.enabled {
+        for &e in &cfg.profile.exposures_us {
+            plan.push(MeasurementStep::Exposure { exposure_us: e });
+            plan.push(MeasurementStep::Capture {
+                extra: EXTRA_BLACK,
+                role: RecordedRole::ProfileBlack,
+            });
+            plan.push(MeasurementStep::Capture {
+                extra: EXTRA_LINE,
+                role: RecordedRole::ProfileLine,
+            });
+        }
+    }
+    if cfg.calibration.white_reference {
+        let rho = cfg.calibration.reflectance;
+        plan.push(MeasurementStep::Operator {
+            action: OperatorAction::PlaceWhiteReference { reflectance: rho },
+            message: format!(
+                "place the white reference target (diffuse reflectance {rho}) in the subject \
+                 plane, filling the camera's view, and keep the rig still"
+            ),
+        });
+        plan.push(MeasurementStep::Exposure {
+            exposure_us: cfg.calibration.exposure_us,
+        });
+        for (extra, role) in [
+            (EXTRA_WHITE, RecordedRole::ReferenceWhite),
+            (EXTRA_BLACK, RecordedRole::ReferenceBlack),
+        ] {
+            plan.push(MeasurementStep::Capture { extra, role });
+        }
+        plan.push(MeasurementStep::Dark);
+        plan.push(MeasurementStep::Operator {
+            action: OperatorAction::RemoveWhiteReference,
+            message: "remove the white reference target".into(),
+        });
+    }
+    plan
+}
+
+/// The profile's line pattern, resolved from the config.
+#[derive(Debug, Clone)]
+pub struct ProfileLine {
+    pub pattern: Pattern,
+    pub width_px: f64,
+    /// The set's gamma (a binary line does not see it).
+    pub gamma: crate::pattern::GammaTable,
+}
+
+fn invalid(key: &str, message: String) -> SessionError {
+    ConfigError::Invalid {
+        source_name: "session config".into(),
+        key: key.into(),
+        message,
+    }
+    .into()
+}
+
+/// Resolves `profile.pattern_set` and picks its `line_index`-th line frame.
+pub fn resolve_line(cfg: &SessionConfig) -> Result<Option<ProfileLine>, SessionError> {
+    if !cfg.profile.enabled {
+        return Ok(None);
+    }
+    let set = PatternSet::resolve(&cfg.profile.pattern_set)?;
+    let lines: Vec<&Pattern> = set
+        .patterns
+        .iter()
+        .filter(|p| p.role() == PatternRole::Line)
+        .collect();
+    let p = lines.get(cfg.profile.line_index).ok_or_else(|| {
+        invalid(
+            "profile.line_index",
+            format!(
+                "{} but set '{}' has {} line frame(s)",
+                cfg.profile.line_index,
+                set.name,
+                lines.len()
+            ),
+        )
+    })?;
+    let PatternKind::Line { width_px, .. } = p.kind else {
+        return Err(invalid("profile.pattern_set", "not a line pattern".into()));
+    };
+    Ok(Some(ProfileLine {
+        pattern: (*p).clone(),
+        width_px,
+        gamma: set.gamma.clone(),
+    }))
+}
+
+/// The extra rasters (line, white, black) at the projector's size.
+pub fn extra_rasters(line: Option<&ProfileLine>, width: u32, height: u32) -> Vec<PatternRaster> {
+    let n = width as usize * height as usize;
+    let line_raster = match line {
+        Some(l) => PatternRaster {
+            name: l.pattern.name.clone(),
+            width,
+            height,
+            data: l.pattern.render_u8(width, height, &l.gamma),
+        },
+        None => PatternRaster {
+            name: "no-line".into(),
+            width,
+            height,
+            data: vec![0; n],
+        },
+    };
+    vec![
+        line_raster,
+        PatternRaster {
+            name: "reference-white".into(),
+            width,
+            height,
+            data: vec![255; n],
+        },
+        PatternRaster {
+            name: "reference-black".into(),
+            width,
+            height,
+            data: vec![0; n],
+        },
+    ]
+}
+
+/// One bracket step: exposure (µs), the black frame and the line frame.
+pub type BracketStep = (f64, Option<Image>, Option<Image>);
+
+/// Frames the measurement stage captured.
+#[derive(Debug, Default)]
+pub struct MeasurementFrames {
+    /// (exposure_us, black, line) per bracket step.
+    pub bracket: Vec<BracketStep>,
+    pub reference_white: Option<Image>,
+    pub reference_black: Option<Image>,
+    pub reference_dark: Option<Image>,
+    pub reference_exposure_us: f64,
+    /// Relative paths of the reference frames (white, black, dark).
+    pub reference_files: Vec<String>,
+}
+
+/// Runs the measurement plan: every frame is stored and journalled like the others.
+#[allow(clippy::too_many_arguments)]
+pub fn capture_measurement(
+    cfg: &SessionConfig,
+    rig: &mut Rig,
+    extras_base: usize,
+    extra_names: &[String],
+    dir: &Path,
+    journal: &Journal,
+    frames_out: &mut Vec<FrameEntry>,
+    order: &mut usize,
+    progress: &indicatif::ProgressBar,
+    store: &dyn Fn(&Path, usize, &str, &Image) -> Result<String, SessionError>,
+) -> Result<MeasurementFrames, SessionError> {
+    let mut out = MeasurementFrames::default();
+    let mut exposure = cfg.camera.exposure_us;
+    let capture_err = |captured: usize, source| SessionError::Capture {
+        captured,
+        dir: dir.to_path_buf(),
+        source,
+    };
+    for step in measurement_plan(cfg) {
+        match step {
+            MeasurementStep::Exposure { exposure_us } => {
+                let accepted = rig.camera.configure(&CameraSettings {
+                    exposure_us,
+                    gain_db: cfg.camera.gain_db,
+                })?;
+                exposure = accepted.exposure_us;
+            }
+            MeasurementStep::Operator { action, message } => match &rig.sim_world {
+                Some(world) => {
+                    world.set_subject(match action {
+                        OperatorAction::PlaceWhiteReference { reflectance } => {
+                            Subject::WhiteTarget { reflectance }
+                        }
+                        OperatorAction::RemoveWhiteReference => Subject::Scene,
+                    });
+                    info!("simulated rig does the operator's step: {message}");
+                }
+                None => return Err(SessionError::Operator { message }),
+            },
+            MeasurementStep::Dark => {
+                if let Some(frame) =
+                    rig::capture_dark(rig.camera.as_mut()).map_err(|e| capture_err(*order, e))?
+                {
+                    let file = store(dir, *order, "reference-dark", &frame.image)?;
+                    let entry = FrameEntry::new(
+                        *order,
+                        file.clone(),
+                        None,
+                        "reference-dark",
+                        RecordedRole::ReferenceDark,
+                        &frame,
+                    );
+                    journal
+                        .append(&entry)
+                        .map_err(|source| io::IoLayerError::Io {
+                            path: dir.to_path_buf(),
+                            action: "write",
+                            source,
+                        })?;
+                    frames_out.push(entry);
+                    *order += 1;
+                    out.reference_files.push(file);
+                    out.reference_dark = Some(frame.image);
+                }
+                progress.inc(1);
+            }
+            MeasurementStep::Capture { extra, role } => {
+                let index = extras_base + extra;
+                let base_name = extra_names.get(extra).cloned().unwrap_or_default();
+                let name = match role {
+                    RecordedRole::ProfileLine => format!("{base_name}-{}us", exposure.round()),
+                    RecordedRole::ProfileBlack => format!("profile-black-{}us", exposure.round()),
+                    _ => base_name,
+                };
+                progress.set_message(name.clone());
+                let cap = rig::capture_pattern(
+                    rig.projector.as_mut(),
+                    rig.camera.as_mut(),
+                    rig.clock.as_ref(),
+                    index,
+                    &name,
+                    exposure,
+                    &cfg.capture,
+                )
+                .map_err(|e| capture_err(*order, e))?;
+                let file = store(dir, *order, &name, &cap.frame.image)?;
+                let entry =
+                    FrameEntry::new(*order, file.clone(), None, &name, role.clone(), &cap.frame)
+                        .with_capture(&cap);
+                journal
+                    .append(&entry)
+                    .map_err(|source| io::IoLayerError::Io {
+                        path: dir.to_path_buf(),
+                        action: "write",
+                        source,
+                    })?;
+                frames_out.push(entry);
+                *order += 1;
+                let image = cap.frame.image;
+                match role {
+                    RecordedRole::ProfileBlack => out.bracket.push((exposure, Some(image), None)),
+                    RecordedRole::ProfileLine => match out.bracket.last_mut() {
+                        Some(last) if last.0 == exposure && last.2.is_none() => {
+                            last.2 = Some(image)
+                        }
+                        _ => out.bracket.push((exposure, None, Some(image))),
+                    },
+                    RecordedRole::ReferenceWhite => {
+                        out.reference_exposure_us = exposure;
+                        out.reference_files.push(file);
+                        out.reference_white = Some(image);
+                    }
+                    RecordedRole::ReferenceBlack => {
+                        out.reference_files.push(file);
+                        out.reference_black = Some(image);
+                    }
+                    _ => {}
+                }
+                progress.inc(1);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// What the fit step takes from a session: the line profiles, the calibrated images and the
+/// totals over the profile region.
+#[derive(Debug, Clone)]
+pub struct Measurement {
+    /// One per camera channel, in channel order.
+    pub profiles: Vec<MeasuredProfile>,
+    /// The channel written as `profile.csv`.
+    pub primary_channel: usize,
+    /// Direct reflectance per pixel and channel (R_direct).
+    pub r_direct: Image,
+    /// Indirect (global) reflectance per pixel and channel (R_indirect).
+    pub r_indirect: Image,
+    /// The region the profile was averaged over (camera px).
+    pub region: PixelRect,
+    /// Mean R_direct and R_indirect per channel over the region, background skipped.
+    pub region_mean_direct: Vec<f64>,
+    pub region_mean_indirect: Vec<f64>,
+}
+
+/// Geometry the profile needs that the session knows (from the simulated rig or the config).
+#[derive(Debug, Clone, Copy)]
+pub struct ProfileGeometry {
+    pub pitch_mm_per_px: Option<f64>,
+    pub sim_mm_per_camera_px: Option<f64>,
+    pub projector_blur_sigma_px: Option<f64>,
+    pub camera_blur_sigma_px: Option<f64>,
+    pub full_scale_dn: f64,
+}
+
+/// Calibrates the separation, extracts the profile, writes `r_direct.exr`, `r_indirect.exr`,
+/// `profile.csv` and `profile-<channel>.csv`, and returns the record and the measurement.
+#[allow(clippy::too_many_arguments)]
+pub fn process_measurement(
+    cfg: &SessionConfig,
+    dir: &Path,
+    frames: MeasurementFrames,
+    line: Option<&ProfileLine>,
+    sep: &Separation,
+    separation_exposure_us: f64,
+    geo: &ProfileGeometry,
+    compression: ExrCompression,
+) -> Result<(MeasurementRecord, Measurement), SessionError> {
+    let no_ref = || {
+        SessionError::Fit(crate::fit::FitError::NoWhiteReference {
+            what: "the albedo calibration",
+        })
+    };
+    let white = frames.reference_white.as_ref().ok_or_else(no_ref)?;
+    let dark = frames.reference_dark.as_ref().ok_or_else(|| {
+        invalid(
+            "calibration.white_reference",
+            "the camera cannot take a dark frame by itself, which the calibration needs".into(),
+        )
+    })?;
+    let reference = WhiteReference::new(
+        white,
+        frames.reference_black.as_ref(),
+        dark,
+        cfg.calibration.reflectance,
+        frames.reference_exposure_us,
+        &ReferenceLimits {
+            min_response_dn: 1.0,
+            full_scale_dn: Some(geo.full_scale_dn),
+        },
+    )?;
+    let r_direct = reference.reflectance_image(&sep.direct, None, separation_exposure_us)?;
+    let r_indirect = reference.reflectance_image(&sep.global, None, separation_exposure_us)?;
+    io::write_exr(&dir.join(R_DIRECT_FILE), &r_direct, compression)?;
+    io::write_exr(&dir.join(R_INDIRECT_FILE), &r_indirect, compression)?;
+    let region = PixelRect::from_array(cfg.profile.region_px);
+    let bg = Some(&sep.qa.background);
+    let region_mean_direct = region_mean(&r_direct, &region, bg)?;
+    let region_mean_indirect = region_mean(&r_indirect, &region, bg)?;
+
+    let mut record = MeasurementRecord {
+        white_reference: WhiteReferenceRecord {
+            reflectance: reference.reflectance(),
+            exposure_us: reference.exposure_us(),
+            mean_response_dn: reference.mean_response_dn(),
+            frames: frames.reference_files.clone(),
+        },
+        reflectance_files: vec![R_DIRECT_FILE.into(), R_INDIRECT_FILE.into()],
+        region_px: cfg.profile.region_px,
+        region_mean_direct: region_mean_direct.clone(),
+        region_mean_indirect: region_mean_indirect.clone(),
+        profile: None,
+    };
+    let mut profiles = Vec::new();
+    let primary = cfg.profile.primary_channel;
+    if let Some(line) = line {
+        let pr = &cfg.profile;
+        let pitch = geo.pitch_mm_per_px.ok_or_else(|| {
+            invalid(
+                "session.pitch_mm_per_px",
+                "the line's width in mm needs the projector pitch on the subject".into(),
+            )
+        })?;
+        let (mm_per_camera_px, source) = match (pr.mm_per_camera_px, geo.sim_mm_per_camera_px) {
+            (Some(v), _) => (v, "config"),
+            (None, Some(v)) => (v, "simulated geometry"),
+            (None, None) => {
+                return Err(invalid(
+                    "profile.mm_per_camera_px",
+                    "a real rig must state its camera pixel size on the subject".into(),
+                ))
+            }
+        };
+        let channels = white.channel_names();
+        if primary >= channels.len() {
+            return Err(invalid(
+                "profile.primary_channel",
+                format!(
+                    "{primary}, but the camera has {} channel(s)",
+                    channels.len()
+                ),
+            ));
+        }
+        let bracket: Vec<BracketFrame> = frames
+            .bracket
+            .iter()
+            .filter_map(|(e, b, l)| {
+                Some(BracketFrame {
+                    exposure_us: *e,
+                    line: l.as_ref()?,
+                    black: b.as_ref()?,
+                })
+            })
+            .collect();
+        let bin_mm = pr.bin_mm.unwrap_or(mm_per_camera_px);
+        let settings = LineProfileSettings {
+            region,
+            axis: pr.axis,
+            mm_per_camera_px,
+            line_width_mm: line.width_px * pitch,
+            half_width_mm: pr.half_width_mm,
+            bin_mm,
+            noise_floor_dn: pr.noise_floor_dn,
+            full_scale_dn: geo.full_scale_dn,
+        };
+        profiles = measure_line_profile(&bracket, Some(&reference), &settings)?;
+        let mut ch_records = Vec::new();
+        for m in &profiles {
+            let name = channels.get(m.channel).cloned().unwrap_or_default();
+            let file = format!("profile-{name}.csv");
+            let header = format!(
+                "# skinrig session line profile, channel {name}: L in 1/mm for unit incident \
+                 power per mm of line; line {:.4} mm wide, {:.5} mm per camera px, bracket {:?} µs\n",
+                settings.line_width_mm, mm_per_camera_px, pr.exposures_us
+            );
+            let text = format!("{header}{}", m.profile.to_csv());
+            io::write_text(&dir.join(&file), &text)?;
+            if m.channel == primary {
+                io::write_text(&dir.join(PROFILE_FILE), &text)?;
+            }
+            ch_records.push(ProfileChannelRecord {
+                channel: name,
+                file,
+                samples: m.profile.samples().len(),
+                total_reflectance: m.total_reflectance,
+                dynamic_range_decades: m.dynamic_range_decades,
+                dropped_below_floor: m.dropped_below_floor,
+                exposures: m.exposures.clone(),
+            });
+        }
+        let line_fit = profiles.first().map(|m| m.line).ok_or_else(|| {
+            SessionError::Fit(crate::fit::FitError::LineNotFound {
+                why: "no channel".into(),
+            })
+        })?;
+        record.profile = Some(ProfileRecord {
+            geometry: "line".into(),
+            file: PROFILE_FILE.into(),
+            pattern: line.pattern.name.clone(),
+            line_width_px: line.width_px,
+            line_width_mm: settings.line_width_mm,
+            mm_per_camera_px,
+            mm_per_camera_px_source: source.into(),
+            bin_mm,
+            half_width_mm: pr.half_width_mm,
+            region_px: pr.region_px,
+            exposures_us: bracket.iter().map(|b| b.exposure_us).collect(),
+            noise_floor_dn: pr.noise_floor_dn,
+            projector_blur_sigma_px: geo.projector_blur_sigma_px,
+            camera_blur_sigma_px: geo.camera_blur_sigma_px,
+            line_fit,
+            channels: ch_records,
+        });
+    }
+    let measurement = Measurement {
+        profiles,
+        primary_channel: primary,
+        r_direct,
+        r_indirect,
+        region,
+        region_mean_direct,
+        region_mean_indirect,
+    };
+    Ok((record, measurement))
+}

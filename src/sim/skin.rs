@@ -1,0 +1,455 @@
+//! Physically based skin for the simulator (opt-in): a two-layer model per colour channel —
+//! a top slab (epidermis-like) over a semi-infinite layer (dermis-like) — from which each
+//! channel's transport kernel, global albedo and direct reflectance are derived.
+//!
+//! Per channel, with `m = TwoLayer::index_matched(top, thickness, bottom, boundary)`:
+//! - the transport kernel is the normalised radial **indirect** profile `I(r)/Î(0)` of `m`
+//!   (the light that crossed the top layer), tabulated in r and point-sampled on the projector
+//!   grid in mm, truncated at the radius holding `1 − energy_cutoff` of its light (at most
+//!   `max_radius_mm`), then renormalised to sum 1;
+//! - the plain-skin global albedo `t²` is the indirect total `Î(0)` and its direct reflectance
+//!   `ρd` is the top layer's total reflectance `R1`;
+//! - every other face region is scaled by the same per-channel factors (`R1/ρd_skin` for direct,
+//!   `Î(0)/t²_skin` for global), so the regions keep their relative variation; the background
+//!   is left as configured.
+//!
+//! The direct light stays local in the simulator (ρd·E): the top layer's own spatial spread
+//! R1(r) is not rendered, so a line profile is `R1·line + I_line(x)`.
+
+use serde::{Deserialize, Serialize};
+
+use super::settings::{SceneChannel, SceneSettings, SkinParams};
+use super::SimError;
+use crate::model::hankel::HankelQuadrature;
+use crate::model::{Boundary, Medium, TwoLayer};
+
+fn bad(
+    key: impl Into<String>,
+    value: impl std::fmt::Display,
+    reason: impl Into<String>,
+) -> SimError {
+    SimError::Setting {
+        key: key.into(),
+        value: value.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// The boundary model of the two-layer skin (see [`crate::model::Boundary`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SkinBoundary {
+    /// Extrapolated boundary, exitance = flux (Jensen et al. 2001).
+    #[default]
+    Classical,
+    /// Exact Fresnel moments, exitance from fluence and flux (Kienle & Patterson 1997).
+    PartialCurrent,
+}
+
+impl SkinBoundary {
+    /// The model's boundary.
+    pub fn model(self) -> Boundary {
+        match self {
+            Self::Classical => Boundary::Classical,
+            Self::PartialCurrent => Boundary::PartialCurrent,
+        }
+    }
+}
+
+/// Both layers' optical coefficients for one colour channel, 1/mm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TwoLayerChannel {
+    /// Top layer absorption σa, 1/mm.
+    pub top_sigma_a_per_mm: f64,
+    /// Top layer reduced scattering σ's, 1/mm.
+    pub top_sigma_s_prime_per_mm: f64,
+    /// Bottom (semi-infinite) layer absorption σa, 1/mm.
+    pub bottom_sigma_a_per_mm: f64,
+    /// Bottom layer reduced scattering σ's, 1/mm.
+    pub bottom_sigma_s_prime_per_mm: f64,
+}
+
+/// The `[scene.two_layer]` table: present = two-layer mode on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TwoLayerSkin {
+    /// Top layer thickness, mm.
+    pub thickness_mm: f64,
+    /// Refractive index of both layers against air.
+    pub eta: f64,
+    pub boundary: SkinBoundary,
+    pub red: TwoLayerChannel,
+    pub green: TwoLayerChannel,
+    pub blue: TwoLayerChannel,
+    /// Largest kernel radius, mm (the FFT grid grows with it).
+    pub max_radius_mm: f64,
+    /// The kernel ends where the light left outside falls below this fraction of Î(0), or where
+    /// the last millimetre of radius holds less than that.
+    pub energy_cutoff: f64,
+}
+
+impl Default for TwoLayerSkin {
+    /// `epi/Skin1` of `skinrig model compare`: a 0.5 mm epidermis-like slab (σa = 0.3,
+    /// σ's = 4.0 /mm in every channel) over Jensen et al.'s (2001) Skin1 (σ's = 0.74, 0.88,
+    /// 1.01 /mm; σa = 0.032, 0.17, 0.48 /mm for R, G, B), η = 1.3.
+    fn default() -> Self {
+        let ch = |sp: f64, sa: f64| TwoLayerChannel {
+            top_sigma_a_per_mm: 0.3,
+            top_sigma_s_prime_per_mm: 4.0,
+            bottom_sigma_a_per_mm: sa,
+            bottom_sigma_s_prime_per_mm: sp,
+        };
+        Self {
+            thickness_mm: 0.5,
+            eta: 1.3,
+            boundary: SkinBoundary::Classical,
+            red: ch(0.74, 0.032),
+            green: ch(0.88, 0.17),
+            blue: ch(1.01, 0.48),
+            max_radius_mm: 20.0,
+            energy_cutoff: 1e-5,
+        }
+    }
+}
+
+impl TwoLayerSkin {
+    /// The coefficients of one channel.
+    pub fn channel(&self, channel: SceneChannel) -> &TwoLayerChannel {
+        match channel {
+            SceneChannel::Red => &self.red,
+            SceneChannel::Green => &self.green,
+            SceneChannel::Blue => &self.blue,
+        }
+    }
+
+    /// The two-layer model of one channel.
+    pub fn model(&self, channel: SceneChannel) -> Result<TwoLayer, SimError> {
+        let c = self.channel(channel);
+        let key = format!("scene.two_layer.{}", channel.name());
+        let top = Medium::new(c.top_sigma_a_per_mm, c.top_sigma_s_prime_per_mm, self.eta)
+            .map_err(|e| bad(format!("{key}.top"), format!("{c:?}"), e.to_string()))?;
+        let bottom = Medium::new(
+            c.bottom_sigma_a_per_mm,
+            c.bottom_sigma_s_prime_per_mm,
+            self.eta,
+        )
+        .map_err(|e| bad(format!("{key}.bottom"), format!("{c:?}"), e.to_string()))?;
+        TwoLayer::index_matched(top, self.thickness_mm, bottom, self.boundary.model())
+            .map_err(|e| bad(key, format!("{c:?}"), e.to_string()))
+    }
+
+    /// Range checks (the models' own checks run when the rig is built).
+    pub fn validate(&self) -> Result<(), SimError> {
+        let pos = |key: &str, v: f64, hi: f64| {
+            if !v.is_finite() || v <= 0.0 || v > hi {
+                return Err(bad(key, v, format!("must be finite and in (0, {hi}]")));
+            }
+            Ok(())
+        };
+        pos("scene.two_layer.thickness_mm", self.thickness_mm, 10.0)?;
+        pos("scene.two_layer.max_radius_mm", self.max_radius_mm, 200.0)?;
+        pos("scene.two_layer.energy_cutoff", self.energy_cutoff, 0.5)?;
+        if !self.eta.is_finite() || !(1.0..=2.0).contains(&self.eta) {
+            return Err(bad("scene.two_layer.eta", self.eta, "must be in [1, 2]"));
+        }
+        for ch in SceneChannel::ALL {
+            let c = self.channel(ch);
+            let key = format!("scene.two_layer.{}", ch.name());
+            for (name, v) in [
+                ("top_sigma_a_per_mm", c.top_sigma_a_per_mm),
+                ("top_sigma_s_prime_per_mm", c.top_sigma_s_prime_per_mm),
+                ("bottom_sigma_a_per_mm", c.bottom_sigma_a_per_mm),
+                ("bottom_sigma_s_prime_per_mm", c.bottom_sigma_s_prime_per_mm),
+            ] {
+                if !v.is_finite() || !(0.0..=1000.0).contains(&v) {
+                    return Err(bad(format!("{key}.{name}"), v, "must be in [0, 1000] /mm"));
+                }
+            }
+            // The semi-infinite layer needs absorption, or its kernel never decays.
+            if c.bottom_sigma_a_per_mm <= 0.0 {
+                return Err(bad(
+                    format!("{key}.bottom_sigma_a_per_mm"),
+                    c.bottom_sigma_a_per_mm,
+                    "must be > 0 (a non-absorbing half-space has an unbounded kernel)",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The true two-layer parameters of one channel and what the simulator made of them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TwoLayerTruth {
+    /// "red", "green" or "blue".
+    pub channel: String,
+    pub top_sigma_a_per_mm: f64,
+    pub top_sigma_s_prime_per_mm: f64,
+    pub thickness_mm: f64,
+    pub bottom_sigma_a_per_mm: f64,
+    pub bottom_sigma_s_prime_per_mm: f64,
+    pub eta: f64,
+    pub boundary: SkinBoundary,
+    /// R1: the top layer's total reflectance = plain skin's direct reflectance ρd.
+    pub direct_reflectance: f64,
+    /// Î(0) = T1T1'R2/(1 − R1'R2) = plain skin's global albedo t².
+    pub indirect_reflectance: f64,
+    /// Scale applied to every face region's configured direct reflectance.
+    pub direct_scale: f64,
+    /// Scale applied to every face region's configured global albedo.
+    pub global_scale: f64,
+    /// Truncation radius of the sampled kernel, mm.
+    pub kernel_radius_mm: f64,
+    /// Share of Î(0) inside the truncation radius (the sampled kernel is renormalised to 1).
+    pub kernel_energy_in_radius: f64,
+}
+
+/// A channel's sampled kernel, model and truth.
+#[derive(Debug, Clone)]
+pub struct ChannelSkin {
+    /// The channel's model (for K̂(f) and profiles).
+    pub model: TwoLayer,
+    /// Kernel half-size in projector pixels.
+    pub radius_px: usize,
+    /// `(2r+1)²` taps, row-major, summing to 1.
+    pub taps: Vec<f64>,
+    /// What the manifest records.
+    pub truth: TwoLayerTruth,
+}
+
+impl ChannelSkin {
+    /// K̂(f) of the continuous normalised indirect kernel at `freq_per_mm` cycles/mm.
+    pub fn mtf(&self, freq_per_mm: f64) -> f64 {
+        let i0 = self.truth.indirect_reflectance;
+        if i0 > 0.0 {
+            self.model
+                .indirect_hankel(2.0 * std::f64::consts::PI * freq_per_mm)
+                / i0
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Builds the sampled kernel and truth of every channel at `pitch_mm` per projector pixel.
+pub fn build(
+    skin: &TwoLayerSkin,
+    base: &SceneSettings,
+    pitch_mm: f64,
+) -> Result<[ChannelSkin; 3], SimError> {
+    skin.validate()?;
+    let q = HankelQuadrature::standard();
+    let one = |ch: SceneChannel| -> Result<ChannelSkin, SimError> {
+        let model = skin.model(ch)?;
+        let key = format!("scene.two_layer.{}", ch.name());
+        let r1 = model.direct_reflectance();
+        let i0 = model.indirect_reflectance();
+        if !(r1.is_finite() && i0.is_finite() && i0 > 0.0 && r1 >= 0.0 && r1 + i0 <= 1.0) {
+            return Err(bad(
+                key,
+                format!("R1 = {r1}, indirect = {i0}"),
+                "the two-layer totals are not a passive reflectance",
+            ));
+        }
+        // Radial table at a quarter pixel: the indirect profile is smooth on that scale (it
+        // crossed the top layer twice), so linear interpolation is ample.
+        let h = pitch_mm / 4.0;
+        let n_max = (skin.max_radius_mm / h).ceil() as usize + 1;
+        let mut table = vec![model.indirect_profile_with(0.0, q).max(0.0)];
+        let mut cum = 0.0;
+        // Cumulative light per table entry; the tail test compares the last millimetre's share
+        // (the quadrature's own error keeps `cum` from ever reaching Î(0) exactly).
+        let mut cums = vec![0.0f64];
+        let per_mm = (1.0 / h).round().max(1.0) as usize;
+        let mut radius_mm = skin.max_radius_mm;
+        // Tabulate outwards only as far as the kernel's light reaches (the table is the costly
+        // part: one inverse Hankel transform per entry).
+        for k in 1..n_max {
+            let (ra, rb) = ((k - 1) as f64 * h, k as f64 * h);
+            let v = model.indirect_profile_with(rb, q).max(0.0);
+            cum += 0.5 * (table[k - 1] * ra + v * rb) * 2.0 * std::f64::consts::PI * h;
+            table.push(v);
+            cums.push(cum);
+            let last_mm = k
+                .checked_sub(per_mm)
+                .and_then(|j| cums.get(j))
+                .map(|&c0| cum - c0);
+            let faint_tail = last_mm.is_some_and(|d| d < skin.energy_cutoff * i0);
+            if cum >= (1.0 - skin.energy_cutoff) * i0 || faint_tail {
+                radius_mm = rb;
+                break;
+            }
+        }
+        // One more pixel of table so that every tap inside the radius interpolates.
+        let last = table.len();
+        for k in last..last + 5 {
+            table.push(model.indirect_profile_with(k as f64 * h, q).max(0.0));
+        }
+        let radius_px = ((radius_mm / pitch_mm).ceil() as usize).max(1);
+        if radius_px > super::transport::MAX_FFT_AXIS {
+            return Err(bad(
+                "scene.two_layer.max_radius_mm",
+                skin.max_radius_mm,
+                format!(
+                    "the {} kernel needs {radius_px} px at pitch {pitch_mm} mm/px, more than \
+                     the FFT limit of {} px",
+                    ch.name(),
+                    super::transport::MAX_FFT_AXIS
+                ),
+            ));
+        }
+        let interp = |r: f64| -> f64 {
+            let u = r / h;
+            let k = u.floor() as usize;
+            match (table.get(k), table.get(k + 1)) {
+                (Some(&a), Some(&b)) => a + (b - a) * (u - k as f64),
+                (Some(&a), None) => a,
+                _ => 0.0,
+            }
+        };
+        let side = 2 * radius_px + 1;
+        let rmax = radius_px as f64 * pitch_mm;
+        let mut taps = vec![0.0f64; side * side];
+        for j in 0..side {
+            for i in 0..side {
+                let dx = i as f64 - radius_px as f64;
+                let dy = j as f64 - radius_px as f64;
+                let r = pitch_mm * (dx * dx + dy * dy).sqrt();
+                if r <= rmax {
+                    taps[j * side + i] = interp(r) * pitch_mm * pitch_mm;
+                }
+            }
+        }
+        let sum: f64 = taps.iter().sum();
+        if !(sum.is_finite() && sum > 0.0) {
+            return Err(bad(
+                key,
+                sum,
+                "the sampled indirect kernel is empty (pitch too coarse for the profile?)",
+            ));
+        }
+        taps.iter_mut().for_each(|t| *t /= sum);
+        let c = skin.channel(ch);
+        let i = ch.index();
+        let (d0, g0) = (base.skin.direct_rgb[i], base.skin.global_albedo_rgb[i]);
+        if d0 <= 0.0 || g0 <= 0.0 {
+            return Err(bad(
+                format!("scene.skin[{i}]"),
+                format!("direct {d0}, global {g0}"),
+                "two-layer mode scales every region by the plain skin's values: they must be > 0",
+            ));
+        }
+        Ok(ChannelSkin {
+            model,
+            radius_px,
+            taps,
+            truth: TwoLayerTruth {
+                channel: ch.name().into(),
+                top_sigma_a_per_mm: c.top_sigma_a_per_mm,
+                top_sigma_s_prime_per_mm: c.top_sigma_s_prime_per_mm,
+                thickness_mm: skin.thickness_mm,
+                bottom_sigma_a_per_mm: c.bottom_sigma_a_per_mm,
+                bottom_sigma_s_prime_per_mm: c.bottom_sigma_s_prime_per_mm,
+                eta: skin.eta,
+                boundary: skin.boundary,
+                direct_reflectance: r1,
+                indirect_reflectance: i0,
+                direct_scale: r1 / d0,
+                global_scale: i0 / g0,
+                kernel_radius_mm: rmax,
+                kernel_energy_in_radius: sum / i0,
+            },
+        })
+    };
+    Ok([
+        one(SceneChannel::Red)?,
+        one(SceneChannel::Green)?,
+        one(SceneChannel::Blue)?,
+    ])
+}
+
+/// The scene settings with every face region scaled by the channels' factors (see the module
+/// docs); the background stays as configured. Values are clamped to [0, 1].
+pub fn scaled_scene(base: &SceneSettings, channels: &[ChannelSkin; 3]) -> SceneSettings {
+    let mut s = base.clone();
+    let scale = |p: &mut SkinParams| {
+        for (c, ch) in channels.iter().enumerate() {
+            p.direct_rgb[c] = (p.direct_rgb[c] * ch.truth.direct_scale).clamp(0.0, 1.0);
+            p.global_albedo_rgb[c] =
+                (p.global_albedo_rgb[c] * ch.truth.global_scale).clamp(0.0, 1.0);
+        }
+    };
+    for p in [
+        &mut s.skin,
+        &mut s.forehead,
+        &mut s.cheeks,
+        &mut s.lips,
+        &mut s.eyebrows,
+        &mut s.mole,
+    ] {
+        scale(p);
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernel_sums_to_one_and_matches_the_model() {
+        let skin = TwoLayerSkin::default();
+        let base = SceneSettings::default();
+        let chans = build(&skin, &base, 0.1).unwrap();
+        for c in &chans {
+            let s: f64 = c.taps.iter().sum();
+            assert!((s - 1.0).abs() < 1e-12);
+            let t = &c.truth;
+            assert!(
+                t.kernel_energy_in_radius > 0.98 && t.kernel_energy_in_radius < 1.01,
+                "{t:?}"
+            );
+            assert!(t.direct_reflectance > 0.0 && t.indirect_reflectance > 0.0);
+            // The central tap is I(0)·pitch²/sum.
+            let r = c.radius_px;
+            let side = 2 * r + 1;
+            let centre = c.taps[r * side + r];
+            let want = c
+                .model
+                .indirect_profile_with(0.0, HankelQuadrature::standard())
+                * 0.01
+                / (t.kernel_energy_in_radius * t.indirect_reflectance);
+            assert!((centre / want - 1.0).abs() < 1e-6, "{centre} vs {want}");
+            // K̂(0) = 1, decreasing with frequency.
+            assert!((c.mtf(0.0) - 1.0).abs() < 1e-9);
+            assert!(c.mtf(0.5) < c.mtf(0.1));
+        }
+        // Red travels furthest.
+        assert!(chans[0].truth.kernel_radius_mm > chans[2].truth.kernel_radius_mm);
+        // Plain skin becomes exactly R1 and Î(0).
+        let s = scaled_scene(&base, &chans);
+        for (c, ch) in chans.iter().enumerate() {
+            assert!((s.skin.direct_rgb[c] - ch.truth.direct_reflectance).abs() < 1e-12);
+            assert!((s.skin.global_albedo_rgb[c] - ch.truth.indirect_reflectance).abs() < 1e-12);
+        }
+        assert_eq!(s.background, base.background);
+    }
+
+    #[test]
+    fn bad_settings_name_their_key() {
+        let skin = TwoLayerSkin {
+            thickness_mm: -1.0,
+            ..TwoLayerSkin::default()
+        };
+        let e = skin.validate().unwrap_err().to_string();
+        assert!(e.contains("scene.two_layer.thickness_mm"), "{e}");
+        let mut skin = TwoLayerSkin::default();
+        skin.green.bottom_sigma_a_per_mm = 0.0;
+        let e = skin.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("scene.two_layer.green.bottom_sigma_a_per_mm"),
+            "{e}"
+        );
+    }
+}
