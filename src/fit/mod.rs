@@ -7,10 +7,13 @@
 //! - [`lm`], [`seed`], [`refine`], [`report`], [`mod@bench`]: a small Levenberg–Marquardt solver;
 //!   the seed procedure, step by step; the joint two-layer refinement; `fit.json` and `fit.svg`;
 //!   the recovery benchmarks of `skinrig bench fit`.
+//! - [`measure`]: albedo calibration against a white reference and the line profile measured
+//!   from an exposure bracket of line frames (HDR).
 
 pub mod bench;
 pub mod error;
 pub mod lm;
+pub mod measure;
 pub mod profile;
 pub mod refine;
 pub mod report;
