@@ -166,17 +166,18 @@ impl Profile {
             ));
         };
         let cols: Vec<&str> = header.split(',').map(str::trim).collect();
-        let geometry =
-            match cols.first().copied() {
-                Some("x_mm") => Geometry::Line,
-                Some("r_mm") => Geometry::Point,
-                _ => return Err(err(
+        let geometry = match cols.first().copied() {
+            Some("x_mm") => Geometry::Line,
+            Some("r_mm") => Geometry::Point,
+            _ => {
+                return Err(err(
                     hline,
                     format!(
                         "header `{header}`: the first column must be x_mm (line) or r_mm (point)"
                     ),
-                )),
-            };
+                ))
+            }
+        };
         let (_, value_name) = geometry.columns();
         let with_stderr = match cols.as_slice() {
             [_, v] if *v == value_name => false,

@@ -79,6 +79,17 @@ pub enum NumericalError {
         iterations: usize,
         target: f64,
     },
+    /// A tabulated inverse could not meet its tolerance within its knot cap.
+    #[error(
+        "the `{what}` table has error {error:e} > tolerance {tolerance:e} at {intervals} knot \
+         intervals (the cap); loosen the tolerance"
+    )]
+    TableTolerance {
+        what: &'static str,
+        intervals: usize,
+        error: f64,
+        tolerance: f64,
+    },
     /// A computed value came out NaN or infinite although its inputs were valid.
     #[error("`{what}` evaluated to {value} for valid inputs")]
     NonFinite { what: &'static str, value: f64 },

@@ -7,10 +7,19 @@
 //! α', tested over α' from 1e-12 to 1). [`InverseTable`] interpolates s(R) with a monotone cubic
 //! (Fritsch–Carlson) on knots uniform in s and applies one Newton step on the exact forward
 //! model; [`InverseTable::check`] measures the resulting error on a dense grid.
+//!
+//! For the per-pixel maps, where a Newton step on the exact model would cost more than the whole
+//! pixel budget, [`SlabMapTable`] (R1 → α'1, T1, T1·T1', R1') and [`DipoleMapTable`] (R → α')
+//! use knots uniform in R (an O(1) index) and cubic Hermite interpolation of exact values and
+//! slopes, without a Newton step; knots are doubled at build time until the error measured
+//! against exact root finding ([`slab_faces_from_reflectance`], [`dipole_albedo`]) meets the
+//! requested tolerance. Inverse functions are smooth in R even where R(α') is not (at α' = 1 the
+//! dipole's dR/dα' is infinite, so dα'/dR = 0), which is why uniform-in-R knots suffice.
 
 use super::dipole::total_reflectance_in_s;
 use super::error::{check_above, check_at_least, InputError, ModelError, NumericalError};
 use super::fresnel::BoundaryTerms;
+use super::layer::LayerTotals;
 use super::multipole::Slab;
 use super::{Boundary, Medium};
 
@@ -26,6 +35,8 @@ enum Forward {
         sigma_t_prime: f64,
         thickness: f64,
         terms: BoundaryTerms,
+        /// The bottom face's terms (equal to `terms` unless the slab lies on a further layer).
+        terms_bottom: BoundaryTerms,
     },
 }
 
@@ -36,13 +47,60 @@ impl Forward {
         eta: f64,
         boundary: Boundary,
     ) -> Result<Self, ModelError> {
+        Self::slab_faces(sigma_t_prime, thickness, eta, eta, boundary)
+    }
+
+    /// A slab whose bottom face has its own relative index `bottom_eta`.
+    fn slab_faces(
+        sigma_t_prime: f64,
+        thickness: f64,
+        eta: f64,
+        bottom_eta: f64,
+        boundary: Boundary,
+    ) -> Result<Self, ModelError> {
         check_above("sigma_t_prime_per_mm", sigma_t_prime, 0.0, false)?;
         check_above("thickness_mm", thickness, 0.0, true)?;
         Ok(Forward::Slab {
             sigma_t_prime,
             thickness,
             terms: BoundaryTerms::new(boundary, eta)?,
+            terms_bottom: BoundaryTerms::new(boundary, bottom_eta)?,
         })
+    }
+
+    /// The slab's medium at (s, α').
+    fn medium(sigma_t_prime: f64, terms: &BoundaryTerms, s: f64, albedo: f64) -> Medium {
+        Medium {
+            sigma_a_per_mm: s * s / 3.0 * sigma_t_prime,
+            sigma_s_prime_per_mm: albedo * sigma_t_prime,
+            eta: terms.eta,
+        }
+    }
+
+    /// [R, T, R', T'] at (s, α'): from above, then from below (the slab flipped). The dipole
+    /// has only R.
+    fn faces(&self, s: f64, albedo: f64) -> [f64; 4] {
+        match self {
+            Forward::Dipole(t) => [total_reflectance_in_s(s, albedo, t), 0.0, 0.0, 0.0],
+            Forward::Slab {
+                sigma_t_prime,
+                thickness,
+                terms,
+                terms_bottom,
+            } => {
+                let medium = Self::medium(*sigma_t_prime, terms, s, albedo);
+                let slab = Slab::closed_form_only(medium, *thickness, *terms, *terms_bottom);
+                match slab.and_then(|top| Ok((top.flipped_closed_form()?, top))) {
+                    Ok((below, top)) => [
+                        top.total_reflectance(),
+                        top.total_transmittance(),
+                        below.total_reflectance(),
+                        below.total_transmittance(),
+                    ],
+                    Err(_) => [f64::NAN; 4],
+                }
+            }
+        }
     }
 
     /// (R, T) at (s, α').
@@ -53,13 +111,10 @@ impl Forward {
                 sigma_t_prime,
                 thickness,
                 terms,
+                terms_bottom,
             } => {
-                let medium = Medium {
-                    sigma_a_per_mm: s * s / 3.0 * sigma_t_prime,
-                    sigma_s_prime_per_mm: albedo * sigma_t_prime,
-                    eta: terms.eta,
-                };
-                match Slab::closed_form_only(medium, *thickness, *terms) {
+                let medium = Self::medium(*sigma_t_prime, terms, s, albedo);
+                match Slab::closed_form_only(medium, *thickness, *terms, *terms_bottom) {
                     Ok(slab) => (slab.total_reflectance(), slab.total_transmittance()),
                     Err(_) => (f64::NAN, f64::NAN),
                 }
@@ -297,6 +352,409 @@ pub struct SlabInversion {
     pub albedo: f64,
     /// The slab's total transmittance at that albedo.
     pub total_transmittance: f64,
+}
+
+/// The slab's four totals at the α' that reproduces a total reflectance: see
+/// [`slab_faces_from_reflectance`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlabFaces {
+    /// The reduced albedo α' that reproduces the total reflectance.
+    pub albedo: f64,
+    /// R, T from above and R', T' from below at that albedo.
+    pub totals: LayerTotals,
+}
+
+/// Exact inversion (Brent) of a slab whose bottom face has its own relative index `bottom_eta`
+/// (n_slab/n_below: `eta` for a slab in air, η1/η2 for the top layer of
+/// [`super::TwoLayer::index_matched`]): α' from the total reflectance seen from above, then all
+/// four totals at that α' (R', T' are those of the slab seen from below). The reference the
+/// per-pixel tables ([`SlabMapTable`]) are measured against.
+pub fn slab_faces_from_reflectance(
+    total_reflectance: f64,
+    sigma_t_prime_per_mm: f64,
+    thickness_mm: f64,
+    eta: f64,
+    bottom_eta: f64,
+    boundary: Boundary,
+) -> Result<SlabFaces, ModelError> {
+    let fwd = Forward::slab_faces(
+        sigma_t_prime_per_mm,
+        thickness_mm,
+        eta,
+        bottom_eta,
+        boundary,
+    )?;
+    let albedo = fwd.invert(total_reflectance, "total_reflectance")?;
+    let [r, t, rb, tb] = fwd.faces(s_of(albedo), albedo);
+    Ok(SlabFaces {
+        albedo,
+        totals: LayerTotals {
+            reflectance: r,
+            transmittance: t,
+            reflectance_from_below: rb,
+            transmittance_from_below: tb,
+        },
+    })
+}
+
+fn s_of(albedo: f64) -> f64 {
+    (3.0 * (1.0 - albedo)).max(0.0).sqrt()
+}
+
+/// Cubic Hermite interpolation of K outputs on knots uniform in x ∈ [0, x_max], stored as one
+/// polynomial in t ∈ [0, 1] per interval and output (Horner, no search, no Newton step).
+#[derive(Debug, Clone)]
+struct UniformHermite<const K: usize> {
+    inv_h: f64,
+    last: usize,
+    coeffs: Vec<[[f64; 4]; K]>,
+}
+
+impl<const K: usize> UniformHermite<K> {
+    /// From values and derivatives d/dx at the knots x_i = i·x_max/n (i = 0..=n).
+    fn new(x_max: f64, values: &[[f64; K]], derivs: &[[f64; K]]) -> Self {
+        let n = values.len().saturating_sub(1).max(1);
+        let h = x_max / n as f64;
+        let coeffs = values
+            .windows(2)
+            .zip(derivs.windows(2))
+            .map(|(v, d)| {
+                std::array::from_fn(|k| {
+                    let (y0, y1) = (v[0][k], v[1][k]);
+                    let (m0, m1) = (h * d[0][k], h * d[1][k]);
+                    [
+                        y0,
+                        m0,
+                        3.0 * (y1 - y0) - 2.0 * m0 - m1,
+                        2.0 * (y0 - y1) + m0 + m1,
+                    ]
+                })
+            })
+            .collect();
+        UniformHermite {
+            inv_h: 1.0 / h,
+            last: n - 1,
+            coeffs,
+        }
+    }
+
+    /// The K outputs at x (the caller keeps x within [0, x_max]).
+    #[inline(always)]
+    fn eval(&self, x: f64) -> [f64; K] {
+        let u = x * self.inv_h;
+        // `as` saturates (a NaN goes to 0), so the index is always in range.
+        let i = (u as usize).min(self.last);
+        let t = u - i as f64;
+        let c = &self.coeffs[i];
+        std::array::from_fn(|k| {
+            let c = &c[k];
+            c[0] + t * (c[1] + t * (c[2] + t * c[3]))
+        })
+    }
+}
+
+/// Error of a [`SlabMapTable`] or [`DipoleMapTable`], measured against exact root finding at the
+/// midpoint of every knot interval (where the Hermite error term t²(1 − t)² peaks).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UniformTableCheck {
+    /// Knot intervals (knots − 1), uniform in the total reflectance.
+    pub intervals: usize,
+    /// Check points (one per interval).
+    pub points: usize,
+    /// (output name, max |table − exact|) for every output of the table.
+    pub max_abs_error: Vec<(&'static str, f64)>,
+    /// The tolerance the build was asked to meet (every output).
+    pub tolerance: f64,
+}
+
+impl UniformTableCheck {
+    /// The largest error over all outputs.
+    pub fn worst(&self) -> f64 {
+        self.max_abs_error
+            .iter()
+            .map(|(_, e)| *e)
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Knot intervals a uniform table starts with; doubled until the tolerance is met.
+const UNIFORM_START: usize = 256;
+/// Most knot intervals a uniform table may use (then the build fails: see the error).
+const UNIFORM_CAP: usize = 1 << 16;
+
+/// Builds a uniform Hermite table of `outputs` (functions of (s, α') returning R, the abscissa,
+/// and the K tabulated values) over R ∈ [0, R(α' = 1)]: exact α' at every knot by Brent, derivatives in
+/// the smooth variable (s for the dipole above α' = 1/2, α' otherwise) by second-order
+/// differences, knots doubled (reusing the midpoints' exact inversions as new knots) until the
+/// midpoint error of every output is at most `tolerance`.
+fn build_uniform<const K: usize>(
+    forward: &Forward,
+    outputs: impl Fn(f64, f64) -> (f64, [f64; K]),
+    names: [&'static str; K],
+    tolerance: f64,
+) -> Result<(UniformHermite<K>, f64, UniformTableCheck), ModelError> {
+    check_above("tolerance", tolerance, 0.0, false)?;
+    let x_max = forward.reflectance_s(0.0);
+    if !(x_max > 0.0 && x_max.is_finite()) {
+        return Err(NumericalError::NonFinite {
+            what: "total reflectance at albedo 1",
+            value: x_max,
+        }
+        .into());
+    }
+    let invert = |x: f64| -> Result<f64, ModelError> {
+        if x >= x_max {
+            Ok(1.0)
+        } else {
+            forward.invert(x, "tabulated total_reflectance")
+        }
+    };
+    let at = |n: usize, i: usize| -> f64 {
+        if i == n {
+            x_max
+        } else {
+            x_max * i as f64 / n as f64
+        }
+    };
+    let mut n = UNIFORM_START;
+    let mut albedos: Vec<f64> = (0..=n)
+        .map(|i| invert(at(n, i)))
+        .collect::<Result<_, _>>()?;
+    loop {
+        let mut values = Vec::with_capacity(n + 1);
+        let mut derivs = Vec::with_capacity(n + 1);
+        for &a in &albedos {
+            let (v, d) = value_and_slope(forward, &outputs, a);
+            values.push(v);
+            derivs.push(d);
+        }
+        let table = UniformHermite::new(x_max, &values, &derivs);
+        let mids: Vec<f64> = (0..n)
+            .map(|i| invert(x_max * (i as f64 + 0.5) / n as f64))
+            .collect::<Result<_, _>>()?;
+        let mut err = [0.0f64; K];
+        for (i, &a) in mids.iter().enumerate() {
+            let (_, exact) = outputs(s_of(a), a);
+            let got = table.eval(x_max * (i as f64 + 0.5) / n as f64);
+            for k in 0..K {
+                let e = (got[k] - exact[k]).abs();
+                // A NaN error must fail the check, not pass it.
+                err[k] = if e.is_nan() {
+                    f64::INFINITY
+                } else {
+                    err[k].max(e)
+                };
+            }
+        }
+        let worst = err.iter().copied().fold(0.0, f64::max);
+        let check = UniformTableCheck {
+            intervals: n,
+            points: n,
+            max_abs_error: names.iter().copied().zip(err).collect(),
+            tolerance,
+        };
+        if worst <= tolerance {
+            return Ok((table, x_max, check));
+        }
+        if n >= UNIFORM_CAP {
+            return Err(NumericalError::TableTolerance {
+                what: names[0],
+                intervals: n,
+                error: worst,
+                tolerance,
+            }
+            .into());
+        }
+        let mut next = Vec::with_capacity(2 * n + 1);
+        for (i, &m) in mids.iter().enumerate() {
+            next.push(albedos[i]);
+            next.push(m);
+        }
+        next.push(albedos[n]);
+        albedos = next;
+        n *= 2;
+    }
+}
+
+/// The outputs at α' and their derivatives d/dR, by second-order differences in the smooth
+/// variable.
+fn value_and_slope<const K: usize>(
+    forward: &Forward,
+    outputs: &impl Fn(f64, f64) -> (f64, [f64; K]),
+    albedo: f64,
+) -> ([f64; K], [f64; K]) {
+    let (r, value) = outputs(s_of(albedo), albedo);
+    // In s for the semi-infinite model above α' = 1/2 (R has a branch point at α' = 1 but is
+    // smooth in s); in α' for a finite slab (analytic in α', and even in s, so dR/ds = 0 at 1).
+    let in_s = forward.branch_in_s() && albedo >= 0.5;
+    let (x, lo, hi, h) = if in_s {
+        (s_of(albedo), 0.0, SQRT3, 1e-5)
+    } else {
+        (albedo, 0.0, 1.0, 1e-5)
+    };
+    let f = |v: f64| -> (f64, [f64; K]) {
+        if in_s {
+            outputs(v, 1.0 - v * v / 3.0)
+        } else {
+            outputs(s_of(v), v)
+        }
+    };
+    // Index K is R itself.
+    let all = |(r, v): (f64, [f64; K])| -> Vec<f64> {
+        let mut out = v.to_vec();
+        out.push(r);
+        out
+    };
+    let v0 = all((r, value));
+    let d: Vec<f64> = if x - h >= lo && x + h <= hi {
+        let (p, m) = (all(f(x + h)), all(f(x - h)));
+        (0..=K).map(|k| (p[k] - m[k]) / (2.0 * h)).collect()
+    } else if x + 2.0 * h <= hi {
+        let (p1, p2) = (all(f(x + h)), all(f(x + 2.0 * h)));
+        (0..=K)
+            .map(|k| (-3.0 * v0[k] + 4.0 * p1[k] - p2[k]) / (2.0 * h))
+            .collect()
+    } else {
+        let (m1, m2) = (all(f(x - h)), all(f(x - 2.0 * h)));
+        (0..=K)
+            .map(|k| (3.0 * v0[k] - 4.0 * m1[k] + m2[k]) / (2.0 * h))
+            .collect()
+    };
+    let slope = std::array::from_fn(|k| d[k] / d[K]);
+    (value, slope)
+}
+
+/// What a [`SlabMapTable`] returns for one total reflectance R1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlabLookup {
+    /// α'1, in [0, 1].
+    pub albedo: f64,
+    /// T1 (from above), in [0, 1].
+    pub transmittance: f64,
+    /// T1·T1' (light through the slab down and back up), in [0, 1].
+    pub transmittance_product: f64,
+    /// R1', the slab's reflectance seen from below, in [0, 1].
+    pub reflectance_from_below: f64,
+}
+
+/// Tabulated slab inversion for per-pixel maps: R1 → (α'1, T1, T1·T1', R1') for fixed σ't,
+/// thickness and faces, on knots uniform in R1 (an O(1) index, no search) with cubic Hermite
+/// interpolation of exact values and slopes and no Newton step; the knot count is doubled until
+/// the error measured against exact root finding ([`slab_faces_from_reflectance`]) meets the
+/// requested tolerance on every output ([`SlabMapTable::measured_error`]).
+#[derive(Debug, Clone)]
+pub struct SlabMapTable {
+    // Outputs: α', T, T·T', R'.
+    table: UniformHermite<4>,
+    r_max: f64,
+    check: UniformTableCheck,
+}
+
+impl SlabMapTable {
+    /// Table for a slab of `sigma_t_prime_per_mm` and `thickness_mm` (finite), top face `eta`,
+    /// bottom face `bottom_eta` (see [`slab_faces_from_reflectance`]), to `tolerance` (e.g.
+    /// 1e-9) on every output.
+    pub fn new(
+        sigma_t_prime_per_mm: f64,
+        thickness_mm: f64,
+        eta: f64,
+        bottom_eta: f64,
+        boundary: Boundary,
+        tolerance: f64,
+    ) -> Result<Self, ModelError> {
+        if !thickness_mm.is_finite() {
+            return Err(InputError::NotFinite {
+                name: "thickness_mm",
+                value: thickness_mm,
+            }
+            .into());
+        }
+        let fwd = Forward::slab_faces(
+            sigma_t_prime_per_mm,
+            thickness_mm,
+            eta,
+            bottom_eta,
+            boundary,
+        )?;
+        let outputs = |s: f64, a: f64| -> (f64, [f64; 4]) {
+            let [r, t, rb, tb] = fwd.faces(s, a);
+            (r, [a, t, t * tb, rb])
+        };
+        let (table, r_max, check) =
+            build_uniform(&fwd, outputs, ["albedo", "T1", "T1*T1'", "R1'"], tolerance)?;
+        Ok(SlabMapTable {
+            table,
+            r_max,
+            check,
+        })
+    }
+
+    /// The attainable range of R1, [0, R1(α' = 1)].
+    pub fn range(&self) -> (f64, f64) {
+        (0.0, self.r_max)
+    }
+
+    /// The table's error measured at build time.
+    pub fn measured_error(&self) -> &UniformTableCheck {
+        &self.check
+    }
+
+    /// The inversion at `r1`, or `None` if `r1` is outside [`SlabMapTable::range`] or NaN.
+    #[inline]
+    pub fn lookup(&self, r1: f64) -> Option<SlabLookup> {
+        if !(r1 >= 0.0 && r1 <= self.r_max) {
+            return None;
+        }
+        let [a, t, tt, rb] = self.table.eval(r1);
+        Some(SlabLookup {
+            albedo: a.clamp(0.0, 1.0),
+            transmittance: t.clamp(0.0, 1.0),
+            transmittance_product: tt.clamp(0.0, 1.0),
+            reflectance_from_below: rb.clamp(0.0, 1.0),
+        })
+    }
+}
+
+/// Tabulated dipole inversion R → α' for per-pixel maps, built and checked like
+/// [`SlabMapTable`] (against [`dipole_albedo`]).
+#[derive(Debug, Clone)]
+pub struct DipoleMapTable {
+    table: UniformHermite<1>,
+    r_max: f64,
+    check: UniformTableCheck,
+}
+
+impl DipoleMapTable {
+    /// Table for the semi-infinite dipole at `eta` to `tolerance` in α'.
+    pub fn new(eta: f64, boundary: Boundary, tolerance: f64) -> Result<Self, ModelError> {
+        let fwd = Forward::Dipole(BoundaryTerms::new(boundary, eta)?);
+        let outputs = |s: f64, a: f64| -> (f64, [f64; 1]) { (fwd.totals(s, a).0, [a]) };
+        let (table, r_max, check) = build_uniform(&fwd, outputs, ["albedo"], tolerance)?;
+        Ok(DipoleMapTable {
+            table,
+            r_max,
+            check,
+        })
+    }
+
+    /// The attainable range of R, [0, R(α' = 1)].
+    pub fn range(&self) -> (f64, f64) {
+        (0.0, self.r_max)
+    }
+
+    /// The table's error measured at build time.
+    pub fn measured_error(&self) -> &UniformTableCheck {
+        &self.check
+    }
+
+    /// α' at `r`, or `None` if `r` is outside [`DipoleMapTable::range`] or NaN.
+    #[inline]
+    pub fn lookup(&self, r: f64) -> Option<f64> {
+        if !(r >= 0.0 && r <= self.r_max) {
+            return None;
+        }
+        Some(self.table.eval(r)[0].clamp(0.0, 1.0))
+    }
 }
 
 /// Error of an [`InverseTable`] measured on a dense grid.
@@ -674,5 +1132,86 @@ mod tests {
             assert!(s.albedo(hi * 1.01).is_err());
         }
         assert!(InverseTable::dipole(1.4, Boundary::Classical, 3).is_err());
+    }
+
+    /// Deterministic points in [0, 1), not aligned with any knot grid.
+    fn spread(n: usize) -> impl Iterator<Item = f64> {
+        (0..n).map(|i| (i as f64 * 0.618_033_988_749_895).fract())
+    }
+
+    #[test]
+    fn slab_faces_match_the_symmetric_inversion_in_air() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for r in [1e-6, 0.05, 0.2, 0.4] {
+                let sym = slab_transmittance_from_reflectance(r, 4.0, 0.5, 1.4, b).unwrap();
+                let f = slab_faces_from_reflectance(r, 4.0, 0.5, 1.4, 1.4, b).unwrap();
+                assert_eq!(f.albedo, sym.albedo);
+                assert_eq!(f.totals.transmittance, sym.total_transmittance);
+                assert!((f.totals.reflectance - r).abs() < 1e-14);
+                // Equal faces: the slab looks the same from below.
+                assert!((f.totals.reflectance_from_below - f.totals.reflectance).abs() < 1e-15);
+                assert!((f.totals.transmittance_from_below - f.totals.transmittance).abs() < 1e-15);
+            }
+            // An index-matched bottom face lets more light through and reflects less from below.
+            let air = slab_faces_from_reflectance(0.1, 4.0, 0.5, 1.4, 1.4, b).unwrap();
+            let matched = slab_faces_from_reflectance(0.1, 4.0, 0.5, 1.4, 1.0, b).unwrap();
+            assert!(matched.totals.transmittance > air.totals.transmittance);
+            assert_ne!(matched.albedo, air.albedo);
+        }
+    }
+
+    #[test]
+    fn uniform_map_tables_meet_their_tolerance_off_the_check_points() {
+        let tol = 1e-9;
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(stp, d, bottom) in &[(4.3, 0.5, 1.0), (2.0, 0.1, 1.4), (20.0, 0.5, 1.0)] {
+                let t = SlabMapTable::new(stp, d, 1.4, bottom, b, tol).unwrap();
+                let c = t.measured_error();
+                assert!(c.worst() <= tol, "{c:?}");
+                let (_, hi) = t.range();
+                let mut worst = 0.0f64;
+                for u in spread(2000) {
+                    let r = hi * u;
+                    let got = t.lookup(r).unwrap();
+                    let ex = slab_faces_from_reflectance(r, stp, d, 1.4, bottom, b).unwrap();
+                    let x = ex.totals;
+                    for (g, e) in [
+                        (got.albedo, ex.albedo),
+                        (got.transmittance, x.transmittance),
+                        (
+                            got.transmittance_product,
+                            x.transmittance * x.transmittance_from_below,
+                        ),
+                        (got.reflectance_from_below, x.reflectance_from_below),
+                    ] {
+                        worst = worst.max((g - e).abs());
+                    }
+                }
+                // Off the midpoints the Hermite error is smaller than at them.
+                assert!(worst <= tol, "{b:?} σ't {stp} d {d}: {worst:e} ({c:?})");
+                assert!(t.lookup(hi * 1.0001).is_none());
+                assert!(t.lookup(-1e-9).is_none());
+                assert!(t.lookup(f64::NAN).is_none());
+            }
+            for eta in [1.0, 1.4] {
+                let t = DipoleMapTable::new(eta, b, tol).unwrap();
+                let (_, hi) = t.range();
+                for u in spread(2000) {
+                    let r = hi * u;
+                    let got = t.lookup(r).unwrap();
+                    let ex = dipole_albedo(r, eta, b).unwrap();
+                    assert!(
+                        (got - ex).abs() <= tol,
+                        "{b:?} η {eta} R {r}: {got} vs {ex}"
+                    );
+                }
+                assert_eq!(t.lookup(hi), Some(1.0));
+                assert_eq!(t.lookup(0.0), Some(0.0));
+            }
+        }
+        assert!(DipoleMapTable::new(1.4, Boundary::Classical, 0.0).is_err());
+        assert!(
+            SlabMapTable::new(4.0, f64::INFINITY, 1.4, 1.0, Boundary::Classical, 1e-9).is_err()
+        );
     }
 }

@@ -139,13 +139,16 @@ impl Slab {
     }
 
     /// The slab's closed forms only (totals, Hankel): no pair search; spatial sums would use
-    /// the dipole alone. For the inversions, which evaluate totals many times.
+    /// the dipole alone. For the inversions, which evaluate totals many times. The bottom face
+    /// has its own terms (equal to `terms` for a slab in air, those of an interface for a slab
+    /// on a further layer).
     pub(crate) fn closed_form_only(
         medium: Medium,
         thickness_mm: f64,
         terms: BoundaryTerms,
+        terms_bottom: BoundaryTerms,
     ) -> Result<Self, ModelError> {
-        Self::build(medium, thickness_mm, terms, terms, 0.1, false)
+        Self::build(medium, thickness_mm, terms, terms_bottom, 0.1, false)
     }
 
     fn build(
