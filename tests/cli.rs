@@ -778,6 +778,40 @@ fn model_profile_multipole_line_has_t_column_and_two_layer_works() {
     let rows = csv_rows(&model("profile", &a), "r_mm,R_per_mm2");
     assert_eq!(rows.len(), 2);
     assert!(rows[0][1] > rows[1][1] && rows[1][1] > 0.0);
+
+    a[1] = "two-layer-exact";
+    let rows = csv_rows(&model("profile", &a), "r_mm,R_per_mm2");
+    assert_eq!(rows.len(), 2);
+    assert!(rows[0][1] > rows[1][1] && rows[1][1] > 0.0);
+    a.extend_from_slice(&["--geometry", "line"]);
+    let rows = csv_rows(&model("profile", &a), "x_mm,L_per_mm");
+    assert!(rows[0][1] > rows[1][1] && rows[1][1] > 0.0);
+}
+
+#[test]
+fn model_two_layer_exact_of_identical_layers_is_the_dipole() {
+    let mut a = vec!["--model", "dipole", "--boundary", "partial-current"];
+    a.extend_from_slice(&SKIN1_RED);
+    let dip = json_of(&model("total", &a))["R"].as_f64().unwrap();
+    let mut a = vec![
+        "--model",
+        "two-layer-exact",
+        "--boundary",
+        "partial-current",
+        "--thickness-mm",
+        "0.5",
+        "--layer2-sigma-a-per-mm",
+        "0.032",
+        "--layer2-sigma-s-prime-per-mm",
+        "0.74",
+    ];
+    a.extend_from_slice(&SKIN1_RED);
+    let v = json_of(&model("total", &a));
+    assert_eq!(v["model"], "two-layer-exact");
+    // l = 0.5 mm < 1/σ't = 1.3 mm: the source sits in layer 2 (still the dipole exactly).
+    assert_eq!(v["source_in_top"], false);
+    let r = v["R"].as_f64().unwrap();
+    assert!((r - dip).abs() < 1e-12 * dip, "{r} vs {dip}");
 }
 
 #[test]
@@ -869,6 +903,7 @@ fn bench_models_prints_rows_and_mc_throughput() {
     for needle in [
         "dipole R(r)",
         "two-layer R12(r)",
+        "two-layer exact R(r)",
         "inverse table build",
         "photons/s per thread",
     ] {
@@ -883,6 +918,7 @@ fn model_compare_runs_with_few_photons() {
     let text = stdout(&out);
     assert!(text.contains("| Skin1 | R | dipole classical |"), "{text}");
     assert!(text.contains("two-layer partial-current"));
+    assert!(text.contains("| epi/Skin1 | B | two-layer-exact partial-current |"));
     assert!(text.contains("5–10 mm"));
 }
 
@@ -962,6 +998,19 @@ fn model_bad_flags_give_clear_errors() {
     assert_clean_failure(&out, &["multipole", "--thickness-mm"]);
     let out = go("total", with(base("two-layer"), &["--thickness-mm", "0.5"]));
     assert_clean_failure(&out, &["two-layer", "--layer2-sigma-a-per-mm"]);
+    let out = go(
+        "total",
+        with(
+            base("two-layer-exact"),
+            &[
+                "--layer2-sigma-a-per-mm",
+                "0.1",
+                "--layer2-sigma-s-prime-per-mm",
+                "1",
+            ],
+        ),
+    );
+    assert_clean_failure(&out, &["two-layer-exact", "--thickness-mm"]);
     let out = go("total", with(base("dipole"), &["--thickness-mm", "0.5"]));
     assert_clean_failure(&out, &["--thickness-mm", "dipole"]);
     let out = go(

@@ -12,7 +12,7 @@ use skinrig::model::inverse::{dipole_albedo, slab_transmittance_from_reflectance
 use skinrig::model::mc::{self, Grid, Layer, McConfig, McResult, Profile};
 use skinrig::model::special::gauss_legendre;
 use skinrig::model::stress::{stress, StressConfig, WorstCase};
-use skinrig::model::{Boundary, Dipole, Medium, Slab, TwoLayer};
+use skinrig::model::{Boundary, Dipole, Medium, Slab, TwoLayer, TwoLayerDiffusion};
 
 #[derive(Debug, Args)]
 pub struct ModelArgs {
@@ -30,8 +30,8 @@ pub enum ModelCommand {
     Invert(InvertArgs),
     /// Run the stress sweep and print each check's worst case.
     Stress(StressArgs),
-    /// Dipole and two-layer model against the Monte Carlo on the published skin parameters,
-    /// band by band in radius.
+    /// Dipole and two-layer models (Kubelka–Munk and exact) against the Monte Carlo on the
+    /// published skin parameters, band by band in radius.
     Compare(CompareArgs),
 }
 
@@ -53,6 +53,8 @@ pub enum ModelKind {
     Multipole,
     /// Multipole slab of --thickness-mm over a semi-infinite dipole (layer 2), Kubelka–Munk.
     TwoLayer,
+    /// Exact two-layer diffusion (Kienle et al. 1998): top layer of --thickness-mm over layer 2.
+    TwoLayerExact,
     /// Monte Carlo: semi-infinite, a slab (--thickness-mm), or a slab over layer 2.
     Mc,
 }
@@ -284,6 +286,7 @@ enum Built {
     Dipole(Dipole),
     Slab(Slab),
     TwoLayer(Box<TwoLayer>),
+    TwoLayerExact(Box<TwoLayerDiffusion>),
     Mc { config: McConfig, shape: McShape },
 }
 
@@ -337,7 +340,7 @@ fn build(a: &MediumArgs) -> Result<Built> {
     let no_layer2 = |what: &str| -> Result<()> {
         ensure!(
             bottom.is_none(),
-            "--layer2-* flags are for --model two-layer or mc, not {what}"
+            "--layer2-* flags are for --model two-layer, two-layer-exact or mc, not {what}"
         );
         Ok(())
     };
@@ -366,6 +369,21 @@ fn build(a: &MediumArgs) -> Result<Built> {
             )?;
             // Tissue on tissue: the interface sees η1/η2, not air.
             Ok(Built::TwoLayer(Box::new(TwoLayer::index_matched(
+                top,
+                check_thickness(d)?,
+                m2,
+                boundary,
+            )?)))
+        }
+        ModelKind::TwoLayerExact => {
+            let d = a.thickness_mm.context(
+                "--model two-layer-exact needs --thickness-mm (the top layer's thickness)",
+            )?;
+            let m2 = bottom.context(
+                "--model two-layer-exact needs layer 2: --layer2-sigma-a-per-mm and --layer2-sigma-s-prime-per-mm",
+            )?;
+            // Each η against air; the interface uses their ratio.
+            Ok(Built::TwoLayerExact(Box::new(TwoLayerDiffusion::new(
                 top,
                 check_thickness(d)?,
                 m2,
@@ -492,6 +510,17 @@ fn profile(a: ProfileArgs) -> Result<()> {
                 writeln!(out, "{p},{v}")?;
             }
         }
+        Built::TwoLayerExact(m) => {
+            writeln!(out, "{pos},{rv}_{unit}")?;
+            for &p in &a.r_mm.points {
+                let v = if line {
+                    m.line_profile(p)
+                } else {
+                    m.profile(p)
+                };
+                writeln!(out, "{p},{v}")?;
+            }
+        }
         Built::Mc { mut config, shape } => {
             let (grid, windows) = mc_windows(&a.r_mm)?;
             config.radial_grid = grid;
@@ -540,6 +569,11 @@ fn total(a: TotalArgs) -> Result<()> {
             "model": "two-layer", "boundary": boundary_name(b),
             "R": m.total_reflectance(), "T": Value::Null,
             "R_direct": m.direct_reflectance(), "R_indirect": m.indirect_reflectance(),
+        }),
+        Built::TwoLayerExact(m) => json!({
+            "model": "two-layer-exact", "boundary": boundary_name(b),
+            "R": m.total_reflectance(), "T": Value::Null,
+            "source_depth_mm": m.source_depth_mm(), "source_in_top": m.source_in_top(),
         }),
         Built::Mc { config, shape } => {
             let r: McResult = mc::run(&config)?;
@@ -788,6 +822,17 @@ fn mc_bands(p: &Profile) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// Which two-layer model a comparison row shows.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum TwoLayerRow {
+    /// Kubelka–Munk layering, index-matched interface (also the dipole rows' slot).
+    Matched,
+    /// The exact two-layer diffusion solution ([`TwoLayerDiffusion`]).
+    Exact,
+    /// Kubelka–Munk layering with every face against air.
+    AirFaced,
+}
+
 struct CompareCase {
     name: String,
     channel: &'static str,
@@ -836,15 +881,28 @@ fn compare(a: CompareArgs) -> Result<()> {
                 let mut mcv = vec![(res.diffuse_reflectance.mean, res.diffuse_reflectance.stderr)];
                 mcv.extend(mc_bands(&res.reflectance_profile));
                 let mut models = Vec::new();
-                // Two-layer: the index-matched interface (both layers n = 1.3, as in the Monte
-                // Carlo), then, for reference, every face against air as before.
-                for air_faces in [false, true] {
-                    if air_faces && !two_layer {
+                // Two-layer: Kubelka–Munk with the index-matched interface (both layers n = 1.3,
+                // as in the Monte Carlo), the exact two-layer diffusion solution (same
+                // interface), then, for reference, Kubelka–Munk with every face against air.
+                for variant in [
+                    TwoLayerRow::Matched,
+                    TwoLayerRow::Exact,
+                    TwoLayerRow::AirFaced,
+                ] {
+                    if variant != TwoLayerRow::Matched && !two_layer {
                         continue;
                     }
                     for b in [Boundary::Classical, Boundary::PartialCurrent] {
                         let mut vals = Vec::new();
-                        let label = if two_layer {
+                        let label = if two_layer && variant == TwoLayerRow::Exact {
+                            let tl = TwoLayerDiffusion::new(top, TOP_THICKNESS_MM, m, b)?;
+                            vals.push(tl.total_reflectance());
+                            for &(lo, hi) in &BANDS_MM {
+                                vals.push(band_integral(&|r| tl.profile(r), lo, hi, &gl));
+                            }
+                            format!("two-layer-exact {}", boundary_name(b))
+                        } else if two_layer {
+                            let air_faces = variant == TwoLayerRow::AirFaced;
                             let tl = if air_faces {
                                 let slab = Slab::new(top, TOP_THICKNESS_MM, b)?;
                                 TwoLayer::new(slab, Dipole::new(m, b)?)?

@@ -7,6 +7,7 @@ use super::dipole::Dipole;
 use super::error::ModelError;
 use super::inverse::{dipole_albedo, InverseTable};
 use super::layer::TwoLayer;
+use super::layered::TwoLayerDiffusion;
 use super::multipole::Slab;
 use super::{Boundary, Medium};
 use std::hint::black_box;
@@ -125,6 +126,28 @@ pub fn bench_models(samples: usize) -> Result<Vec<BenchRow>, ModelError> {
             name: format!("two-layer total [{b:?}]"),
             ns_per_call: time_per_call(samples, |_| two.total_reflectance()),
             detail: String::new(),
+        });
+        let exact = TwoLayerDiffusion::new(top_m, 0.5, bottom_m, b)?;
+        rows.push(BenchRow {
+            name: format!("two-layer exact R(r) [{b:?}]"),
+            ns_per_call: time_per_call(samples.div_ceil(10), |i| exact.profile(black_box(r_of(i)))),
+            detail: "top dipole + inverse Hankel of the remainder".into(),
+        });
+        rows.push(BenchRow {
+            name: format!("two-layer exact line [{b:?}]"),
+            ns_per_call: time_per_call(samples.div_ceil(10), |i| {
+                exact.line_profile(black_box(r_of(i)))
+            }),
+            detail: "cosine transform".into(),
+        });
+        rows.push(BenchRow {
+            name: format!("two-layer exact total [{b:?}]"),
+            ns_per_call: time_per_call(samples, |i| {
+                TwoLayerDiffusion::new(top_m, 0.5 + 1e-9 * (i % 7) as f64, bottom_m, b)
+                    .map(|t| t.total_reflectance())
+                    .unwrap_or(0.0)
+            }),
+            detail: "includes TwoLayerDiffusion::new".into(),
         });
         rows.push(BenchRow {
             name: format!("dipole albedo, exact (Brent) [{b:?}]"),

@@ -12,6 +12,8 @@
 //!   number of image pairs and exact closed-form Hankel totals.
 //! - [`layer`]: Kubelka–Munk layering of totals and, in Hankel space, of profiles; the two-layer
 //!   model the fitter matches ([`layer::TwoLayer`]).
+//! - [`layered`]: the exact two-layer diffusion solution in Hankel space (Kienle et al. 1998),
+//!   [`layered::TwoLayerDiffusion`]: for identical layers it is the dipole.
 //! - [`hankel`]: the inverse Hankel (2D) and cosine (line) transforms used by the layering.
 //! - [`inverse`]: albedo from total reflectance (dipole and slab), T from R for a slab, and the
 //!   tabulated inverse with a measured error bound for per-pixel use.
@@ -30,6 +32,7 @@ pub mod fresnel;
 pub mod hankel;
 pub mod inverse;
 pub mod layer;
+pub mod layered;
 pub mod mc;
 pub mod multipole;
 pub mod special;
@@ -44,6 +47,7 @@ pub use dipole::Dipole;
 pub use error::{InputError, ModelError, NumericalError};
 pub use fresnel::BoundaryTerms;
 pub use layer::TwoLayer;
+pub use layered::TwoLayerDiffusion;
 pub use multipole::Slab;
 
 use error::{check_at_least, InputError as IE};
