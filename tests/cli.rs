@@ -545,12 +545,15 @@ fn session_sim_setting_error_names_the_full_key() {
 }
 
 /// A session small enough to run in a few seconds in debug: 64×64 projector, 32×32 camera
-/// looking at its centre, 8 stripe shifts.
+/// looking at its centre, 8 stripe shifts (no line profile: the default line and region are
+/// for the default 640×480 projector and 512×384 camera).
 const TINY_SESSION: &str = r#"
 [session]
 pattern_set = "stripes-vertical"
 [export]
 previews = false
+[profile]
+enabled = false
 [sim.projector]
 width = 64
 height = 64

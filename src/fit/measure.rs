@@ -20,9 +20,13 @@ use crate::image::{Image, Mask};
 /// A rectangle of camera pixels `x0..x1` × `y0..y1` (ends exclusive).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PixelRect {
+    /// First column.
     pub x0: usize,
+    /// First row.
     pub y0: usize,
+    /// One past the last column.
     pub x1: usize,
+    /// One past the last row.
     pub y1: usize,
 }
 
@@ -348,8 +352,11 @@ pub enum LineAxis {
 /// showing black), both raw DN at `exposure_us`.
 #[derive(Debug, Clone, Copy)]
 pub struct BracketFrame<'a> {
+    /// Exposure of both frames, µs.
     pub exposure_us: f64,
+    /// The subject under the line pattern.
     pub line: &'a Image,
+    /// The subject under the projector's black frame.
     pub black: &'a Image,
 }
 
@@ -359,6 +366,7 @@ pub struct LineProfileSettings {
     /// Camera pixels to average over: the line runs through it, and it reaches
     /// `half_width_mm` to both sides.
     pub region: PixelRect,
+    /// The line's direction in the camera image.
     pub axis: LineAxis,
     /// Size of a camera pixel on the subject, mm.
     pub mm_per_camera_px: f64,
@@ -405,7 +413,9 @@ impl LineProfileSettings {
 /// (camera px, continuous coordinates, pixel centres at +½).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LineFit {
+    /// Across-line coordinate of the centre at `along_centre_px`, camera px.
     pub centre_px: f64,
+    /// Along-line coordinate the centre refers to (the region's middle), camera px.
     pub along_centre_px: f64,
     /// d(across)/d(along).
     pub slope: f64,
@@ -418,6 +428,7 @@ pub struct LineFit {
 /// How much of the profile one exposure of the bracket supplied.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ExposureUse {
+    /// The exposure, µs.
     pub exposure_us: f64,
     /// Samples this exposure contributed to.
     pub samples_used: usize,
@@ -432,7 +443,9 @@ pub struct MeasuredProfile {
     pub channel: usize,
     /// `x_mm,L,stderr` (L in 1/mm for unit incident power per mm of line).
     pub profile: Profile,
+    /// Where the line was found (shared by all channels).
     pub line: LineFit,
+    /// Per exposure of the bracket (shortest first): how many samples it fed.
     pub exposures: Vec<ExposureUse>,
     /// Bins dropped at the ends because no exposure lifted them above the noise floor.
     pub dropped_below_floor: usize,

@@ -114,7 +114,9 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
 /// The profile's line pattern, resolved from the config.
 #[derive(Debug, Clone)]
 pub struct ProfileLine {
+    /// The line pattern.
     pub pattern: Pattern,
+    /// Its width in projector pixels.
     pub width_px: f64,
     /// The set's gamma (a binary line does not see it).
     pub gamma: crate::pattern::GammaTable,
@@ -198,18 +200,56 @@ pub fn extra_rasters(line: Option<&ProfileLine>, width: u32, height: u32) -> Vec
 /// One bracket step: exposure (µs), the black frame and the line frame.
 pub type BracketStep = (f64, Option<Image>, Option<Image>);
 
+/// Checks, before anything is captured, that the profile's line lands on the projector and its
+/// region inside the camera frame (config errors, naming the key).
+pub fn check_fits(
+    cfg: &SessionConfig,
+    extras: &[PatternRaster],
+    camera_width: usize,
+    camera_height: usize,
+) -> Result<(), SessionError> {
+    if !cfg.profile.enabled {
+        return Ok(());
+    }
+    if extras
+        .get(EXTRA_LINE)
+        .is_none_or(|r| r.data.iter().all(|&v| v == 0))
+    {
+        return Err(invalid(
+            "profile.pattern_set",
+            format!(
+                "line {} of '{}' lights no pixel of the {}x{} projector",
+                cfg.profile.line_index,
+                cfg.profile.pattern_set,
+                extras.first().map_or(0, |r| r.width),
+                extras.first().map_or(0, |r| r.height)
+            ),
+        ));
+    }
+    PixelRect::from_array(cfg.profile.region_px)
+        .check(camera_width, camera_height)
+        .map_err(|e| invalid("profile.region_px", e.to_string()))
+}
+
 /// Frames the measurement stage captured.
 #[derive(Debug, Default)]
 pub struct MeasurementFrames {
     /// (exposure_us, black, line) per bracket step.
     pub bracket: Vec<BracketStep>,
+    /// The white target under full white.
     pub reference_white: Option<Image>,
+    /// The white target under the projector's black frame.
     pub reference_black: Option<Image>,
+    /// The camera dark frame at the reference exposure.
     pub reference_dark: Option<Image>,
+    /// Exposure of the reference frames, µs.
     pub reference_exposure_us: f64,
     /// Relative paths of the reference frames (white, black, dark).
     pub reference_files: Vec<String>,
 }
+
+/// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
+pub type StoreFrame = dyn Fn(&Path, usize, &str, &Image) -> Result<String, SessionError>;
 
 /// Runs the measurement plan: every frame is stored and journalled like the others.
 #[allow(clippy::too_many_arguments)]
@@ -223,7 +263,7 @@ pub fn capture_measurement(
     frames_out: &mut Vec<FrameEntry>,
     order: &mut usize,
     progress: &indicatif::ProgressBar,
-    store: &dyn Fn(&Path, usize, &str, &Image) -> Result<String, SessionError>,
+    store: &StoreFrame,
 ) -> Result<MeasurementFrames, SessionError> {
     let mut out = MeasurementFrames::default();
     let mut exposure = cfg.camera.exposure_us;
@@ -355,16 +395,22 @@ pub struct Measurement {
     pub region: PixelRect,
     /// Mean R_direct and R_indirect per channel over the region, background skipped.
     pub region_mean_direct: Vec<f64>,
+    /// Mean R_indirect per channel over the region.
     pub region_mean_indirect: Vec<f64>,
 }
 
 /// Geometry the profile needs that the session knows (from the simulated rig or the config).
 #[derive(Debug, Clone, Copy)]
 pub struct ProfileGeometry {
+    /// Projector pixel pitch on the subject, mm.
     pub pitch_mm_per_px: Option<f64>,
+    /// Camera pixel size on the subject from the simulated geometry, mm.
     pub sim_mm_per_camera_px: Option<f64>,
+    /// Projector blur σ, projector px, where known.
     pub projector_blur_sigma_px: Option<f64>,
+    /// Camera blur σ, camera px, where known.
     pub camera_blur_sigma_px: Option<f64>,
+    /// Saturation level of raw frames, DN.
     pub full_scale_dn: f64,
 }
 
@@ -408,7 +454,13 @@ pub fn process_measurement(
     let r_indirect = reference.reflectance_image(&sep.global, None, separation_exposure_us)?;
     io::write_exr(&dir.join(R_DIRECT_FILE), &r_direct, compression)?;
     io::write_exr(&dir.join(R_INDIRECT_FILE), &r_indirect, compression)?;
-    let region = PixelRect::from_array(cfg.profile.region_px);
+    // The totals are taken over the profile's region; without a profile, over the whole frame.
+    let (w, h, _) = white.shape();
+    let region = if cfg.profile.enabled {
+        PixelRect::from_array(cfg.profile.region_px)
+    } else {
+        PixelRect::from_array([0, 0, w, h])
+    };
     let bg = Some(&sep.qa.background);
     let region_mean_direct = region_mean(&r_direct, &region, bg)?;
     let region_mean_indirect = region_mean(&r_indirect, &region, bg)?;
@@ -421,7 +473,7 @@ pub fn process_measurement(
             frames: frames.reference_files.clone(),
         },
         reflectance_files: vec![R_DIRECT_FILE.into(), R_INDIRECT_FILE.into()],
-        region_px: cfg.profile.region_px,
+        region_px: [region.x0, region.y0, region.x1, region.y1],
         region_mean_direct: region_mean_direct.clone(),
         region_mean_indirect: region_mean_indirect.clone(),
         profile: None,

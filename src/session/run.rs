@@ -223,6 +223,7 @@ pub fn run_session(
     // The measurement stage's line, white and black go after the set's patterns.
     let extras_base = rasters.len();
     let extras = super::measure::extra_rasters(profile_line.as_ref(), pinfo.width, pinfo.height);
+    super::measure::check_fits(cfg, &extras, cinfo.width, cinfo.height)?;
     let extra_names: Vec<String> = extras.iter().map(|r| r.name.clone()).collect();
     rasters.extend(extras);
     rig.projector.upload(&rasters)?;

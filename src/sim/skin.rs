@@ -78,9 +78,13 @@ pub struct TwoLayerSkin {
     pub thickness_mm: f64,
     /// Refractive index of both layers against air.
     pub eta: f64,
+    /// Boundary model of both layers' faces.
     pub boundary: SkinBoundary,
+    /// Coefficients of the red channel.
     pub red: TwoLayerChannel,
+    /// Coefficients of the green channel.
     pub green: TwoLayerChannel,
+    /// Coefficients of the blue channel.
     pub blue: TwoLayerChannel,
     /// Largest kernel radius, mm (the FFT grid grows with it).
     pub max_radius_mm: f64,
@@ -184,12 +188,19 @@ impl TwoLayerSkin {
 pub struct TwoLayerTruth {
     /// "red", "green" or "blue".
     pub channel: String,
+    /// Top layer σa, 1/mm.
     pub top_sigma_a_per_mm: f64,
+    /// Top layer σ's, 1/mm.
     pub top_sigma_s_prime_per_mm: f64,
+    /// Top layer thickness, mm.
     pub thickness_mm: f64,
+    /// Bottom layer σa, 1/mm.
     pub bottom_sigma_a_per_mm: f64,
+    /// Bottom layer σ's, 1/mm.
     pub bottom_sigma_s_prime_per_mm: f64,
+    /// Refractive index of both layers.
     pub eta: f64,
+    /// Boundary model.
     pub boundary: SkinBoundary,
     /// R1: the top layer's total reflectance = plain skin's direct reflectance ρd.
     pub direct_reflectance: f64,
