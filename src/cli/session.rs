@@ -110,11 +110,47 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let extra = if report.measurement.is_some() {
-        " r_direct.exr r_indirect.exr profile.csv"
-    } else {
-        ""
-    };
+    if let Some(f) = &report.fit {
+        for ch in &f.channels {
+            match (&ch.fit, &ch.error) {
+                (Some(r), _) => {
+                    let layer = |l: &Option<skinrig::fit::report::LayerReport>| {
+                        l.as_ref().map_or("-".to_string(), |l| {
+                            format!(
+                                "σa {:.4} σ's {:.3} /mm",
+                                l.sigma_a_per_mm, l.sigma_s_prime_per_mm
+                            )
+                        })
+                    };
+                    println!(
+                        "fit         {}: layer 1 {}, layer 2 {} ({})",
+                        ch.channel,
+                        layer(&r.layer1),
+                        layer(&r.layer2),
+                        r.layers_from
+                    );
+                    if let Some(e) = ch.relative_error {
+                        println!(
+                            "  vs truth  layer 1 σa {:+.1}% σ's {:+.1}%, layer 2 σa {:+.1}% σ's {:+.1}%",
+                            100.0 * e.top_sigma_a,
+                            100.0 * e.top_sigma_s_prime,
+                            100.0 * e.bottom_sigma_a,
+                            100.0 * e.bottom_sigma_s_prime
+                        );
+                    }
+                }
+                (None, Some(e)) => println!("fit         {}: failed: {e}", ch.channel),
+                (None, None) => {}
+            }
+        }
+    }
+    let mut extra = String::new();
+    if report.measurement.is_some() {
+        extra.push_str(" r_direct.exr r_indirect.exr profile.csv");
+    }
+    if report.fit.is_some() {
+        extra.push_str(" fit.json fit-*.svg");
+    }
     println!(
         "outputs     direct.exr global.exr qa.exr{extra} previews/ frames/ manifest.json in {}",
         report.dir.display()

@@ -183,6 +183,7 @@ pub struct SessionConfig {
     pub export: ExportSettings,
     pub calibration: CalibrationSettings,
     pub profile: ProfileConfig,
+    pub fit: super::fit_step::FitConfig,
     pub sim: SimConfig,
 }
 

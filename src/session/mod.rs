@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod export;
+pub mod fit_step;
 pub mod manifest;
 pub mod measure;
 pub mod run;

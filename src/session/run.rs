@@ -68,6 +68,8 @@ pub struct SessionReport {
     /// The albedo calibration and line profile, for the fit step (absent when the config
     /// turns them off).
     pub measurement: Option<super::measure::Measurement>,
+    /// The fit of every channel's profile (absent when there is no profile or `[fit]` is off).
+    pub fit: Option<super::fit_step::SessionFit>,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
@@ -434,6 +436,34 @@ pub fn run_session(
         }
     }
 
+    let mut fit = None;
+    if let (Some(m), true) = (&measurement, cfg.fit.enabled) {
+        progress.set_message("fitting");
+        let truth = rig
+            .sim
+            .as_ref()
+            .and_then(|s| s.ground_truth().params.two_layer.clone());
+        // The separation pattern's period on the subject, recorded with the fit.
+        let period_mm = manifest
+            .patterns
+            .iter()
+            .find_map(|p| p.period_x_mm.or(p.period_y_mm));
+        let settings = cfg
+            .fit
+            .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
+        let profiles: Vec<(usize, &crate::fit::Profile)> =
+            m.profiles.iter().map(|p| (p.channel, &p.profile)).collect();
+        fit = Some(super::fit_step::fit_channels(
+            dir,
+            &profiles,
+            &m.region_mean_direct,
+            &m.region_mean_indirect,
+            &settings,
+            cfg.fit.refine,
+            truth.as_deref(),
+        )?);
+    }
+
     let mut truth_error = None;
     if let Some(sim) = &rig.sim {
         let gt = sim.ground_truth();
@@ -499,6 +529,7 @@ pub fn run_session(
         truth_error,
         manifest,
         measurement,
+        fit,
     })
 }
 

@@ -1,0 +1,210 @@
+//! The session's fit step: per channel, the seed procedure and the joint refinement on the
+//! measured line profile, with the profile region's calibrated totals; `fit.json` and one
+//! `fit-<channel>.svg` per channel.
+//!
+//! A channel whose fit fails (a profile too short, totals no two-layer model produces) is
+//! recorded with its error in `fit.json`; it does not fail the session, whose frames and
+//! separation are already on disk.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use tracing::{info, warn};
+
+use super::run::SessionError;
+use crate::fit::refine::refine;
+use crate::fit::report::{svg, FitReport};
+use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
+use crate::fit::{FitError, Profile};
+use crate::model::Boundary;
+use crate::sim::skin::TwoLayerTruth;
+
+/// `fit.json` of a session.
+pub const FIT_FILE: &str = "fit.json";
+
+/// Channel names, in channel order, for file names and reports.
+pub const CHANNEL_NAMES: [&str; 3] = ["R", "G", "B"];
+
+/// The `[fit]` table: the session's fit step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FitConfig {
+    /// Run the fit after the profile is measured.
+    pub enabled: bool,
+    /// Relative refractive index of both layers against air; default: the simulated skin's
+    /// when the rig is simulated in two-layer mode, else 1.4.
+    pub eta: Option<f64>,
+    /// Top-layer thickness, mm; default: the simulated skin's, else 0.5.
+    pub thickness_mm: Option<f64>,
+    /// "classical" or "partial-current"; default: the simulated skin's, else classical.
+    pub boundary: Option<String>,
+    /// The seed's far region (`outer:F`, `below-peak:F`, `decades:F`, `beyond-mm:X`); default
+    /// the fitter's (`docs/fit.md`).
+    pub far_region: Option<String>,
+    /// Run the joint refinement after the seed.
+    pub refine: bool,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            eta: None,
+            thickness_mm: None,
+            boundary: None,
+            far_region: None,
+            refine: true,
+        }
+    }
+}
+
+impl FitConfig {
+    /// The fitter's settings, filling unset values from the simulated skin (if any).
+    pub fn resolve(
+        &self,
+        truth: Option<&TwoLayerTruth>,
+        period_mm: Option<f64>,
+    ) -> Result<SeedSettings, FitError> {
+        let mut s = SeedSettings {
+            period_mm,
+            ..SeedSettings::default()
+        };
+        s.eta = self.eta.or(truth.map(|t| t.eta)).unwrap_or(s.eta);
+        s.thickness_mm = self
+            .thickness_mm
+            .or(truth.map(|t| t.thickness_mm))
+            .unwrap_or(s.thickness_mm);
+        s.boundary = match self.boundary.as_deref() {
+            Some("classical") => Boundary::Classical,
+            Some("partial-current") => Boundary::PartialCurrent,
+            Some(other) => {
+                return Err(FitError::BadSetting {
+                    name: "fit.boundary",
+                    text: other.to_string(),
+                    why: "expected \"classical\" or \"partial-current\"".into(),
+                })
+            }
+            None => truth.map_or(s.boundary, |t| t.boundary.model()),
+        };
+        if let Some(f) = &self.far_region {
+            s.far_region = f.parse::<FarRegion>()?;
+        }
+        s.validate()?;
+        Ok(s)
+    }
+}
+
+/// One channel's fit as `fit.json` records it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ChannelFit {
+    /// "R", "G" or "B".
+    pub channel: String,
+    /// The fit, when it ran to a report.
+    pub fit: Option<FitReport>,
+    /// Why there is no report.
+    pub error: Option<String>,
+    /// The plot's file, relative to the session folder.
+    pub plot: Option<String>,
+    /// The simulated skin's true layers (two-layer simulated rig only).
+    pub truth: Option<TwoLayerTruth>,
+    /// (recovered − true)/true of the layer parameters, where both exist.
+    pub relative_error: Option<LayerErrors>,
+}
+
+/// Relative errors of the recovered layer parameters against the simulator's.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LayerErrors {
+    pub top_sigma_a: f64,
+    pub top_sigma_s_prime: f64,
+    pub bottom_sigma_a: f64,
+    pub bottom_sigma_s_prime: f64,
+}
+
+/// `fit.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionFit {
+    /// The settings every channel was fitted with.
+    pub settings: SeedSettings,
+    pub channels: Vec<ChannelFit>,
+}
+
+/// Fits every channel's profile with its region totals and writes `fit.json` and the plots.
+pub fn fit_channels(
+    dir: &Path,
+    profiles: &[(usize, &Profile)],
+    region_direct: &[f64],
+    region_indirect: &[f64],
+    settings: &SeedSettings,
+    run_refine: bool,
+    truth: Option<&[TwoLayerTruth]>,
+) -> Result<SessionFit, SessionError> {
+    let mut channels = Vec::new();
+    for &(c, profile) in profiles {
+        let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
+        let t = truth.and_then(|t| t.get(c)).cloned();
+        let (rd, ri) = (
+            region_direct.get(c).copied().unwrap_or(f64::NAN),
+            region_indirect.get(c).copied().unwrap_or(f64::NAN),
+        );
+        let outcome = (|| -> Result<(FitReport, String), FitError> {
+            let totals = Totals::new(rd, ri)?;
+            let sd = seed(profile, totals, settings)?;
+            let rf = if run_refine {
+                Some(refine(profile, totals, &sd, settings)?)
+            } else {
+                None
+            };
+            Ok((
+                FitReport::new(profile, settings, &sd, rf.as_ref()),
+                svg(profile, settings, &sd, rf.as_ref()),
+            ))
+        })();
+        let mut entry = ChannelFit {
+            channel: name.clone(),
+            fit: None,
+            error: None,
+            plot: None,
+            truth: t.clone(),
+            relative_error: None,
+        };
+        match outcome {
+            Ok((report, plot)) => {
+                let file = format!("fit-{name}.svg");
+                let path = dir.join(&file);
+                crate::io::write_text(&path, &plot)?;
+                entry.plot = Some(file);
+                if let (Some(t), Some(l1), Some(l2)) = (&t, &report.layer1, &report.layer2) {
+                    let rel = |got: f64, want: f64| (got - want) / want;
+                    entry.relative_error = Some(LayerErrors {
+                        top_sigma_a: rel(l1.sigma_a_per_mm, t.top_sigma_a_per_mm),
+                        top_sigma_s_prime: rel(l1.sigma_s_prime_per_mm, t.top_sigma_s_prime_per_mm),
+                        bottom_sigma_a: rel(l2.sigma_a_per_mm, t.bottom_sigma_a_per_mm),
+                        bottom_sigma_s_prime: rel(
+                            l2.sigma_s_prime_per_mm,
+                            t.bottom_sigma_s_prime_per_mm,
+                        ),
+                    });
+                }
+                info!(channel = %name, layers_from = report.layers_from, "profile fitted");
+                entry.fit = Some(report);
+            }
+            Err(e) => {
+                warn!(channel = %name, error = %e, "fit failed");
+                entry.error = Some(e.to_string());
+            }
+        }
+        channels.push(entry);
+    }
+    let out = SessionFit {
+        settings: settings.clone(),
+        channels,
+    };
+    let mut json = serde_json::to_string_pretty(&out).map_err(|e| SessionError::Manifest {
+        dir: dir.to_path_buf(),
+        message: format!("cannot serialise {FIT_FILE}: {e}"),
+    })?;
+    json.push('\n');
+    let path = dir.join(FIT_FILE);
+    crate::io::write_text(&path, &json)?;
+    Ok(out)
+}
