@@ -46,7 +46,8 @@ pub struct BenchFitArgs {
     /// Seed only (no refinement).
     #[arg(long)]
     pub no_refine: bool,
-    /// Also fit Monte Carlo profiles of epi/Skin1 (tens of seconds).
+    /// Also fit Monte Carlo profiles of epi/Skin1 (about a minute; the seed uses the first
+    /// --far-regions entry).
     #[arg(long)]
     pub mc: bool,
     /// Monte Carlo photons per run (--mc).
@@ -170,6 +171,8 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
         let mcfg = McBenchConfig {
             photons: a.photons,
             seed: a.mc_seed,
+            far_region: cfg.far_regions.first().copied().unwrap_or_default(),
+            max_fixed_point_iterations: cfg.max_fixed_point_iterations,
             ..McBenchConfig::default()
         };
         let t1 = std::time::Instant::now();

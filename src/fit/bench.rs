@@ -386,6 +386,8 @@ pub struct McBenchConfig {
     pub eta: f64,
     /// Far region of the seed.
     pub far_region: FarRegion,
+    /// Extra fixed-point passes of the seed.
+    pub max_fixed_point_iterations: usize,
 }
 
 impl Default for McBenchConfig {
@@ -396,6 +398,7 @@ impl Default for McBenchConfig {
             g: 0.9,
             eta: 1.3,
             far_region: FarRegion::default(),
+            max_fixed_point_iterations: SeedSettings::default().max_fixed_point_iterations,
         }
     }
 }
@@ -488,6 +491,7 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                 thickness_mm: 0.5,
                 boundary,
                 far_region: cfg.far_region,
+                max_fixed_point_iterations: cfg.max_fixed_point_iterations,
                 ..SeedSettings::default()
             };
             let mut problems = Vec::new();

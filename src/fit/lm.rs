@@ -64,14 +64,14 @@ impl ParamSpec {
         }
     }
 
-    fn to_t(&self, p: f64) -> f64 {
+    fn t_of(self, p: f64) -> f64 {
         match self.scale {
             Scale::Linear => p,
             Scale::Log => p.ln(),
         }
     }
 
-    fn to_p(&self, t: f64) -> f64 {
+    fn p_of(self, t: f64) -> f64 {
         match self.scale {
             Scale::Linear => t,
             Scale::Log => t.exp(),
@@ -79,15 +79,15 @@ impl ParamSpec {
     }
 
     /// dp/dt at t.
-    fn dp_dt(&self, t: f64) -> f64 {
+    fn dp_dt(self, t: f64) -> f64 {
         match self.scale {
             Scale::Linear => 1.0,
             Scale::Log => t.exp(),
         }
     }
 
-    fn t_bounds(&self) -> (f64, f64) {
-        (self.to_t(self.lower), self.to_t(self.upper))
+    fn t_bounds(self) -> (f64, f64) {
+        (self.t_of(self.lower), self.t_of(self.upper))
     }
 }
 
@@ -213,9 +213,9 @@ where
             *x = if x.is_nan() { lo } else { x.clamp(lo, hi) };
         }
     };
-    let mut t: Vec<f64> = params.iter().map(|p| p.to_t(p.initial)).collect();
+    let mut t: Vec<f64> = params.iter().map(|p| p.t_of(p.initial)).collect();
     clamp(&mut t);
-    let to_p = |t: &[f64]| -> Vec<f64> { params.iter().zip(t).map(|(s, &x)| s.to_p(x)).collect() };
+    let to_p = |t: &[f64]| -> Vec<f64> { params.iter().zip(t).map(|(s, &x)| s.p_of(x)).collect() };
     let mut evaluations = 0usize;
     let mut eval = |t: &[f64], out: &mut [f64], evaluations: &mut usize| -> f64 {
         *evaluations += 1;

@@ -21,8 +21,9 @@
 //!
 //! The residuals are ln(model) − ln(observed), weighted by stderr/value (unit weights and the
 //! covariance scaled by the reduced χ² without stderr); samples within
-//! [`SeedSettings::exclude_mean_free_paths`]·l1 of the source are dropped (l1 = 1/σ't1 at the
-//! fitted value; fit, drop, refit once if the set changed), non-positive samples skipped.
+//! [`SeedSettings::exclude_mean_free_paths`]·min(l1, d) of the source are dropped (l1 = 1/σ't1 at
+//! the fitted value; fit, drop, refit while the set changes, at most twice), non-positive
+//! samples skipped.
 
 use serde::Serialize;
 
@@ -188,7 +189,8 @@ pub fn refine_from(
             true
         })
     };
-    let mut excl = k / start.0.clamp(lo, hi);
+    let exclusion = |st: f64| k * (1.0 / st).min(settings.thickness_mm);
+    let mut excl = exclusion(start.0.clamp(lo, hi));
     let (mut data, mut nonpos, mut nexcl) = log_data(profile, &all, &observed, excl);
     if data.idx.len() < 3 {
         return Err(FitError::TooFewSamples {
@@ -301,7 +303,7 @@ pub fn refine_from(
         }
     }
     for _ in 0..2 {
-        let e = k / out.params[0];
+        let e = exclusion(out.params[0]);
         let (d2, n2, x2) = log_data(profile, &all, &observed, e);
         if d2.idx == data.idx || d2.idx.len() < 3 {
             break;

@@ -32,8 +32,9 @@
 //! weights, and the covariance scaled by the reduced χ², when the profile has no stderr);
 //! non-positive samples cannot be fitted in log space and are skipped and counted. Diffusion
 //! fails within about one transport mean free path of the source, so every stage drops the
-//! samples closer than [`SeedSettings::exclude_mean_free_paths`]·l' (l' = 1/σ't of the layer the
-//! stage fits, at its own fitted value: fit, drop, refit once if the set changed).
+//! samples closer than [`SeedSettings::exclude_mean_free_paths`]·min(l', d) (l' = 1/σ't of the
+//! layer the stage fits, at its own fitted value: fit, drop, refit while the set changes, at
+//! most twice).
 
 use std::fmt;
 use std::str::FromStr;
@@ -193,7 +194,7 @@ impl Default for SeedSettings {
             far_region: FarRegion::default(),
             exclude_mean_free_paths: 1.0,
             period_mm: None,
-            max_fixed_point_iterations: 8,
+            max_fixed_point_iterations: 0,
             fixed_point_tolerance: 1e-4,
             sigma_t_prime_range_per_mm: (0.05, 500.0),
             grid_points: 13,
@@ -687,6 +688,9 @@ pub(crate) fn log_data(
     (d, nonpos, excl)
 }
 
+/// A stage's model: fills the values at the positions for a σ't; false if it cannot.
+pub(crate) type StageModel<'a> = dyn Fn(f64, &[f64], &mut [f64]) -> bool + 'a;
+
 /// A one-parameter stage: σ't (log scale) of a model `values(σ't, pos) -> Option<value>`,
 /// with the source exclusion at `k/σ't` (fit, drop, refit once).
 pub(crate) fn fit_sigma_t_stage(
@@ -695,7 +699,7 @@ pub(crate) fn fit_sigma_t_stage(
     y: &dyn Fn(usize) -> f64,
     start: Option<f64>,
     settings: &SeedSettings,
-    model: &dyn Fn(f64, &[f64], &mut [f64]) -> bool,
+    model: &StageModel<'_>,
 ) -> StageFit {
     let (lo, hi) = settings.sigma_t_prime_range_per_mm;
     let mut lm = settings.lm;
@@ -730,7 +734,12 @@ pub(crate) fn fit_sigma_t_stage(
         }
         0.5 * c
     };
+    // The exclusion is k·l' of the stage's layer, never more than k·d: within the top layer's
+    // thickness light has met the interface, and a poor start (a tiny σ't) must not exclude
+    // the whole region.
     let k = settings.exclude_mean_free_paths;
+    let d = settings.thickness_mm;
+    let exclusion = |st: f64| k * (1.0 / st).min(d);
     let (all, _, _) = log_data(profile, cands, y, 0.0);
     let p0 = match start {
         Some(p) => p.clamp(lo, hi),
@@ -750,11 +759,11 @@ pub(crate) fn fit_sigma_t_stage(
             best.1
         }
     };
-    let mut excl = k / p0;
+    let mut excl = exclusion(p0);
     let (mut data, mut nonpos, mut nexcl) = log_data(profile, cands, y, excl);
     let mut out = solve(&data, p0);
     for _ in 0..2 {
-        let e = k / out.params[0];
+        let e = exclusion(out.params[0]);
         let (d2, n2, x2) = log_data(profile, cands, y, e);
         if d2.idx == data.idx {
             break;
