@@ -461,7 +461,7 @@ pub struct SeedResult {
     pub fixed_point: FixedPoint,
     /// The estimate, when every step succeeded.
     pub estimate: Option<TwoLayerEstimate>,
-    /// Whether every step succeeded and R2 was valid.
+    /// Whether every step succeeded, R2 was valid and the slab is not in the thin-slab regime.
     pub valid: bool,
     /// What went wrong, in words (empty when valid). Stages that did not converge are
     /// listed here too but do not make the result invalid.
@@ -1005,6 +1005,15 @@ pub fn seed(
         } else {
             history.push(step);
         }
+    }
+    if let Some(sl) = slab_stage.as_ref().filter(|sl| sl.thin && !failed) {
+        // Diffusion does not hold in a slab thinner than its transport length: such an
+        // estimate is flagged and not returned (the refinement restarts elsewhere).
+        problems.push(format!(
+            "step 2: l1 = 1/σ't1 = {:.3} mm exceeds d = {d} mm (thin-slab regime: not trusted)",
+            1.0 / sl.sigma_t_prime_per_mm
+        ));
+        failed = true;
     }
     if settings.max_fixed_point_iterations > 0 && converged.is_none() && !failed {
         converged = Some(false);
