@@ -179,9 +179,11 @@ impl Profile {
             }
         };
         let (_, value_name) = geometry.columns();
+        // `skinrig model profile --geometry line` names its column `L_per_mm`: the same thing.
+        let is_value = |v: &str| v == value_name || (geometry == Geometry::Line && v == "L_per_mm");
         let with_stderr = match cols.as_slice() {
-            [_, v] if *v == value_name => false,
-            [_, v, e] if *v == value_name && *e == "stderr" => true,
+            [_, v] if is_value(v) => false,
+            [_, v, e] if is_value(v) && *e == "stderr" => true,
             _ => {
                 let (p, v) = geometry.columns();
                 return Err(err(
@@ -263,6 +265,9 @@ mod tests {
         let text = "# from the MC\n\nr_mm,R_per_mm2\n0,1\n0.1,0.5\n0.2,0.25\n0.3,0.1\n0.4,0.05\n0.5,0.02\n";
         let p = Profile::parse_csv(text, "mc.csv").unwrap();
         assert_eq!(p.geometry(), Geometry::Point);
+        let model_csv = "x_mm,L_per_mm\n0,1\n1,0.5\n2,0.25\n3,0.1\n4,0.05\n5,0.02\n";
+        let q = Profile::parse_csv(model_csv, "model.csv").unwrap();
+        assert_eq!(q.geometry(), Geometry::Line);
         assert_eq!(p.samples().len(), 6);
         assert!(!p.has_stderr());
     }
