@@ -174,6 +174,54 @@ fn default_session_measures_a_calibrated_line_profile() {
 }
 
 #[test]
+fn default_session_fits_every_channel_and_flags_what_no_two_layer_model_explains() {
+    let (_tmp, r) = default_session();
+    let f = r
+        .fit
+        .as_ref()
+        .expect("the default session runs the fit step");
+    assert_eq!(f.channels.len(), 3);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.dir.join("fit.json")).unwrap()).unwrap();
+    let chans = json["channels"].as_array().unwrap();
+    assert_eq!(chans.len(), 3);
+    for (c, name) in chans.iter().zip(["R", "G", "B"]) {
+        assert_eq!(c["channel"], name);
+        // The default scene's kernel is a sum of Gaussians with R_indirect well above what a
+        // 0.5 mm top layer with R1 = R_direct can pass (R_ind(1 − R1) > T1²): the fit must say
+        // so, with its stages' diagnostics, and never report NaN layers.
+        let fit = &c["fit"];
+        assert!(fit.is_object(), "{c}");
+        assert_eq!(fit["layers_from"], "none", "{name}: {fit}");
+        assert!(fit["layer1"].is_null() && fit["layer2"].is_null());
+        assert!(!fit["seed"]["problems"].as_array().unwrap().is_empty());
+        assert!(
+            fit["seed"]["stages"]
+                .as_array()
+                .is_some_and(|s| !s.is_empty()),
+            "{fit}"
+        );
+        let plot = c["plot"].as_str().unwrap();
+        let svg = std::fs::read_to_string(r.dir.join(plot)).unwrap();
+        assert!(
+            svg.starts_with("<svg") || svg.starts_with("<?xml"),
+            "{plot}"
+        );
+    }
+}
+
+#[test]
+fn refitting_the_folder_reproduces_the_session_fit() {
+    let (_tmp, r) = default_session();
+    let out = tempfile::tempdir().unwrap();
+    skinrig::session::fit_step::refit_session(&r.dir, out.path(), |_| {}).unwrap();
+    let read = |d: &Path| std::fs::read_to_string(d.join("fit.json")).unwrap();
+    assert_eq!(read(&r.dir), read(out.path()));
+    let e = skinrig::session::fit_step::refit_session(out.path(), out.path(), |_| {}).unwrap_err();
+    assert!(e.to_string().contains("manifest.json"), "{e}");
+}
+
+#[test]
 fn reseparating_the_folder_reproduces_the_session_output() {
     let (_tmp, r) = default_session();
     let (sep, manifest) = reseparate(&r.dir, |_| {}).unwrap();

@@ -34,29 +34,47 @@ impl From<GeometryArg> for Geometry {
 pub struct FitArgs {
     /// The profile CSV (`x_mm,L[,stderr]` or `r_mm,R_per_mm2[,stderr]`; the header gives the
     /// geometry).
-    #[arg(long, value_name = "FILE")]
-    pub profile: PathBuf,
+    #[arg(
+        long,
+        value_name = "FILE",
+        required_unless_present = "session",
+        conflicts_with = "session"
+    )]
+    pub profile: Option<PathBuf>,
+    /// A captured session folder: fit its profile-<channel>.csv files with the region totals
+    /// and the [fit] settings its manifest records (the flags below override them); writes
+    /// fit.json and fit-<channel>.svg into --out (default: the session folder).
+    #[arg(long, value_name = "DIR")]
+    pub session: Option<PathBuf>,
     /// The profile's geometry; must agree with the file's header if given.
     #[arg(long, value_enum)]
     pub geometry: Option<GeometryArg>,
     /// R_direct: the top layer's total reflectance (from the separation).
-    #[arg(long = "direct", value_name = "R1")]
-    pub direct: f64,
+    #[arg(
+        long = "direct",
+        value_name = "R1",
+        required_unless_present = "session"
+    )]
+    pub direct: Option<f64>,
     /// R_indirect: the light that crossed the top layer (from the separation).
-    #[arg(long = "indirect", value_name = "RIND")]
-    pub indirect: f64,
+    #[arg(
+        long = "indirect",
+        value_name = "RIND",
+        required_unless_present = "session"
+    )]
+    pub indirect: Option<f64>,
     /// Relative refractive index of both layers against air (skin ≈ 1.4).
-    #[arg(long, value_name = "N")]
-    pub eta: f64,
+    #[arg(long, value_name = "N", required_unless_present = "session")]
+    pub eta: Option<f64>,
     /// Thickness of the top layer, mm.
-    #[arg(long, default_value_t = 0.5, value_name = "D")]
-    pub thickness_mm: f64,
+    #[arg(long, value_name = "D")]
+    pub thickness_mm: Option<f64>,
     /// The pattern period on the subject, mm (recorded in fit.json).
     #[arg(long, value_name = "P")]
     pub period_mm: Option<f64>,
     /// Boundary model of every dipole and slab.
-    #[arg(long, value_enum, default_value_t = BoundaryArg::Classical)]
-    pub boundary: BoundaryArg,
+    #[arg(long, value_enum)]
+    pub boundary: Option<BoundaryArg>,
     /// Far region of the seed: outer:F (|x| beyond (1 − F)·extent; default outer:0.6667),
     /// below-peak:F (value ≤ F·peak), decades:F (the lower F of the decades spanned),
     /// beyond-mm:X.
@@ -74,9 +92,17 @@ pub struct FitArgs {
 }
 
 pub fn run(a: FitArgs) -> Result<()> {
-    let name = a.profile.display().to_string();
-    let text = std::fs::read_to_string(&a.profile)
-        .with_context(|| format!("cannot read profile {name}"))?;
+    if let Some(dir) = &a.session {
+        return run_session(dir, &a);
+    }
+    let (Some(path), Some(direct), Some(indirect), Some(eta)) =
+        (&a.profile, a.direct, a.indirect, a.eta)
+    else {
+        bail!("--profile, --direct, --indirect and --eta are required without --session");
+    };
+    let name = path.display().to_string();
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read profile {name}"))?;
     let profile = Profile::parse_csv(&text, &name).with_context(|| format!("profile {name}"))?;
     if let Some(g) = a.geometry {
         let g = Geometry::from(g);
@@ -92,11 +118,11 @@ pub fn run(a: FitArgs) -> Result<()> {
             );
         }
     }
-    let totals = Totals::new(a.direct, a.indirect).context("--direct / --indirect")?;
+    let totals = Totals::new(direct, indirect).context("--direct / --indirect")?;
     let mut settings = SeedSettings {
-        eta: a.eta,
-        thickness_mm: a.thickness_mm,
-        boundary: a.boundary.into(),
+        eta,
+        thickness_mm: a.thickness_mm.unwrap_or(0.5),
+        boundary: a.boundary.unwrap_or(BoundaryArg::Classical).into(),
         period_mm: a.period_mm,
         ..SeedSettings::default()
     };
@@ -131,5 +157,33 @@ pub fn run(a: FitArgs) -> Result<()> {
         skinrig::io::write_text(&sp, &plot)
             .with_context(|| format!("cannot write {}", sp.display()))?;
     }
+    emit(&json)
+}
+
+/// `skinrig fit --session DIR`: the session's own profiles, totals and [fit] settings, with the
+/// flags given overriding them.
+fn run_session(dir: &std::path::Path, a: &FitArgs) -> Result<()> {
+    let out = a.out.clone().unwrap_or_else(|| dir.to_path_buf());
+    let fit = skinrig::session::fit_step::refit_session(dir, &out, |cfg| {
+        if a.eta.is_some() {
+            cfg.eta = a.eta;
+        }
+        if a.thickness_mm.is_some() {
+            cfg.thickness_mm = a.thickness_mm;
+        }
+        if let Some(b) = a.boundary {
+            let b: skinrig::model::Boundary = b.into();
+            cfg.boundary = Some(skinrig::fit::report::boundary_name(b).to_string());
+        }
+        if a.far_region.is_some() {
+            cfg.far_region = a.far_region.clone();
+        }
+        if a.no_refine {
+            cfg.refine = false;
+        }
+    })
+    .with_context(|| format!("fit of session {}", dir.display()))?;
+    let mut json = serde_json::to_string_pretty(&fit).context("cannot serialise fit.json")?;
+    json.push('\n');
     emit(&json)
 }

@@ -129,6 +129,17 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
                         layer(&r.layer2),
                         r.layers_from
                     );
+                    if r.layer1.is_none() {
+                        // Say why: the refinement's last word, else the seed's.
+                        let why = r
+                            .refined
+                            .as_ref()
+                            .and_then(|f| f.problems.iter().find(|p| p.contains("reproduces")))
+                            .or(r.seed.problems.first());
+                        if let Some(why) = why {
+                            println!("  no valid estimate: {why}");
+                        }
+                    }
                     if let Some(e) = ch.relative_error {
                         println!(
                             "  vs truth  layer 1 σa {:+.1}% σ's {:+.1}%, layer 2 σa {:+.1}% σ's {:+.1}%",

@@ -16,6 +16,7 @@ use crate::fit::refine::refine;
 use crate::fit::report::{svg, FitReport};
 use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
+use crate::io::IoLayerError;
 use crate::model::Boundary;
 use crate::sim::skin::TwoLayerTruth;
 
@@ -207,4 +208,67 @@ pub fn fit_channels(
     let path = dir.join(FIT_FILE);
     crate::io::write_text(&path, &json)?;
     Ok(out)
+}
+
+/// Fits a captured session folder again (`skinrig fit --session DIR`): the profiles
+/// (`profile-<channel>.csv`) and region totals its manifest records, with its `[fit]` settings
+/// as `adjust` leaves them; writes `fit.json` and the plots into `out`.
+pub fn refit_session(
+    dir: &Path,
+    out: &Path,
+    adjust: impl FnOnce(&mut FitConfig),
+) -> Result<SessionFit, SessionError> {
+    let manifest = super::run::read_manifest(dir)?;
+    let no = |message: String| SessionError::Manifest {
+        dir: dir.to_path_buf(),
+        message,
+    };
+    let m = manifest.measurement.as_ref().ok_or_else(|| {
+        no("the session has no measurement (no white reference or profile): nothing to fit".into())
+    })?;
+    let prof = m
+        .profile
+        .as_ref()
+        .ok_or_else(|| no("the session measured no line profile: nothing to fit".into()))?;
+    let truth: Option<Vec<TwoLayerTruth>> = manifest
+        .sim
+        .as_ref()
+        .and_then(|s| s.truth.get("two_layer"))
+        .and_then(|v| serde_json::from_value(v.clone()).ok());
+    let mut cfg = manifest.config.fit.clone();
+    adjust(&mut cfg);
+    let period_mm = manifest
+        .patterns
+        .iter()
+        .find_map(|p| p.period_x_mm.or(p.period_y_mm));
+    let settings = cfg.resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
+    let mut profiles = Vec::new();
+    for rec in &prof.channels {
+        let c = CHANNEL_NAMES
+            .iter()
+            .position(|n| *n == rec.channel)
+            .unwrap_or(0);
+        let path = dir.join(&rec.file);
+        let text = std::fs::read_to_string(&path).map_err(|source| IoLayerError::Io {
+            path: path.clone(),
+            action: "read",
+            source,
+        })?;
+        profiles.push((c, Profile::parse_csv(&text, &path.display().to_string())?));
+    }
+    std::fs::create_dir_all(out).map_err(|source| IoLayerError::Io {
+        path: out.to_path_buf(),
+        action: "create the output folder",
+        source,
+    })?;
+    let refs: Vec<(usize, &Profile)> = profiles.iter().map(|(c, p)| (*c, p)).collect();
+    fit_channels(
+        out,
+        &refs,
+        &m.region_mean_direct,
+        &m.region_mean_indirect,
+        &settings,
+        cfg.refine,
+        truth.as_deref(),
+    )
 }

@@ -654,12 +654,8 @@ pub fn truth_error_of(
     })
 }
 
-/// Re-separates a session folder from its manifest, with the recorded separation settings
-/// changed by `adjust` (pass `|_| {}` to keep them).
-pub fn reseparate(
-    dir: &Path,
-    adjust: impl FnOnce(&mut crate::separate::SeparationSettings),
-) -> Result<(Separation, Manifest), SessionError> {
+/// Reads and checks a session folder's `manifest.json`.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, SessionError> {
     let mpath = dir.join(MANIFEST_FILE);
     let text = std::fs::read_to_string(&mpath).map_err(|source| IoLayerError::Io {
         path: mpath.clone(),
@@ -679,6 +675,16 @@ pub fn reseparate(
             ),
         });
     }
+    Ok(manifest)
+}
+
+/// Re-separates a session folder from its manifest, with the recorded separation settings
+/// changed by `adjust` (pass `|_| {}` to keep them).
+pub fn reseparate(
+    dir: &Path,
+    adjust: impl FnOnce(&mut crate::separate::SeparationSettings),
+) -> Result<(Separation, Manifest), SessionError> {
+    let manifest = read_manifest(dir)?;
     let mut settings = manifest.config.separation.clone();
     adjust(&mut settings);
     settings.validate()?;
