@@ -31,6 +31,30 @@ pub enum FitError {
         value: f64,
         why: &'static str,
     },
+    /// A region's parameters for the per-pixel maps are out of range.
+    #[error("region {region}: parameter `{name}` = {value} {why}")]
+    BadRegion {
+        /// The region index.
+        region: usize,
+        /// The parameter.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+        /// What it must be.
+        why: &'static str,
+    },
+    /// An input plane of the per-pixel maps does not have width × height samples.
+    #[error("plane `{name}` has {len} samples, expected {width} x {height}")]
+    PlaneSize {
+        /// The plane (`r_direct`, `r_indirect`, `skip`, `regions`).
+        name: &'static str,
+        /// Its length.
+        len: usize,
+        /// The maps' width.
+        width: usize,
+        /// The maps' height.
+        height: usize,
+    },
     /// A diffusion model rejected its input or failed numerically.
     #[error(transparent)]
     Model(#[from] ModelError),

@@ -4,8 +4,11 @@
 //! - [`profile`]: the measured profile (line or point geometry, per-sample uncertainty) and its
 //!   CSV form (`profile.csv`, the format `skinrig fit --profile` reads).
 //! - [`error`]: the layer's errors, split by whose fault they are.
+//! - [`maps`]: per-pixel maps (R1, T1, R2, α', σa, σ's of both layers) from R_direct and
+//!   R_indirect images and per-region length scales, by tabulated inversions.
 
 pub mod error;
+pub mod maps;
 pub mod profile;
 
 pub use error::FitError;

@@ -54,6 +54,18 @@ pub enum InputError {
         min: f64,
         max: f64,
     },
+    /// A requested total that the model produces with two albedos (its total is not monotone
+    /// in α' over [`min`, `max`]), so the inversion has no unique answer.
+    #[error(
+        "`{name}` = {value} is ambiguous: with the given fixed parameters the model reaches \
+         every total in ({min}, {max}] with two albedos"
+    )]
+    Ambiguous {
+        name: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
 }
 
 /// A numerical method failed to deliver what it promises.

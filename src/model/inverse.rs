@@ -139,24 +139,87 @@ impl Forward {
             .0
     }
 
-    /// α' whose total reflectance is `target`.
+    /// Where R(α') stops increasing. The semi-infinite totals are monotone (tested); a finite
+    /// slab's need not be: with an index-matched bottom face and the classical boundary, a thin
+    /// slab (σ't·d ≈ 0.3) reflects less at α' = 1 than at α' ≈ 0.9, because the extra light
+    /// goes out through the bottom. R is taken to be unimodal (checked by the map tables).
+    fn branch(&self) -> Branch {
+        let r_one = self.reflectance_s(0.0);
+        let monotone = Branch {
+            albedo_peak: 1.0,
+            r_peak: r_one,
+            r_one,
+        };
+        if self.branch_in_s() {
+            return monotone;
+        }
+        let r = |a: f64| self.reflectance_albedo(a);
+        const H: f64 = 1e-6;
+        // Sign of dR/dα' at 1 (second-order one-sided difference).
+        if 3.0 * r_one - 4.0 * r(1.0 - H) + r(1.0 - 2.0 * H) >= 0.0 {
+            return monotone;
+        }
+        // Bisection on the sign of dR/dα' (positive at 0: R ≈ cα').
+        let (mut lo, mut hi) = (0.0f64, 1.0f64);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            let h = H.min(mid).min(1.0 - mid).max(f64::EPSILON);
+            if r(mid + h) - r(mid - h) > 0.0 {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let (r_lo, r_hi) = (r(lo), r(hi));
+        let (albedo_peak, r_peak) = if r_lo >= r_hi { (lo, r_lo) } else { (hi, r_hi) };
+        Branch {
+            albedo_peak,
+            r_peak,
+            r_one,
+        }
+    }
+
+    /// α' whose total reflectance is `target`: the only one, or an [`InputError::Ambiguous`]
+    /// error where a non-monotone R(α') reaches `target` twice.
     fn invert(&self, target: f64, name: &'static str) -> Result<f64, ModelError> {
+        self.invert_on(&self.branch(), target, name)
+    }
+
+    fn invert_on(&self, b: &Branch, target: f64, name: &'static str) -> Result<f64, ModelError> {
         check_at_least(name, target, 0.0)?;
-        let max = self.reflectance_s(0.0);
-        if target > max {
+        if target > b.r_peak {
             return Err(InputError::Unattainable {
                 name,
                 value: target,
                 min: 0.0,
-                max,
+                max: b.r_peak,
             }
             .into());
         }
-        if target == max {
-            return Ok(1.0);
-        }
         if target == 0.0 {
             return Ok(0.0);
+        }
+        if b.albedo_peak < 1.0 {
+            if target > b.r_one {
+                return Err(InputError::Ambiguous {
+                    name,
+                    value: target,
+                    min: b.r_one,
+                    max: b.r_peak,
+                }
+                .into());
+            }
+            // The only root lies below the peak, where R is analytic in α'.
+            return brent(
+                |a| self.reflectance_albedo(a) - target,
+                0.0,
+                b.albedo_peak,
+                name,
+                target,
+            );
+        }
+        if target == b.r_one {
+            return Ok(1.0);
         }
         let mid = self.reflectance_s(S_HALF);
         if target >= mid {
@@ -178,6 +241,15 @@ impl Forward {
             )
         }
     }
+}
+
+/// The increasing branch of R(α'): R rises from 0 to `r_peak` at `albedo_peak` (1 when R is
+/// monotone) and falls to `r_one` at α' = 1.
+#[derive(Debug, Clone, Copy)]
+struct Branch {
+    albedo_peak: f64,
+    r_peak: f64,
+    r_one: f64,
 }
 
 /// Up to three Newton steps on f(x) = target within [lo, hi], derivative by second-order finite
@@ -492,9 +564,12 @@ fn build_uniform<const K: usize>(
     outputs: impl Fn(f64, f64) -> (f64, [f64; K]),
     names: [&'static str; K],
     tolerance: f64,
-) -> Result<(UniformHermite<K>, f64, UniformTableCheck), ModelError> {
+) -> Result<(UniformHermite<K>, Branch, UniformTableCheck), ModelError> {
     check_above("tolerance", tolerance, 0.0, false)?;
-    let x_max = forward.reflectance_s(0.0);
+    let branch = forward.branch();
+    // Tabulated: the range with one root, [0, R(α' = 1)]; above it up to the peak (if any) two
+    // α' give the same R, and at the peak dα'/dR is infinite.
+    let x_max = branch.r_one;
     if !(x_max > 0.0 && x_max.is_finite()) {
         return Err(NumericalError::NonFinite {
             what: "total reflectance at albedo 1",
@@ -502,11 +577,13 @@ fn build_uniform<const K: usize>(
         }
         .into());
     }
+    check_unimodal(forward, &branch)?;
+    let top = forward.invert_on(&branch, x_max, "tabulated total_reflectance")?;
     let invert = |x: f64| -> Result<f64, ModelError> {
         if x >= x_max {
-            Ok(1.0)
+            Ok(top)
         } else {
-            forward.invert(x, "tabulated total_reflectance")
+            forward.invert_on(&branch, x, "tabulated total_reflectance")
         }
     };
     let at = |n: usize, i: usize| -> f64 {
@@ -554,7 +631,7 @@ fn build_uniform<const K: usize>(
             tolerance,
         };
         if worst <= tolerance {
-            return Ok((table, x_max, check));
+            return Ok((table, branch, check));
         }
         if n >= UNIFORM_CAP {
             return Err(NumericalError::TableTolerance {
@@ -574,6 +651,30 @@ fn build_uniform<const K: usize>(
         albedos = next;
         n *= 2;
     }
+}
+
+/// Checks on a dense grid in α' that R rises up to the branch's peak and falls after it (the
+/// branch search assumes one peak).
+fn check_unimodal(forward: &Forward, b: &Branch) -> Result<(), ModelError> {
+    const N: usize = 2048;
+    let mut prev = 0.0;
+    for i in 1..=N {
+        let a = i as f64 / N as f64;
+        let r = forward.reflectance_albedo(a);
+        let rising = a <= b.albedo_peak;
+        // The step across the peak may go either way.
+        let near_peak = (a - b.albedo_peak).abs() < 2.0 / N as f64;
+        let ok = near_peak || if rising { r > prev } else { r < prev };
+        if !ok && (r - prev).abs() > 1e-13 {
+            return Err(NumericalError::NonFinite {
+                what: "total reflectance (more than one local maximum in albedo)",
+                value: r,
+            }
+            .into());
+        }
+        prev = r;
+    }
+    Ok(())
 }
 
 /// The outputs at α' and their derivatives d/dR, by second-order differences in the smooth
@@ -647,6 +748,8 @@ pub struct SlabMapTable {
     // Outputs: α', T, T·T', R'.
     table: UniformHermite<4>,
     r_max: f64,
+    // (R(α' = 1), peak R) where R(α') is not monotone.
+    ambiguous: Option<(f64, f64)>,
     check: UniformTableCheck,
 }
 
@@ -680,18 +783,26 @@ impl SlabMapTable {
             let [r, t, rb, tb] = fwd.faces(s, a);
             (r, [a, t, t * tb, rb])
         };
-        let (table, r_max, check) =
+        let (table, branch, check) =
             build_uniform(&fwd, outputs, ["albedo", "T1", "T1*T1'", "R1'"], tolerance)?;
         Ok(SlabMapTable {
             table,
-            r_max,
+            r_max: branch.r_one,
+            ambiguous: (branch.albedo_peak < 1.0).then_some((branch.r_one, branch.r_peak)),
             check,
         })
     }
 
-    /// The attainable range of R1, [0, R1(α' = 1)].
+    /// The range of R1 with exactly one α'1: [0, R1(α' = 1)].
     pub fn range(&self) -> (f64, f64) {
         (0.0, self.r_max)
+    }
+
+    /// Where R1(α') is not monotone (thin slabs with an index-matched bottom face and the
+    /// classical boundary): the range (R1(α' = 1), peak] reached by two albedos, which the
+    /// table does not invert; `None` when R1 is monotone.
+    pub fn ambiguous_range(&self) -> Option<(f64, f64)> {
+        self.ambiguous
     }
 
     /// The table's error measured at build time.
@@ -729,10 +840,10 @@ impl DipoleMapTable {
     pub fn new(eta: f64, boundary: Boundary, tolerance: f64) -> Result<Self, ModelError> {
         let fwd = Forward::Dipole(BoundaryTerms::new(boundary, eta)?);
         let outputs = |s: f64, a: f64| -> (f64, [f64; 1]) { (fwd.totals(s, a).0, [a]) };
-        let (table, r_max, check) = build_uniform(&fwd, outputs, ["albedo"], tolerance)?;
+        let (table, branch, check) = build_uniform(&fwd, outputs, ["albedo"], tolerance)?;
         Ok(DipoleMapTable {
             table,
-            r_max,
+            r_max: branch.r_one,
             check,
         })
     }
@@ -1210,6 +1321,34 @@ mod tests {
             }
         }
         assert!(DipoleMapTable::new(1.4, Boundary::Classical, 0.0).is_err());
+        // A thin classical slab on an index-matched layer: R1 peaks near α' = 0.9 above
+        // R1(α' = 1) = 0.2133 (docs/fit.md); the totals between have two albedos.
+        let b = Boundary::Classical;
+        let t = SlabMapTable::new(3.0, 0.1, 1.4, 1.0, b, tol).unwrap();
+        let (lo, hi) = t.ambiguous_range().unwrap();
+        assert!(
+            (lo - 0.2133).abs() < 1e-3 && hi > 0.2235 && hi < 0.2245,
+            "{lo} {hi}"
+        );
+        assert_eq!(t.range().1, lo);
+        let e = slab_faces_from_reflectance(0.22, 3.0, 0.1, 1.4, 1.0, b).unwrap_err();
+        assert!(
+            matches!(e, ModelError::Input(InputError::Ambiguous { .. })),
+            "{e}"
+        );
+        let e = slab_faces_from_reflectance(0.23, 3.0, 0.1, 1.4, 1.0, b).unwrap_err();
+        assert!(
+            matches!(e, ModelError::Input(InputError::Unattainable { .. })),
+            "{e}"
+        );
+        let below = slab_faces_from_reflectance(0.2, 3.0, 0.1, 1.4, 1.0, b).unwrap();
+        assert!((t.lookup(0.2).unwrap().albedo - below.albedo).abs() <= tol);
+        assert!(below.albedo < 0.9);
+        assert!(t.lookup(0.22).is_none());
+        assert!(SlabMapTable::new(3.0, 0.1, 1.4, 1.4, b, tol)
+            .unwrap()
+            .ambiguous_range()
+            .is_none());
         assert!(
             SlabMapTable::new(4.0, f64::INFINITY, 1.4, 1.0, Boundary::Classical, 1e-9).is_err()
         );
