@@ -30,6 +30,8 @@ pub enum BenchCommand {
     Throughput(ThroughputArgs),
     /// Model cost per sample/total, inverse tables, Monte Carlo photons/s per core.
     Models(super::bench_models::BenchModelsArgs),
+    /// Per-pixel maps: Mpixel/s, table build time, max error of every plane vs root finding.
+    Maps(super::bench_maps::BenchMapsArgs),
 }
 
 #[derive(Debug, Args)]
@@ -53,6 +55,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Separation(s) => super::bench_sep::run(s),
         BenchCommand::Throughput(t) => throughput(t),
         BenchCommand::Models(m) => super::bench_models::run(m),
+        BenchCommand::Maps(m) => super::bench_maps::run(m),
     }
 }
 

@@ -2,6 +2,7 @@
 
 pub mod alloc;
 mod bench;
+mod bench_maps;
 mod bench_models;
 mod bench_sep;
 mod model;

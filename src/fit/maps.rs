@@ -491,6 +491,24 @@ const JOB_PIXELS: usize = 1 << 15;
 /// Computes the maps of one channel. Fails only on inconsistent inputs (plane sizes); every
 /// per-pixel problem is a [`PixelStatus`].
 pub fn compute_maps(input: &MapInput<'_>, tables: &MapTables) -> Result<MapSet, FitError> {
+    let mut out = MapSet {
+        width: 0,
+        height: 0,
+        planes: std::array::from_fn(|_| Vec::new()),
+        status: Vec::new(),
+        counts: [0; PixelStatus::COUNT],
+    };
+    compute_maps_into(input, tables, &mut out)?;
+    Ok(out)
+}
+
+/// [`compute_maps`] into an existing [`MapSet`], reusing its buffers (no allocation, and no
+/// first-touch page faults, when the size is unchanged: the case of a stream of frames).
+pub fn compute_maps_into(
+    input: &MapInput<'_>,
+    tables: &MapTables,
+    out: &mut MapSet,
+) -> Result<(), FitError> {
     let n = input
         .width
         .checked_mul(input.height)
@@ -521,18 +539,23 @@ pub fn compute_maps(input: &MapInput<'_>, tables: &MapTables) -> Result<MapSet, 
         RegionIds::U16(r) => check("regions", r.len())?,
     }
 
-    let mut planes: [Vec<f32>; Plane::COUNT] = std::array::from_fn(|_| vec![0f32; n]);
-    let mut status = vec![0u8; n];
+    // Every sample is written below, so the old contents need no clearing.
+    for p in out.planes.iter_mut() {
+        p.resize(n, 0.0);
+    }
+    out.status.resize(n, 0);
+    out.width = input.width;
+    out.height = input.height;
     let rows = (JOB_PIXELS / input.width.max(1)).max(1);
     let chunk = (rows * input.width).max(1);
-    let mut plane_chunks: Vec<_> = planes.iter_mut().map(|p| p.chunks_mut(chunk)).collect();
+    let mut plane_chunks: Vec<_> = out.planes.iter_mut().map(|p| p.chunks_mut(chunk)).collect();
     let mut jobs = Vec::with_capacity(n.div_ceil(chunk));
-    for (j, st) in status.chunks_mut(chunk).enumerate() {
+    for (j, st) in out.status.chunks_mut(chunk).enumerate() {
         let outs: [&mut [f32]; Plane::COUNT] =
             std::array::from_fn(|k| plane_chunks[k].next().unwrap_or_default());
         jobs.push((j * chunk, st, outs));
     }
-    let counts = jobs
+    out.counts = jobs
         .into_par_iter()
         .map(|(start, st, mut outs)| match input.regions {
             RegionIds::Single => run_job(input, tables, start, st, &mut outs, |_| 0),
@@ -550,16 +573,10 @@ pub fn compute_maps(input: &MapInput<'_>, tables: &MapTables) -> Result<MapSet, 
                 a
             },
         );
-    Ok(MapSet {
-        width: input.width,
-        height: input.height,
-        planes,
-        status,
-        counts,
-    })
+    Ok(())
 }
 
-/// One job: pixels `start..start + status.len()`; planes already hold 0.
+/// One job: pixels `start..start + status.len()`; every sample of every plane is written.
 #[inline(always)]
 fn run_job(
     input: &MapInput<'_>,
@@ -591,6 +608,11 @@ fn run_job(
                 },
             }
         };
+        if code != PixelStatus::Valid {
+            for p in outs.iter_mut() {
+                p[k] = 0.0;
+            }
+        }
         status[k] = code as u8;
         counts[code as usize] += 1;
     }

@@ -109,6 +109,39 @@ pub fn write_exr_layers(
     write_channels(path, width, height, channels, compression)
 }
 
+/// Writes named f32 planes (`width × height` samples each, row-major) into one EXR part, for
+/// data that is not an [`Image`] (the per-pixel maps: `R.albedo2`, `R.status`, …). Names must
+/// be non-empty, unique and Latin-1.
+pub fn write_exr_planes(
+    path: &Path,
+    width: usize,
+    height: usize,
+    planes: Vec<(String, Vec<f32>)>,
+    compression: ExrCompression,
+) -> Result<(), IoLayerError> {
+    if planes.is_empty() {
+        return Err(IoLayerError::invalid(path, "no channels to write"));
+    }
+    for (i, (name, samples)) in planes.iter().enumerate() {
+        if name.is_empty() || planes[..i].iter().any(|(other, _)| other == name) {
+            return Err(IoLayerError::invalid(
+                path,
+                format!("channel name {name:?} is empty or used twice"),
+            ));
+        }
+        if samples.len() != width * height {
+            return Err(IoLayerError::invalid(
+                path,
+                format!(
+                    "channel {name:?} has {} samples for {width}x{height}",
+                    samples.len()
+                ),
+            ));
+        }
+    }
+    write_channels(path, width, height, planes, compression)
+}
+
 /// Reads a single-image EXR as a linear `f32` [`Image`].
 ///
 /// Samples stored as f32, f16 or u32 are converted to f32 (u32 above 2^24 loses precision).

@@ -10,6 +10,7 @@
 //! - any of them back: [`read_image`] / [`read_image_with`] (8-bit transfer: [`Transfer8`]);
 //! - viewing copies: [`write_preview_png16`];
 //! - the session's raw frames: [`write_frame`] (PNG16 when lossless, else EXR);
+//! - per-pixel fit maps: [`write_map_sets`] (one EXR, a status channel, reason counts JSON);
 //! - JSON and text: [`write_json`], [`write_text`].
 //!
 //! All samples in memory are the linear `f32` of [`crate::image::Image`]; conversions happen here.
@@ -18,13 +19,17 @@ mod atomic;
 mod error;
 mod exr_file;
 mod frame;
+mod maps;
 mod preview;
 mod raster;
 
 pub use atomic::{atomic_write, write_json, write_text, WriteSeek};
 pub use error::IoLayerError;
-pub use exr_file::{read_exr, read_exr_layers, write_exr, write_exr_layers, ExrCompression};
+pub use exr_file::{
+    read_exr, read_exr_layers, write_exr, write_exr_layers, write_exr_planes, ExrCompression,
+};
 pub use frame::{fits_png16, write_frame};
+pub use maps::{write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
 pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
 pub use raster::{
     read_image, read_image_with, write_png16, write_png8_gray, write_tiff16, write_tiff_f32,
