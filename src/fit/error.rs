@@ -14,7 +14,7 @@ pub enum FitError {
     /// A profile's text could not be read as a profile.
     #[error("{source_name}:{line}: {what}")]
     ProfileParse {
-        /// Where the text came from (a file path, or "<stdin>").
+        /// Where the text came from (a file path, or `<stdin>`).
         source_name: String,
         /// 1-based line number.
         line: usize,
