@@ -33,6 +33,8 @@ pub enum BenchCommand {
     /// Two-layer fit recovery: seed and refined bias/spread and time by far region and sample
     /// count on noisy forward-model profiles; --mc adds Monte Carlo profiles.
     Fit(super::bench_fit::BenchFitArgs),
+    /// Per-pixel maps: Mpixel/s, table build time, max error of every plane vs root finding.
+    Maps(super::bench_maps::BenchMapsArgs),
 }
 
 #[derive(Debug, Args)]
@@ -57,6 +59,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Throughput(t) => throughput(t),
         BenchCommand::Models(m) => super::bench_models::run(m),
         BenchCommand::Fit(f) => super::bench_fit::run(f),
+        BenchCommand::Maps(m) => super::bench_maps::run(m),
     }
 }
 

@@ -3,6 +3,7 @@
 pub mod alloc;
 mod bench;
 mod bench_fit;
+mod bench_maps;
 mod bench_models;
 mod bench_sep;
 mod fit;

@@ -9,11 +9,14 @@
 //!   the recovery benchmarks of `skinrig bench fit`.
 //! - [`measure`]: albedo calibration against a white reference and the line profile measured
 //!   from an exposure bracket of line frames (HDR).
+//! - [`maps`]: per-pixel maps (R1, T1, R2, α', σa, σ's of both layers) from R_direct and
+//!   R_indirect images and per-region length scales, by tabulated inversions.
 
 pub mod bench;
 pub mod error;
 pub mod lm;
 pub mod measure;
+pub mod maps;
 pub mod profile;
 pub mod refine;
 pub mod report;
