@@ -15,8 +15,8 @@
 pub mod bench;
 pub mod error;
 pub mod lm;
-pub mod measure;
 pub mod maps;
+pub mod measure;
 pub mod profile;
 pub mod refine;
 pub mod report;
