@@ -159,8 +159,11 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
     if report.measurement.is_some() {
         extra.push_str(" r_direct.exr r_indirect.exr profile.csv");
     }
-    if report.fit.is_some() {
+    if let Some(f) = &report.fit {
         extra.push_str(" fit.json fit-*.svg");
+        if f.maps.is_some() {
+            extra.push_str(" maps.exr");
+        }
     }
     println!(
         "outputs     direct.exr global.exr qa.exr{extra} previews/ frames/ manifest.json in {}",

@@ -12,10 +12,15 @@ use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 
 use super::run::SessionError;
+use crate::fit::maps::{
+    compute_maps, Interface, MapInput, MapSet, MapTables, RegionIds, RegionParams,
+    DEFAULT_TABLE_TOLERANCE,
+};
 use crate::fit::refine::refine;
 use crate::fit::report::{svg, FitReport};
 use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
+use crate::image::Image;
 use crate::io::IoLayerError;
 use crate::model::Boundary;
 use crate::sim::skin::TwoLayerTruth;
@@ -127,6 +132,77 @@ pub struct SessionFit {
     /// The settings every channel was fitted with.
     pub settings: SeedSettings,
     pub channels: Vec<ChannelFit>,
+    /// The per-pixel maps (`maps.exr`), for the channels with a fitted estimate.
+    pub maps: Option<MapsRecord>,
+}
+
+/// What `maps.exr` holds.
+#[derive(Debug, Clone, Serialize)]
+pub struct MapsRecord {
+    pub file: String,
+    /// Channels with maps (those whose fit gave both layers).
+    pub channels: Vec<String>,
+    /// Per channel, pixels per status (`valid`, `masked`, `km_invalid`, …).
+    pub status_counts: Vec<Vec<(String, u64)>>,
+}
+
+/// Per-pixel maps of every channel with fitted length scales: the profile region's σ't1 and
+/// σ't2 applied to the whole face (one region), pixels with no light in both reflectance
+/// images (background) skipped.
+fn write_maps(
+    dir: &Path,
+    r_direct: &Image,
+    r_indirect: &Image,
+    params: &[(usize, RegionParams)],
+) -> Result<MapsRecord, SessionError> {
+    let (w, h, c) = r_direct.shape();
+    let plane = |img: &Image, ch: usize| -> Vec<f32> {
+        img.data()
+            .iter()
+            .skip(ch)
+            .step_by(c.max(1))
+            .copied()
+            .collect()
+    };
+    let mut sets = Vec::new();
+    for &(ch, p) in params {
+        if ch >= c || r_indirect.shape() != (w, h, c) {
+            continue;
+        }
+        let (rd, ri) = (plane(r_direct, ch), plane(r_indirect, ch));
+        let skip: Vec<bool> = rd
+            .iter()
+            .zip(&ri)
+            .map(|(a, b)| *a == 0.0 && *b == 0.0)
+            .collect();
+        let tables = MapTables::new(&[p], DEFAULT_TABLE_TOLERANCE)?;
+        let input = MapInput {
+            width: w,
+            height: h,
+            r_direct: &rd,
+            r_indirect: &ri,
+            skip: Some(&skip),
+            regions: RegionIds::Single,
+        };
+        let set = compute_maps(&input, &tables)?;
+        let name = CHANNEL_NAMES.get(ch).copied().unwrap_or("Y");
+        sets.push((name, set));
+    }
+    let refs: Vec<(&str, &MapSet)> = sets.iter().map(|(n, s)| (*n, s)).collect();
+    crate::io::write_map_sets(dir, &refs, crate::io::ExrCompression::default())?;
+    Ok(MapsRecord {
+        file: crate::io::MAPS_EXR.to_string(),
+        channels: sets.iter().map(|(n, _)| n.to_string()).collect(),
+        status_counts: sets
+            .iter()
+            .map(|(_, s)| {
+                s.counts()
+                    .into_iter()
+                    .map(|(st, n)| (st.name().to_string(), n))
+                    .collect()
+            })
+            .collect(),
+    })
 }
 
 /// Fits every channel's profile with its region totals and writes `fit.json` and the plots.
@@ -138,8 +214,10 @@ pub fn fit_channels(
     settings: &SeedSettings,
     run_refine: bool,
     truth: Option<&[TwoLayerTruth]>,
+    reflectance: Option<(&Image, &Image)>,
 ) -> Result<SessionFit, SessionError> {
     let mut channels = Vec::new();
+    let mut map_params: Vec<(usize, RegionParams)> = Vec::new();
     for &(c, profile) in profiles {
         let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
         let t = truth.and_then(|t| t.get(c)).cloned();
@@ -186,6 +264,19 @@ pub fn fit_channels(
                         ),
                     });
                 }
+                if let (Some(l1), Some(l2)) = (&report.layer1, &report.layer2) {
+                    map_params.push((
+                        c,
+                        RegionParams {
+                            sigma_t_prime1_per_mm: l1.sigma_t_prime_per_mm,
+                            thickness_mm: settings.thickness_mm,
+                            sigma_t_prime2_per_mm: l2.sigma_t_prime_per_mm,
+                            eta: settings.eta,
+                            interface: Interface::IndexMatched { eta2: settings.eta },
+                            boundary: settings.boundary,
+                        },
+                    ));
+                }
                 info!(channel = %name, layers_from = report.layers_from, "profile fitted");
                 entry.fit = Some(report);
             }
@@ -196,9 +287,14 @@ pub fn fit_channels(
         }
         channels.push(entry);
     }
+    let maps = match reflectance {
+        Some((rd, ri)) if !map_params.is_empty() => Some(write_maps(dir, rd, ri, &map_params)?),
+        _ => None,
+    };
     let out = SessionFit {
         settings: settings.clone(),
         channels,
+        maps,
     };
     let mut json = serde_json::to_string_pretty(&out).map_err(|e| SessionError::Manifest {
         dir: dir.to_path_buf(),
@@ -262,6 +358,13 @@ pub fn refit_session(
         source,
     })?;
     let refs: Vec<(usize, &Profile)> = profiles.iter().map(|(c, p)| (*c, p)).collect();
+    let images = match m.reflectance_files.as_slice() {
+        [rd, ri, ..] => Some((
+            crate::io::read_image(&dir.join(rd))?,
+            crate::io::read_image(&dir.join(ri))?,
+        )),
+        _ => None,
+    };
     fit_channels(
         out,
         &refs,
@@ -270,5 +373,49 @@ pub fn refit_session(
         &settings,
         cfg.refine,
         truth.as_deref(),
+        images.as_ref().map(|(a, b)| (a, b)),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Medium, TwoLayer};
+
+    #[test]
+    fn maps_of_forward_totals_are_valid_and_the_background_is_skipped() {
+        let (top, bottom) = (
+            Medium::new(0.3, 4.0, 1.4).unwrap(),
+            Medium::new(0.03, 1.2, 1.4).unwrap(),
+        );
+        let m = TwoLayer::index_matched(top, 0.5, bottom, Boundary::PartialCurrent).unwrap();
+        let (rd, ri) = (
+            m.direct_reflectance() as f32,
+            m.indirect_reflectance() as f32,
+        );
+        let (w, h) = (6, 4);
+        // RGB images whose first row is background (zero in both).
+        let img = |v: f32| {
+            let data = (0..w * h * 3)
+                .map(|i| if i < w * 3 { 0.0 } else { v })
+                .collect();
+            Image::from_vec(w, h, 3, data).unwrap()
+        };
+        let params = RegionParams {
+            sigma_t_prime1_per_mm: 4.3,
+            thickness_mm: 0.5,
+            sigma_t_prime2_per_mm: 1.23,
+            eta: 1.4,
+            interface: Interface::IndexMatched { eta2: 1.4 },
+            boundary: Boundary::PartialCurrent,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let rec = write_maps(dir.path(), &img(rd), &img(ri), &[(1, params)]).unwrap();
+        assert_eq!(rec.channels, ["G"]);
+        let counts: std::collections::HashMap<_, _> =
+            rec.status_counts[0].iter().cloned().collect();
+        assert_eq!(counts["valid"], (w * (h - 1)) as u64);
+        assert_eq!(counts["masked"], w as u64);
+        assert!(dir.path().join(crate::io::MAPS_EXR).exists());
+    }
 }

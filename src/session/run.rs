@@ -461,6 +461,7 @@ pub fn run_session(
             &settings,
             cfg.fit.refine,
             truth.as_deref(),
+            Some((&m.r_direct, &m.r_indirect)),
         )?);
     }
 
