@@ -47,6 +47,33 @@ fn merge(into: &mut toml::Table, from: toml::Table) {
     }
 }
 
+/// `a` and `b` equal, numbers to 1e-9 relative.
+fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
+    use serde_json::Value as V;
+    match (a, b) {
+        (V::Number(x), V::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(y.abs()),
+                "{at}: {x} vs {y}"
+            );
+        }
+        (V::Array(x), V::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}");
+            for (i, (p, q)) in x.iter().zip(y).enumerate() {
+                assert_json_close(p, q, &format!("{at}[{i}]"));
+            }
+        }
+        (V::Object(x), V::Object(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}");
+            for (k, p) in x {
+                assert_json_close(p, &y[k], &format!("{at}.{k}"));
+            }
+        }
+        _ => assert_eq!(a, b, "{at}"),
+    }
+}
+
 fn max_abs_diff(a: &Path, b: &Path) -> f32 {
     let (x, y) = (read_image(a).unwrap(), read_image(b).unwrap());
     assert_eq!(x.shape(), y.shape(), "{} vs {}", a.display(), b.display());
@@ -215,8 +242,11 @@ fn refitting_the_folder_reproduces_the_session_fit() {
     let (_tmp, r) = default_session();
     let out = tempfile::tempdir().unwrap();
     skinrig::session::fit_step::refit_session(&r.dir, out.path(), |_| {}).unwrap();
-    let read = |d: &Path| std::fs::read_to_string(d.join("fit.json")).unwrap();
-    assert_eq!(read(&r.dir), read(out.path()));
+    let read = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("fit.json")).unwrap()).unwrap()
+    };
+    // The totals come back through manifest.json, so numbers may differ in the last digit.
+    assert_json_close(&read(&r.dir), &read(out.path()), "fit.json");
     let e = skinrig::session::fit_step::refit_session(out.path(), out.path(), |_| {}).unwrap_err();
     assert!(e.to_string().contains("manifest.json"), "{e}");
 }
