@@ -206,6 +206,9 @@ fn write_maps(
 }
 
 /// Fits every channel's profile with its region totals and writes `fit.json` and the plots.
+// The session and `fit --session` pass their pieces from different owners (a live
+// measurement, files read back), so they are arguments rather than one borrowed struct.
+#[allow(clippy::too_many_arguments)]
 pub fn fit_channels(
     dir: &Path,
     profiles: &[(usize, &Profile)],
