@@ -115,6 +115,18 @@ impl Image {
     pub fn data(&self) -> &[f32] {
         &self.data
     }
+    /// Channel `k`'s samples, row-major (empty if `k` is not a channel).
+    pub fn channel_plane(&self, k: usize) -> Vec<f32> {
+        if k >= self.channels {
+            return Vec::new();
+        }
+        self.data
+            .iter()
+            .skip(k)
+            .step_by(self.channels)
+            .copied()
+            .collect()
+    }
     pub fn data_mut(&mut self) -> &mut [f32] {
         &mut self.data
     }

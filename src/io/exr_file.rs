@@ -266,9 +266,8 @@ fn split_layer(name: &str) -> (&str, &str) {
 
 /// One plane per channel, as EXR stores them.
 fn deinterleave(image: &Image) -> Vec<Vec<f32>> {
-    let c = image.channels();
-    (0..c)
-        .map(|k| image.data().iter().skip(k).step_by(c).copied().collect())
+    (0..image.channels())
+        .map(|k| image.channel_plane(k))
         .collect()
 }
 

@@ -100,6 +100,14 @@ impl FitConfig {
     }
 }
 
+/// The separation pattern's period on the subject (the first pattern with one), recorded
+/// with the fit.
+pub fn pattern_period_mm(patterns: &[super::manifest::PatternEntry]) -> Option<f64> {
+    patterns
+        .iter()
+        .find_map(|p| p.period_x_mm.or(p.period_y_mm))
+}
+
 /// One channel's fit as `fit.json` records it.
 #[derive(Debug, Clone, Serialize)]
 pub struct ChannelFit {
@@ -156,20 +164,12 @@ fn write_maps(
     params: &[(usize, RegionParams)],
 ) -> Result<MapsRecord, SessionError> {
     let (w, h, c) = r_direct.shape();
-    let plane = |img: &Image, ch: usize| -> Vec<f32> {
-        img.data()
-            .iter()
-            .skip(ch)
-            .step_by(c.max(1))
-            .copied()
-            .collect()
-    };
     let mut sets = Vec::new();
     for &(ch, p) in params {
         if ch >= c || r_indirect.shape() != (w, h, c) {
             continue;
         }
-        let (rd, ri) = (plane(r_direct, ch), plane(r_indirect, ch));
+        let (rd, ri) = (r_direct.channel_plane(ch), r_indirect.channel_plane(ch));
         let skip: Vec<bool> = rd
             .iter()
             .zip(&ri)
@@ -336,10 +336,7 @@ pub fn refit_session(
         .and_then(|v| serde_json::from_value(v.clone()).ok());
     let mut cfg = manifest.config.fit.clone();
     adjust(&mut cfg);
-    let period_mm = manifest
-        .patterns
-        .iter()
-        .find_map(|p| p.period_x_mm.or(p.period_y_mm));
+    let period_mm = pattern_period_mm(&manifest.patterns);
     let settings = cfg.resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
     let mut profiles = Vec::new();
     for rec in &prof.channels {

@@ -443,11 +443,7 @@ pub fn run_session(
             .sim
             .as_ref()
             .and_then(|s| s.ground_truth().params.two_layer.clone());
-        // The separation pattern's period on the subject, recorded with the fit.
-        let period_mm = manifest
-            .patterns
-            .iter()
-            .find_map(|p| p.period_x_mm.or(p.period_y_mm));
+        let period_mm = super::fit_step::pattern_period_mm(&manifest.patterns);
         let settings = cfg
             .fit
             .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
