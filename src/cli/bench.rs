@@ -35,6 +35,9 @@ pub enum BenchCommand {
     Fit(super::bench_fit::BenchFitArgs),
     /// Per-pixel maps: Mpixel/s, table build time, max error of every plane vs root finding.
     Maps(super::bench_maps::BenchMapsArgs),
+    /// The projector window: show→presented time and switches per second per graphics
+    /// backend, and the upload counters proving a switch uploads nothing.
+    Window(super::bench_window::BenchWindowArgs),
 }
 
 #[derive(Debug, Args)]
@@ -60,6 +63,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Models(m) => super::bench_models::run(m),
         BenchCommand::Fit(f) => super::bench_fit::run(f),
         BenchCommand::Maps(m) => super::bench_maps::run(m),
+        BenchCommand::Window(w) => super::bench_window::run(w),
     }
 }
 

@@ -6,11 +6,13 @@ mod bench_fit;
 mod bench_maps;
 mod bench_models;
 mod bench_sep;
+mod bench_window;
 mod fit;
 mod model;
 mod patterns;
 mod separate;
 mod session;
+mod window;
 
 use clap::{Parser, Subcommand};
 
@@ -43,6 +45,11 @@ pub enum Command {
     /// Fit a two-layer model to one measured profile (`--profile`): the seed procedure step by
     /// step, then the joint refinement; prints fit.json, writes fit.json and fit.svg.
     Fit(fit::FitArgs),
+    /// List the monitors the window system reports: index, name, position, size, refresh rate.
+    Monitors(window::MonitorsArgs),
+    /// Show a pattern set full-screen on a monitor, rasterised at its resolution exactly as
+    /// `skinrig patterns render` writes it; step with the keys or at a rate (focusing, aiming).
+    Project(window::ProjectArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -85,5 +92,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::Model(a) => model::run(a),
         Command::Fit(a) => fit::run(a),
+        Command::Monitors(a) => window::monitors(a),
+        Command::Project(a) => window::project(a),
     }
 }

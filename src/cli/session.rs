@@ -65,8 +65,14 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         }
         pb
     };
-    let report = run_session(&cfg, &dir, &pb)
-        .with_context(|| format!("session into {} failed", dir.display()))?;
+    let needs_window = skinrig::rig::needs_window_host(&cfg.rig);
+    let report = {
+        let (dir, pb) = (dir.clone(), pb.clone());
+        super::window::with_host(needs_window, move || {
+            run_session(&cfg, &dir, &pb)
+                .with_context(|| format!("session into {} failed", dir.display()))
+        })?
+    };
     pb.finish_and_clear();
     println!("session     {}", report.dir.display());
     println!(

@@ -270,6 +270,7 @@ mod tests {
                 width: 1,
                 height: 1,
                 refresh_hz: None,
+                origin_px: None,
             }
         }
         fn upload(&mut self, _: &[PatternRaster]) -> Result<(), DeviceError> {

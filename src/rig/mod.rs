@@ -48,13 +48,16 @@ pub enum DeviceError {
 }
 
 /// Which backends to open. Parsed from the `[rig]` table of a session config.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RigSettings {
     #[serde(default)]
     pub projector: ProjectorBackend,
     #[serde(default)]
     pub camera: CameraBackend,
+    /// The projector window (`projector = "window"`).
+    #[serde(default)]
+    pub window: projector::window::WindowSettings,
 }
 
 /// Projector backends known to skinrig.
@@ -93,6 +96,41 @@ pub struct Rig {
     pub sim_world: Option<camera::sim::SimWorld>,
 }
 
+/// The window projector and the screen-grab camera over its area: the whole capture loop
+/// through the real window, with no camera (CI, and checking a display path).
+fn open_window_loopback(settings: &RigSettings) -> Result<Rig, DeviceError> {
+    let host = projector::window::current_host().ok_or_else(window_host_missing)?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let projector = host.open_projector(&settings.window, clock.clone(), None)?;
+    let info = projector.info();
+    let _ = info;
+    Err(DeviceError::Unsupported {
+        backend: "X11 screen-grab camera".into(),
+        feature: "screen".into(),
+    })
+}
+
+fn window_host_missing() -> DeviceError {
+    if cfg!(feature = "window") {
+        DeviceError::Failed {
+            device: "projector window".into(),
+            reason: "no window host is running: the window projector is opened through \
+                     `skinrig` commands (or `rig::projector::window::run_host`)"
+                .into(),
+        }
+    } else {
+        DeviceError::Unsupported {
+            backend: "window projector".into(),
+            feature: "window".into(),
+        }
+    }
+}
+
+/// Whether opening this rig needs the window host running (`run_host`).
+pub fn needs_window_host(settings: &RigSettings) -> bool {
+    settings.projector == ProjectorBackend::Window
+}
+
 /// Opens the devices a config names. A backend that is not compiled in gives
 /// [`DeviceError::Unsupported`].
 pub fn open(settings: &RigSettings, sim: &crate::sim::SimConfig) -> Result<Rig, DeviceError> {
@@ -107,10 +145,13 @@ pub fn open(settings: &RigSettings, sim: &crate::sim::SimConfig) -> Result<Rig, 
                 sim_world: Some(world.clone()),
             })
         }
-        (ProjectorBackend::Window, _) => Err(DeviceError::Unsupported {
-            backend: "window projector".into(),
-            feature: "window".into(),
+        (ProjectorBackend::Window, CameraBackend::Sim) => Err(DeviceError::Failed {
+            device: "rig".into(),
+            reason: "the simulated camera sees the simulated projector only; with \
+                     rig.projector = \"window\" use a real camera or rig.camera = \"screen\""
+                .into(),
         }),
+        (ProjectorBackend::Window, CameraBackend::Screen) => open_window_loopback(settings),
         (_, CameraBackend::V4l2) => Err(DeviceError::Unsupported {
             backend: "V4L2 camera".into(),
             feature: "v4l2".into(),

@@ -217,6 +217,10 @@ impl SessionConfig {
             key: key.to_string(),
             message,
         };
+        self.rig
+            .window
+            .validate()
+            .map_err(|m| invalid("rig.window", m))?;
         let s = &self.session;
         if s.pattern_set.trim().is_empty() {
             return Err(invalid("session.pattern_set", "must name a set".into()));

@@ -96,6 +96,7 @@ impl SimWorld {
             width,
             height,
             refresh_hz: Some(SIM_REFRESH_HZ),
+            origin_px: None,
         }
     }
 

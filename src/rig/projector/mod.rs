@@ -4,6 +4,7 @@
 //! patterns by index, so that a switch costs one draw and no upload on real hardware.
 
 pub mod sim;
+pub mod window;
 
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +18,9 @@ pub struct ProjectorInfo {
     pub height: u32,
     /// `None` where the display has no refresh rate (Xvfb, the simulator without one).
     pub refresh_hz: Option<f64>,
+    /// Top-left of the projector's output on the desktop, px, where it has one (a window).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin_px: Option<[i32; 2]>,
 }
 
 /// One pattern as 8-bit drive values, row-major, one byte per projector pixel (grey).

@@ -1,0 +1,202 @@
+//! `skinrig monitors` and `skinrig project`: the projector window by hand (focusing and aiming
+//! the rig), and the wrapper that runs window sessions with winit's event loop on the main
+//! thread.
+
+use std::sync::mpsc::{channel, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use skinrig::pattern::PatternSet;
+use skinrig::rig::projector::window::{
+    run_host, GpuBackend, MonitorSelector, Placement, WindowSettings,
+};
+use skinrig::rig::{PatternRaster, Projector, SystemClock};
+
+/// Runs `work` with the window host up when `needed`, else directly.
+pub fn with_host<R: Send + 'static>(
+    needed: bool,
+    work: impl FnOnce() -> anyhow::Result<R> + Send + 'static,
+) -> anyhow::Result<R> {
+    if needed {
+        run_host(move |_host| work()).context("projector window")?
+    } else {
+        work()
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct MonitorsArgs {
+    /// Print JSON instead of one line per monitor.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn monitors(a: MonitorsArgs) -> anyhow::Result<()> {
+    let list = run_host(|host| host.monitors())
+        .context("listing monitors")?
+        .context("listing monitors")?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&list)?);
+    } else {
+        if list.is_empty() {
+            println!("no monitor reported by the window system");
+        }
+        for m in &list {
+            println!("{m}");
+        }
+    }
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct ProjectArgs {
+    /// Shipped set name (`skinrig patterns list`) or a pattern-set TOML file.
+    pub set: String,
+    /// Monitor index (`skinrig monitors`) or name.
+    #[arg(long, default_value = "0")]
+    pub monitor: MonitorSelector,
+    /// Advance automatically at this rate, patterns per second. Default: step with the keys
+    /// (→/Space next, ← previous, Esc/q quit).
+    #[arg(long)]
+    pub rate: Option<f64>,
+    /// Stop after this many shows (default: run until Esc/q, or once through the set with
+    /// --rate and --once).
+    #[arg(long)]
+    pub count: Option<usize>,
+    /// With --rate: show the set once and exit.
+    #[arg(long)]
+    pub once: bool,
+    /// Graphics API: auto, vulkan or gl.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendArg,
+    /// Allow an sRGB-only surface (values are then re-encoded).
+    #[arg(long)]
+    pub allow_srgb: bool,
+    /// Presentation rate where the display reports no refresh rate (Xvfb), Hz.
+    #[arg(long, default_value_t = 60.0)]
+    pub pace_hz: f64,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum BackendArg {
+    Auto,
+    Vulkan,
+    Gl,
+}
+
+impl From<BackendArg> for GpuBackend {
+    fn from(b: BackendArg) -> Self {
+        match b {
+            BackendArg::Auto => GpuBackend::Auto,
+            BackendArg::Vulkan => GpuBackend::Vulkan,
+            BackendArg::Gl => GpuBackend::Gl,
+        }
+    }
+}
+
+impl ProjectArgs {
+    pub fn window_settings(&self) -> WindowSettings {
+        WindowSettings {
+            monitor: self.monitor.clone(),
+            placement: Placement::Exact,
+            backend: self.backend.into(),
+            allow_srgb: self.allow_srgb,
+            pace_hz: self.pace_hz,
+            ..WindowSettings::default()
+        }
+    }
+}
+
+/// The set rasterised at `width` × `height`, exactly as `skinrig patterns render` writes it.
+pub fn rasters(set: &PatternSet, width: u32, height: u32) -> Vec<PatternRaster> {
+    set.patterns
+        .iter()
+        .map(|p| PatternRaster {
+            name: p.name.clone(),
+            width,
+            height,
+            data: p.render_u8(width, height, &set.gamma),
+        })
+        .collect()
+}
+
+pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
+    if let Some(r) = a.rate {
+        anyhow::ensure!(
+            r.is_finite() && r > 0.0,
+            "--rate must be a positive number of patterns per second, got {r}"
+        );
+    }
+    let set = PatternSet::resolve(&a.set)?;
+    anyhow::ensure!(
+        !set.patterns.is_empty(),
+        "pattern set '{}' is empty",
+        set.name
+    );
+    let settings = a.window_settings();
+    run_host(move |host| -> anyhow::Result<()> {
+        let (keys_tx, keys) = channel();
+        let clock = Arc::new(SystemClock::new());
+        let mut window = host.open_projector(&settings, clock, Some(keys_tx))?;
+        let info = window.info();
+        let rs = rasters(&set, info.width, info.height);
+        window.upload(&rs)?;
+        eprintln!(
+            "projecting '{}' ({} patterns at {}x{}) on {} [{} / {}, {}]",
+            set.name,
+            rs.len(),
+            info.width,
+            info.height,
+            window.monitor().name,
+            window.gpu().backend,
+            window.gpu().adapter,
+            window.gpu().surface_format
+        );
+        let limit = a.count.or(if a.once { Some(rs.len()) } else { None });
+        let period = a.rate.map(|r| Duration::from_secs_f64(1.0 / r));
+        let mut index = 0usize;
+        let mut shown = 0usize;
+        let mut next_at = Instant::now();
+        loop {
+            let p = window.show(index)?;
+            shown += 1;
+            tracing::info!(
+                pattern = %rs[index].name,
+                show_to_present_ms = (p.presented_ns.saturating_sub(p.submitted_ns)) as f64 / 1e6,
+                "shown"
+            );
+            if limit.is_some_and(|n| shown >= n) {
+                break;
+            }
+            let action = match period {
+                Some(d) => {
+                    next_at += d;
+                    let wait = next_at.saturating_duration_since(Instant::now());
+                    match keys.recv_timeout(wait) {
+                        Ok(k) => Some(k),
+                        Err(RecvTimeoutError::Timeout) => {
+                            Some(skinrig::rig::projector::window::KeyAction::Next)
+                        }
+                        Err(RecvTimeoutError::Disconnected) => None,
+                    }
+                }
+                None => keys.recv().ok(),
+            };
+            use skinrig::rig::projector::window::KeyAction;
+            match action {
+                Some(KeyAction::Next) => index = (index + 1) % rs.len(),
+                Some(KeyAction::Previous) => index = (index + rs.len() - 1) % rs.len(),
+                Some(KeyAction::Quit) | None => break,
+            }
+        }
+        let stats = window.stats()?;
+        eprintln!(
+            "shown {shown} times; {} texture uploads in all ({} bytes), {} draws",
+            stats.texture_uploads, stats.uploaded_bytes, stats.draws
+        );
+        Ok(())
+    })
+    .context("projector window")?
+}
