@@ -77,6 +77,18 @@ pub struct ProjectArgs {
     /// Presentation rate where the display reports no refresh rate (Xvfb), Hz.
     #[arg(long, default_value_t = 60.0)]
     pub pace_hz: f64,
+    /// Check the display path: show every pattern once, grab the monitor's area from the X
+    /// server after --settle-ms and compare it with the pattern on every pixel; exit non-zero
+    /// on any difference (needs cargo feature `screen`).
+    #[arg(long)]
+    pub verify: bool,
+    /// With --verify: also check that every pixel of the X screen outside this monitor is black
+    /// (a test of window placement on a multi-monitor server with nothing else on it).
+    #[arg(long, requires = "verify")]
+    pub expect_black_outside: bool,
+    /// With --verify: wait after "presented" before grabbing, ms.
+    #[arg(long, default_value_t = 30.0)]
+    pub settle_ms: f64,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -136,6 +148,10 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
         set.name
     );
     let settings = a.window_settings();
+    if a.verify {
+        return run_host(move |host| verify(&host, &settings, &set, &a))
+            .context("projector window")?;
+    }
     run_host(move |host| -> anyhow::Result<()> {
         let (keys_tx, keys) = channel();
         let clock = Arc::new(SystemClock::new());
@@ -199,4 +215,134 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
         Ok(())
     })
     .context("projector window")?
+}
+
+/// One pattern's comparison: how many pixels differ and the first that does.
+struct Mismatch {
+    pixels: usize,
+    first: Option<(usize, usize, f32, u8)>,
+}
+
+fn compare(grab: &[f32], want: &[u8], width: usize) -> Mismatch {
+    let mut m = Mismatch {
+        pixels: 0,
+        first: None,
+    };
+    for (i, (g, w)) in grab.iter().zip(want).enumerate() {
+        if *g != f32::from(*w) {
+            m.pixels += 1;
+            if m.first.is_none() {
+                m.first = Some((i % width, i / width, *g, *w));
+            }
+        }
+    }
+    m
+}
+
+#[cfg(feature = "screen")]
+fn verify(
+    host: &skinrig::rig::projector::window::WindowHost,
+    settings: &WindowSettings,
+    set: &PatternSet,
+    a: &ProjectArgs,
+) -> anyhow::Result<()> {
+    use skinrig::rig::camera::screen::{ScreenCamera, ScreenRect};
+    use skinrig::rig::{Camera, Clock};
+    anyhow::ensure!(
+        a.settle_ms.is_finite() && a.settle_ms >= 0.0,
+        "--settle-ms must be ≥ 0, got {}",
+        a.settle_ms
+    );
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let mut window = host.open_projector(settings, clock.clone(), None)?;
+    let info = window.info();
+    let m = window.monitor().clone();
+    let rs = rasters(set, info.width, info.height);
+    window.upload(&rs)?;
+    let rect = ScreenRect {
+        x: m.x,
+        y: m.y,
+        width: m.width,
+        height: m.height,
+    };
+    let mut camera = ScreenCamera::open(None, rect, 1, clock.clone())?;
+    let mut root = if a.expect_black_outside {
+        Some(ScreenCamera::open_root(None, clock.clone())?)
+    } else {
+        None
+    };
+    let settle_ns = (a.settle_ms * 1e6) as u64;
+    let mut failures = 0usize;
+    for (k, r) in rs.iter().enumerate() {
+        let p = window.show(k)?;
+        clock.sleep_until_ns(p.presented_ns + settle_ns);
+        camera.trigger()?;
+        let frame = camera.receive(1_000_000_000)?;
+        let mm = compare(frame.image.data(), &r.data, info.width as usize);
+        let mut outside = 0usize;
+        if let Some(root) = root.as_mut() {
+            root.trigger()?;
+            let full = root.receive(1_000_000_000)?;
+            let w = full.image.width();
+            for (i, v) in full.image.data().iter().enumerate() {
+                let (x, y) = ((i % w) as i64, (i / w) as i64);
+                let inside = x >= i64::from(m.x)
+                    && x < i64::from(m.x) + i64::from(m.width)
+                    && y >= i64::from(m.y)
+                    && y < i64::from(m.y) + i64::from(m.height);
+                if !inside && *v != 0.0 {
+                    outside += 1;
+                }
+            }
+        }
+        let ok = mm.pixels == 0 && outside == 0;
+        if !ok {
+            failures += 1;
+        }
+        let mut line = format!(
+            "{} {:>3} {:<28} {} px differ",
+            if ok { "ok  " } else { "FAIL" },
+            k,
+            r.name,
+            mm.pixels
+        );
+        if let Some((x, y, got, want)) = mm.first {
+            line.push_str(&format!(" (first at {x},{y}: grabbed {got}, pattern {want})"));
+        }
+        if a.expect_black_outside {
+            line.push_str(&format!("; {outside} lit px outside the monitor"));
+        }
+        println!("{line}");
+    }
+    println!(
+        "verified '{}' on {} ({} {}x{} at {},{}) with {} / {} / {}: {} of {} patterns exact",
+        set.name,
+        m.name,
+        m.index,
+        m.width,
+        m.height,
+        m.x,
+        m.y,
+        window.gpu().backend,
+        window.gpu().adapter,
+        window.gpu().surface_format,
+        rs.len() - failures,
+        rs.len()
+    );
+    anyhow::ensure!(failures == 0, "{failures} of {} patterns were not shown exactly", rs.len());
+    Ok(())
+}
+
+#[cfg(not(feature = "screen"))]
+fn verify(
+    _host: &skinrig::rig::projector::window::WindowHost,
+    _settings: &WindowSettings,
+    _set: &PatternSet,
+    _a: &ProjectArgs,
+) -> anyhow::Result<()> {
+    Err(skinrig::rig::DeviceError::Unsupported {
+        backend: "X11 screen grab (project --verify)".into(),
+        feature: "screen".into(),
+    }
+    .into())
 }

@@ -98,16 +98,38 @@ pub struct Rig {
 
 /// The window projector and the screen-grab camera over its area: the whole capture loop
 /// through the real window, with no camera (CI, and checking a display path).
+#[cfg(all(feature = "window", feature = "screen"))]
 fn open_window_loopback(settings: &RigSettings) -> Result<Rig, DeviceError> {
     let host = projector::window::current_host().ok_or_else(window_host_missing)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let projector = host.open_projector(&settings.window, clock.clone(), None)?;
-    let info = projector.info();
-    let _ = info;
-    Err(DeviceError::Unsupported {
-        backend: "X11 screen-grab camera".into(),
-        feature: "screen".into(),
+    let m = projector.monitor().clone();
+    let rect = camera::screen::ScreenRect {
+        x: m.x,
+        y: m.y,
+        width: m.width,
+        height: m.height,
+    };
+    let camera = camera::screen::ScreenCamera::open(None, rect, 1, clock.clone())?;
+    Ok(Rig {
+        projector: Box::new(projector),
+        camera: Box::new(camera),
+        clock,
+        sim: None,
+        sim_world: None,
     })
+}
+
+#[cfg(not(all(feature = "window", feature = "screen")))]
+fn open_window_loopback(_settings: &RigSettings) -> Result<Rig, DeviceError> {
+    if cfg!(feature = "window") {
+        Err(DeviceError::Unsupported {
+            backend: "X11 screen-grab camera".into(),
+            feature: "screen".into(),
+        })
+    } else {
+        Err(window_host_missing())
+    }
 }
 
 fn window_host_missing() -> DeviceError {

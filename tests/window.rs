@@ -1,0 +1,216 @@
+//! The real projector window, end to end, on private X servers: Xvfb with Mesa's software
+//! Vulkan (lavapipe) and again forcing OpenGL (llvmpipe through EGL), and Xorg's dummy driver
+//! for two monitors. Every check grabs what the X server shows and compares it with the
+//! pattern on every pixel.
+//!
+//! A test that cannot start its X server prints `skipped: <reason>` and passes, unless
+//! `SKINRIG_REQUIRE_DISPLAY=1` (the test command sets it), where it fails.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use skinrig::pattern::PatternSet;
+use skinrig::rig::xserver::{start_or_skip, XServer};
+
+const BIN: &str = env!("CARGO_BIN_EXE_skinrig");
+const LAVAPIPE_ICD: &str = "/usr/share/vulkan/icd.d/lvp_icd.x86_64.json";
+
+/// The binary as a client of `x`, on the software GPU, with a private runtime dir.
+fn skinrig(x: &XServer, runtime: &Path, args: &[&str]) -> Output {
+    let mut cmd: Command = x.client_command(BIN);
+    cmd.args(args)
+        .env_remove("RUST_LOG")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("WAYLAND_SOCKET")
+        .env_remove("WGPU_BACKEND")
+        .env("XDG_RUNTIME_DIR", runtime);
+    if Path::new(LAVAPIPE_ICD).exists() {
+        cmd.env("VK_ICD_FILENAMES", LAVAPIPE_ICD);
+    }
+    cmd.output().expect("the skinrig binary runs")
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "status {:?}\nstdout:\n{}\nstderr:\n{}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+fn runtime_dir() -> tempfile::TempDir {
+    let d = tempfile::tempdir().unwrap();
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(d.path(), std::fs::Permissions::from_mode(0o700)).unwrap();
+    }
+    d
+}
+
+fn xvfb() -> Option<XServer> {
+    start_or_skip(XServer::xvfb(640, 480)).expect("Xvfb must start: SKINRIG_REQUIRE_DISPLAY=1")
+}
+
+fn verify_every_shipped_set(backend: &str) {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    for name in PatternSet::shipped_names() {
+        let out = skinrig(
+            &x,
+            rt.path(),
+            &["project", name, "--verify", "--backend", backend, "--pace-hz", "240"],
+        );
+        let t = text(&out);
+        assert!(out.status.success(), "{name} on {backend}: {t}");
+        let n = PatternSet::shipped(name).unwrap().patterns.len();
+        assert!(
+            t.contains(&format!("{n} of {n} patterns exact")),
+            "{name} on {backend}: {t}"
+        );
+        assert!(!t.contains("FAIL"), "{name} on {backend}: {t}");
+    }
+}
+
+#[test]
+fn every_shipped_pattern_is_exact_through_vulkan() {
+    verify_every_shipped_set("vulkan");
+}
+
+#[test]
+fn every_shipped_pattern_is_exact_through_gl() {
+    verify_every_shipped_set("gl");
+}
+
+#[test]
+fn monitors_lists_the_xvfb_screen_and_a_missing_monitor_is_named() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let out = skinrig(&x, rt.path(), &["monitors"]);
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(t.contains("640x480 at 0,0"), "{t}");
+    assert!(t.contains("no refresh rate"), "{t}");
+    let out = skinrig(&x, rt.path(), &["project", "flat", "--verify", "--monitor", "3"]);
+    let t = text(&out);
+    assert!(!out.status.success(), "{t}");
+    assert!(t.contains("no monitor 3"), "{t}");
+    assert!(t.contains("0 'screen' 640x480"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+}
+
+#[test]
+fn without_a_display_the_window_commands_fail_clearly() {
+    let out = Command::new(BIN)
+        .args(["monitors"])
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    let t = text(&out);
+    assert!(!out.status.success(), "{t}");
+    assert!(t.contains("DISPLAY=<unset>"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+}
+
+#[test]
+fn loopback_session_frames_equal_the_patterns() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("s");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/window-loopback.toml");
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &[
+            "session",
+            "--quiet",
+            "--config",
+            config,
+            "--out",
+            out_dir.to_str().unwrap(),
+        ],
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("manifest.json")).unwrap())
+            .unwrap();
+    let set = PatternSet::resolve(manifest["pattern_set"].as_str().unwrap()).unwrap();
+    let (w, h) = (
+        manifest["projector"]["width"].as_u64().unwrap() as u32,
+        manifest["projector"]["height"].as_u64().unwrap() as u32,
+    );
+    assert_eq!((w, h), (640, 480));
+    let frames = manifest["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), set.patterns.len(), "one frame per pattern");
+    for f in frames {
+        let k = f["pattern_index"].as_u64().unwrap() as usize;
+        let want = set.patterns[k].render_u8(w, h, &set.gamma);
+        let img = skinrig::io::read_image(&out_dir.join(f["file"].as_str().unwrap())).unwrap();
+        assert_eq!((img.width(), img.height(), img.channels()), (640, 480, 1));
+        let differ = img
+            .data()
+            .iter()
+            .zip(&want)
+            .filter(|(g, w)| **g != f32::from(**w))
+            .count();
+        assert_eq!(differ, 0, "frame of pattern {k} ('{}')", set.patterns[k].name);
+        // Every frame was captured after its pattern was presented and the settle time.
+        let presented = f["presented_ns"].as_u64().unwrap();
+        let exposed = f["exposure_start_ns"].as_u64().unwrap();
+        assert!(exposed >= presented + 30_000_000, "{f}");
+    }
+    assert!(out_dir.join("direct.exr").exists());
+}
+
+#[test]
+fn two_monitors_the_window_fills_the_chosen_one_and_the_other_stays_black() {
+    let Some(x) = start_or_skip(XServer::dummy_xorg(&[(640, 480), (800, 600)]))
+        .expect("Xorg with the dummy driver must start: SKINRIG_REQUIRE_DISPLAY=1")
+    else {
+        return;
+    };
+    let rt = runtime_dir();
+    let out = skinrig(&x, rt.path(), &["monitors", "--json"]);
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let list = list.as_array().unwrap();
+    assert_eq!(list.len(), 2, "{t}");
+    let geometry: Vec<(i64, i64, u64, u64)> = list
+        .iter()
+        .map(|m| {
+            (
+                m["x"].as_i64().unwrap(),
+                m["y"].as_i64().unwrap(),
+                m["width"].as_u64().unwrap(),
+                m["height"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert!(geometry.contains(&(0, 0, 640, 480)), "{geometry:?}");
+    assert!(geometry.contains(&(640, 0, 800, 600)), "{geometry:?}");
+    for index in ["0", "1"] {
+        let out = skinrig(
+            &x,
+            rt.path(),
+            &[
+                "project",
+                "stripes-vertical",
+                "--verify",
+                "--expect-black-outside",
+                "--monitor",
+                index,
+                "--pace-hz",
+                "240",
+            ],
+        );
+        let t = text(&out);
+        assert!(out.status.success(), "monitor {index}: {t}");
+        assert!(t.contains("; 0 lit px outside the monitor"), "{t}");
+    }
+}
