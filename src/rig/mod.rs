@@ -6,13 +6,15 @@
 //! waits for it to settle, triggers, and checks that the frame it receives belongs to it.
 //!
 //! Backends: `projector::sim` and `camera::sim` (always built); real backends (window, V4L2,
-//! Aravis, serial trigger) sit behind cargo features and, when not built, [`open`] returns
-//! [`DeviceError::Unsupported`].
+//! Aravis, serial trigger, the X11 screen-grab camera `camera::screen`) sit behind cargo
+//! features and, when not built, [`open`] returns [`DeviceError::Unsupported`]. [`xserver`]
+//! starts private X servers (Xvfb, Xorg with the dummy driver) for tests and demos.
 
 pub mod camera;
 pub mod capture;
 pub mod clock;
 pub mod projector;
+pub mod xserver;
 
 pub use camera::{AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, Frame};
 pub use capture::{capture_dark, capture_pattern, CaptureError, CaptureSettings, CapturedFrame};
@@ -24,7 +26,8 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// A device failed or misbehaved. The device's fault, not the user's input.
+/// A device failed or misbehaved (the device's fault), or the rig config asks for devices that
+/// cannot work together ([`DeviceError::Config`]).
 #[derive(Debug, Error)]
 pub enum DeviceError {
     #[error("{device}: timed out after {waited_ms:.1} ms waiting for {what}")]
@@ -37,6 +40,10 @@ pub enum DeviceError {
         "{backend} backend is not supported by this build (rebuild with cargo feature `{feature}`)"
     )]
     Unsupported { backend: String, feature: String },
+    /// The rig config names devices that cannot work together (the user's setting, caught
+    /// before any device opens).
+    #[error("rig config: {setting}: {reason}")]
+    Config { setting: String, reason: String },
     #[error("{device}: {reason}")]
     Failed { device: String, reason: String },
     #[error("{device}: pattern index {index} is out of range ({count} patterns uploaded)")]
@@ -107,6 +114,13 @@ pub fn open(settings: &RigSettings, sim: &crate::sim::SimConfig) -> Result<Rig, 
                 sim_world: Some(world.clone()),
             })
         }
+        #[cfg(feature = "screen")]
+        (ProjectorBackend::Sim, CameraBackend::Screen) => Err(DeviceError::Config {
+            setting: "rig.camera = \"screen\"".into(),
+            reason: "the screen camera grabs the window projector's area; set \
+                     rig.projector = \"window\""
+                .into(),
+        }),
         (ProjectorBackend::Window, _) => Err(DeviceError::Unsupported {
             backend: "window projector".into(),
             feature: "window".into(),
@@ -119,9 +133,33 @@ pub fn open(settings: &RigSettings, sim: &crate::sim::SimConfig) -> Result<Rig, 
             backend: "Aravis (GenICam) camera".into(),
             feature: "aravis".into(),
         }),
+        // With the feature on, (Sim, Screen) is refused above and (Window, _) is the window's.
+        #[cfg(not(feature = "screen"))]
         (_, CameraBackend::Screen) => Err(DeviceError::Unsupported {
             backend: "X11 screen-grab camera".into(),
             feature: "screen".into(),
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn screen_camera_without_the_window_projector_is_refused() {
+        let settings = RigSettings {
+            projector: ProjectorBackend::Sim,
+            camera: CameraBackend::Screen,
+        };
+        let err = open(&settings, &crate::sim::SimConfig::default())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        if cfg!(feature = "screen") {
+            assert!(err.contains("rig.projector = \"window\""), "{err}");
+        } else {
+            assert!(err.contains("feature `screen`"), "{err}");
+        }
     }
 }

@@ -1,5 +1,7 @@
 //! The camera device trait.
 
+#[cfg(feature = "screen")]
+pub mod screen;
 pub mod sim;
 
 use serde::{Deserialize, Serialize};
