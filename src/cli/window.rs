@@ -267,7 +267,7 @@ fn verify(
     };
     let mut camera = ScreenCamera::open(None, rect, 1, clock.clone())?;
     let mut root = if a.expect_black_outside {
-        Some(ScreenCamera::open_root(None, clock.clone())?)
+        Some(ScreenCamera::open(None, root_rect()?, 1, clock.clone())?)
     } else {
         None
     };
@@ -331,6 +331,31 @@ fn verify(
     );
     anyhow::ensure!(failures == 0, "{failures} of {} patterns were not shown exactly", rs.len());
     Ok(())
+}
+
+/// The whole X screen (the root window), as it is now.
+#[cfg(feature = "screen")]
+fn root_rect() -> anyhow::Result<skinrig::rig::camera::screen::ScreenRect> {
+    use x11rb::connection::Connection;
+    use x11rb::protocol::xproto::ConnectionExt;
+    let (conn, screen) = x11rb::connect(None).context("connecting to the X server")?;
+    let root = conn
+        .setup()
+        .roots
+        .get(screen)
+        .map(|s| s.root)
+        .context("the X server has no such screen")?;
+    let g = conn
+        .get_geometry(root)
+        .context("GetGeometry")?
+        .reply()
+        .context("GetGeometry")?;
+    Ok(skinrig::rig::camera::screen::ScreenRect {
+        x: 0,
+        y: 0,
+        width: u32::from(g.width),
+        height: u32::from(g.height),
+    })
 }
 
 #[cfg(not(feature = "screen"))]
