@@ -18,8 +18,10 @@
 //!   `Option "Enable" "true"` (`Option "Primary" "true"` on the first). The `Screen` section's
 //!   `Virtual` is the bounding box and `VideoRam` is sized to fit it. `xrandr --listmonitors`
 //!   then lists every monitor at its own position (e.g. `DUMMY0 1280x720+0+0` and
-//!   `DUMMY1 800x600+1280+0`), and RandR `GetScreenResourcesCurrent` / `GetCrtcInfo` show one
-//!   enabled CRTC with one output per monitor: what winit 0.30's X11 backend enumerates. (Adding
+//!   `DUMMY1 800x600+1280+0`; also checked: 3840x2160 + 1920x1080), and RandR
+//!   `GetScreenResourcesCurrent` / `GetCrtcInfo` show one enabled CRTC with one output per
+//!   monitor, a 60 Hz mode, the first output primary: what winit 0.30's X11 backend
+//!   enumerates (one monitor per CRTC with a size and an output). (Adding
 //!   the monitors at run time also works: `xrandr --newmode`, `--addmode DUMMY1 <mode>`,
 //!   `--output DUMMY1 --mode <mode> --right-of DUMMY0`.) Xorg runs as an ordinary user here
 //!   (the dummy driver needs no device access); `-config`/`-configdir`/`-logfile` take absolute
@@ -61,22 +63,27 @@ const MAX_DUMMY_MONITORS: usize = 16;
 /// Why an X server could not be started.
 #[derive(Debug, Error)]
 pub enum XServerError {
+    /// The server program is not on `PATH`.
     #[error("{program} is not installed (not found on PATH); install Debian package `{package}`")]
     NotInstalled { program: String, package: String },
+    /// A screen or monitor size outside what X11 can address.
     #[error("{what}: {width}x{height} is not a valid screen size (1..=32767 each)")]
     InvalidSize {
         what: String,
         width: u32,
         height: u32,
     },
+    /// No monitors, or more than the dummy driver's 16 outputs.
     #[error("dummy_xorg: {count} monitors asked; 1..={MAX_DUMMY_MONITORS} are supported")]
     MonitorCount { count: usize },
+    /// The process could not be spawned.
     #[error("{program}: could not start: {source}")]
     Spawn {
         program: String,
         #[source]
         source: std::io::Error,
     },
+    /// A file or folder of the server could not be written.
     #[error("{what} ({path}): {source}")]
     Io {
         what: String,
@@ -84,6 +91,7 @@ pub enum XServerError {
         #[source]
         source: std::io::Error,
     },
+    /// The server died during start-up; `tail` is the end of its log.
     #[error("{program} exited before it was ready ({status}); its log ({log}) ends with:\n{tail}")]
     Exited {
         program: String,
@@ -91,6 +99,7 @@ pub enum XServerError {
         log: PathBuf,
         tail: String,
     },
+    /// The server did not become ready in time; `tail` is the end of its log.
     #[error("{program} was not ready after {waited_ms:.0} ms ({what}); its log ({log}) ends with:\n{tail}")]
     NotReady {
         program: String,
@@ -104,9 +113,13 @@ pub enum XServerError {
 /// One monitor of a server this module started, in root-window coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MonitorLayout {
+    /// Left edge in the root window.
     pub x: i32,
+    /// Top edge in the root window.
     pub y: i32,
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
 }
 
@@ -569,8 +582,9 @@ fn modeline(name: &str, width: u32, height: u32) -> String {
 fn dummy_xorg_conf(layout: &[MonitorLayout], virtual_w: u32, virtual_h: u32) -> String {
     // VideoRam is in KiB; the framebuffer is 4 bytes a pixel of the virtual screen, plus room.
     let video_ram_kib = (u64::from(virtual_w) * u64::from(virtual_h) * 4).div_ceil(1024) + 4096;
-    // The dummy driver refuses modes above its maximum dot clock (300 MHz unless DacSpeed says
-    // otherwise); 4K at 60 Hz needs ~600 MHz.
+    // The dummy driver drops modes above its maximum dot clock (300 MHz unless DacSpeed says
+    // otherwise) from the screen's mode list ("bad mode clock" in the log); 4K at 60 Hz with
+    // these timings needs 526 MHz.
     let max_clock_mhz = layout
         .iter()
         .map(|m| f64::from(m.width + 160) * f64::from(m.height + 30) * 60.0 / 1e6)
@@ -647,6 +661,14 @@ mod tests {
         assert!(conf.contains("Option \"Position\" \"1280 0\""));
         assert!(conf.contains("Option \"PreferredMode\" \"skinrig_800x600\""));
         assert!(conf.contains("Virtual 2080 720"));
+        // The values docs/rig.md shows.
+        assert!(conf.contains("VideoRam 9946\n  DacSpeed 301\n"), "{conf}");
+        assert!(conf.contains(
+            "Modeline \"skinrig_800x600\" 36.288 800 848 880 960 600 603 608 630 +HSync -VSync"
+        ));
+        assert!(conf.contains(
+            "Modeline \"skinrig_1280x720\" 64.800 1280 1328 1360 1440 720 723 728 750 +HSync"
+        ));
         assert_eq!(conf.matches("Option \"Enable\" \"true\"").count(), 2);
         assert_eq!(conf.matches("Option \"Primary\"").count(), 1);
     }

@@ -47,9 +47,13 @@ pub const MAX_REPLY_BYTES: usize = 64 << 20;
 /// A rectangle of the X screen in root-window pixels (the window projector's area).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ScreenRect {
+    /// Left edge, root-window pixels.
     pub x: i32,
+    /// Top edge, root-window pixels.
     pub y: i32,
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
 }
 
@@ -757,6 +761,15 @@ mod tests {
             .unwrap()
             .reply()
             .unwrap();
+        let primary = conn
+            .randr_get_output_primary(root)
+            .unwrap()
+            .reply()
+            .unwrap()
+            .output;
+        // winit 0.30.13 (x11/monitor.rs, query_monitor_list): one monitor per CRTC with a
+        // non-zero size and at least one output; name, modes and primary from its first output;
+        // refresh rate from the CRTC's mode.
         let mut monitors = Vec::new();
         for &crtc in &res.crtcs {
             let info = conn
@@ -764,7 +777,7 @@ mod tests {
                 .unwrap()
                 .reply()
                 .unwrap();
-            if info.outputs.is_empty() || info.mode == 0 {
+            if info.width == 0 || info.height == 0 || info.outputs.is_empty() {
                 continue;
             }
             let output = conn
@@ -772,20 +785,25 @@ mod tests {
                 .unwrap()
                 .reply()
                 .unwrap();
+            let mode = res.modes.iter().find(|m| m.id == info.mode).unwrap();
+            let refresh_hz =
+                f64::from(mode.dot_clock) / (f64::from(mode.htotal) * f64::from(mode.vtotal));
+            assert!((refresh_hz - 60.0).abs() < 0.01, "{refresh_hz} Hz");
             monitors.push((
                 String::from_utf8_lossy(&output.name).into_owned(),
                 info.x,
                 info.y,
                 info.width,
                 info.height,
+                info.outputs[0] == primary,
             ));
         }
         monitors.sort_by_key(|m| m.1);
         assert_eq!(
             monitors,
             [
-                ("DUMMY0".to_string(), 0, 0, 1280, 720),
-                ("DUMMY1".to_string(), 1280, 0, 800, 600)
+                ("DUMMY0".to_string(), 0, 0, 1280, 720, true),
+                ("DUMMY1".to_string(), 1280, 0, 800, 600, false)
             ]
         );
         let rect = ScreenRect {
