@@ -6,6 +6,7 @@ mod bench_fit;
 mod bench_maps;
 mod bench_models;
 mod bench_sep;
+mod calibrate;
 mod fit;
 mod model;
 mod patterns;
@@ -43,6 +44,9 @@ pub enum Command {
     /// Fit a two-layer model to one measured profile (`--profile`): the seed procedure step by
     /// step, then the joint refinement; prints fit.json, writes fit.json and fit.svg.
     Fit(fit::FitArgs),
+    /// Rig calibrations: `calibrate latency` measures the display-to-capture delay and prints
+    /// the `[capture] settle_ms` to use.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -85,5 +89,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::Model(a) => model::run(a),
         Command::Fit(a) => fit::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
     }
 }

@@ -3,7 +3,8 @@
 //! Small traits for the two devices a session drives — [`Projector`] and [`Camera`] — plus a
 //! [`Clock`] so that the same loop runs in real time on hardware and in virtual time on the
 //! simulated rig (no sleeps in tests), and [`capture::capture_pattern`], which shows a pattern,
-//! waits for it to settle, triggers, and checks that the frame it receives belongs to it.
+//! waits for it to settle, triggers, and checks that the frame it receives belongs to it;
+//! [`latency::measure_latency`] measures how long that settle must be.
 //!
 //! Backends: `projector::sim` and `camera::sim` (always built); real backends (window, V4L2,
 //! Aravis, serial trigger) sit behind cargo features and, when not built, [`open`] returns
@@ -12,11 +13,13 @@
 pub mod camera;
 pub mod capture;
 pub mod clock;
+pub mod latency;
 pub mod projector;
 
 pub use camera::{AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, Frame};
 pub use capture::{capture_dark, capture_pattern, CaptureError, CaptureSettings, CapturedFrame};
 pub use clock::{Clock, SystemClock, VirtualClock};
+pub use latency::{measure_latency, LatencyError, LatencyReport, LatencySettings, LatencyTrial};
 pub use projector::{PatternRaster, Presented, Projector, ProjectorInfo};
 
 use std::sync::Arc;

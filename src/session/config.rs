@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::io::ExrCompression;
-use crate::rig::{CameraSettings, CaptureSettings, RigSettings};
+use crate::rig::{CameraSettings, CaptureSettings, LatencySettings, RigSettings};
 use crate::separate::SeparationSettings;
 use crate::sim::{SimConfig, SimError};
 
@@ -179,6 +179,8 @@ pub struct SessionConfig {
     pub rig: RigSettings,
     pub camera: CameraSettings,
     pub capture: CaptureSettings,
+    /// `skinrig calibrate latency` (not used by a session run).
+    pub latency: LatencySettings,
     pub separation: SeparationSettings,
     pub export: ExportSettings,
     pub calibration: CalibrationSettings,
@@ -243,6 +245,12 @@ impl SessionConfig {
             ));
         }
         self.capture.validate().map_err(|m| invalid("capture", m))?;
+        self.latency.validate().map_err(|e| match e {
+            crate::rig::LatencyError::Setting { key, value, reason } => {
+                invalid(&format!("latency.{key}"), format!("= {value}: {reason}"))
+            }
+            other => invalid("latency", other.to_string()),
+        })?;
         let cal = &self.calibration;
         if !(cal.reflectance.is_finite() && cal.reflectance > 0.0 && cal.reflectance <= 1.0) {
             return Err(invalid(
