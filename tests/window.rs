@@ -60,7 +60,15 @@ fn verify_every_shipped_set(backend: &str) {
         let out = skinrig(
             &x,
             rt.path(),
-            &["project", name, "--verify", "--backend", backend, "--pace-hz", "240"],
+            &[
+                "project",
+                name,
+                "--verify",
+                "--backend",
+                backend,
+                "--pace-hz",
+                "240",
+            ],
         );
         let t = text(&out);
         assert!(out.status.success(), "{name} on {backend}: {t}");
@@ -92,7 +100,11 @@ fn monitors_lists_the_xvfb_screen_and_a_missing_monitor_is_named() {
     assert!(out.status.success(), "{t}");
     assert!(t.contains("640x480 at 0,0"), "{t}");
     assert!(t.contains("no refresh rate"), "{t}");
-    let out = skinrig(&x, rt.path(), &["project", "flat", "--verify", "--monitor", "3"]);
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &["project", "flat", "--verify", "--monitor", "3"],
+    );
     let t = text(&out);
     assert!(!out.status.success(), "{t}");
     assert!(t.contains("no monitor 3"), "{t}");
@@ -158,7 +170,11 @@ fn loopback_session_frames_equal_the_patterns() {
             .zip(&want)
             .filter(|(g, w)| **g != f32::from(**w))
             .count();
-        assert_eq!(differ, 0, "frame of pattern {k} ('{}')", set.patterns[k].name);
+        assert_eq!(
+            differ, 0,
+            "frame of pattern {k} ('{}')",
+            set.patterns[k].name
+        );
         // Every frame was captured after its pattern was presented and the settle time.
         let presented = f["presented_ns"].as_u64().unwrap();
         let exposed = f["exposure_start_ns"].as_u64().unwrap();

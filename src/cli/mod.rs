@@ -7,6 +7,7 @@ mod bench_maps;
 mod bench_models;
 mod bench_sep;
 mod bench_window;
+mod calibrate;
 mod fit;
 mod model;
 mod patterns;
@@ -50,6 +51,9 @@ pub enum Command {
     /// Show a pattern set full-screen on a monitor, rasterised at its resolution exactly as
     /// `skinrig patterns render` writes it; step with the keys or at a rate (focusing, aiming).
     Project(window::ProjectArgs),
+    /// Rig calibrations: `calibrate latency` measures the display-to-capture delay and prints
+    /// the `[capture] settle_ms` to use.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -94,5 +98,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Monitors(a) => window::monitors(a),
         Command::Project(a) => window::project(a),
+        Command::Calibrate(a) => calibrate::run(a),
     }
 }

@@ -307,7 +307,9 @@ fn verify(
             mm.pixels
         );
         if let Some((x, y, got, want)) = mm.first {
-            line.push_str(&format!(" (first at {x},{y}: grabbed {got}, pattern {want})"));
+            line.push_str(&format!(
+                " (first at {x},{y}: grabbed {got}, pattern {want})"
+            ));
         }
         if a.expect_black_outside {
             line.push_str(&format!("; {outside} lit px outside the monitor"));
@@ -329,7 +331,11 @@ fn verify(
         rs.len() - failures,
         rs.len()
     );
-    anyhow::ensure!(failures == 0, "{failures} of {} patterns were not shown exactly", rs.len());
+    anyhow::ensure!(
+        failures == 0,
+        "{failures} of {} patterns were not shown exactly",
+        rs.len()
+    );
     Ok(())
 }
 
