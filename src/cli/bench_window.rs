@@ -2,6 +2,9 @@
 //! second, per graphics backend, in one run; and the proof that a switch uploads nothing (the
 //! renderer's upload counters before and after the switches).
 
+// Without the window the commands only return "unsupported"; their imports and helpers idle.
+#![cfg_attr(not(feature = "window"), allow(unused_imports, dead_code))]
+
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -63,6 +66,7 @@ fn parse_backend(s: &str) -> anyhow::Result<GpuBackend> {
     })
 }
 
+#[cfg(feature = "window")]
 pub fn run(a: BenchWindowArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.switches > 0, "--switches must be at least 1");
     let backends: Vec<GpuBackend> = a
@@ -148,4 +152,13 @@ pub fn run(a: BenchWindowArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(not(feature = "window"))]
+pub fn run(_a: BenchWindowArgs) -> anyhow::Result<()> {
+    Err(skinrig::rig::DeviceError::Unsupported {
+        backend: "window projector".into(),
+        feature: "window".into(),
+    }
+    .into())
 }

@@ -2,6 +2,9 @@
 //! the rig), and the wrapper that runs window sessions with winit's event loop on the main
 //! thread.
 
+// Without the window the commands only return "unsupported"; their imports and helpers idle.
+#![cfg_attr(not(feature = "window"), allow(unused_imports, dead_code))]
+
 use std::sync::mpsc::{channel, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -134,6 +137,7 @@ pub fn rasters(set: &PatternSet, width: u32, height: u32) -> Vec<PatternRaster> 
         .collect()
 }
 
+#[cfg(feature = "window")]
 pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
     if let Some(r) = a.rate {
         anyhow::ensure!(
@@ -218,11 +222,13 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
 }
 
 /// One pattern's comparison: how many pixels differ and the first that does.
+#[cfg(feature = "window")]
 struct Mismatch {
     pixels: usize,
     first: Option<(usize, usize, f32, u8)>,
 }
 
+#[cfg(feature = "window")]
 fn compare(grab: &[f32], want: &[u8], width: usize) -> Mismatch {
     let mut m = Mismatch {
         pixels: 0,
@@ -239,7 +245,7 @@ fn compare(grab: &[f32], want: &[u8], width: usize) -> Mismatch {
     m
 }
 
-#[cfg(feature = "screen")]
+#[cfg(all(feature = "window", feature = "screen"))]
 fn verify(
     host: &skinrig::rig::projector::window::WindowHost,
     settings: &WindowSettings,
@@ -340,7 +346,7 @@ fn verify(
 }
 
 /// The whole X screen (the root window), as it is now.
-#[cfg(feature = "screen")]
+#[cfg(all(feature = "window", feature = "screen"))]
 fn root_rect() -> anyhow::Result<skinrig::rig::camera::screen::ScreenRect> {
     use x11rb::connection::Connection;
     use x11rb::protocol::xproto::ConnectionExt;
@@ -364,7 +370,7 @@ fn root_rect() -> anyhow::Result<skinrig::rig::camera::screen::ScreenRect> {
     })
 }
 
-#[cfg(not(feature = "screen"))]
+#[cfg(all(feature = "window", not(feature = "screen")))]
 fn verify(
     _host: &skinrig::rig::projector::window::WindowHost,
     _settings: &WindowSettings,
@@ -374,6 +380,15 @@ fn verify(
     Err(skinrig::rig::DeviceError::Unsupported {
         backend: "X11 screen grab (project --verify)".into(),
         feature: "screen".into(),
+    }
+    .into())
+}
+
+#[cfg(not(feature = "window"))]
+pub fn project(_a: ProjectArgs) -> anyhow::Result<()> {
+    Err(skinrig::rig::DeviceError::Unsupported {
+        backend: "window projector".into(),
+        feature: "window".into(),
     }
     .into())
 }

@@ -873,6 +873,7 @@ mod tests {
                 width: 4,
                 height: 2,
                 refresh_hz: self.refresh_hz,
+                origin_px: None,
             }
         }
         fn upload(&mut self, patterns: &[PatternRaster]) -> Result<(), DeviceError> {

@@ -217,6 +217,7 @@ mod tests {
         let settings = RigSettings {
             projector: ProjectorBackend::Sim,
             camera: CameraBackend::Screen,
+            ..RigSettings::default()
         };
         let err = open(&settings, &crate::sim::SimConfig::default())
             .err()

@@ -19,7 +19,7 @@ use winit::keyboard::{Key, NamedKey};
 use winit::window::{Fullscreen, Window, WindowId};
 
 use super::gpu::{Gpu, GpuInfo};
-use super::{select_monitor, MonitorInfo, Pacer, RenderStats, WindowSettings};
+use super::{select_monitor, KeyAction, MonitorInfo, Pacer, RenderStats, WindowSettings};
 use crate::rig::clock::Clock;
 use crate::rig::{DeviceError, PatternRaster, Presented, Projector, ProjectorInfo};
 
@@ -34,14 +34,6 @@ fn failed(reason: impl Into<String>) -> DeviceError {
 
 fn ms(v: f64) -> Duration {
     Duration::from_secs_f64((v / 1e3).clamp(0.0, 86_400.0))
-}
-
-/// A key pressed in a projector window, for `skinrig project`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum KeyAction {
-    Next,
-    Previous,
-    Quit,
 }
 
 struct Opened {

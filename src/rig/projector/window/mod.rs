@@ -29,11 +29,19 @@ pub mod gpu;
 mod host;
 
 #[cfg(feature = "window")]
-pub use host::{current_host, run_host, KeyAction, WindowHost, WindowProjector};
+pub use host::{current_host, run_host, WindowHost, WindowProjector};
 
 use serde::{Deserialize, Serialize};
 
 use crate::rig::DeviceError;
+
+/// A key pressed in a projector window, for `skinrig project`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KeyAction {
+    Next,
+    Previous,
+    Quit,
+}
 
 /// Which monitor the window goes on: its index in `skinrig monitors`, or its name.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
