@@ -41,6 +41,7 @@ struct Opened {
     info: ProjectorInfo,
     monitor: MonitorInfo,
     gpu: GpuInfo,
+    reused: bool,
 }
 
 enum Command {
@@ -123,8 +124,9 @@ impl WindowHost {
         )
     }
 
-    /// Opens a full-screen projector window on the configured monitor. Key presses in it go to
-    /// `keys` if given.
+    /// Opens a full-screen projector window on the configured monitor, or takes over the window
+    /// already up there with the same backend (a previous session's: the window stays up
+    /// between sessions). Key presses in it go to `keys` if given.
     pub fn open_projector(
         &self,
         settings: &WindowSettings,
@@ -148,6 +150,7 @@ impl WindowHost {
             info: opened.info,
             monitor: opened.monitor,
             gpu: opened.gpu,
+            reused: opened.reused,
             show_timeout: ms(settings.show_timeout_ms),
         })
     }
@@ -161,10 +164,21 @@ pub struct WindowProjector {
     info: ProjectorInfo,
     monitor: MonitorInfo,
     gpu: GpuInfo,
+    reused: bool,
     show_timeout: Duration,
 }
 
 impl WindowProjector {
+    /// The host's id of the window (the same for every projector on one window).
+    pub fn window_id(&self) -> u64 {
+        self.id
+    }
+
+    /// Whether this projector took over a window that was already up.
+    pub fn reused(&self) -> bool {
+        self.reused
+    }
+
     /// The monitor the window fills.
     pub fn monitor(&self) -> &MonitorInfo {
         &self.monitor
@@ -292,6 +306,7 @@ pub fn run_host<R: Send + 'static>(
 struct Screen {
     window: Arc<Window>,
     gpu: Gpu,
+    info: ProjectorInfo,
     monitor: MonitorInfo,
     settings: WindowSettings,
     clock: Arc<dyn Clock>,
@@ -341,6 +356,30 @@ impl App {
     ) -> Result<Opened, DeviceError> {
         let monitors = monitor_list(event_loop);
         let monitor = select_monitor(&monitors, &settings.monitor)?;
+        let pacer = Pacer::new(match monitor.refresh_hz {
+            Some(_) => None,
+            None => Some(settings.pace_hz),
+        });
+        let same_window = |s: &Screen| {
+            s.monitor == monitor
+                && s.settings.backend == settings.backend
+                && s.settings.allow_srgb == settings.allow_srgb
+        };
+        if let Some((&id, s)) = self.screens.iter_mut().find(|(_, s)| same_window(s)) {
+            // A new session on a window that stayed up: keep its GPU state, take the new
+            // session's clock, keys and settings; its patterns are replaced at upload.
+            s.settings = settings;
+            s.clock = clock;
+            s.keys = keys;
+            s.pacer = pacer;
+            return Ok(Opened {
+                id,
+                info: s.info.clone(),
+                monitor: s.monitor.clone(),
+                gpu: s.gpu.info().clone(),
+                reused: true,
+            });
+        }
         let handle = event_loop
             .available_monitors()
             .nth(monitor.index)
@@ -389,15 +428,12 @@ impl App {
             refresh_hz: monitor.refresh_hz,
             origin_px: Some([monitor.x, monitor.y]),
         };
-        let pacer = Pacer::new(match monitor.refresh_hz {
-            Some(_) => None,
-            None => Some(settings.pace_hz),
-        });
         let opened = Opened {
             id,
-            info,
+            info: info.clone(),
             monitor: monitor.clone(),
             gpu: gpu.info().clone(),
+            reused: false,
         };
         self.by_window.insert(window.id(), id);
         self.screens.insert(
@@ -405,6 +441,7 @@ impl App {
             Screen {
                 window,
                 gpu,
+                info,
                 monitor,
                 settings,
                 clock,
