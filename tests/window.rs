@@ -17,7 +17,12 @@ const LAVAPIPE_ICD: &str = "/usr/share/vulkan/icd.d/lvp_icd.x86_64.json";
 
 /// The binary as a client of `x`, on the software GPU, with a private runtime dir.
 fn skinrig(x: &XServer, runtime: &Path, args: &[&str]) -> Output {
+    skinrig_env(x, runtime, args, &[])
+}
+
+fn skinrig_env(x: &XServer, runtime: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut cmd: Command = x.client_command(BIN);
+    cmd.envs(env.iter().copied());
     cmd.args(args)
         .env_remove("RUST_LOG")
         .env_remove("WAYLAND_DISPLAY")
@@ -89,6 +94,25 @@ fn every_shipped_pattern_is_exact_through_vulkan() {
 #[test]
 fn every_shipped_pattern_is_exact_through_gl() {
     verify_every_shipped_set("gl");
+}
+
+#[test]
+fn a_window_system_scale_factor_changes_nothing() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let scaled = [("WINIT_X11_SCALE_FACTOR", "2")];
+    let out = skinrig_env(&x, rt.path(), &["monitors"], &scaled);
+    let t = text(&out);
+    assert!(out.status.success() && t.contains("scale 2"), "{t}");
+    let out = skinrig_env(
+        &x,
+        rt.path(),
+        &["project", "nayar-checker", "--verify", "--pace-hz", "240"],
+        &scaled,
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(t.contains("27 of 27 patterns exact"), "{t}");
 }
 
 #[test]
