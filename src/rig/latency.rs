@@ -719,21 +719,10 @@ mod tests {
     use crate::rig::clock::VirtualClock;
     use crate::rig::projector::sim::SimProjector;
     use crate::rig::projector::{Presented, ProjectorInfo};
-    use crate::sim::settings::default_homography;
-    use crate::sim::{SimConfig, SimRig};
+    use crate::sim::SimRig;
 
-    /// A small simulated rig (160x120 projector, 128x96 camera): cheap frames.
-    fn small_sim() -> SimConfig {
-        let mut c = SimConfig::default();
-        c.projector.width = 160;
-        c.projector.height = 120;
-        c.scene.pitch_mm_per_px = 0.4;
-        c.camera.width = 128;
-        c.camera.height = 96;
-        c.geometry.camera_from_projector =
-            default_homography((80.0, 60.0), (64.37, 47.79), 1.1, 3.0, [8e-5, -6e-5]);
-        c
-    }
+    // The sim's own small rig (160x120 projector, 128x96 camera): cheap frames.
+    use crate::sim::tests::small_config as small_sim;
 
     fn quick(trials: u32) -> LatencySettings {
         LatencySettings {

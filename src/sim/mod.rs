@@ -760,4 +760,4 @@ impl SimRig {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

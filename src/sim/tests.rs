@@ -6,7 +6,7 @@ use super::*;
 use proptest::prelude::*;
 
 /// A small rig (fast in debug builds): 160x120 projector at 0.4 mm/px, 128x96 camera.
-fn small_config() -> SimConfig {
+pub(crate) fn small_config() -> SimConfig {
     let mut c = SimConfig::default();
     c.projector.width = 160;
     c.projector.height = 120;
