@@ -254,3 +254,104 @@ fn two_monitors_the_window_fills_the_chosen_one_and_the_other_stays_black() {
         assert!(t.contains("; 0 lit px outside the monitor"), "{t}");
     }
 }
+
+#[test]
+fn a_smaller_pattern_is_placed_exactly_with_black_around_or_refused() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    for (backend, args) in [
+        (
+            "vulkan",
+            &["--size", "500x300", "--placement", "centre"][..],
+        ),
+        (
+            "gl",
+            &[
+                "--size",
+                "100x60",
+                "--placement",
+                "offset",
+                "--offset",
+                "540,420",
+            ][..],
+        ),
+    ] {
+        let mut all = vec!["project", "nayar-checker", "--verify", "--backend", backend];
+        all.extend_from_slice(args);
+        let out = skinrig(&x, rt.path(), &all);
+        let t = text(&out);
+        assert!(out.status.success(), "{args:?}: {t}");
+        assert!(t.contains("27 of 27 patterns exact"), "{args:?}: {t}");
+    }
+    // Never scaled: a size mismatch without a placement, or a placement off the monitor, fails.
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &["project", "flat", "--verify", "--size", "100x100"],
+    );
+    let t = text(&out);
+    assert!(!out.status.success(), "{t}");
+    assert!(
+        t.contains("pattern is 100x100 but the monitor is 640x480"),
+        "{t}"
+    );
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &[
+            "project",
+            "flat",
+            "--verify",
+            "--size",
+            "100x100",
+            "--placement",
+            "offset",
+            "--offset",
+            "541,0",
+        ],
+    );
+    let t = text(&out);
+    assert!(!out.status.success(), "{t}");
+    assert!(t.contains("runs off the 640x480 monitor"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+}
+
+#[test]
+fn latency_calibration_runs_through_the_real_window() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("latency.json");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/window-loopback.toml");
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &[
+            "calibrate",
+            "latency",
+            "--quiet",
+            "--config",
+            config,
+            "--trials",
+            "3",
+            "--max-lag-ms",
+            "100",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["white_level_dn"].as_f64(), Some(255.0), "{report}");
+    assert_eq!(report["black_level_dn"].as_f64(), Some(0.0), "{report}");
+    let trials = report["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 3);
+    // The X server holds the new pattern when `show` returns: a grab sees it at once, within
+    // the half exposure and the grab's own time, so the loopback's settle_ms = 30 covers it.
+    for tr in trials {
+        let d = tr["delay_ms"].as_f64().unwrap();
+        assert!((0.0..30.0).contains(&d), "{tr}");
+    }
+}

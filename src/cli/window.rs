@@ -92,6 +92,49 @@ pub struct ProjectArgs {
     /// With --verify: wait after "presented" before grabbing, ms.
     #[arg(long, default_value_t = 30.0)]
     pub settle_ms: f64,
+    /// Rasterise the set at this size instead of the monitor's (then --placement says where it
+    /// goes; skinrig never scales).
+    #[arg(long, value_name = "WxH", value_parser = parse_size)]
+    pub size: Option<(u32, u32)>,
+    /// Where a set smaller than the monitor goes: exact (sizes must match), centre, offset.
+    #[arg(long, value_enum, default_value = "exact")]
+    pub placement: PlacementArg,
+    /// Top-left of the pattern for --placement offset, px.
+    #[arg(long, value_name = "X,Y", value_parser = parse_offset, default_value = "0,0")]
+    pub offset: [u32; 2],
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PlacementArg {
+    Exact,
+    Centre,
+    Offset,
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("'{s}' is not WxH (e.g. 1280x720)"))?;
+    let p = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|n| *n > 0)
+            .ok_or_else(|| format!("'{s}': sizes are positive whole pixels"))
+    };
+    Ok((p(w)?, p(h)?))
+}
+
+fn parse_offset(s: &str) -> Result<[u32; 2], String> {
+    let (x, y) = s
+        .split_once(',')
+        .ok_or_else(|| format!("'{s}' is not X,Y (e.g. 100,50)"))?;
+    let p = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("'{s}': offsets are whole pixels ≥ 0"))
+    };
+    Ok([p(x)?, p(y)?])
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -115,7 +158,12 @@ impl ProjectArgs {
     pub fn window_settings(&self) -> WindowSettings {
         WindowSettings {
             monitor: self.monitor.clone(),
-            placement: Placement::Exact,
+            placement: match self.placement {
+                PlacementArg::Exact => Placement::Exact,
+                PlacementArg::Centre => Placement::Centre,
+                PlacementArg::Offset => Placement::Offset,
+            },
+            offset_px: self.offset,
             backend: self.backend.into(),
             allow_srgb: self.allow_srgb,
             pace_hz: self.pace_hz,
@@ -161,14 +209,15 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
         let clock = Arc::new(SystemClock::new());
         let mut window = host.open_projector(&settings, clock, Some(keys_tx))?;
         let info = window.info();
-        let rs = rasters(&set, info.width, info.height);
+        let (w, h) = a.size.unwrap_or((info.width, info.height));
+        let rs = rasters(&set, w, h);
         window.upload(&rs)?;
         eprintln!(
             "projecting '{}' ({} patterns at {}x{}) on {} [{} / {}, {}]",
             set.name,
             rs.len(),
-            info.width,
-            info.height,
+            w,
+            h,
             window.monitor().name,
             window.gpu().backend,
             window.gpu().adapter,
@@ -263,8 +312,26 @@ fn verify(
     let mut window = host.open_projector(settings, clock.clone(), None)?;
     let info = window.info();
     let m = window.monitor().clone();
-    let rs = rasters(set, info.width, info.height);
+    let (w, h) = a.size.unwrap_or((info.width, info.height));
+    let rs = rasters(set, w, h);
     window.upload(&rs)?;
+    // What the monitor must show: the pattern at its placement, black around it.
+    let (ox, oy) = skinrig::rig::projector::window::resolve_placement(
+        (w, h),
+        (info.width, info.height),
+        settings.placement,
+        settings.offset_px,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    let composite = |r: &PatternRaster| -> Vec<u8> {
+        let mw = info.width as usize;
+        let mut out = vec![0u8; mw * info.height as usize];
+        for (y, row) in r.data.chunks_exact(w as usize).enumerate() {
+            let start = (y + oy as usize) * mw + ox as usize;
+            out[start..start + row.len()].copy_from_slice(row);
+        }
+        out
+    };
     let rect = ScreenRect {
         x: m.x,
         y: m.y,
@@ -284,7 +351,7 @@ fn verify(
         clock.sleep_until_ns(p.presented_ns + settle_ns);
         camera.trigger()?;
         let frame = camera.receive(1_000_000_000)?;
-        let mm = compare(frame.image.data(), &r.data, info.width as usize);
+        let mm = compare(frame.image.data(), &composite(r), info.width as usize);
         let mut outside = 0usize;
         if let Some(root) = root.as_mut() {
             root.trigger()?;

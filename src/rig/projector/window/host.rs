@@ -421,8 +421,17 @@ impl App {
         gpu.draw(None)?;
         let id = self.next_id;
         self.next_id += 1;
+        let pacing = match monitor.refresh_hz {
+            Some(hz) => format!("vsync {hz:.2} Hz"),
+            None => format!("paced {} Hz (no refresh rate)", settings.pace_hz),
+        };
+        let g = gpu.info();
+        // The name is what the manifest records of the display path, as accepted.
         let info = ProjectorInfo {
-            name: format!("window on {} ({})", monitor.name, gpu.info().adapter),
+            name: format!(
+                "window on {}: {} {}, {} {}, {pacing}",
+                monitor.name, g.backend, g.adapter, g.surface_format, g.present_mode
+            ),
             width: monitor.width,
             height: monitor.height,
             refresh_hz: monitor.refresh_hz,

@@ -246,7 +246,8 @@ pub fn resolve_placement(
         Placement::Exact if (pw, ph) == (mw, mh) => Ok((0, 0)),
         Placement::Exact => Err(format!(
             "pattern is {pw}x{ph} but the monitor is {mw}x{mh}: render the set at the \
-             monitor's resolution, or set rig.window.placement = \"centre\" or \"offset\""
+             monitor's resolution, or place it (rig.window.placement, `project --placement`: \
+             centre or offset)"
         )),
         Placement::Centre => Ok(((mw - pw) / 2, (mh - ph) / 2)),
         Placement::Offset => {
