@@ -8,6 +8,7 @@
 
 use std::path::Path;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 
@@ -221,14 +222,15 @@ pub fn fit_channels(
 ) -> Result<SessionFit, SessionError> {
     let mut channels = Vec::new();
     let mut map_params: Vec<(usize, RegionParams)> = Vec::new();
-    for &(c, profile) in profiles {
-        let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
-        let t = truth.and_then(|t| t.get(c)).cloned();
-        let (rd, ri) = (
-            region_direct.get(c).copied().unwrap_or(f64::NAN),
-            region_indirect.get(c).copied().unwrap_or(f64::NAN),
-        );
-        let outcome = (|| -> Result<(FitReport, String), FitError> {
+    // The channels are independent fits and each refinement takes seconds: fit them at once,
+    // then write their files in channel order.
+    let outcomes: Vec<Result<(FitReport, String), FitError>> = profiles
+        .par_iter()
+        .map(|&(c, profile)| {
+            let (rd, ri) = (
+                region_direct.get(c).copied().unwrap_or(f64::NAN),
+                region_indirect.get(c).copied().unwrap_or(f64::NAN),
+            );
             let totals = Totals::new(rd, ri)?;
             let sd = seed(profile, totals, settings)?;
             let rf = if run_refine {
@@ -240,7 +242,11 @@ pub fn fit_channels(
                 FitReport::new(profile, settings, &sd, rf.as_ref()),
                 svg(profile, settings, &sd, rf.as_ref()),
             ))
-        })();
+        })
+        .collect();
+    for (&(c, _), outcome) in profiles.iter().zip(outcomes) {
+        let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
+        let t = truth.and_then(|t| t.get(c)).cloned();
         let mut entry = ChannelFit {
             channel: name.clone(),
             fit: None,
