@@ -200,13 +200,13 @@ fn miller_j0_j1_y0(x: f64) -> (f64, f64, f64) {
     let mut n = start;
     // At n = start the value is J_start (even index).
     loop {
-        if n % 2 == 0 {
+        if n.is_multiple_of(2) {
             if n == 0 {
                 norm += jn;
             } else {
                 norm += 2.0 * jn;
                 let k = (n / 2) as f64;
-                let sign = if (n / 2) % 2 == 0 { 1.0 } else { -1.0 };
+                let sign = if (n / 2).is_multiple_of(2) { 1.0 } else { -1.0 };
                 neumann += sign * jn / k;
             }
         }

@@ -36,7 +36,9 @@ fn black(rig: &SimRig) -> Vec<u8> {
 fn checkerboard(rig: &SimRig, square_px: u32, invert: bool) -> Vec<u8> {
     let (w, h) = rig.projector_size();
     (0..h)
-        .flat_map(|y| (0..w).map(move |x| ((x / square_px + y / square_px) % 2 == 0) != invert))
+        .flat_map(|y| {
+            (0..w).map(move |x| (x / square_px + y / square_px).is_multiple_of(2) != invert)
+        })
         .map(|on| if on { 255 } else { 0 })
         .collect()
 }
