@@ -93,7 +93,11 @@ pub fn run(a: BenchWindowArgs) -> anyhow::Result<()> {
                 .open_projector(&settings, Arc::new(SystemClock::new()), None)
                 .with_context(|| format!("opening a {backend:?} window"))?;
             let info = w.info();
-            w.upload(&super::window::rasters(&set, info.width, info.height))?;
+            w.upload(&skinrig::rig::projector::rasterise(
+                &set,
+                info.width,
+                info.height,
+            ))?;
             let n = set.patterns.len();
             for k in 0..10 {
                 w.show(k % n)?;

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use skinrig::pattern::PatternSet;
+use skinrig::rig::projector::rasterise;
 use skinrig::rig::projector::window::{
     run_host, GpuBackend, MonitorSelector, Placement, WindowSettings,
 };
@@ -172,19 +173,6 @@ impl ProjectArgs {
     }
 }
 
-/// The set rasterised at `width` × `height`, exactly as `skinrig patterns render` writes it.
-pub fn rasters(set: &PatternSet, width: u32, height: u32) -> Vec<PatternRaster> {
-    set.patterns
-        .iter()
-        .map(|p| PatternRaster {
-            name: p.name.clone(),
-            width,
-            height,
-            data: p.render_u8(width, height, &set.gamma),
-        })
-        .collect()
-}
-
 #[cfg(feature = "window")]
 pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
     if let Some(r) = a.rate {
@@ -210,7 +198,7 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
         let mut window = host.open_projector(&settings, clock, Some(keys_tx))?;
         let info = window.info();
         let (w, h) = a.size.unwrap_or((info.width, info.height));
-        let rs = rasters(&set, w, h);
+        let rs = rasterise(&set, w, h);
         window.upload(&rs)?;
         eprintln!(
             "projecting '{}' ({} patterns at {}x{}) on {} [{} / {}, {}]",
@@ -313,7 +301,7 @@ fn verify(
     let info = window.info();
     let m = window.monitor().clone();
     let (w, h) = a.size.unwrap_or((info.width, info.height));
-    let rs = rasters(set, w, h);
+    let rs = rasterise(set, w, h);
     window.upload(&rs)?;
     // What the monitor must show: the pattern at its placement, black around it.
     let (ox, oy) = skinrig::rig::projector::window::resolve_placement(

@@ -16,7 +16,7 @@ use super::manifest::{
 use crate::image::{Image, Mask};
 use crate::io::{self, IoLayerError};
 use crate::pattern::{Pattern, PatternError, PatternKind, PatternRole, PatternSet};
-use crate::rig::{self, CaptureError, DeviceError, PatternRaster};
+use crate::rig::{self, CaptureError, DeviceError};
 use crate::separate::{CheckerShift, FrameRole, NoiseModel, SeparateError, Separation, Separator};
 
 /// Why a session stopped. Frames captured before the failure stay on disk, listed in the
@@ -212,16 +212,7 @@ pub fn run_session(
     };
 
     let profile_line = super::measure::resolve_line(cfg)?;
-    let mut rasters: Vec<PatternRaster> = set
-        .patterns
-        .iter()
-        .map(|p| PatternRaster {
-            name: p.name.clone(),
-            width: pinfo.width,
-            height: pinfo.height,
-            data: p.render_u8(pinfo.width, pinfo.height, &set.gamma),
-        })
-        .collect();
+    let mut rasters = crate::rig::projector::rasterise(&set, pinfo.width, pinfo.height);
     // The measurement stage's line, white and black go after the set's patterns.
     let extras_base = rasters.len();
     let extras = super::measure::extra_rasters(profile_line.as_ref(), pinfo.width, pinfo.height);

@@ -51,6 +51,20 @@ pub trait Projector: Send {
     fn show(&mut self, index: usize) -> Result<Presented, DeviceError>;
 }
 
+/// Every pattern of `set` as 8-bit drive values at `width` × `height`, exactly as
+/// `skinrig patterns render` writes them (the set's gamma table applied).
+pub fn rasterise(set: &crate::pattern::PatternSet, width: u32, height: u32) -> Vec<PatternRaster> {
+    set.patterns
+        .iter()
+        .map(|p| PatternRaster {
+            name: p.name.clone(),
+            width,
+            height,
+            data: p.render_u8(width, height, &set.gamma),
+        })
+        .collect()
+}
+
 /// Checks that rasters fit a projector, with an error naming the first that doesn't.
 pub fn check_rasters(info: &ProjectorInfo, patterns: &[PatternRaster]) -> Result<(), DeviceError> {
     for p in patterns {
