@@ -6,58 +6,12 @@
 //! including the argument parsing and the error formatting in `main`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
+mod common;
+use common::*;
 use skinrig::image::Image;
 use skinrig::io::{self, ExrCompression};
-
-const BIN: &str = env!("CARGO_BIN_EXE_skinrig");
-
-/// Exit status of a Rust program that panicked in `main`'s thread.
-const PANIC_EXIT_CODE: i32 = 101;
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        // RUST_LOG from the developer's shell must not change what stderr holds.
-        .env_remove("RUST_LOG")
-        .output()
-        .expect("the skinrig binary runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn stdout(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-/// Asserts a clean failure: non-zero exit that is not a panic, no panic message, and every
-/// `needle` somewhere in stderr (so the message names what is wrong and where).
-fn assert_clean_failure(out: &Output, needles: &[&str]) {
-    let err = stderr(out);
-    assert!(
-        !out.status.success(),
-        "expected failure, got success; stdout:\n{}\nstderr:\n{err}",
-        stdout(out)
-    );
-    assert_ne!(
-        out.status.code(),
-        Some(PANIC_EXIT_CODE),
-        "exit code 101 (panic); stderr:\n{err}"
-    );
-    assert!(
-        !err.contains("panicked"),
-        "the binary panicked; stderr:\n{err}"
-    );
-    for n in needles {
-        assert!(
-            err.contains(n),
-            "stderr does not mention {n:?}; stderr:\n{err}"
-        );
-    }
-}
 
 fn assert_success(out: &Output) {
     assert!(

@@ -3,9 +3,9 @@
 //! the search bound fail cleanly, naming the key or flag.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-const BIN: &str = env!("CARGO_BIN_EXE_skinrig");
+mod common;
+use common::*;
 
 /// A 160x120 projector seen by a 128x96 camera (a plain 0.8 scale): frames cost little, so a
 /// whole calibration runs in about a second.
@@ -29,36 +29,10 @@ height = 96
 camera_from_projector = [[0.8, 0.0, 0.0], [0.0, 0.8, 0.0], [0.0, 0.0, 1.0]]
 "#;
 
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env_remove("RUST_LOG")
-        .output()
-        .expect("the skinrig binary runs")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
 fn write_config(dir: &Path, extra: &str) -> String {
     let p = dir.join("rig.toml");
     std::fs::write(&p, format!("{SMALL_RIG}\n{extra}")).unwrap();
     p.to_str().unwrap().to_string()
-}
-
-fn assert_clean_failure(o: &Output, needles: &[&str]) {
-    let err = text(&o.stderr);
-    assert!(
-        !o.status.success(),
-        "expected failure; stdout:\n{}",
-        text(&o.stdout)
-    );
-    assert_ne!(o.status.code(), Some(101), "panicked: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    for n in needles {
-        assert!(err.contains(n), "stderr lacks {n:?}:\n{err}");
-    }
 }
 
 #[test]
@@ -81,8 +55,8 @@ fn recovers_the_simulated_input_lag_in_the_table_and_the_json() {
         json.to_str().unwrap(),
         "--quiet",
     ]);
-    let out = text(&o.stdout);
-    assert!(o.status.success(), "{out}\n{}", text(&o.stderr));
+    let out = stdout(&o);
+    assert!(o.status.success(), "{out}\n{}", stderr(&o));
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let f = |v: &serde_json::Value| v.as_f64().unwrap();

@@ -1,25 +1,11 @@
 //! End-to-end tests of `skinrig fit --profile`: a forward-model profile is fitted and its
 //! parameters come back in fit.json; fit.svg is written; bad input names the file or flag.
 
-use std::process::{Command, Output};
-
+mod common;
+use common::*;
 use skinrig::fit::bench::{synthetic_profile, uniform_positions, Truth};
 use skinrig::fit::Geometry;
 use skinrig::model::Boundary;
-
-const BIN: &str = env!("CARGO_BIN_EXE_skinrig");
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env_remove("RUST_LOG")
-        .output()
-        .expect("the skinrig binary runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 #[test]
 fn fit_recovers_a_forward_model_profile_and_writes_its_files() {
