@@ -391,10 +391,6 @@ impl Gpu {
         Ok(())
     }
 
-    pub fn pattern_count(&self) -> usize {
-        self.patterns.len()
-    }
-
     fn wait_idle(&self) -> Result<(), DeviceError> {
         self.device
             .poll(wgpu::PollType::Wait {

@@ -189,7 +189,7 @@ impl WindowProjector {
         &self.gpu
     }
 
-    /// Shows black (no pattern).
+    /// Shows black (no pattern); the returned `index` is `usize::MAX`.
     pub fn show_black(&mut self) -> Result<Presented, DeviceError> {
         let id = self.id;
         self.host
