@@ -880,6 +880,40 @@ fn model_compare_runs_with_few_photons() {
 }
 
 #[test]
+fn model_compare_sweeps_the_two_layer_case() {
+    let out = model(
+        "compare",
+        &[
+            "--photons",
+            "1000",
+            "--two-layer-only",
+            "--thickness-mm",
+            "1",
+            "--top-sigma-s-prime-per-mm",
+            "8",
+            "--bottom-sigma-s-prime-per-mm",
+            "3",
+        ],
+    );
+    assert_success(&out);
+    let text = stdout(&out);
+    assert!(
+        text.contains("a 1 mm epidermis-like top layer (σa = 0.3, σ's = 8 /mm"),
+        "{text}"
+    );
+    assert!(text.contains("8.30 transport mean free paths"), "{text}");
+    assert!(text.contains("with σ's = 3 /mm in every channel"), "{text}");
+    assert!(
+        text.contains("MC: 3 runs"),
+        "only the two-layer cases: {text}"
+    );
+    assert!(!text.contains("Skin2"), "{text}");
+    let out = model("compare", &["--thickness-mm=0"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--thickness-mm = 0 must be finite and > 0"));
+}
+
+#[test]
 fn model_bad_flags_give_clear_errors() {
     let base = |m: &str| {
         let mut a = vec!["--model".to_string(), m.to_string()];

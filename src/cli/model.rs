@@ -215,6 +215,22 @@ pub struct CompareArgs {
     /// Print Markdown tables.
     #[arg(long)]
     pub markdown: bool,
+    /// Thickness of the two-layer cases' top layer, mm.
+    #[arg(long, default_value_t = TOP_THICKNESS_MM)]
+    pub thickness_mm: f64,
+    /// Reduced scattering of the two-layer cases' top layer, 1/mm.
+    #[arg(long, default_value_t = TOP_SIGMA_S_PRIME)]
+    pub top_sigma_s_prime_per_mm: f64,
+    /// Absorption of the two-layer cases' top layer, 1/mm.
+    #[arg(long, default_value_t = TOP_SIGMA_A)]
+    pub top_sigma_a_per_mm: f64,
+    /// Reduced scattering of the two-layer cases' bottom layer in every channel, 1/mm
+    /// (default: Skin1's per channel).
+    #[arg(long)]
+    pub bottom_sigma_s_prime_per_mm: Option<f64>,
+    /// Only the two-layer cases (skips the six one-layer ones).
+    #[arg(long)]
+    pub two_layer_only: bool,
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -846,6 +862,11 @@ fn compare(a: CompareArgs) -> Result<()> {
         "--photons = {} must be at least 1000",
         a.photons
     );
+    ensure!(
+        a.thickness_mm > 0.0 && a.thickness_mm.is_finite(),
+        "--thickness-mm = {} must be finite and > 0",
+        a.thickness_mm
+    );
     let gl = gauss_legendre(8);
     let grid = Grid::Linear {
         max_mm: BANDS_MM[BANDS_MM.len() - 1].1,
@@ -855,19 +876,27 @@ fn compare(a: CompareArgs) -> Result<()> {
     let mut cases = Vec::new();
     let t0 = std::time::Instant::now();
     let mut steps = 0u64;
+    let d_top = a.thickness_mm;
     for two_layer in [false, true] {
+        if a.two_layer_only && !two_layer {
+            continue;
+        }
         for (name, sp, sa) in SKIN {
             if two_layer && name != "Skin1" {
                 continue;
             }
             for c in 0..3 {
-                let m = Medium::new(sa[c], sp[c], a.eta)?;
-                let top = Medium::new(TOP_SIGMA_A, TOP_SIGMA_S_PRIME, a.eta)?;
+                let sp_c = match a.bottom_sigma_s_prime_per_mm {
+                    Some(s) if two_layer => s,
+                    _ => sp[c],
+                };
+                let m = Medium::new(sa[c], sp_c, a.eta)?;
+                let top = Medium::new(a.top_sigma_a_per_mm, a.top_sigma_s_prime_per_mm, a.eta)?;
                 let layer = |m: &Medium, d| {
                     Layer::from_reduced(m.sigma_a_per_mm, m.sigma_s_prime_per_mm, a.g, m.eta, d)
                 };
                 let layers = if two_layer {
-                    vec![layer(&top, Some(TOP_THICKNESS_MM))?, layer(&m, None)?]
+                    vec![layer(&top, Some(d_top))?, layer(&m, None)?]
                 } else {
                     vec![layer(&m, None)?]
                 };
@@ -895,7 +924,7 @@ fn compare(a: CompareArgs) -> Result<()> {
                     for b in [Boundary::Classical, Boundary::PartialCurrent] {
                         let mut vals = Vec::new();
                         let label = if two_layer && variant == TwoLayerRow::Exact {
-                            let tl = TwoLayerDiffusion::new(top, TOP_THICKNESS_MM, m, b)?;
+                            let tl = TwoLayerDiffusion::new(top, d_top, m, b)?;
                             vals.push(tl.total_reflectance());
                             for &(lo, hi) in &BANDS_MM {
                                 vals.push(band_integral(&|r| tl.profile(r), lo, hi, &gl));
@@ -904,10 +933,10 @@ fn compare(a: CompareArgs) -> Result<()> {
                         } else if two_layer {
                             let air_faces = variant == TwoLayerRow::AirFaced;
                             let tl = if air_faces {
-                                let slab = Slab::new(top, TOP_THICKNESS_MM, b)?;
+                                let slab = Slab::new(top, d_top, b)?;
                                 TwoLayer::new(slab, Dipole::new(m, b)?)?
                             } else {
-                                TwoLayer::index_matched(top, TOP_THICKNESS_MM, m, b)?
+                                TwoLayer::index_matched(top, d_top, m, b)?
                             };
                             vals.push(tl.total_reflectance());
                             for &(lo, hi) in &BANDS_MM {
@@ -976,7 +1005,15 @@ fn compare(a: CompareArgs) -> Result<()> {
     )?;
     writeln!(
  o,
-        "# epi/Skin1: a {TOP_THICKNESS_MM} mm epidermis-like top layer (σa = {TOP_SIGMA_A}, σ's = {TOP_SIGMA_S_PRIME} /mm, all channels) over Skin1"
+        "# epi/Skin1: a {} mm epidermis-like top layer (σa = {}, σ's = {} /mm, all channels; {:.2} transport mean free paths thick) over Skin1{}",
+        d_top,
+        a.top_sigma_a_per_mm,
+        a.top_sigma_s_prime_per_mm,
+        d_top * (a.top_sigma_a_per_mm + a.top_sigma_s_prime_per_mm),
+        match a.bottom_sigma_s_prime_per_mm {
+            Some(s) => format!(" with σ's = {s} /mm in every channel"),
+            None => String::new(),
+        }
     )?;
     writeln!(
         o,
