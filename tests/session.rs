@@ -70,6 +70,27 @@ fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
                 assert_json_close(p, &y[k], &format!("{at}.{k}"));
             }
         }
+        // Messages quote numbers in full precision (the fit's problems): compare those to 1e-9
+        // too, the rest of the words exactly.
+        (V::String(x), V::String(y)) => {
+            let words = |s: &str| -> Vec<String> {
+                s.split(|c: char| c.is_whitespace() || "(),:;[]=".contains(c))
+                    .filter(|w| !w.is_empty())
+                    .map(str::to_string)
+                    .collect()
+            };
+            let (wx, wy) = (words(x), words(y));
+            assert_eq!(wx.len(), wy.len(), "{at}: {x} vs {y}");
+            for (p, q) in wx.iter().zip(&wy) {
+                match (p.parse::<f64>(), q.parse::<f64>()) {
+                    (Ok(u), Ok(v)) => assert!(
+                        (u - v).abs() <= 1e-9 * u.abs().max(v.abs()),
+                        "{at}: {x} vs {y}"
+                    ),
+                    _ => assert_eq!(p, q, "{at}: {x} vs {y}"),
+                }
+            }
+        }
         _ => assert_eq!(a, b, "{at}"),
     }
 }
@@ -88,8 +109,8 @@ fn max_abs_diff(a: &Path, b: &Path) -> f32 {
 fn default_session_writes_every_file_and_matches_ground_truth() {
     let (_tmp, r) = default_session();
     // dark + white + black + 25 checkerboards, then the profile bracket (4 exposures × black +
-    // line) and the white reference (white, black, dark)
-    assert_eq!(r.frames, 39);
+    // line) and the white reference (white, black, dark, the profile's line)
+    assert_eq!(r.frames, 40);
     for f in [
         "direct.exr",
         "global.exr",
@@ -108,6 +129,9 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
         "profile-R.csv",
         "profile-G.csv",
         "profile-B.csv",
+        "lsf-R.csv",
+        "lsf-G.csv",
+        "lsf-B.csv",
     ] {
         assert!(r.dir.join(f).is_file(), "missing {f}");
     }
@@ -324,7 +348,7 @@ fn dropped_and_stale_frames_are_noticed_and_retried() {
     );
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
-    assert_eq!(r.frames, 39);
+    assert_eq!(r.frames, 40);
     assert!(r.dropped_frames > 0, "no drop seen: {r:?}");
     assert!(r.stale_frames > 0, "no stale frame seen: {r:?}");
     assert!(r.retries > 0);
@@ -378,7 +402,7 @@ fn settle_shorter_than_projector_lag_is_caught_and_the_frames_are_kept() {
     assert!(matches!(err, SessionError::Separate(_)), "{msg}");
     assert!(msg.contains("settle latency"), "{msg}");
     let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
-    assert_eq!(journal.len(), 39);
+    assert_eq!(journal.len(), 40);
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     assert!(
         manifest.contains("incomplete: separation failed"),
@@ -402,4 +426,191 @@ fn a_folder_holding_a_session_is_never_overwritten() {
     let err = run_session(&cfg, &r.dir, &ProgressBar::hidden()).unwrap_err();
     assert!(matches!(err, SessionError::FolderInUse(_)), "{err}");
     assert_eq!(std::fs::read(r.dir.join("manifest.json")).unwrap(), before);
+}
+
+/// config/sim-two-layer.toml with a uniform, noise-free face and no fit step: the face's line
+/// profile is then the two-layer model's, blurred by the rig's optics.
+fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
+    static S: OnceLock<(tempfile::TempDir, SessionReport)> = OnceLock::new();
+    S.get_or_init(|| {
+        let file = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/sim-two-layer.toml"
+        ))
+        .unwrap();
+        let skin = "direct_rgb = [0.16, 0.10, 0.075]\nglobal_albedo_rgb = [0.46, 0.26, 0.17]\n";
+        let mut uniform = String::from(
+            "[sim.camera]\nnoise_free = true\n[sim.scene]\nvariation_amplitude = 0.0\n\
+             [fit]\nenabled = false\n",
+        );
+        for r in ["forehead", "cheeks", "lips", "eyebrows", "mole"] {
+            uniform.push_str(&format!("[sim.scene.{r}]\n{skin}"));
+        }
+        let base: toml::Table =
+            toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+        let mut merged = base;
+        merge(&mut merged, toml::from_str(&file).unwrap());
+        merge(&mut merged, toml::from_str(&uniform).unwrap());
+        let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test")
+            .expect("two-layer test config parses");
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dir = tmp.path().join("s");
+        let report =
+            run_session(&cfg, &dir, &ProgressBar::hidden()).expect("two-layer session runs");
+        (tmp, report)
+    })
+}
+
+fn read_profile(dir: &Path, file: &str) -> skinrig::fit::Profile {
+    let text = std::fs::read_to_string(dir.join(file)).unwrap();
+    skinrig::fit::Profile::parse_csv(&text, file).unwrap()
+}
+
+#[test]
+fn two_layer_session_writes_the_white_targets_line_spread_function() {
+    let (_tmp, r) = two_layer_session();
+    assert_eq!(r.frames, 40);
+    let lsf = r
+        .manifest
+        .line_spread
+        .as_ref()
+        .expect("the manifest names the LSF");
+    assert!(r.manifest.line_spread_missing.is_none());
+    assert!(r.dir.join(&lsf.frame).is_file());
+    let role = &r
+        .manifest
+        .frames
+        .iter()
+        .find(|f| f.file == lsf.frame)
+        .unwrap()
+        .role;
+    assert_eq!(
+        *role,
+        skinrig::session::manifest::RecordedRole::ReferenceLine
+    );
+    assert_eq!(lsf.exposure_us, r.manifest.config.calibration.exposure_us);
+    let names: Vec<&str> = lsf.channels.iter().map(|c| c.file.as_str()).collect();
+    assert_eq!(names, ["lsf-R.csv", "lsf-G.csv", "lsf-B.csv"]);
+    for c in &lsf.channels {
+        let p = read_profile(&r.dir, &c.file);
+        assert_eq!(p.samples().len(), c.samples);
+        assert!(p.has_stderr());
+        // Not normalised: its area is the target's reflectance (0.99), less what the tails below
+        // the 2 DN noise floor take (measured: 0.979 in red, 1.1 % short).
+        assert!(
+            (c.area / lsf.reflectance - 1.0).abs() < 0.02,
+            "{}: area {}",
+            c.channel,
+            c.area
+        );
+        // The 0.2 mm line, the projector's and the camera's blur and footprint: σ ≈ 0.1 mm.
+        assert!((0.06..0.16).contains(&c.rms_width_mm), "{c:?}");
+        assert!(c.centroid_mm.abs() < 0.05, "{c:?}");
+    }
+}
+
+/// The physics end to end: on the two-layer rig with the top layer's spread, the face's measured
+/// line profile is the model's `TwoLayer::line_profile` (R1's line profile + the indirect one)
+/// convolved with the white target's measured LSF (area-normalised).
+///
+/// Tolerance: 3 % from the peak out to 4 mm, where the profile is above 10⁻³ of its peak
+/// (measured: ≤ 1.97 % to 0.6 mm, ≤ 2.16 % beyond, green at 3.6 mm the worst).
+/// The measurement chain itself agrees with the simulator's sampled kernel to ≈ 2 % where its
+/// stderr is small (fit::measure's `simulated_two_layer_profile_matches_the_model`); on top of
+/// that come the simulator's discretisation, not the model: the direct kernel is averaged over
+/// 0.1 mm projector pixels (a box the target's local reflectance does not get: +p²/12 of
+/// variance, under 10 % of the LSF's), the indirect one is point-sampled and truncated, both
+/// profiles are 0.09 mm bins of pixels, and the convolution here is a trapezoid over the LSF's
+/// bins. The local-direct model (R1 as a spike at the line) misses by more than 10× that near
+/// the peak (≥ 1463 %), which the test also checks, so it tells spread from no spread.
+#[test]
+fn two_layer_face_profile_is_the_model_convolved_with_the_white_target_lsf() {
+    let (_tmp, r) = two_layer_session();
+    let skin = r.manifest.config.sim.scene.two_layer.clone().unwrap();
+    assert!(skin.direct_spread);
+    let lsf_rec = r.manifest.line_spread.as_ref().unwrap();
+    let mut worst = Vec::new();
+    for (c, ch) in skinrig::sim::SceneChannel::ALL.iter().enumerate() {
+        let m = skin.model(*ch).unwrap();
+        let name = &lsf_rec.channels[c].channel;
+        let face = read_profile(&r.dir, &format!("profile-{name}.csv"));
+        let lsf = read_profile(&r.dir, &lsf_rec.channels[c].file);
+        let ls = lsf.samples();
+        // Trapezoid weights over the LSF's samples, normalised to unit area.
+        let mut wts = vec![0.0f64; ls.len()];
+        for i in 0..ls.len().saturating_sub(1) {
+            let h = 0.5 * (ls[i + 1].pos_mm - ls[i].pos_mm);
+            wts[i] += h;
+            wts[i + 1] += h;
+        }
+        let area: f64 = ls.iter().zip(&wts).map(|(s, w)| s.value * w).sum();
+        let conv = |f: &dyn Fn(f64) -> f64, x: f64| -> f64 {
+            ls.iter()
+                .zip(&wts)
+                .map(|(s, w)| f(x - s.pos_mm) * s.value * w)
+                .sum::<f64>()
+                / area
+        };
+        let r1 = m.direct_reflectance();
+        let indirect = |x: f64| m.line_profile(x) - m.top().line_reflectance(x);
+        let (mut worst_near, mut worst_far, mut worst_local) = (0.0f64, 0.0f64, 0.0f64);
+        let mut worst_at = 0.0f64;
+        let peak = face.samples().iter().map(|s| s.value).fold(0.0, f64::max);
+        for s in face.samples() {
+            let x = s.pos_mm;
+            // Both sampled kernels end where 10⁻⁵ of their light is left (the direct one at
+            // 4.5 mm): the continuous model keeps that tail, which shows where the profile is
+            // below 10⁻³ of its peak (blue beyond ≈ 3 mm).
+            if x.abs() > 4.0 || s.value < 1e-3 * peak {
+                continue;
+            }
+            let want = conv(&|u| m.line_profile(u), x);
+            let err = (s.value / want - 1.0).abs();
+            if x.abs() <= 0.6 {
+                worst_near = worst_near.max(err);
+                // R1 as a spike: R1·LSF(x) + indirect ∗ LSF.
+                let lsf_at = |x: f64| -> f64 {
+                    ls.windows(2)
+                        .find(|p| p[0].pos_mm <= x && x <= p[1].pos_mm)
+                        .map(|p| {
+                            let t = (x - p[0].pos_mm) / (p[1].pos_mm - p[0].pos_mm);
+                            p[0].value * (1.0 - t) + p[1].value * t
+                        })
+                        .unwrap_or(0.0)
+                        / area
+                };
+                let local = r1 * lsf_at(x) + conv(&indirect, x);
+                worst_local = worst_local.max((s.value / local - 1.0).abs());
+            } else if err > worst_far {
+                worst_far = err;
+                worst_at = x;
+            }
+        }
+        eprintln!(
+            "{name}: |measured/(model ∗ LSF) − 1| ≤ {:.2} % to 0.6 mm, {:.2} % to 4 mm; the \
+             local-direct model misses by {:.1} % near the peak (worst far at {worst_at:.2} mm)",
+            100.0 * worst_near,
+            100.0 * worst_far,
+            100.0 * worst_local
+        );
+        worst.push((name.clone(), worst_near, worst_far, worst_local));
+    }
+    for (name, near, far, local) in worst {
+        assert!(near < 0.03, "{name}: near the peak {near}");
+        assert!(far < 0.03, "{name}: 0.6..4 mm {far}");
+        assert!(local > 0.3, "{name}: local direct only {local} off");
+    }
+}
+
+#[test]
+fn a_session_without_white_reference_says_it_has_no_lsf() {
+    let cfg = config_with(
+        "[calibration]\nwhite_reference = false\n[profile]\nenabled = false\n[fit]\nenabled = false\n",
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
+    assert!(r.manifest.line_spread.is_none() && r.manifest.measurement.is_none());
+    let why = r.manifest.line_spread_missing.as_deref().unwrap();
+    assert!(why.contains("no white reference"), "{why}");
+    assert!(!r.dir.join("lsf-R.csv").exists());
 }

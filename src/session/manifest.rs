@@ -45,6 +45,9 @@ pub enum RecordedRole {
     ReferenceBlack,
     /// Camera dark frame at the white reference's exposure.
     ReferenceDark,
+    /// The profile's line on the white reference target at the reference's exposure: the line
+    /// spread function (line width, projector and camera blur; no subsurface transport).
+    ReferenceLine,
 }
 
 /// One pattern of the set, with its period in projector pixels and on the subject.
@@ -171,6 +174,10 @@ pub struct SimRecord {
     /// K̂(f) per scene channel (R, G, B) at the finest shifted-pattern frequency: the share of
     /// each channel's global transport that the pattern leaks into "direct" (0 = ideal).
     pub kernel_mtf_at_pattern_rgb: Option<[f64; 3]>,
+    /// K̂d(f) of the direct kernel at the same frequency (two-layer mode with the top layer's
+    /// spread): the share of R1 the pattern keeps in "direct"; the rest goes to "global".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direct_kernel_mtf_at_pattern_rgb: Option<[f64; 3]>,
     pub truth: serde_json::Value,
     pub error: Option<TruthError>,
 }
@@ -197,6 +204,44 @@ pub struct Manifest {
     /// Albedo calibration and the line profile (absent in sessions without them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub measurement: Option<MeasurementRecord>,
+    /// The line spread function measured on the white reference target (`lsf-<C>.csv`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line_spread: Option<LineSpreadRecord>,
+    /// Why the session has no line spread function (no white reference, no profile line, or
+    /// its extraction failed); absent when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line_spread_missing: Option<String>,
+}
+
+/// One channel of the line spread function.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LineSpreadChannelRecord {
+    /// Channel name (`R`, `G`, `B` or `Y`).
+    pub channel: String,
+    /// `lsf-<C>.csv`, the format of `profile-<C>.csv` (`x_mm,L,stderr`), not normalised.
+    pub file: String,
+    pub samples: usize,
+    /// ∫L dx over the samples (trapezoid): the target's reflectance if nothing is lost, so
+    /// divide the samples by it for a unit-area LSF.
+    pub area: f64,
+    /// Centroid `∫x·L/∫L`, mm (the line centre relative to the face's fitted centre line).
+    pub centroid_mm: f64,
+    /// RMS width about the centroid `√(∫(x − x̄)²L/∫L)`, mm.
+    pub rms_width_mm: f64,
+}
+
+/// How the line spread function was measured: the profile's line projected onto the white
+/// reference target, extracted like the face's profile (same region, bins, line fit).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LineSpreadRecord {
+    /// The line frame on the target (relative path); its black is the reference's black frame.
+    pub frame: String,
+    pub exposure_us: f64,
+    /// The target's stated reflectance (the LSF's expected area).
+    pub reflectance: f64,
+    /// Where the line was found on the target.
+    pub line_fit: crate::fit::measure::LineFit,
+    pub channels: Vec<LineSpreadChannelRecord>,
 }
 
 /// The white reference as captured.

@@ -1,6 +1,7 @@
 //! The session's measurement stage: the line-profile exposure bracket and the white reference
-//! target, captured after the separation patterns, then turned into reflectance images and a
-//! line profile by [`crate::fit::measure`].
+//! target, captured after the separation patterns, then turned into reflectance images, a
+//! line profile and the line spread function (the same line on the target) by
+//! [`crate::fit::measure`].
 //!
 //! The plan is a list of [`MeasurementStep`]s. An [`MeasurementStep::Operator`] step is what a
 //! person does on a real rig (put the white target in place, take it away); the simulated rig
@@ -8,12 +9,12 @@
 
 use std::path::Path;
 
-use tracing::info;
+use tracing::{info, warn};
 
 use super::config::{ConfigError, SessionConfig};
 use super::manifest::{
-    FrameEntry, Journal, MeasurementRecord, ProfileChannelRecord, ProfileRecord, RecordedRole,
-    WhiteReferenceRecord,
+    FrameEntry, Journal, LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord,
+    ProfileChannelRecord, ProfileRecord, RecordedRole, WhiteReferenceRecord,
 };
 use super::run::SessionError;
 use crate::fit::measure::{
@@ -33,6 +34,8 @@ pub const R_DIRECT_FILE: &str = "r_direct.exr";
 pub const R_INDIRECT_FILE: &str = "r_indirect.exr";
 /// The primary channel's line profile.
 pub const PROFILE_FILE: &str = "profile.csv";
+/// The line spread function of channel `C` is `lsf-<C>.csv`.
+pub const LSF_FILE_PREFIX: &str = "lsf-";
 
 /// Extra rasters the measurement stage uploads after the pattern set's: line, white, black.
 pub const EXTRA_LINE: usize = 0;
@@ -68,7 +71,8 @@ pub enum MeasurementStep {
 
 /// The measurement stage of `cfg`: for each bracket exposure a black and a line frame of the
 /// subject, then the white target (placed by the operator) under white and black at
-/// `calibration.exposure_us`, and a dark frame there.
+/// `calibration.exposure_us`, a dark frame there, then the profile's line on it (the line
+/// spread function; its black is the target's black frame).
 pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
     let mut plan = Vec::new();
     if cfg.profile.enabled {
@@ -103,6 +107,14 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
             plan.push(MeasurementStep::Capture { extra, role });
         }
         plan.push(MeasurementStep::Dark);
+        // Last, so that every frame before it keeps its capture index (and a simulated rig
+        // its noise streams) from sessions without it.
+        if cfg.profile.enabled {
+            plan.push(MeasurementStep::Capture {
+                extra: EXTRA_LINE,
+                role: RecordedRole::ReferenceLine,
+            });
+        }
         plan.push(MeasurementStep::Operator {
             action: OperatorAction::RemoveWhiteReference,
             message: "remove the white reference target".into(),
@@ -246,6 +258,8 @@ pub struct MeasurementFrames {
     pub reference_exposure_us: f64,
     /// Relative paths of the reference frames (white, black, dark).
     pub reference_files: Vec<String>,
+    /// The profile's line on the white target, and its file.
+    pub reference_line: Option<(String, Image)>,
 }
 
 /// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
@@ -326,6 +340,7 @@ pub fn capture_measurement(
                 let name = match role {
                     RecordedRole::ProfileLine => format!("{base_name}-{}us", exposure.round()),
                     RecordedRole::ProfileBlack => format!("profile-black-{}us", exposure.round()),
+                    RecordedRole::ReferenceLine => format!("reference-{base_name}"),
                     _ => base_name,
                 };
                 progress.set_message(name.clone());
@@ -370,6 +385,7 @@ pub fn capture_measurement(
                         out.reference_files.push(file);
                         out.reference_black = Some(image);
                     }
+                    RecordedRole::ReferenceLine => out.reference_line = Some((file, image)),
                     _ => {}
                 }
                 progress.inc(1);
@@ -414,8 +430,13 @@ pub struct ProfileGeometry {
     pub full_scale_dn: f64,
 }
 
+/// What became of the line spread function: its record, or why there is none.
+pub type LineSpreadOutcome = Result<LineSpreadRecord, String>;
+
 /// Calibrates the separation, extracts the profile, writes `r_direct.exr`, `r_indirect.exr`,
-/// `profile.csv` and `profile-<channel>.csv`, and returns the record and the measurement.
+/// `profile.csv` and `profile-<channel>.csv`, and the line spread function `lsf-<channel>.csv`,
+/// and returns the record, the measurement and the line spread function's outcome (a failed
+/// LSF is recorded, not an error: the face's measurement stands without it).
 #[allow(clippy::too_many_arguments)]
 pub fn process_measurement(
     cfg: &SessionConfig,
@@ -426,7 +447,7 @@ pub fn process_measurement(
     separation_exposure_us: f64,
     geo: &ProfileGeometry,
     compression: ExrCompression,
-) -> Result<(MeasurementRecord, Measurement), SessionError> {
+) -> Result<(MeasurementRecord, Measurement, LineSpreadOutcome), SessionError> {
     let no_ref = || {
         SessionError::Fit(crate::fit::FitError::NoWhiteReference {
             what: "the albedo calibration",
@@ -479,6 +500,9 @@ pub fn process_measurement(
         profile: None,
     };
     let mut profiles = Vec::new();
+    let mut lsf: LineSpreadOutcome = Err("the profile is off (profile.enabled = false): no line \
+                                          to measure on the white target"
+        .into());
     let primary = cfg.profile.primary_channel;
     if let Some(line) = line {
         let pr = &cfg.profile;
@@ -578,6 +602,26 @@ pub fn process_measurement(
             line_fit,
             channels: ch_records,
         });
+        lsf = match (&frames.reference_line, frames.reference_black.as_ref()) {
+            (Some((file, image)), Some(black)) => {
+                let bracket = [BracketFrame {
+                    exposure_us: frames.reference_exposure_us,
+                    line: image,
+                    black,
+                }];
+                measure_line_profile(&bracket, Some(&reference), &settings)
+                    .map_err(|e| format!("the line on the white target: {e}"))
+                    .and_then(|m| {
+                        write_line_spread(dir, &m, &channels, file, &settings, &reference)
+                            .map_err(|e| e.to_string())
+                    })
+            }
+            (None, _) => Err("no frame of the line on the white target was captured".into()),
+            (_, None) => Err("no black frame of the white target was captured".into()),
+        };
+        if let Err(why) = &lsf {
+            warn!("no line spread function: {why}");
+        }
     }
     let measurement = Measurement {
         profiles,
@@ -588,5 +632,72 @@ pub fn process_measurement(
         region_mean_direct,
         region_mean_indirect,
     };
-    Ok((record, measurement))
+    Ok((record, measurement, lsf))
+}
+
+/// Writes `lsf-<C>.csv` per channel (the profile CSV format, unnormalised) and returns the
+/// record with each channel's area, centroid and RMS width.
+fn write_line_spread(
+    dir: &Path,
+    measured: &[MeasuredProfile],
+    channels: &[String],
+    frame: &str,
+    settings: &LineProfileSettings,
+    reference: &WhiteReference,
+) -> Result<LineSpreadRecord, SessionError> {
+    let mut recs = Vec::with_capacity(measured.len());
+    for m in measured {
+        let name = channels.get(m.channel).cloned().unwrap_or_default();
+        let file = format!("{LSF_FILE_PREFIX}{name}.csv");
+        let header = format!(
+            "# skinrig session line spread function, channel {name}: the profile's line on the              white reference target (reflectance {}), L in 1/mm for unit incident power per mm of              line, not normalised (area = the target's reflectance); line {:.4} mm wide, {:.5} mm              per camera px, {} µs
+",
+            reference.reflectance(),
+            settings.line_width_mm,
+            settings.mm_per_camera_px,
+            reference.exposure_us()
+        );
+        io::write_text(&dir.join(&file), &format!("{header}{}", m.profile.to_csv()))?;
+        let s = m.profile.samples();
+        // Trapezoid moments, like `total_reflectance`.
+        let moment = |f: &dyn Fn(f64) -> f64| -> f64 {
+            s.windows(2)
+                .map(|p| {
+                    0.5 * (p[0].value * f(p[0].pos_mm) + p[1].value * f(p[1].pos_mm))
+                        * (p[1].pos_mm - p[0].pos_mm)
+                })
+                .sum()
+        };
+        let area = m.total_reflectance;
+        let centroid = if area > 0.0 {
+            moment(&|x| x) / area
+        } else {
+            0.0
+        };
+        let var = if area > 0.0 {
+            moment(&|x| (x - centroid) * (x - centroid)) / area
+        } else {
+            0.0
+        };
+        recs.push(LineSpreadChannelRecord {
+            channel: name,
+            file,
+            samples: s.len(),
+            area,
+            centroid_mm: centroid,
+            rms_width_mm: var.max(0.0).sqrt(),
+        });
+    }
+    let line_fit = measured.first().map(|m| m.line).ok_or_else(|| {
+        SessionError::Fit(crate::fit::FitError::LineNotFound {
+            why: "no channel in the white target's line frame".into(),
+        })
+    })?;
+    Ok(LineSpreadRecord {
+        frame: frame.to_string(),
+        exposure_us: reference.exposure_us(),
+        reflectance: reference.reflectance(),
+        line_fit,
+        channels: recs,
+    })
 }

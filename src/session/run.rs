@@ -133,7 +133,8 @@ pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
         | RecordedRole::ProfileBlack
         | RecordedRole::ReferenceWhite
         | RecordedRole::ReferenceBlack
-        | RecordedRole::ReferenceDark => None,
+        | RecordedRole::ReferenceDark
+        | RecordedRole::ReferenceLine => None,
     }
 }
 
@@ -267,6 +268,8 @@ pub fn run_session(
         sim: None,
         capture_wall_s: 0.0,
         measurement: None,
+        line_spread: None,
+        line_spread_missing: None,
     };
 
     // The separator's noise model: the config's, else what the simulated camera knows.
@@ -393,6 +396,10 @@ pub fn run_session(
     manifest.separation = Some(separation_record(dir, &sep, files)?);
 
     let mut measurement = None;
+    if !cfg.calibration.white_reference {
+        manifest.line_spread_missing =
+            Some("no white reference in this session (calibration.white_reference = false)".into());
+    }
     if cfg.calibration.white_reference {
         progress.set_message("measuring the profile");
         let geo = super::measure::ProfileGeometry {
@@ -415,9 +422,13 @@ pub fn run_session(
             &geo,
             cfg.export.exr_compression,
         ) {
-            Ok((record, m)) => {
+            Ok((record, m, lsf)) => {
                 manifest.measurement = Some(record);
                 measurement = Some(m);
+                match lsf {
+                    Ok(l) => manifest.line_spread = Some(l),
+                    Err(why) => manifest.line_spread_missing = Some(why),
+                }
             }
             Err(e) => {
                 manifest.status = format!("incomplete: measurement failed: {e}");
@@ -484,8 +495,17 @@ pub fn run_session(
         let kernel_mtf_at_pattern_rgb = finest_mm
             .is_finite()
             .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
+        let spread = gt
+            .params
+            .two_layer
+            .as_ref()
+            .is_some_and(|t| t.iter().all(|t| t.direct_spread));
+        let direct_kernel_mtf_at_pattern_rgb = (spread && finest_mm.is_finite()).then(|| {
+            crate::sim::SceneChannel::ALL.map(|ch| sim.direct_kernel_mtf(ch, 1.0 / finest_mm))
+        });
         manifest.sim = Some(SimRecord {
             kernel_mtf_at_pattern_rgb,
+            direct_kernel_mtf_at_pattern_rgb,
             truth_files: vec![
                 "truth/direct.exr".into(),
                 "truth/global.exr".into(),

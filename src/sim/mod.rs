@@ -5,7 +5,8 @@
 //! Pipeline of one frame (`drive` = the 8-bit raster the projector window shows):
 //! 1. emission `E = P ∗ gain_c·(b + (1 − b)·(v/255)^γ)` on the subject (= projector) grid, P the
 //!    projector's Gaussian blur;
-//! 2. subject radiance `L = ρd·E + t·(K ∗ (t·E))` per channel, K by FFT;
+//! 2. subject radiance `L = ρd·E + t·(K ∗ (t·E))` per channel, K by FFT (two-layer mode with
+//!    the top layer's spread: `L = s·(Kd ∗ (s·E)) + t·(K ∗ (t·E))`, `s = √ρd`);
 //! 3. camera: `L` integrated over each camera pixel's footprint through `projector_from_camera`,
 //!    camera Gaussian blur, scaled to DN (`render_radiance`);
 //! 4. sensor noise, offset, quantisation, saturation (`capture`).
@@ -190,6 +191,23 @@ impl SimTruth {
             None => self.config.scene.kernel.mtf(channel, freq_per_mm),
         }
     }
+
+    /// K̂d(f) of channel `channel`'s direct kernel: R̂1(2πf)/R1 of the continuous top-layer
+    /// profile in two-layer mode with `direct_spread`, else 1 (local direct light); NaN if the
+    /// recorded settings do not rebuild the model.
+    pub fn direct_kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
+        match &self.config.scene.two_layer {
+            Some(t) if t.direct_spread => match t.model(channel) {
+                Ok(m) => {
+                    let top = m.top();
+                    top.hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
+                        / top.total_reflectance()
+                }
+                Err(_) => f64::NAN,
+            },
+            _ => 1.0,
+        }
+    }
 }
 
 /// What stands in front of the rig.
@@ -225,7 +243,8 @@ impl Subject {
 /// Ground truth of a scene at the configured exposure, in camera DN above the black offset.
 #[derive(Debug, Clone)]
 pub struct GroundTruth {
-    /// Direct image under full emission 1, no black level: camera(ρd).
+    /// Direct image under full emission 1, no black level: camera(ρd), or in two-layer mode with
+    /// the direct spread camera(s·(Kd ∗ s)), `s = √ρd` (the top layer's light).
     pub direct: Image,
     /// Global image under full emission 1: camera(t·(K ∗ t)).
     pub global: Image,
@@ -256,6 +275,9 @@ pub struct SimRig {
     truth: GroundTruth,
     /// Two-layer mode: each channel's model and sampled kernel.
     skin: Option<[ChannelSkin; 3]>,
+    /// Two-layer mode with the direct spread: `s = √ρd` per channel on the projector grid (the
+    /// direct kernels are transport kernels 3, 4, 5).
+    direct_sqrt: Option<[Vec<f32>; 3]>,
 }
 
 /// Which light paths to render (ground truth needs them apart).
@@ -317,12 +339,20 @@ impl SimRig {
         };
         transport::padded_size_for(pw, ph, radius_px).map_err(too_wide)?;
         let kernels: Vec<SampledKernel> = match &skin {
+            // The indirect kernels, then (direct spread) the direct ones: both fit the padding of
+            // the widest, as the direct kernel is far narrower than the indirect.
             Some(chans) => chans
                 .iter()
                 .map(|c| SampledKernel {
                     radius_px: c.radius_px,
                     taps: c.taps.clone(),
                 })
+                .chain(chans.iter().filter_map(|c| {
+                    c.direct.as_ref().map(|d| SampledKernel {
+                        radius_px: d.radius_px,
+                        taps: d.taps.clone(),
+                    })
+                }))
                 .collect(),
             None => SceneChannel::ALL
                 .iter()
@@ -360,6 +390,15 @@ impl SimRig {
             Some(chans) => SceneMaps::new(&skin::scaled_scene(&cfg.scene, chans), pw, ph, cfg.seed),
             None => SceneMaps::new(&cfg.scene, pw, ph, cfg.seed),
         };
+        let spread = skin
+            .as_ref()
+            .is_some_and(|c| c.iter().all(|c| c.direct.is_some()));
+        let direct_sqrt = spread.then(|| {
+            scene.direct.clone().map(|mut v| {
+                v.iter_mut().for_each(|x| *x = x.max(0.0).sqrt());
+                v
+            })
+        });
         let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
         let cam_area_per_proj = pfc
             .apply(cx, cy)
@@ -401,6 +440,7 @@ impl SimRig {
             sensor: Sensor::new(c),
             truth: placeholder,
             skin,
+            direct_sqrt,
         };
         rig.truth = rig.compute_ground_truth()?;
         tracing::debug!(
@@ -445,12 +485,38 @@ impl SimRig {
     /// simulator's exact transport across a line, truncation included.
     pub fn two_layer_line_kernel(&self, channel: SceneChannel) -> Option<(Vec<f64>, usize)> {
         let c = &self.skin.as_ref()?[channel.index()];
-        let side = 2 * c.radius_px + 1;
+        Some((self.line_of(&c.taps, c.radius_px), c.radius_px))
+    }
+
+    /// Two-layer mode with the direct spread: the direct kernel's line profile, as
+    /// [`SimRig::two_layer_line_kernel`]; else `None`.
+    pub fn two_layer_direct_line_kernel(&self, channel: SceneChannel) -> Option<(Vec<f64>, usize)> {
+        let d = self.skin.as_ref()?[channel.index()].direct.as_ref()?;
+        Some((self.line_of(&d.taps, d.radius_px), d.radius_px))
+    }
+
+    /// Two-layer mode with the direct spread: the sampled direct kernel `(radius_px, taps)`
+    /// (row-major `(2r+1)²`, summing to 1); else `None`.
+    pub fn two_layer_direct_kernel(&self, channel: SceneChannel) -> Option<(usize, &[f64])> {
+        let d = self.skin.as_ref()?[channel.index()].direct.as_ref()?;
+        Some((d.radius_px, &d.taps))
+    }
+
+    /// K̂d(f) of a scene channel's direct kernel at `freq_per_mm` cycles/mm: R̂1(2πf)/R1 of the
+    /// continuous top-layer profile in two-layer mode with the direct spread, else 1 (local).
+    pub fn direct_kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
+        match &self.skin {
+            Some(chans) => chans[channel.index()].direct_mtf(freq_per_mm),
+            None => 1.0,
+        }
+    }
+
+    fn line_of(&self, taps: &[f64], radius_px: usize) -> Vec<f64> {
+        let side = 2 * radius_px + 1;
         let pitch = self.cfg.scene.pitch_mm_per_px;
-        let line = (0..side)
-            .map(|i| (0..side).map(|j| c.taps[j * side + i]).sum::<f64>() / pitch)
-            .collect();
-        Some((line, c.radius_px))
+        (0..side)
+            .map(|i| (0..side).map(|j| taps[j * side + i]).sum::<f64>() / pitch)
+            .collect()
     }
 
     /// Two-layer mode: the model of a scene channel (for true profiles), else `None`.
@@ -606,6 +672,11 @@ impl SimRig {
         let mut planes = Vec::with_capacity(3);
         let mut input = vec![0f32; pw * ph];
         let mut conv = vec![0f32; pw * ph];
+        // Direct spread: `s·(Kd ∗ (s·gain·E))` replaces ρd·gain·E in `conv_d`.
+        let mut conv_d = match &self.direct_sqrt {
+            Some(_) if paths != Paths::Global => vec![0f32; pw * ph],
+            _ => Vec::new(),
+        };
         for c in 0..3 {
             let gain = self.cfg.projector.colour_gain_rgb[c] as f32;
             let (rho, t) = (&self.scene.direct[c], &self.scene.t[c]);
@@ -616,6 +687,23 @@ impl SimRig {
                     .for_each(|(o, (&t, &e))| *o = t * gain * e);
                 self.transport.convolve(c, &input, &mut conv);
             }
+            // The top layer's light enters and leaves through the local direct reflectance,
+            // split as √ρd at both ends like the global term's t: the operator stays symmetric
+            // (reciprocal), it is ρd·E again where Kd is a delta, and ρd·(Kd ∗ E) on uniform
+            // skin, so a uniformly lit patch still returns ρd + t².
+            if let (Some(sq), false) = (&self.direct_sqrt, conv_d.is_empty()) {
+                let s = &sq[c];
+                input
+                    .par_iter_mut()
+                    .zip(s.par_iter().zip(emission.par_iter()))
+                    .for_each(|(o, (&s, &e))| *o = s * gain * e);
+                self.transport.convolve(3 + c, &input, &mut conv_d);
+                conv_d
+                    .par_iter_mut()
+                    .zip(s.par_iter())
+                    .for_each(|(o, &s)| *o *= s);
+            }
+            let spread = !conv_d.is_empty();
             let mut plane = vec![0f32; self.warp.padded_len()];
             plane[PAD * ppw..(PAD + ph) * ppw]
                 .par_chunks_mut(ppw)
@@ -627,10 +715,11 @@ impl SimRig {
                         &emission[r.clone()],
                         &rho[r.clone()],
                         &t[r.clone()],
-                        &conv[r],
+                        &conv[r.clone()],
                     );
+                    let kd = if spread { &conv_d[r] } else { &[][..] };
                     for x in 0..pw {
-                        let direct = rho[x] * gain * e[x];
+                        let direct = if spread { kd[x] } else { rho[x] * gain * e[x] };
                         let global = t[x] * k[x];
                         dst[x] = match paths {
                             Paths::Both => direct + global,

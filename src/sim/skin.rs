@@ -13,15 +13,20 @@
 //!   `Î(0)/t²_skin` for global), so the regions keep their relative variation; the background
 //!   is left as configured.
 //!
-//! The direct light stays local in the simulator (ρd·E): the top layer's own spatial spread
-//! R1(r) is not rendered, so a line profile is `R1·line + I_line(x)`.
+//! With `direct_spread` (the default) the direct light gets a kernel of its own,
+//! `Kd(r) = R1(r)/R1`: the top slab's reflectance profile (the model's slab, with its
+//! index-matched bottom face), averaged over each projector pixel's area (it is only a few pixels
+//! wide), truncated like the indirect kernel and renormalised to sum 1. A line profile on the
+//! simulated subject is then the model's `TwoLayer::line_profile` (blurred by the optics). With
+//! `direct_spread = false` the direct light is local (ρd·E), as before: `R1·line + I_line(x)`.
 
 use serde::{Deserialize, Serialize};
 
 use super::settings::{SceneChannel, SceneSettings, SkinParams};
 use super::SimError;
 use crate::model::hankel::HankelQuadrature;
-use crate::model::{Boundary, Medium, TwoLayer};
+use crate::model::special::gauss_legendre;
+use crate::model::{Boundary, Medium, Slab, TwoLayer};
 
 fn bad(
     key: impl Into<String>,
@@ -89,8 +94,12 @@ pub struct TwoLayerSkin {
     /// Largest kernel radius, mm (the FFT grid grows with it).
     pub max_radius_mm: f64,
     /// The kernel ends where the light left outside falls below this fraction of Î(0), or where
-    /// the last millimetre of radius holds less than that.
+    /// the last millimetre of radius holds less than that (the same for the direct kernel,
+    /// against R1).
     pub energy_cutoff: f64,
+    /// Render the top layer's own spread R1(r) (`true`), or keep the direct light local, ρd·E
+    /// (`false`, the simulator before the direct kernel existed).
+    pub direct_spread: bool,
 }
 
 impl Default for TwoLayerSkin {
@@ -113,6 +122,7 @@ impl Default for TwoLayerSkin {
             blue: ch(1.01, 0.48),
             max_radius_mm: 20.0,
             energy_cutoff: 1e-5,
+            direct_spread: true,
         }
     }
 }
@@ -214,6 +224,143 @@ pub struct TwoLayerTruth {
     pub kernel_radius_mm: f64,
     /// Share of Î(0) inside the truncation radius (the sampled kernel is renormalised to 1).
     pub kernel_energy_in_radius: f64,
+    /// Whether the direct light was spread by the top layer's kernel R1(r)/R1 (false: local, and
+    /// in manifests written before the direct kernel existed).
+    #[serde(default)]
+    pub direct_spread: bool,
+    /// Truncation radius of the sampled direct kernel, mm (absent when the direct light is
+    /// local).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direct_kernel_radius_mm: Option<f64>,
+    /// Share of R1 inside the direct kernel's radius, as pixel-area integrals of R1(r) (the
+    /// sampled kernel is renormalised to 1, so the direct total is R1 exactly).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direct_kernel_energy_in_radius: Option<f64>,
+}
+
+/// The direct (top-layer) kernel `Kd = R1(r)/R1` sampled on the projector grid.
+#[derive(Debug, Clone)]
+pub struct DirectKernel {
+    /// Kernel half-size in projector pixels.
+    pub radius_px: usize,
+    /// `(2r+1)²` taps, row-major, summing to 1.
+    pub taps: Vec<f64>,
+    /// Truncation radius, mm (`radius_px·pitch`).
+    pub radius_mm: f64,
+    /// `Σ pixel integrals of R1(r)` over the disc, divided by R1.
+    pub energy_in_radius: f64,
+}
+
+/// Gauss–Legendre order per axis for a pixel whose larger offset from the centre is `ring`
+/// pixels. R1(r) is smooth (analytic: its nearest complex singularity lies about one transport
+/// length, ≈ 2 px, off the real axis) but curved on the pixel scale near r = 0; further out it
+/// varies on the scale 1/σ_tr ≫ 1 px, so fewer nodes do.
+fn direct_nodes_per_axis(ring: usize) -> usize {
+    match ring {
+        0..=2 => 16,
+        3..=6 => 8,
+        7..=20 => 4,
+        _ => 2,
+    }
+}
+
+/// Samples the slab's reflectance profile as a kernel: the truncation radius from a radial
+/// table of R(r) (trapezoid at pitch/20, out to `max_radius_mm`),
+/// then each pixel's integral of R(r)·[r ≤ r_max] by Gauss–Legendre, computed on one octant and
+/// mirrored (the profile is radial and the pixel grid has the square's eight symmetries).
+pub fn direct_kernel(
+    slab: &Slab,
+    pitch_mm: f64,
+    max_radius_mm: f64,
+    energy_cutoff: f64,
+    key: &str,
+) -> Result<DirectKernel, SimError> {
+    let r1 = slab.total_reflectance();
+    if !(r1.is_finite() && r1 > 0.0) {
+        return Err(bad(
+            key,
+            r1,
+            "the top layer reflects nothing: no direct kernel to sample (set direct_spread = false)",
+        ));
+    }
+    // The whole table out to max_radius_mm (cheap: closed-form image sums), and the radius
+    // holding 1 − energy_cutoff of its own integral. Against the table's integral rather than
+    // the closed-form R1: the truncated image sum integrates to R1 only within its truncation
+    // bound (0.2 % for thin, absorbing slabs), which would otherwise stop the kernel early.
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let h = pitch_mm / 20.0;
+    let n_max = (max_radius_mm / h).ceil() as usize;
+    let mut prev = slab.reflectance_r(0.0).max(0.0);
+    let mut cums = Vec::with_capacity(n_max + 1);
+    let mut cum = 0.0f64;
+    cums.push(0.0);
+    for k in 1..=n_max {
+        let (ra, rb) = ((k - 1) as f64 * h, k as f64 * h);
+        let v = slab.reflectance_r(rb).max(0.0);
+        cum += 0.5 * (prev * ra + v * rb) * two_pi * h;
+        prev = v;
+        cums.push(cum);
+    }
+    let k_end = cums
+        .iter()
+        .position(|&c| c >= (1.0 - energy_cutoff) * cum)
+        .unwrap_or(n_max);
+    let radius_mm = (k_end as f64 * h).min(max_radius_mm);
+    let radius_px = ((radius_mm / pitch_mm).ceil() as usize).max(1);
+    if radius_px > super::transport::MAX_FFT_AXIS {
+        return Err(bad(
+            "scene.two_layer.max_radius_mm",
+            max_radius_mm,
+            format!("the direct kernel needs {radius_px} px at pitch {pitch_mm} mm/px"),
+        ));
+    }
+    let rmax = radius_px as f64 * pitch_mm;
+    let side = 2 * radius_px + 1;
+    let mut taps = vec![0.0f64; side * side];
+    let rules: Vec<(usize, Vec<(f64, f64)>)> = [2usize, 4, 8, 16]
+        .iter()
+        .map(|&n| (n, gauss_legendre(n)))
+        .collect();
+    let c = radius_px as isize;
+    for i in 0..=radius_px {
+        for j in 0..=i {
+            let n = direct_nodes_per_axis(i);
+            let Some((_, rule)) = rules.iter().find(|(m, _)| *m == n) else {
+                continue;
+            };
+            let mut v = 0.0;
+            for &(u, wu) in rule {
+                let x = (i as f64 + 0.5 * u) * pitch_mm;
+                for &(t, wt) in rule {
+                    let y = (j as f64 + 0.5 * t) * pitch_mm;
+                    let r = (x * x + y * y).sqrt();
+                    if r <= rmax {
+                        v += wu * wt * slab.reflectance_r(r).max(0.0);
+                    }
+                }
+            }
+            // Each axis' rule spans [−1, 1] for one pixel: a quarter of the weights' product.
+            v *= 0.25 * pitch_mm * pitch_mm;
+            let (i, j) = (i as isize, j as isize);
+            for (a, b) in [(i, j), (j, i)] {
+                for (sa, sb) in [(1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                    let (x, y) = ((c + sa * a) as usize, (c + sb * b) as usize);
+                    taps[y * side + x] = v;
+                }
+            }
+        }
+    }
+    let sum: f64 = taps.iter().sum();
+    if !(sum.is_finite() && sum > 0.0) {
+        return Err(bad(key, sum, "the sampled direct kernel is empty"));
+    }
+    taps.iter_mut().for_each(|t| *t /= sum);
+    Ok(DirectKernel {
+        radius_px,
+        taps,
+        radius_mm: rmax,
+        energy_in_radius: sum / r1,
+    })
 }
 
 /// A channel's sampled kernel, model and truth.
@@ -225,6 +372,8 @@ pub struct ChannelSkin {
     pub radius_px: usize,
     /// `(2r+1)²` taps, row-major, summing to 1.
     pub taps: Vec<f64>,
+    /// The direct kernel R1(r)/R1 (`direct_spread`), else `None` (local direct light).
+    pub direct: Option<DirectKernel>,
     /// What the manifest records.
     pub truth: TwoLayerTruth,
 }
@@ -237,6 +386,23 @@ impl ChannelSkin {
             self.model
                 .indirect_hankel(2.0 * std::f64::consts::PI * freq_per_mm)
                 / i0
+        } else {
+            0.0
+        }
+    }
+
+    /// K̂d(f) = R̂1(2πf)/R1 of the continuous direct kernel at `freq_per_mm` cycles/mm; 1 (a
+    /// local reflectance) when the direct light is not spread.
+    pub fn direct_mtf(&self, freq_per_mm: f64) -> f64 {
+        let r1 = self.truth.direct_reflectance;
+        if self.direct.is_none() {
+            return 1.0;
+        }
+        if r1 > 0.0 {
+            self.model
+                .top()
+                .hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
+                / r1
         } else {
             0.0
         }
@@ -351,6 +517,17 @@ pub fn build(
                 "two-layer mode scales every region by the plain skin's values: they must be > 0",
             ));
         }
+        let direct = if skin.direct_spread {
+            Some(direct_kernel(
+                model.top(),
+                pitch_mm,
+                skin.max_radius_mm,
+                skin.energy_cutoff,
+                &format!("{key}.direct"),
+            )?)
+        } else {
+            None
+        };
         Ok(ChannelSkin {
             model,
             radius_px,
@@ -370,7 +547,11 @@ pub fn build(
                 global_scale: i0 / g0,
                 kernel_radius_mm: rmax,
                 kernel_energy_in_radius: sum / i0,
+                direct_spread: direct.is_some(),
+                direct_kernel_radius_mm: direct.as_ref().map(|d| d.radius_mm),
+                direct_kernel_energy_in_radius: direct.as_ref().map(|d| d.energy_in_radius),
             },
+            direct,
         })
     };
     Ok([
@@ -445,6 +626,112 @@ mod tests {
             assert!((s.skin.global_albedo_rgb[c] - ch.truth.indirect_reflectance).abs() < 1e-12);
         }
         assert_eq!(s.background, base.background);
+    }
+
+    /// Second moment ⟨r²⟩ of the continuous R(r) over r ≤ r_max (Simpson at r_max/4000) and
+    /// its total there.
+    fn continuous_moments(slab: &Slab, rmax: f64) -> (f64, f64) {
+        let n = 4000;
+        let h = rmax / n as f64;
+        let (mut m0, mut m2) = (0.0, 0.0);
+        for k in 0..=n {
+            let r = k as f64 * h;
+            let w = if k == 0 || k == n {
+                1.0
+            } else if k % 2 == 1 {
+                4.0
+            } else {
+                2.0
+            };
+            let f = slab.reflectance_r(r).max(0.0) * 2.0 * std::f64::consts::PI * r;
+            m0 += w * f;
+            m2 += w * f * r * r;
+        }
+        (m0 * h / 3.0, m2 / m0)
+    }
+
+    /// The direct kernel of two tops (the default epidermis and a thin, absorbing one whose
+    /// kernel is only a few pixels wide): unit sum, radial, and the second moment of the
+    /// continuous R1(r) plus the pixel box's p²/6 (p²/12 per axis: area averaging is a
+    /// convolution with the pixel, whose variance adds). Measured: the rest is ≤ 5·10⁻⁵
+    /// relative (O(p⁴) Euler–Maclaurin terms and the disc's edge); allowed 10⁻³.
+    #[test]
+    fn direct_kernel_sums_to_one_is_radial_and_has_the_profiles_second_moment() {
+        let pitch = 0.1;
+        for (sa, sp, d) in [(0.3, 4.0, 0.5), (1.0, 2.0, 0.2)] {
+            let top = Medium::new(sa, sp, 1.3).unwrap();
+            let bottom = Medium::new(0.03, 1.0, 1.3).unwrap();
+            let m = TwoLayer::index_matched(top, d, bottom, Boundary::Classical).unwrap();
+            let k = direct_kernel(m.top(), pitch, 20.0, 1e-5, "t").unwrap();
+            let r = k.radius_px;
+            let side = 2 * r + 1;
+            let s: f64 = k.taps.iter().sum();
+            assert!((s - 1.0).abs() < 1e-12, "{s}");
+            let at = |i: isize, j: isize| {
+                k.taps[((r as isize + j) as usize) * side + (r as isize + i) as usize]
+            };
+            // Mirror images are equal; pixels at the same radius off the mirror lines agree to
+            // the pixel box's anisotropy (measured ≤ 5·10⁻⁴).
+            assert_eq!(at(3, 1), at(-1, 3));
+            assert_eq!(at(3, 1), at(-3, -1));
+            for ((a, b), (c, e)) in [((5, 0), (4, 3)), ((5, 0), (3, -4)), ((10, 0), (6, 8))] {
+                if a.max(c) as usize <= r {
+                    let q = at(a, b) / at(c, e);
+                    assert!((q - 1.0).abs() < 2e-3, "({a},{b})/({c},{e}) = {q}");
+                }
+            }
+            // Decreasing outwards along an axis.
+            assert!((1..r as isize).all(|i| at(i, 0) < at(i - 1, 0)));
+            let m2s: f64 = (0..side * side)
+                .map(|q| {
+                    let (i, j) = ((q % side) as f64 - r as f64, (q / side) as f64 - r as f64);
+                    k.taps[q] * (i * i + j * j) * pitch * pitch
+                })
+                .sum();
+            let (total, m2c) = continuous_moments(m.top(), k.radius_mm);
+            let want = m2c + pitch * pitch / 6.0;
+            assert!(
+                (m2s / want - 1.0).abs() < 1e-3,
+                "top ({sa}, {sp}, {d}): ⟨r²⟩ sampled {m2s}, continuous {m2c} + p²/6 = {want}"
+            );
+            // Without the pixel box the moments would be off by more than the tolerance.
+            assert!(m2s / m2c - 1.0 > 5e-3);
+            // The kernel holds what the continuous profile has inside its radius.
+            let r1 = m.direct_reflectance();
+            assert!((k.energy_in_radius - total / r1).abs() < 1e-4, "{k:?}");
+            assert!((0.99..1.01).contains(&k.energy_in_radius));
+        }
+    }
+
+    #[test]
+    fn direct_spread_is_a_setting_and_its_mtf_starts_at_one() {
+        let base = SceneSettings::default();
+        let on = build(&TwoLayerSkin::default(), &base, 0.1).unwrap();
+        let off = TwoLayerSkin {
+            direct_spread: false,
+            ..TwoLayerSkin::default()
+        };
+        let off = build(&off, &base, 0.1).unwrap();
+        for (a, b) in on.iter().zip(&off) {
+            let d = a.direct.as_ref().unwrap();
+            assert!(b.direct.is_none());
+            assert!(a.truth.direct_spread && !b.truth.direct_spread);
+            assert_eq!(a.truth.direct_kernel_radius_mm, Some(d.radius_mm));
+            assert_eq!(b.truth.direct_kernel_radius_mm, None);
+            // The indirect kernel does not depend on the setting.
+            assert_eq!(a.taps, b.taps);
+            // The epidermis' light stays within a few mm, far inside the indirect kernel.
+            assert!(d.radius_mm > 1.0 && d.radius_mm < a.truth.kernel_radius_mm);
+            assert!((a.direct_mtf(0.0) - 1.0).abs() < 1e-12);
+            let f = 1.0 / 1.6;
+            assert!(a.direct_mtf(f) < 1.0 && a.direct_mtf(f) > a.direct_mtf(2.5));
+            assert_eq!(b.direct_mtf(f), 1.0);
+        }
+        // Old configs (no key) get the spread; the key turns it off.
+        let t: TwoLayerSkin = toml::from_str("direct_spread = false").unwrap();
+        assert!(!t.direct_spread);
+        let t: TwoLayerSkin = toml::from_str("eta = 1.3").unwrap();
+        assert!(t.direct_spread);
     }
 
     #[test]

@@ -520,3 +520,82 @@ proptest! {
         prop_assert!(max_abs_diff(img.data(), &want) < 1e-4 * scale);
     }
 }
+
+/// Two-layer mode with and without the top layer's spread (`direct_spread`): the same global
+/// light, the same direct light where the skin is uniform, and a line whose direct light spreads
+/// out while keeping its total.
+#[test]
+fn two_layer_direct_spread_widens_the_line_and_keeps_the_totals() {
+    let mut on = noise_free(small_config());
+    on.scene.two_layer = Some(TwoLayerSkin::default());
+    let mut off = on.clone();
+    if let Some(t) = off.scene.two_layer.as_mut() {
+        t.direct_spread = false;
+    }
+    let (ron, roff) = (SimRig::new(&on).unwrap(), SimRig::new(&off).unwrap());
+    let (gon, goff) = (ron.ground_truth(), roff.ground_truth());
+    assert_eq!(gon.global.data(), goff.global.data());
+    let truth = gon.params.two_layer.as_ref().unwrap();
+    assert!(truth
+        .iter()
+        .all(|t| t.direct_spread && t.direct_kernel_radius_mm.is_some()));
+    assert!(goff.params.two_layer.as_ref().unwrap()[0]
+        .direct_kernel_radius_mm
+        .is_none());
+    // White is still direct + global.
+    let sum = gt_sum(gon);
+    let scale = sum.iter().cloned().fold(0.0f32, f32::max);
+    let w = ron.render_radiance(&white(&ron)).unwrap();
+    assert!(max_abs_diff(w.data(), &sum) < 1e-4 * scale);
+    // Plain skin at the camera centre varies on a 15–40 mm scale: s·(Kd ∗ s) = ρd there.
+    let (cw, chh, cc) = ron.camera_shape();
+    let centre = ((chh / 2) * cw + cw / 2) * cc;
+    for c in 0..3 {
+        let (a, b) = (
+            gon.direct.data()[centre + c],
+            goff.direct.data()[centre + c],
+        );
+        assert!((a / b - 1.0).abs() < 1e-3, "channel {c}: {a} vs {b}");
+    }
+    // A one-pixel vertical line at the frame's centre column.
+    let (pw, ph) = ron.projector_size();
+    let line: Vec<u8> = (0..(pw * ph) as usize)
+        .map(|i| {
+            if i % pw as usize == pw as usize / 2 {
+                255
+            } else {
+                0
+            }
+        })
+        .collect();
+    let (lon, loff) = (
+        ron.render_radiance(&line).unwrap(),
+        roff.render_radiance(&line).unwrap(),
+    );
+    let row = |im: &Image, c: usize| -> Vec<f32> {
+        (0..cw)
+            .map(|x| im.data()[((chh / 2) * cw + x) * cc + c])
+            .collect()
+    };
+    for c in 0..3 {
+        let (a, b) = (row(&lon, c), row(&loff, c));
+        let peak = (0..cw).max_by(|&i, &j| b[i].total_cmp(&b[j])).unwrap();
+        // The spike loses height to its flanks 1–2 projector px (0.4–0.8 mm) away; the row's
+        // total (the light across the line) stays within the edge effects of the 2D kernel.
+        assert!(
+            a[peak] < 0.95 * b[peak],
+            "channel {c}: peak {} vs {}",
+            a[peak],
+            b[peak]
+        );
+        assert!(
+            a[peak + 2] > b[peak + 2] && a[peak - 2] > b[peak - 2],
+            "channel {c}"
+        );
+        let (sa, sb): (f32, f32) = (a.iter().sum(), b.iter().sum());
+        assert!(
+            (sa / sb - 1.0).abs() < 0.01,
+            "channel {c}: row sum {sa} vs {sb}"
+        );
+    }
+}

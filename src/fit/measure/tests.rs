@@ -327,7 +327,11 @@ fn no_line_in_the_region_is_reported() {
 fn simulated_two_layer_profile_matches_the_model() {
     use crate::sim::{SceneChannel, SimConfig, SimRig, Subject, TwoLayerSkin};
     let mut cfg = SimConfig::default();
-    cfg.scene.two_layer = Some(TwoLayerSkin::default());
+    // The local-direct simulator (R1 as a spike at the line) this test's truth is built for.
+    cfg.scene.two_layer = Some(TwoLayerSkin {
+        direct_spread: false,
+        ..TwoLayerSkin::default()
+    });
     cfg.scene.variation_amplitude = 0.0;
     let skin = cfg.scene.skin;
     for r in [
