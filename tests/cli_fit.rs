@@ -3,9 +3,12 @@
 
 mod common;
 use common::*;
-use skinrig::fit::bench::{synthetic_profile, uniform_positions, Truth};
+use skinrig::fit::bench::{
+    box_gaussian_lsf, synthetic_measured_line, synthetic_profile, uniform_positions, Truth,
+};
 use skinrig::fit::Geometry;
-use skinrig::model::Boundary;
+use skinrig::model::convolved::LineSpread;
+use skinrig::model::{Boundary, PatternKind, SeparationResponse};
 
 #[test]
 fn fit_recovers_a_forward_model_profile_and_writes_its_files() {
@@ -106,4 +109,120 @@ fn bad_input_names_the_file_or_the_flag() {
     let o = run(&["fit", "--help"]);
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stdout).contains("--far-region"));
+}
+
+#[test]
+fn fit_with_an_lsf_and_a_checker_split_recovers_the_layers() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = Truth::skin();
+    let (lx, lv) = box_gaussian_lsf(0.1, 0.04, 0.01);
+    let mut lsf_csv = String::from("x_mm,L\n");
+    for (x, v) in lx.iter().zip(&lv) {
+        // Unnormalised, with a slightly negative noisy tail the reader must clip.
+        let v = if v.abs() < 1e-6 { -2e-5 } else { 7.0 * v };
+        lsf_csv.push_str(&format!("{x:e},{v:e}\n"));
+    }
+    let lsf_path = dir.path().join("lsf-G.csv");
+    std::fs::write(&lsf_path, &lsf_csv).unwrap();
+    let lsf = LineSpread::from_samples(&lx, &lv, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+    let resp = SeparationResponse::new(PatternKind::Checker, 2.0).unwrap();
+    let pos = uniform_positions(8.0, 48);
+    let (p, totals) = synthetic_measured_line(
+        &truth,
+        Boundary::Classical,
+        &pos,
+        Some(&lsf),
+        Some(&resp),
+        None,
+    )
+    .unwrap();
+    let csv = dir.path().join("profile.csv");
+    std::fs::write(&csv, p.to_csv()).unwrap();
+    let (d, i) = (totals.r_direct.to_string(), totals.r_indirect.to_string());
+    let args = |pattern: &'static str| {
+        vec![
+            "fit".to_string(),
+            "--profile".into(),
+            csv.to_str().unwrap().into(),
+            "--direct".into(),
+            d.clone(),
+            "--indirect".into(),
+            i.clone(),
+            "--eta".into(),
+            "1.4".into(),
+            "--lsf".into(),
+            lsf_path.to_str().unwrap().into(),
+            "--pattern".into(),
+            pattern.into(),
+            "--period-mm".into(),
+            "2".into(),
+        ]
+    };
+    let a = args("checker");
+    let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["layers_from"], "refined");
+    let inputs = &j["refined"]["inputs"];
+    assert_eq!(inputs["constraint"], "checker");
+    assert_eq!(inputs["period_mm"], 2.0);
+    assert_eq!(inputs["lsf"], true);
+    assert_eq!(inputs["exclude_mean_free_paths"], 0.0);
+    let rel = |v: &serde_json::Value, t: f64| (v.as_f64().unwrap() - t).abs() / t;
+    for (layer, key, want) in [
+        ("layer1", "sigma_a_per_mm", 0.3),
+        ("layer1", "sigma_s_prime_per_mm", 4.0),
+        ("layer2", "sigma_a_per_mm", 0.03),
+        ("layer2", "sigma_s_prime_per_mm", 1.5),
+    ] {
+        assert!(
+            rel(&j[layer][key], want) < 0.01,
+            "{layer}.{key}: {}",
+            j[layer][key]
+        );
+    }
+    // `total` keeps R1 = R_direct and records it.
+    let a = args("total");
+    let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["refined"]["inputs"]["constraint"], "total");
+
+    // --pattern without --period-mm, and an LSF with a point profile, are refused by name.
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv.to_str().unwrap(),
+        "--direct",
+        &d,
+        "--indirect",
+        &i,
+        "--eta",
+        "1.4",
+        "--pattern",
+        "checker",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--period-mm"), "{}", stderr(&o));
+    let (pp, pt) =
+        synthetic_profile(&truth, Boundary::Classical, Geometry::Point, &pos, None).unwrap();
+    let pcsv = dir.path().join("point.csv");
+    std::fs::write(&pcsv, pp.to_csv()).unwrap();
+    let (pd, pi) = (pt.r_direct.to_string(), pt.r_indirect.to_string());
+    let o = run(&[
+        "fit",
+        "--profile",
+        pcsv.to_str().unwrap(),
+        "--direct",
+        &pd,
+        "--indirect",
+        &pi,
+        "--eta",
+        "1.4",
+        "--lsf",
+        lsf_path.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("line profiles only"), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"));
 }

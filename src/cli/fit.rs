@@ -5,10 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use skinrig::fit::refine::refine;
+use skinrig::fit::refine::{refine_with, RefineInputs};
 use skinrig::fit::report::{svg, FitReport};
 use skinrig::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use skinrig::fit::{Geometry, Profile};
+use skinrig::model::{PatternKind, SeparationResponse};
 
 use super::model::{emit, BoundaryArg};
 
@@ -27,6 +28,18 @@ impl From<GeometryArg> for Geometry {
             GeometryArg::Point => Geometry::Point,
         }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PatternArg {
+    /// R1 = R_direct (no split model).
+    Total,
+    /// Binary checkerboard of period P (squares P/2).
+    Checker,
+    /// Binary stripes of period P.
+    Stripes,
+    /// Sinusoid of period P.
+    Sinusoid,
 }
 
 /// Fit a two-layer model (a slab of --thickness-mm over a semi-infinite layer) to one profile.
@@ -69,9 +82,22 @@ pub struct FitArgs {
     /// Thickness of the top layer, mm.
     #[arg(long, value_name = "D")]
     pub thickness_mm: Option<f64>,
-    /// The pattern period on the subject, mm (recorded in fit.json).
+    /// The pattern period on the subject, mm (recorded in fit.json; with --pattern the
+    /// refinement constrains the model's split at this period to --direct / --indirect).
     #[arg(long, value_name = "P")]
     pub period_mm: Option<f64>,
+    /// The pattern of the separation that gave --direct / --indirect: the refinement then fits
+    /// the model whose split at --period-mm matches them (default: total, R1 = R_direct).
+    #[arg(long, value_enum, requires = "period_mm", conflicts_with = "session")]
+    pub pattern: Option<PatternArg>,
+    /// A line spread function (`x_mm,L[,stderr]`, e.g. lsf-<C>.csv; any normalisation): the
+    /// model is convolved with it and fitted to the whole profile (line profiles only).
+    #[arg(long, value_name = "FILE", conflicts_with = "session")]
+    pub lsf: Option<PathBuf>,
+    /// Drop samples within this many top-layer mean free paths of the source from the
+    /// refinement (default: 0 with --lsf, else 1).
+    #[arg(long, value_name = "K")]
+    pub exclude_mean_free_paths: Option<f64>,
     /// Boundary model of every dipole and slab.
     #[arg(long, value_enum)]
     pub boundary: Option<BoundaryArg>,
@@ -132,14 +158,18 @@ pub fn run(a: FitArgs) -> Result<()> {
     if let Some(n) = a.fixed_point_iterations {
         settings.max_fixed_point_iterations = n;
     }
+    if let Some(k) = a.exclude_mean_free_paths {
+        settings.exclude_mean_free_paths = k;
+    }
     settings.validate().context("fit settings")?;
+    let inputs = refine_inputs(&a)?;
     let sd =
         seed(&profile, totals, &settings).with_context(|| format!("seed procedure on {name}"))?;
     let rf = if a.no_refine {
         None
     } else {
         Some(
-            refine(&profile, totals, &sd, &settings)
+            refine_with(&profile, totals, &sd, &settings, &inputs)
                 .with_context(|| format!("refinement on {name}"))?,
         )
     };
@@ -158,6 +188,36 @@ pub fn run(a: FitArgs) -> Result<()> {
             .with_context(|| format!("cannot write {}", sp.display()))?;
     }
     emit(&json)
+}
+
+/// --lsf, --pattern/--period-mm and --exclude-mean-free-paths as the refinement's inputs.
+fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
+    let lsf = match &a.lsf {
+        Some(path) => {
+            let name = path.display().to_string();
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("cannot read LSF {name}"))?;
+            let p = Profile::parse_csv(&text, &name).with_context(|| format!("--lsf {name}"))?;
+            Some(RefineInputs::lsf_from_profile(&p).with_context(|| format!("--lsf {name}"))?)
+        }
+        None => None,
+    };
+    let kind = match a.pattern {
+        None | Some(PatternArg::Total) => None,
+        Some(PatternArg::Checker) => Some(PatternKind::Checker),
+        Some(PatternArg::Stripes) => Some(PatternKind::Stripes),
+        Some(PatternArg::Sinusoid) => Some(PatternKind::Sinusoid),
+    };
+    let response = match (kind, a.period_mm) {
+        (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),
+        (Some(_), None) => bail!("--pattern needs --period-mm"),
+        (None, _) => None,
+    };
+    Ok(RefineInputs {
+        lsf,
+        response,
+        exclude_mean_free_paths: a.exclude_mean_free_paths,
+    })
 }
 
 /// `skinrig fit --session DIR`: the session's own profiles, totals and [fit] settings, with the

@@ -10,8 +10,9 @@ use super::error::FitError;
 use super::profile::{Geometry, Profile, ProfileSample};
 use super::refine::refine;
 use super::seed::{seed, two_layer_value, FarRegion, SeedSettings, Totals, TwoLayerEstimate};
+use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::mc::{self, Grid, Layer, McConfig};
-use crate::model::{Boundary, Medium, TwoLayer};
+use crate::model::{Boundary, Medium, SeparationResponse, TwoLayer};
 
 /// Known two-layer parameters (both layers of index `eta`, index-matched interface).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -179,6 +180,90 @@ pub fn synthetic_profile(
     };
     let profile = Profile::new(geometry, samples, "synthetic")?;
     let totals = Totals::new(model.direct_reflectance(), model.indirect_reflectance())?;
+    Ok((profile, totals))
+}
+
+/// Samples of a line spread function: a box of `width_mm` (the projected line) convolved with
+/// a Gaussian of `sigma_mm` (the optical blur), at `spacing_mm` over ±(width/2 + 6σ), unnormalised
+/// (peak 1) like a measured `lsf-<C>.csv`.
+pub fn box_gaussian_lsf(width_mm: f64, sigma_mm: f64, spacing_mm: f64) -> (Vec<f64>, Vec<f64>) {
+    let half = 0.5 * width_mm + 6.0 * sigma_mm;
+    let n = (2.0 * half / spacing_mm).ceil() as usize;
+    let x: Vec<f64> = (0..=n).map(|i| -half + i as f64 * spacing_mm).collect();
+    // Midpoint rule over the box (256 points): the Gaussian is resolved at any width ≥ σ/10.
+    let m = 256;
+    let g = |u: f64| (-0.5 * (u / sigma_mm).powi(2)).exp();
+    let v: Vec<f64> = x
+        .iter()
+        .map(|&xi| {
+            (0..m)
+                .map(|j| {
+                    let t = -0.5 * width_mm + (j as f64 + 0.5) * width_mm / m as f64;
+                    g(xi - t)
+                })
+                .sum::<f64>()
+                / m as f64
+        })
+        .collect();
+    let peak = v.iter().copied().fold(0.0, f64::max);
+    (x, v.iter().map(|a| a / peak).collect())
+}
+
+/// A measured line profile as the rig would see it: the forward model of `truth` convolved
+/// with `lsf` (if any) at `positions`, on a grid three times finer and 1.5 times longer than the
+/// refinement's (so the fit does not see its own quadrature), with optional noise; and the
+/// totals the separation `response` reports (its split of R̂12 at the period; without one
+/// R_direct = R1, R_indirect = Î(0)).
+pub fn synthetic_measured_line(
+    truth: &Truth,
+    boundary: Boundary,
+    positions: &[f64],
+    lsf: Option<&LineSpread>,
+    response: Option<&SeparationResponse>,
+    noise: Option<Noise>,
+) -> Result<(Profile, Totals), FitError> {
+    let model = truth.model(boundary)?;
+    let x_max = positions.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    let g = LineGrid::for_model(&model, x_max, lsf.map_or(0.0, |l| l.half_support_mm()));
+    let fine = LineGrid {
+        step_per_mm: g.step_per_mm / 3.0,
+        k_max_per_mm: g.k_max_per_mm * 1.5,
+        ..g
+    };
+    let ev = ConvolvedLine::new(positions, lsf, fine);
+    let mut clean = vec![0.0; positions.len()];
+    ev.two_layer(&model, &mut clean);
+    let peak = clean.iter().copied().fold(0.0, f64::max);
+    let mut rng = noise.map(|n| (n, Normal::new(n.seed)));
+    let samples = positions
+        .iter()
+        .zip(&clean)
+        .map(|(&x, &v)| match rng.as_mut() {
+            Some((n, r)) => {
+                let sd = ((n.relative * v).powi(2) + (n.floor_relative_to_peak * peak).powi(2))
+                    .sqrt()
+                    .max(f64::MIN_POSITIVE);
+                ProfileSample {
+                    pos_mm: x,
+                    value: v + sd * r.sample(),
+                    stderr: Some(sd),
+                }
+            }
+            None => ProfileSample {
+                pos_mm: x,
+                value: v,
+                stderr: None,
+            },
+        })
+        .collect();
+    let profile = Profile::new(Geometry::Line, samples, "synthetic")?;
+    let totals = match response {
+        Some(r) => {
+            let sp = r.split(|k| model.hankel(k));
+            Totals::new(sp.direct, sp.global)?
+        }
+        None => Totals::new(model.direct_reflectance(), model.indirect_reflectance())?,
+    };
     Ok((profile, totals))
 }
 

@@ -136,4 +136,17 @@ pub enum FitError {
     /// A diffusion model rejected its input or failed numerically.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// The refinement's split constraint (the model's direct/global split at the pattern's
+    /// period equal to the measured totals) found no albedos at a trial σ't.
+    #[error(
+        "split constraint at sigma_t1_prime_per_mm = {sigma_t1}, sigma_t2_prime_per_mm = {sigma_t2}: {why}"
+    )]
+    SplitConstraint {
+        /// The trial σ't1 (1/mm).
+        sigma_t1: f64,
+        /// The trial σ't2 (1/mm).
+        sigma_t2: f64,
+        /// What failed.
+        why: String,
+    },
 }

@@ -27,15 +27,96 @@
 
 use serde::Serialize;
 
+use std::cell::RefCell;
+
 use super::error::FitError;
 use super::lm::{minimize, FitOutcome, ParamSpec};
-use super::profile::Profile;
+use super::profile::{Geometry, Profile};
 use super::seed::{
     log_data, r2_from, top_totals, two_layer_value, LayerEstimate, SeedResult, SeedSettings,
     StageFit, Totals, TwoLayerEstimate,
 };
+use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::inverse::dipole_albedo;
-use crate::model::{Medium, TwoLayer};
+use crate::model::{Medium, SeparationResponse, TwoLayer};
+
+/// What the refinement is given beyond the profile, the totals and the settings
+/// (`docs/fit.md`, "Joint refinement"). `RefineInputs::default()` is today's refinement: no LSF,
+/// R1 = R_direct, the settings' source exclusion.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RefineInputs {
+    /// The line spread function the measured line profile is convolved with (line geometry
+    /// only); the model is convolved with it and fitted to the whole profile.
+    pub lsf: Option<LineSpread>,
+    /// The separation that produced the totals: the model's split at its period is constrained
+    /// to (R_direct, R_indirect). `None`: the `total` constraint, R1 = R_direct.
+    pub response: Option<SeparationResponse>,
+    /// Overrides [`SeedSettings::exclude_mean_free_paths`] for the refinement; `None`: 0 with an
+    /// LSF (the convolved model describes the near-peak samples), the setting without.
+    pub exclude_mean_free_paths: Option<f64>,
+}
+
+impl RefineInputs {
+    /// The line spread function from a `lsf-<C>.csv` profile (`x_mm,L[,stderr]`, any
+    /// normalisation; stderr is ignored), clipped, windowed and normalised by
+    /// [`LineSpread::from_samples`] with its default tail fraction.
+    pub fn lsf_from_profile(lsf: &Profile) -> Result<LineSpread, FitError> {
+        if lsf.geometry() != Geometry::Line {
+            return Err(FitError::BadProfile {
+                source_name: "line spread function".into(),
+                what: "a line spread function must be a line profile (`x_mm,L[,stderr]`)".into(),
+            });
+        }
+        let x: Vec<f64> = lsf.samples().iter().map(|s| s.pos_mm).collect();
+        let v: Vec<f64> = lsf.samples().iter().map(|s| s.value).collect();
+        Ok(LineSpread::from_samples(
+            &x,
+            &v,
+            LineSpread::DEFAULT_TAIL_FRACTION,
+        )?)
+    }
+
+    /// The source exclusion in mean free paths these inputs use with `settings`.
+    pub fn exclusion_mean_free_paths(&self, settings: &SeedSettings) -> f64 {
+        match (self.exclude_mean_free_paths, &self.lsf) {
+            (Some(k), _) => k,
+            (None, Some(_)) => 0.0,
+            (None, None) => settings.exclude_mean_free_paths,
+        }
+    }
+
+    /// "total" or the pattern's name.
+    pub fn constraint_name(&self) -> &'static str {
+        self.response.map_or("total", |r| r.kind().name())
+    }
+}
+
+/// The refinement's inputs as used, for `fit.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefineSummary {
+    /// "total" (R1 = R_direct) or the pattern whose split is constrained ("checker", "stripes",
+    /// "sinusoid").
+    pub constraint: &'static str,
+    /// The pattern period of the split constraint (mm).
+    pub period_mm: Option<f64>,
+    /// Whether the model was convolved with a line spread function.
+    pub lsf: bool,
+    /// LSF samples after windowing.
+    pub lsf_samples: Option<usize>,
+    /// Fraction of the LSF's area its window dropped.
+    pub lsf_discarded_fraction: Option<f64>,
+    /// The source exclusion used, in mean free paths of the top layer.
+    pub exclude_mean_free_paths: f64,
+    /// k nodes of the line evaluator at the end (0: per-sample transforms, point geometry).
+    pub k_nodes: usize,
+    /// Model evaluations (each one set of R̂12 on the grid for line profiles).
+    pub model_evaluations: usize,
+    /// At the estimate with a split constraint: the model's R1 and Î(0) (what the totals mean
+    /// once the period's split is undone).
+    pub model_r1: Option<f64>,
+    /// See [`RefineSummary::model_r1`].
+    pub model_r_indirect: Option<f64>,
+}
 
 /// One-sigma uncertainties of one layer's parameters (propagated from the σ't covariance).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -72,6 +153,8 @@ pub struct Refined {
     pub thin_top: bool,
     /// What went wrong, in words.
     pub problems: Vec<String>,
+    /// The inputs used (LSF, constraint, exclusion) and the evaluator's size.
+    pub inputs: RefineSummary,
 }
 
 /// The two-layer estimate at (σ't1, σ't2) under the totals' constraints.
@@ -81,10 +164,27 @@ pub fn layers_at(
     totals: Totals,
     settings: &SeedSettings,
 ) -> Result<TwoLayerEstimate, FitError> {
+    layers_at_impl(sigma_t1, sigma_t2, totals, settings, false)
+}
+
+/// R2 of the proxy model the split's fixed point starts from when the totals ask for R2 > 1.
+const PROXY_R2_MAX: f64 = 0.999;
+
+fn layers_at_impl(
+    sigma_t1: f64,
+    sigma_t2: f64,
+    totals: Totals,
+    settings: &SeedSettings,
+    clamp_r2: bool,
+) -> Result<TwoLayerEstimate, FitError> {
     let b = settings.boundary;
     let d = settings.thickness_mm;
     let top = top_totals(totals.r_direct, sigma_t1, d, settings.eta, b)?;
-    let r2 = r2_from(totals.r_indirect, &top);
+    let mut r2 = r2_from(totals.r_indirect, &top);
+    if clamp_r2 && !r2.valid {
+        r2.r2 = PROXY_R2_MAX;
+        r2.valid = true;
+    }
     if !r2.valid {
         return Err(FitError::BadParameter {
             name: "r2",
@@ -130,6 +230,149 @@ pub fn two_layer_model(
     )?)
 }
 
+/// Most fixed-point passes of the split constraint.
+const SPLIT_ITERATIONS: usize = 40;
+
+/// The two-layer estimate at (σ't1, σ't2) whose split by `response` is the measured totals:
+/// D(R̂12) = R_direct and R̂12(0) − D = R_indirect (`None`: [`layers_at`], R1 = R_direct).
+///
+/// A scalar root search on the model's own R1 (with I = R_direct + R_indirect − R1, so the
+/// total is always met): D(R1) = R_direct, each trial being [`layers_at`] at (R1, I). With
+/// c1 = D(R̂1)/R1 and c2 = D(Î)/I (the fractions of each part the separation calls direct) the
+/// first step solves R1·c1 + I·c2 = R_direct with the fractions frozen; secant steps follow.
+/// Stops when R1 moves by less than 1e-12 (relative). The passes use a proxy whose R2 is capped below 1 (the measured
+/// R_indirect contains top-layer light, so R1 = R_direct, I = R_indirect can ask for R2 > 1 where
+/// the split's answer is valid); the end point must be valid without the cap.
+pub fn layers_at_with(
+    sigma_t1: f64,
+    sigma_t2: f64,
+    totals: Totals,
+    settings: &SeedSettings,
+    response: Option<&SeparationResponse>,
+) -> Result<TwoLayerEstimate, FitError> {
+    split_layers(sigma_t1, sigma_t2, totals, settings, response, None).map(|(e, _)| e)
+}
+
+/// [`layers_at_with`] starting the fixed point at R1 = `r1_start` (the last trial's, in the
+/// refinement; R_direct if `None`); returns the estimate and its R1.
+fn split_layers(
+    sigma_t1: f64,
+    sigma_t2: f64,
+    totals: Totals,
+    settings: &SeedSettings,
+    response: Option<&SeparationResponse>,
+    r1_start: Option<f64>,
+) -> Result<(TwoLayerEstimate, f64), FitError> {
+    let Some(resp) = response else {
+        return layers_at(sigma_t1, sigma_t2, totals, settings).map(|e| (e, totals.r_direct));
+    };
+    let fail = |why: String| FitError::SplitConstraint {
+        sigma_t1,
+        sigma_t2,
+        why,
+    };
+    let total = totals.r_direct + totals.r_indirect;
+    // The model's direct part at R1 = r (I = total − r), with c1, c2.
+    let direct_at = |r: f64| -> Result<(f64, f64, f64), FitError> {
+        let t = Totals::new(r, total - r)?;
+        let e = layers_at_impl(sigma_t1, sigma_t2, t, settings, true)?;
+        let model = two_layer_model(&e, settings)?;
+        let (d1, _) = resp.direct(|k| model.top().hankel_reflectance(k));
+        let (di, _) = resp.direct(|k| model.indirect_hankel(k));
+        let c1 = d1 / model.direct_reflectance();
+        let c2 = di / model.indirect_reflectance();
+        if !(c1 > c2 && c1.is_finite() && c2.is_finite()) {
+            return Err(fail(format!(
+                "the top layer's direct fraction {c1} does not exceed the indirect light's {c2}"
+            )));
+        }
+        Ok((d1 + di, c1, c2))
+    };
+    let inside = |r: f64| r > 0.0 && r < total;
+    let mut ra = r1_start.filter(|&r| inside(r)).unwrap_or(totals.r_direct);
+    let (mut da, c1, c2) = direct_at(ra)?;
+    // First step: the fixed point of R1·c1 + I·c2 = R_direct with the fractions frozen; then
+    // secant steps on D(R1) = R_direct (the plain fixed point converges slowly where c1 is
+    // small and depends on the albedo, e.g. partial-current slabs at short periods).
+    let mut rb = (totals.r_direct - c2 * total) / (c1 - c2);
+    for _ in 0..SPLIT_ITERATIONS {
+        if !inside(rb) {
+            return Err(fail(format!(
+                "R1 = {rb} (outside (0, {total})) would be needed for a direct part of {}",
+                totals.r_direct
+            )));
+        }
+        if (rb - ra).abs() <= 1e-12 * rb {
+            let e = layers_at(sigma_t1, sigma_t2, Totals::new(rb, total - rb)?, settings)?;
+            return Ok((e, rb));
+        }
+        let (db, c1, c2) = direct_at(rb)?;
+        let next = if db != da {
+            rb - (db - totals.r_direct) * (rb - ra) / (db - da)
+        } else {
+            (totals.r_direct - c2 * total) / (c1 - c2)
+        };
+        let next = if inside(next) {
+            next
+        } else {
+            (totals.r_direct - c2 * total) / (c1 - c2)
+        };
+        (ra, da) = (rb, db);
+        rb = next;
+    }
+    Err(fail(format!(
+        "no fixed point in {SPLIT_ITERATIONS} passes (last R1 = {rb})"
+    )))
+}
+
+/// Values of a model at the profile's positions: the shared k grid for line profiles (with
+/// or without an LSF, rebuilt only when a trial model needs a finer or longer grid or the
+/// positions change), per-sample transforms for point profiles.
+struct Evaluator<'a> {
+    geometry: Geometry,
+    lsf: Option<&'a LineSpread>,
+    line: RefCell<Option<ConvolvedLine>>,
+    evaluations: std::cell::Cell<usize>,
+}
+
+impl Evaluator<'_> {
+    fn values(&self, model: &TwoLayer, pos: &[f64], out: &mut [f64]) {
+        self.evaluations.set(self.evaluations.get() + 1);
+        if self.geometry == Geometry::Point {
+            for (o, &x) in out.iter_mut().zip(pos) {
+                *o = two_layer_value(model, Geometry::Point, x);
+            }
+            return;
+        }
+        let x_max = pos.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+        let half = self.lsf.map_or(0.0, |l| l.half_support_mm());
+        let need = LineGrid::for_model(model, x_max, half);
+        let mut cache = self.line.borrow_mut();
+        // Rebuilt (with a margin) when the model needs a finer or longer grid, when the grid is
+        // over twice the size the model needs (a far trial point grew it), or for new positions.
+        let rebuild = match cache.as_ref() {
+            Some(c)
+                if c.positions_mm() == pos
+                    && c.grid().covers(&need)
+                    && c.grid().nodes() <= 2 * need.nodes() =>
+            {
+                None
+            }
+            _ => Some(need.grown_to(&need)),
+        };
+        if let Some(g) = rebuild {
+            *cache = Some(ConvolvedLine::new(pos, self.lsf, g));
+        }
+        if let Some(c) = cache.as_ref() {
+            c.two_layer(model, out);
+        }
+    }
+
+    fn k_nodes(&self) -> usize {
+        self.line.borrow().as_ref().map_or(0, |c| c.k_nodes().len())
+    }
+}
+
 /// Refines from the seed: its estimate when valid, else its best partial values (the slab's
 /// σ't1 or the box's geometric mean; the far dipole's σ't).
 pub fn refine(
@@ -137,6 +380,17 @@ pub fn refine(
     totals: Totals,
     seed: &SeedResult,
     settings: &SeedSettings,
+) -> Result<Refined, FitError> {
+    refine_with(profile, totals, seed, settings, &RefineInputs::default())
+}
+
+/// [`refine`] with an LSF, a separation response and an exclusion override.
+pub fn refine_with(
+    profile: &Profile,
+    totals: Totals,
+    seed: &SeedResult,
+    settings: &SeedSettings,
+    inputs: &RefineInputs,
 ) -> Result<Refined, FitError> {
     let (lo, hi) = settings.sigma_t_prime_range_per_mm;
     let start = match &seed.estimate {
@@ -148,7 +402,7 @@ pub fn refine(
             seed.far_dipole.sigma_t_prime_per_mm,
         ),
     };
-    refine_from(profile, totals, start, settings)
+    refine_from_with(profile, totals, start, settings, inputs)
 }
 
 /// Refines from a given start (σ't1, σ't2), 1/mm.
@@ -158,33 +412,74 @@ pub fn refine_from(
     start: (f64, f64),
     settings: &SeedSettings,
 ) -> Result<Refined, FitError> {
+    refine_from_with(profile, totals, start, settings, &RefineInputs::default())
+}
+
+/// [`refine_from`] with an LSF, a separation response and an exclusion override.
+pub fn refine_from_with(
+    profile: &Profile,
+    totals: Totals,
+    start: (f64, f64),
+    settings: &SeedSettings,
+    inputs: &RefineInputs,
+) -> Result<Refined, FitError> {
     settings.validate()?;
     let g = profile.geometry();
+    if inputs.lsf.is_some() && g != Geometry::Line {
+        return Err(FitError::BadProfile {
+            source_name: "refinement input".into(),
+            what: "a line spread function applies to line profiles only; this is a point profile"
+                .into(),
+        });
+    }
+    let k = inputs.exclusion_mean_free_paths(settings);
+    if !(k >= 0.0 && k.is_finite()) {
+        return Err(FitError::BadParameter {
+            name: "exclude_mean_free_paths",
+            value: k,
+            why: "must be finite and >= 0",
+        });
+    }
+    let response = inputs.response.as_ref();
+    // The split's fixed point starts where the last trial's ended (trials move little).
+    let last_r1 = std::cell::Cell::new(None);
+    let layers = |a: f64, b: f64| {
+        split_layers(a, b, totals, settings, response, last_r1.get()).map(|(e, r1)| {
+            last_r1.set(Some(r1));
+            e
+        })
+    };
+    let ev = Evaluator {
+        geometry: g,
+        lsf: inputs.lsf.as_ref(),
+        line: RefCell::new(None),
+        evaluations: std::cell::Cell::new(0),
+    };
     let s = profile.samples();
     let (lo, hi) = settings.sigma_t_prime_range_per_mm;
     let mut lm = settings.lm;
     lm.absolute_weights = profile.has_stderr();
     let all: Vec<usize> = (0..s.len()).collect();
     let observed = |i: usize| s[i].value;
-    let k = settings.exclude_mean_free_paths;
     let solve = |pos: &[f64], ln_y: &[f64], sigma: &[f64], p0: (f64, f64)| -> FitOutcome {
         let spec = [
             ParamSpec::log("sigma_t1_prime_per_mm", p0.0, lo, hi),
             ParamSpec::log("sigma_t2_prime_per_mm", p0.1, lo, hi),
         ];
+        let mut v = vec![0.0; pos.len()];
         minimize(&spec, pos.len(), &lm, |p, r| {
-            let Ok(e) = layers_at(p[0], p[1], totals, settings) else {
+            let Ok(e) = layers(p[0], p[1]) else {
                 return false;
             };
             let Ok(model) = two_layer_model(&e, settings) else {
                 return false;
             };
+            ev.values(&model, pos, &mut v);
             for (i, ri) in r.iter_mut().enumerate() {
-                let v = two_layer_value(&model, g, pos[i]);
-                if !(v > 0.0 && v.is_finite()) {
+                if !(v[i] > 0.0 && v[i].is_finite()) {
                     return false;
                 }
-                *ri = (v.ln() - ln_y[i]) / sigma[i];
+                *ri = (v[i].ln() - ln_y[i]) / sigma[i];
             }
             true
         })
@@ -204,28 +499,35 @@ pub fn refine_from(
     // R2 > 1: the seed flags the latter) is replaced by the best point of a log grid, first
     // over σ't1 alone, then over both.
     let cost = |p: (f64, f64)| -> f64 {
-        let Ok(e) = layers_at(p.0, p.1, totals, settings) else {
+        let Ok(e) = layers(p.0, p.1) else {
             return f64::INFINITY;
         };
         let Ok(model) = two_layer_model(&e, settings) else {
             return f64::INFINITY;
         };
+        let mut v = vec![0.0; data.pos.len()];
+        ev.values(&model, &data.pos, &mut v);
         let mut c = 0.0;
-        for i in 0..data.pos.len() {
-            let v = two_layer_value(&model, g, data.pos[i]);
-            if !(v > 0.0 && v.is_finite()) {
+        for ((&vi, &ly), &sg) in v.iter().zip(&data.ln_y).zip(&data.sigma) {
+            if !(vi > 0.0 && vi.is_finite()) {
                 return f64::INFINITY;
             }
-            c += ((v.ln() - data.ln_y[i]) / data.sigma[i]).powi(2);
+            c += ((vi.ln() - ly) / sg).powi(2);
         }
         0.5 * c
     };
     // σ't1 values where both totals can be met (R_direct attainable, R2 ≤ 1): this depends on
-    // σ't1 alone, and the window can be narrow (weakly absorbing bottom layers).
+    // σ't1 alone under the total constraint, and the window can be narrow (weakly absorbing
+    // bottom layers). Under a split constraint it depends on σ't2 too: scanned at the start's.
+    let scan_t2 = if response.is_some() {
+        start.1.clamp(lo, hi)
+    } else {
+        1.0
+    };
     let n_scan = 97;
     let valid_t1: Vec<f64> = (0..n_scan)
         .map(|j| lo * (hi / lo).powf(j as f64 / (n_scan - 1) as f64))
-        .filter(|&a| layers_at(a, 1.0, totals, settings).is_ok())
+        .filter(|&a| layers(a, scan_t2).is_ok())
         .collect();
     let n = settings.grid_points.clamp(2, 9);
     let pick = |v: &[f64]| -> Vec<f64> {
@@ -332,7 +634,7 @@ pub fn refine_from(
             out.params
         ));
     }
-    let estimate = match layers_at(st1, st2, totals, settings) {
+    let estimate = match layers(st1, st2) {
         Ok(e) => Some(e),
         Err(e) => {
             problems.push(format!(
@@ -342,7 +644,7 @@ pub fn refine_from(
         }
     };
     let uncertainties = match (&estimate, &out.covariance) {
-        (Some(_), Some(c)) => propagate(st1, st2, c, totals, settings),
+        (Some(_), Some(c)) => propagate(st1, st2, c, &layers),
         _ => None,
     };
     let thin_top = settings.thickness_mm * st1 < 1.0;
@@ -373,7 +675,26 @@ pub fn refine_from(
             "refinement: the model cannot be evaluated at the start {start:?}; started from the grid point {p0:?}"
         ));
     }
+    let split_totals = match (&estimate, response) {
+        (Some(e), Some(_)) => two_layer_model(e, settings)
+            .ok()
+            .map(|m| (m.direct_reflectance(), m.indirect_reflectance())),
+        _ => None,
+    };
+    let summary = RefineSummary {
+        constraint: inputs.constraint_name(),
+        period_mm: response.map(|r| r.period_mm()),
+        lsf: inputs.lsf.is_some(),
+        lsf_samples: inputs.lsf.as_ref().map(|l| l.samples().0.len()),
+        lsf_discarded_fraction: inputs.lsf.as_ref().map(|l| l.discarded_fraction()),
+        exclude_mean_free_paths: k,
+        k_nodes: ev.k_nodes(),
+        model_evaluations: ev.evaluations.get(),
+        model_r1: split_totals.map(|t| t.0),
+        model_r_indirect: split_totals.map(|t| t.1),
+    };
     Ok(Refined {
+        inputs: summary,
         start_sigma_t_prime_per_mm: p0,
         start_searched,
         valid: estimate.is_some()
@@ -396,16 +717,15 @@ pub fn refine_from(
 }
 
 /// Propagates the covariance of (σ't1, σ't2) to every layer parameter by central differences
-/// of [`layers_at`] (relative step 1e-5).
+/// of the constraint's `layers` (relative step 1e-5).
 fn propagate(
     st1: f64,
     st2: f64,
     cov: &[Vec<f64>],
-    totals: Totals,
-    settings: &SeedSettings,
+    layers: &dyn Fn(f64, f64) -> Result<TwoLayerEstimate, FitError>,
 ) -> Option<(LayerUncertainty, LayerUncertainty)> {
     let f = |a: f64, b: f64| -> Option<[f64; 9]> {
-        let e = layers_at(a, b, totals, settings).ok()?;
+        let e = layers(a, b).ok()?;
         Some([
             e.top.sigma_a_per_mm,
             e.top.sigma_s_prime_per_mm,
@@ -463,10 +783,14 @@ fn propagate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::bench::{synthetic_profile, uniform_positions, Noise, Truth};
+    use crate::fit::bench::{
+        box_gaussian_lsf, synthetic_measured_line, synthetic_profile, uniform_positions, Noise,
+        Truth,
+    };
     use crate::fit::profile::Geometry;
     use crate::fit::seed::{seed, FarRegion};
     use crate::model::Boundary;
+    use crate::model::PatternKind;
     use proptest::prelude::*;
 
     fn rel(a: f64, b: f64) -> f64 {
@@ -566,6 +890,138 @@ mod tests {
                 assert!(rf.fit.outcome.params.iter().all(|v| v.is_finite()));
             }
         }
+    }
+
+    fn measured_lsf() -> LineSpread {
+        // A 0.1 mm line blurred by σ = 0.04 mm, sampled every 0.01 mm, peak 1 (unnormalised).
+        let (x, v) = box_gaussian_lsf(0.1, 0.04, 0.01);
+        LineSpread::from_samples(&x, &v, LineSpread::DEFAULT_TAIL_FRACTION).unwrap()
+    }
+
+    /// Profiles convolved with a known LSF and totals split at a known period (or not): the
+    /// refinement with the matching inputs recovers every layer parameter within 1 %
+    /// noise-free, fitting every sample (no exclusion), and the one that ignores them does not.
+    #[test]
+    fn refined_fit_recovers_parameters_through_the_lsf_and_the_split() {
+        let lsf = measured_lsf();
+        let checker = SeparationResponse::new(PatternKind::Checker, 2.0).unwrap();
+        let stripes = SeparationResponse::new(PatternKind::Stripes, 1.0).unwrap();
+        let all = cases();
+        let pos: Vec<f64> = uniform_positions(8.0, 64);
+        for (ci, (truth, b)) in [all[0], all[3]].into_iter().enumerate() {
+            for (with_lsf, resp) in [(true, None), (true, Some(checker)), (false, Some(stripes))] {
+                let settings = SeedSettings {
+                    eta: truth.eta,
+                    boundary: b,
+                    ..SeedSettings::default()
+                };
+                let l = with_lsf.then(|| lsf.clone());
+                let (p, totals) =
+                    synthetic_measured_line(&truth, b, &pos, l.as_ref(), resp.as_ref(), None)
+                        .unwrap();
+                let inputs = RefineInputs {
+                    lsf: l,
+                    response: resp,
+                    exclude_mean_free_paths: None,
+                };
+                let sd = seed(&p, totals, &settings).unwrap();
+                let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
+                let tag = format!(
+                    "case {ci} {b:?} lsf {with_lsf} {:?}",
+                    resp.map(|r| r.kind())
+                );
+                let Some(e) = rf.estimate else {
+                    panic!("{tag}: no estimate: {:?}", rf.problems);
+                };
+                let err = errors(&e, &truth);
+                println!(
+                    "{tag}: {err:?}, {} evaluations, {} k nodes, {:?}",
+                    rf.inputs.model_evaluations, rf.inputs.k_nodes, rf.fit.outcome.stop
+                );
+                assert!(rf.valid, "{tag}: {:?}", rf.problems);
+                if with_lsf {
+                    assert_eq!(rf.fit.samples_excluded_near_source, 0, "{tag}");
+                    assert_eq!(rf.fit.samples_used, pos.len(), "{tag}");
+                }
+                for v in err {
+                    assert!(v.abs() < 0.01, "{tag}: {err:?}");
+                }
+                if let Some(r) = resp {
+                    // The model's own R1 is not the measured R_direct: the period's split moved
+                    // light between them.
+                    let r1 = rf.inputs.model_r1.unwrap();
+                    assert!((r1 - totals.r_direct).abs() > 1e-3 * r1, "{tag}: {r1}");
+                    assert_eq!(rf.inputs.constraint, r.kind().name());
+                    // Ignoring the split (R1 = R_direct) misses by more than 1 % somewhere.
+                    let plain = RefineInputs {
+                        response: None,
+                        ..inputs.clone()
+                    };
+                    let rf0 = refine_with(&p, totals, &sd, &settings, &plain).unwrap();
+                    if let Some(e0) = rf0.estimate {
+                        let worst = errors(&e0, &truth)
+                            .iter()
+                            .fold(0.0f64, |a, v| a.max(v.abs()));
+                        assert!(
+                            worst > 0.01,
+                            "{tag}: the total constraint also lands ({worst})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// With 1 % noise (given as stderr), an LSF and a checker split, the refinement converges
+    /// and lands near the truth.
+    #[test]
+    fn noisy_convolved_split_profile_lands() {
+        let lsf = measured_lsf();
+        let resp = SeparationResponse::new(PatternKind::Checker, 2.0).unwrap();
+        let (truth, b) = cases()[0];
+        let settings = SeedSettings {
+            eta: truth.eta,
+            boundary: b,
+            ..SeedSettings::default()
+        };
+        let pos = uniform_positions(8.0, 64);
+        for seed_n in [1u64, 2, 3] {
+            let nz = Noise {
+                relative: 0.01,
+                floor_relative_to_peak: 1e-4,
+                seed: seed_n,
+            };
+            let (p, totals) =
+                synthetic_measured_line(&truth, b, &pos, Some(&lsf), Some(&resp), Some(nz))
+                    .unwrap();
+            let inputs = RefineInputs {
+                lsf: Some(lsf.clone()),
+                response: Some(resp),
+                exclude_mean_free_paths: None,
+            };
+            let sd = seed(&p, totals, &settings).unwrap();
+            let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
+            assert!(rf.valid, "seed {seed_n}: {:?}", rf.problems);
+            let err = errors(&rf.estimate.unwrap(), &truth);
+            println!("noise seed {seed_n}: {err:?}");
+            for v in err {
+                assert!(v.abs() < 0.15, "seed {seed_n}: {err:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn lsf_on_a_point_profile_is_refused() {
+        let (truth, b) = cases()[0];
+        let pos = uniform_positions(8.0, 32);
+        let (p, totals) = synthetic_profile(&truth, b, Geometry::Point, &pos, None).unwrap();
+        let inputs = RefineInputs {
+            lsf: Some(measured_lsf()),
+            ..RefineInputs::default()
+        };
+        let settings = SeedSettings::default();
+        let e = refine_from_with(&p, totals, (4.0, 1.5), &settings, &inputs).unwrap_err();
+        assert!(e.to_string().contains("line profiles only"), "{e}");
     }
 
     proptest! {

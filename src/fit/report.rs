@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use super::lm::StopReason;
 use super::profile::{Geometry, Profile};
-use super::refine::{two_layer_model, LayerUncertainty, Refined};
+use super::refine::{two_layer_model, LayerUncertainty, RefineSummary, Refined};
 use super::seed::{
     slab_value, two_layer_value, FarRegion, LayerEstimate, SeedResult, SeedSettings, StageFit,
 };
@@ -168,6 +168,9 @@ pub struct RefinedReport {
     pub layer2: Option<LayerReport>,
     /// Diagnostics.
     pub stage: StageReport,
+    /// The refinement's inputs as used: the totals' constraint ("total" or the pattern and its
+    /// period), the LSF, the source exclusion, the evaluator's size.
+    pub inputs: RefineSummary,
 }
 
 /// `fit.json`.
@@ -185,7 +188,8 @@ pub struct FitReport {
     pub r_direct: f64,
     /// The measured R_indirect.
     pub r_indirect: f64,
-    /// The pattern period on the subject (mm), as given; recorded, not used by the fit.
+    /// The pattern period on the subject (mm), as given; used by the refinement only with a
+    /// pattern (see `refined.inputs`).
     pub period_mm: Option<f64>,
     /// The far region of the seed.
     pub far_region: FarRegion,
@@ -272,6 +276,7 @@ impl FitReport {
                     .estimate
                     .map(|e| LayerReport::new(&e.bottom, u.map(|u| &u.1), false)),
                 stage: StageReport::new("refined", &r.fit),
+                inputs: r.inputs.clone(),
             }
         });
         let (layers_from, layer1, layer2) = match &refined_report {

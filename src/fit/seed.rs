@@ -170,8 +170,9 @@ pub struct SeedSettings {
     /// Samples closer to the source than this many transport mean free paths of the layer a
     /// stage fits are dropped from that stage (1 by default).
     pub exclude_mean_free_paths: f64,
-    /// The projected pattern's period on the subject, mm, if known. Recorded in the report;
-    /// not used by the fit (see `docs/fit.md`).
+    /// The projected pattern's period on the subject, mm, if known. Recorded in the report; the
+    /// refinement uses it only with a pattern ([`crate::fit::refine::RefineInputs::response`],
+    /// `docs/fit.md`).
     pub period_mm: Option<f64>,
     /// Extra passes of steps 2–5 after the first (0: the plain seed).
     pub max_fixed_point_iterations: usize,

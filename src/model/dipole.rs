@@ -134,7 +134,8 @@ impl Dipole {
 
     /// Hankel transform R̂(k) = 2π∫R(r)J0(kr)r dr at `k_per_mm` >= 0; R̂(0) is the total.
     pub fn hankel(&self, k_per_mm: f64) -> f64 {
-        let s = self.sigma_tr.hypot(k_per_mm);
+        // Not `hypot` (slow; no overflow risk at these magnitudes), as in the slab.
+        let s = (self.sigma_tr * self.sigma_tr + k_per_mm * k_per_mm).sqrt();
         let e_r = (-self.z_r * s).exp();
         let two_zb_s = 2.0 * self.z_b * s;
         let mut out = 0.0;

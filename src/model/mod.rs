@@ -14,6 +14,10 @@
 //!   model the fitter matches ([`layer::TwoLayer`]).
 //! - [`layered`]: the exact two-layer diffusion solution in Hankel space (Kienle et al. 1998),
 //!   [`layered::TwoLayerDiffusion`]: for identical layers it is the dipole.
+//! - [`separation`]: the direct/global split an ideal max/min separation assigns to a kernel,
+//!   per pattern (checker, stripes, sinusoid) and period.
+//! - [`convolved`]: the line profile convolved with a measured line spread function, for many
+//!   samples at the cost of one set of kernel evaluations.
 //! - [`hankel`]: the inverse Hankel (2D) and cosine (line) transforms used by the layering.
 //! - [`inverse`]: albedo from total reflectance (dipole and slab), T from R for a slab, and the
 //!   tabulated inverse with a measured error bound for per-pixel use.
@@ -26,6 +30,7 @@
 //! Method notes, formulas, conventions and measured errors: `docs/models.md`.
 
 pub mod bench;
+pub mod convolved;
 pub mod dipole;
 pub mod error;
 pub mod fresnel;
@@ -35,6 +40,7 @@ pub mod layer;
 pub mod layered;
 pub mod mc;
 pub mod multipole;
+pub mod separation;
 pub mod special;
 pub mod stress;
 
@@ -49,6 +55,7 @@ pub use fresnel::BoundaryTerms;
 pub use layer::TwoLayer;
 pub use layered::TwoLayerDiffusion;
 pub use multipole::Slab;
+pub use separation::{PatternKind, SeparationResponse};
 
 use error::{check_at_least, InputError as IE};
 

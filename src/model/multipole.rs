@@ -473,7 +473,9 @@ impl Slab {
         if self.thickness.is_infinite() && face == Face::Bottom {
             return 0.0;
         }
-        let s = self.sigma_tr.hypot(k);
+        // √(σtr² + k²) without `hypot`: its overflow guard costs as much as the rest of the
+        // evaluation, and σtr, k here are far from overflow (the fit evaluates this per k node).
+        let s = (self.sigma_tr * self.sigma_tr + k * k).sqrt();
         self.hankel_leading(face, s) * self.hankel_factor(face, s)
     }
 

@@ -1,0 +1,503 @@
+//! The line profile of a radial kernel convolved with a line spread function, at many sample
+//! positions for the cost of one set of kernel evaluations (`docs/models.md`, "The convolved
+//! line profile").
+//!
+//! (h ∗ L)(x) = (1/2π)∫_ℝ K̂(k)Ĥ(k)e^{ikx}dk = (1/π)∫₀^∞ K̂(k)·Re[Ĥ(k)e^{ikx}]dk, with K̂ the
+//! kernel's Hankel transform (even in k) and Ĥ(k) = ∫h(x)e^{−ikx}dx (Ĥ(−k) = conj Ĥ(k)); without
+//! an LSF Ĥ ≡ 1 and this is the plain line profile.
+//!
+//! Quadrature: the trapezoidal rule on the uniform grid k_j = jΔk, j = 0…N (weight Δk/2π at
+//! k = 0, Δk/π elsewhere). By Poisson's summation formula it returns exactly
+//! Σ_n (h∗L)(x + n·X), X = 2π/Δk, truncated at k_N: the error is the *aliased* profile
+//! Σ_{n≠0}(h∗L)(x + nX) plus the truncation (1/π)∫_{k_N}^∞|K̂||Ĥ|dk. [`LineGrid::for_model`]
+//! chooses X = 2(x_max + w) + 18/μ (x_max the largest |x| asked for, w the LSF's half-support,
+//! μ = min(σtr1, σtr2) the slowest exponential decay of the two-layer profile), so the first
+//! alias is below e^{−18} ≈ 1.5e-8 of the profile at x_max, and k_N = 34/z_s (z_s the top slab's
+//! source depth, the shortest decay length of K̂ ~ e^{−z_s k}), where K̂ has fallen below
+//! e^{−34} ≈ 2e-15 of K̂(0). Rounding adds about 1e-15 of the peak (the sum is oscillatory).
+//! The grid is capped at [`MAX_NODES`] nodes (then Δk grows and the alias bound loosens; the
+//! grid reports its own bound, [`LineGrid::alias_bound`]).
+//!
+//! The evaluator stores the weights w_j·Re[Ĥ(k_j)e^{ik_jx_i}] for every sample x_i, so one
+//! evaluation is N kernel evaluations and an N × (samples) product, independent of the LSF.
+//!
+//! The LSF: [`LineSpread`] is the piecewise-linear interpolant of its samples, negative values
+//! clipped to 0, windowed (the support runs from the peak out to the first sample on each side
+//! at or below `tail_fraction` × peak, which is set to 0, and nothing beyond), area-normalised and
+//! shifted so that its centroid is at 0. Its transform is exact for that interpolant (per segment,
+//! with the sinc and spherical-Bessel j1 forms), so Ĥ decays like 1/k² and the integrand like
+//! K̂(k)/k².
+
+use super::error::{InputError, ModelError};
+use super::TwoLayer;
+use std::f64::consts::PI;
+
+/// Largest grid the evaluator builds.
+pub const MAX_NODES: usize = 1 << 15;
+
+/// An area-normalised line spread function (see the module notes).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineSpread {
+    x_mm: Vec<f64>,
+    h_per_mm: Vec<f64>,
+    /// Fraction of the clipped samples' area outside the window.
+    discarded_fraction: f64,
+}
+
+fn sinc(u: f64) -> f64 {
+    if u.abs() < 1e-4 {
+        1.0 - u * u / 6.0
+    } else {
+        u.sin() / u
+    }
+}
+
+/// Spherical Bessel j1(u) = (sin u − u cos u)/u².
+fn sph_j1(u: f64) -> f64 {
+    if u.abs() < 2e-2 {
+        let u2 = u * u;
+        u * (1.0 / 3.0 - u2 / 30.0 + u2 * u2 / 840.0)
+    } else {
+        (u.sin() - u * u.cos()) / (u * u)
+    }
+}
+
+/// ∫ over the interpolant and ∫x over it: (area, first moment).
+fn moments(x: &[f64], h: &[f64]) -> (f64, f64) {
+    let mut area = 0.0;
+    let mut first = 0.0;
+    for i in 1..x.len() {
+        let d = x[i] - x[i - 1];
+        let (a, b) = (h[i - 1], h[i]);
+        let xm = 0.5 * (x[i] + x[i - 1]);
+        area += 0.5 * (a + b) * d;
+        first += d * (0.5 * (a + b) * xm + (b - a) * d / 12.0);
+    }
+    (area, first)
+}
+
+impl LineSpread {
+    /// Default `tail_fraction` of [`LineSpread::from_samples`].
+    pub const DEFAULT_TAIL_FRACTION: f64 = 1e-3;
+
+    /// From samples (`x_mm` strictly increasing, at least 3, all finite): clipped, windowed at
+    /// `tail_fraction` (in [0, 1)) of the peak, normalised, centred (module notes).
+    pub fn from_samples(
+        x_mm: &[f64],
+        values: &[f64],
+        tail_fraction: f64,
+    ) -> Result<Self, ModelError> {
+        if x_mm.len() != values.len() {
+            return Err(InputError::OutOfRange {
+                name: "lsf.values.len",
+                value: values.len() as f64,
+                bound_kind: "equal to the positions' count",
+                bound: x_mm.len() as f64,
+            }
+            .into());
+        }
+        if x_mm.len() < 3 {
+            return Err(InputError::OutOfRange {
+                name: "lsf.samples",
+                value: x_mm.len() as f64,
+                bound_kind: "at least",
+                bound: 3.0,
+            }
+            .into());
+        }
+        if !(0.0..1.0).contains(&tail_fraction) {
+            return Err(InputError::OutOfRange {
+                name: "lsf.tail_fraction",
+                value: tail_fraction,
+                bound_kind: "in [0, 1), less than",
+                bound: 1.0,
+            }
+            .into());
+        }
+        for (i, (&x, &v)) in x_mm.iter().zip(values).enumerate() {
+            if !x.is_finite() {
+                return Err(InputError::NotFinite {
+                    name: "lsf.x_mm",
+                    value: x,
+                }
+                .into());
+            }
+            if !v.is_finite() {
+                return Err(InputError::NotFinite {
+                    name: "lsf.value",
+                    value: v,
+                }
+                .into());
+            }
+            if i > 0 && x <= x_mm[i - 1] {
+                return Err(InputError::OutOfRange {
+                    name: "lsf.x_mm",
+                    value: x,
+                    bound_kind: "greater than the previous position",
+                    bound: x_mm[i - 1],
+                }
+                .into());
+            }
+        }
+        let clipped: Vec<f64> = values.iter().map(|v| v.max(0.0)).collect();
+        let (peak_i, peak) = clipped
+            .iter()
+            .copied()
+            .enumerate()
+            .fold((0, 0.0f64), |b, (i, v)| if v > b.1 { (i, v) } else { b });
+        if peak <= 0.0 {
+            return Err(InputError::OutOfRange {
+                name: "lsf.peak",
+                value: peak,
+                bound_kind: "greater than",
+                bound: 0.0,
+            }
+            .into());
+        }
+        let cut = tail_fraction * peak;
+        let lo = (0..peak_i).rev().find(|&i| clipped[i] <= cut).unwrap_or(0);
+        let hi = (peak_i + 1..clipped.len())
+            .find(|&i| clipped[i] <= cut)
+            .unwrap_or(clipped.len() - 1);
+        let (total, _) = moments(x_mm, &clipped);
+        let x: Vec<f64> = x_mm[lo..=hi].to_vec();
+        let mut h: Vec<f64> = clipped[lo..=hi].to_vec();
+        // The window's edges go to zero so the interpolant is continuous.
+        h[0] = 0.0;
+        let last = h.len() - 1;
+        h[last] = 0.0;
+        let (area, first) = moments(&x, &h);
+        if area.is_nan() || area <= 0.0 {
+            return Err(InputError::OutOfRange {
+                name: "lsf.area",
+                value: area,
+                bound_kind: "greater than",
+                bound: 0.0,
+            }
+            .into());
+        }
+        let centroid = first / area;
+        Ok(Self {
+            x_mm: x.iter().map(|v| v - centroid).collect(),
+            h_per_mm: h.iter().map(|v| v / area).collect(),
+            discarded_fraction: ((total - area) / total).max(0.0),
+        })
+    }
+
+    /// The windowed, normalised, centred samples (x_mm, h per mm).
+    pub fn samples(&self) -> (&[f64], &[f64]) {
+        (&self.x_mm, &self.h_per_mm)
+    }
+
+    /// Fraction of the clipped LSF's area the window dropped (noise tail and the edge samples).
+    pub fn discarded_fraction(&self) -> f64 {
+        self.discarded_fraction
+    }
+
+    /// The largest |x| of the support after centring (mm).
+    pub fn half_support_mm(&self) -> f64 {
+        let a = self.x_mm.first().copied().unwrap_or(0.0).abs();
+        let b = self.x_mm.last().copied().unwrap_or(0.0).abs();
+        a.max(b)
+    }
+
+    /// Ĥ(k) = ∫h(x)e^{−ikx}dx of the interpolant: (real, imaginary); Ĥ(0) = 1.
+    pub fn transform(&self, k_per_mm: f64) -> (f64, f64) {
+        let (x, h) = (&self.x_mm, &self.h_per_mm);
+        let mut re = 0.0;
+        let mut im = 0.0;
+        for i in 1..x.len() {
+            let d = x[i] - x[i - 1];
+            let (a, b) = (h[i - 1], h[i]);
+            if a == 0.0 && b == 0.0 {
+                continue;
+            }
+            let u = 0.5 * k_per_mm * d;
+            let big_a = (a + b) * sinc(u);
+            let big_b = (b - a) * sph_j1(u);
+            let (s, c) = (k_per_mm * 0.5 * (x[i] + x[i - 1])).sin_cos();
+            re += 0.5 * d * (big_a * c - big_b * s);
+            im -= 0.5 * d * (big_a * s + big_b * c);
+        }
+        (re, im)
+    }
+}
+
+/// A uniform k grid: step Δk and last node k_N (1/mm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LineGrid {
+    /// Δk (1/mm).
+    pub step_per_mm: f64,
+    /// k_N (1/mm).
+    pub k_max_per_mm: f64,
+    /// The slowest decay rate μ the grid was chosen for (1/mm).
+    pub decay_per_mm: f64,
+    /// x_max + LSF half-support it was chosen for (mm).
+    pub reach_mm: f64,
+}
+
+impl LineGrid {
+    /// The grid the module notes prescribe for `model` at |x| ≤ `x_max_mm`, with an LSF of
+    /// half-support `lsf_half_support_mm` (0 without one).
+    pub fn for_model(model: &TwoLayer, x_max_mm: f64, lsf_half_support_mm: f64) -> Self {
+        let mu = model
+            .top()
+            .sigma_tr_per_mm()
+            .min(model.bottom().sigma_tr_per_mm())
+            .max(1e-4);
+        let z = model.top().source_depth_mm().max(1e-6);
+        Self::new(34.0 / z, mu, x_max_mm.abs() + lsf_half_support_mm.abs())
+    }
+
+    /// A grid reaching `k_max_per_mm` whose first alias is e^{−18} below a profile decaying at
+    /// `decay_per_mm` at `reach_mm` (capped at [`MAX_NODES`]).
+    pub fn new(k_max_per_mm: f64, decay_per_mm: f64, reach_mm: f64) -> Self {
+        let period = 2.0 * reach_mm + 18.0 / decay_per_mm;
+        let mut step = 2.0 * PI / period;
+        if k_max_per_mm / step > MAX_NODES as f64 {
+            step = k_max_per_mm / MAX_NODES as f64;
+        }
+        Self {
+            step_per_mm: step,
+            k_max_per_mm,
+            decay_per_mm,
+            reach_mm,
+        }
+    }
+
+    /// Number of nodes, k_0 … k_N.
+    pub fn nodes(&self) -> usize {
+        (self.k_max_per_mm / self.step_per_mm).ceil() as usize + 1
+    }
+
+    /// e^{−μ(X − 2·reach)}: the first alias relative to the profile at the reach.
+    pub fn alias_bound(&self) -> f64 {
+        let period = 2.0 * PI / self.step_per_mm;
+        (-self.decay_per_mm * (period - 2.0 * self.reach_mm)).exp()
+    }
+
+    /// Whether this grid is at least as fine and reaches at least as far as `need`.
+    pub fn covers(&self, need: &LineGrid) -> bool {
+        self.step_per_mm <= need.step_per_mm * (1.0 + 1e-12)
+            && self.k_max_per_mm >= need.k_max_per_mm * (1.0 - 1e-12)
+    }
+
+    /// This grid widened to cover `need` too, with a margin (Δk × 0.87, k_N × 1.15) so that a
+    /// drifting fit does not rebuild at every step.
+    pub fn grown_to(&self, need: &LineGrid) -> LineGrid {
+        let k = self.k_max_per_mm.max(need.k_max_per_mm * 1.15);
+        let step = self.step_per_mm.min(need.step_per_mm * 0.87);
+        let mut g = LineGrid {
+            step_per_mm: step,
+            k_max_per_mm: k,
+            decay_per_mm: self.decay_per_mm.min(need.decay_per_mm),
+            reach_mm: self.reach_mm.max(need.reach_mm),
+        };
+        if g.k_max_per_mm / g.step_per_mm > MAX_NODES as f64 {
+            g.step_per_mm = g.k_max_per_mm / MAX_NODES as f64;
+        }
+        g
+    }
+}
+
+/// (h ∗ L)(x_i) of any kernel at fixed sample positions on a fixed grid.
+#[derive(Debug, Clone)]
+pub struct ConvolvedLine {
+    grid: LineGrid,
+    k: Vec<f64>,
+    positions_mm: Vec<f64>,
+    /// Row-major (sample, node).
+    weights: Vec<f64>,
+}
+
+impl ConvolvedLine {
+    /// Precomputes the weights for `positions_mm` (signed: an asymmetric LSF makes the
+    /// convolved profile asymmetric) on `grid`, with `lsf` or none (Ĥ ≡ 1).
+    pub fn new(positions_mm: &[f64], lsf: Option<&LineSpread>, grid: LineGrid) -> Self {
+        let n = grid.nodes();
+        let k: Vec<f64> = (0..n).map(|j| j as f64 * grid.step_per_mm).collect();
+        let h: Vec<(f64, f64)> = match lsf {
+            Some(l) => k.iter().map(|&kj| l.transform(kj)).collect(),
+            None => vec![(1.0, 0.0); n],
+        };
+        let dk = grid.step_per_mm;
+        let mut weights = Vec::with_capacity(n * positions_mm.len());
+        for &x in positions_mm {
+            for (j, (&kj, &(hr, hi))) in k.iter().zip(&h).enumerate() {
+                let w = if j == 0 { dk / (2.0 * PI) } else { dk / PI };
+                let (s, c) = (kj * x).sin_cos();
+                weights.push(w * (hr * c - hi * s));
+            }
+        }
+        Self {
+            grid,
+            k,
+            positions_mm: positions_mm.to_vec(),
+            weights,
+        }
+    }
+
+    /// The grid.
+    pub fn grid(&self) -> &LineGrid {
+        &self.grid
+    }
+
+    /// The k nodes (1/mm).
+    pub fn k_nodes(&self) -> &[f64] {
+        &self.k
+    }
+
+    /// The sample positions (mm).
+    pub fn positions_mm(&self) -> &[f64] {
+        &self.positions_mm
+    }
+
+    /// The profile at every position from the kernel's values on [`Self::k_nodes`].
+    pub fn apply(&self, kernel_hat_values: &[f64], out: &mut [f64]) {
+        let n = self.k.len();
+        for (i, o) in out.iter_mut().enumerate().take(self.positions_mm.len()) {
+            let row = &self.weights[i * n..(i + 1) * n];
+            *o = row.iter().zip(kernel_hat_values).map(|(w, f)| w * f).sum();
+        }
+    }
+
+    /// The profile at every position for a kernel `kernel_hat`.
+    pub fn evaluate(&self, kernel_hat: impl Fn(f64) -> f64, out: &mut [f64]) {
+        let f: Vec<f64> = self.k.iter().map(|&k| kernel_hat(k)).collect();
+        self.apply(&f, out);
+    }
+
+    /// The two-layer model's convolved line profile R̂12 at every position.
+    pub fn two_layer(&self, model: &TwoLayer, out: &mut [f64]) {
+        self.evaluate(|k| model.hankel(k), out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Boundary, Medium};
+
+    fn skin(b: Boundary, a2: f64, s2: f64) -> TwoLayer {
+        let top = Medium::new(0.3, 4.0, 1.4).unwrap();
+        let bottom = Medium::new(a2, s2, 1.4).unwrap();
+        TwoLayer::index_matched(top, 0.5, bottom, b).unwrap()
+    }
+
+    /// Box of `width` ∗ Gaussian of `sigma`, sampled at `dx` on ±`half`, with optional noise.
+    fn box_gauss(width: f64, sigma: f64, dx: f64, half: f64) -> (Vec<f64>, Vec<f64>) {
+        // Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): enough for a test LSF.
+        let erf = |x: f64| {
+            let t = 1.0 / (1.0 + 0.3275911 * x.abs());
+            let p = t
+                * (0.254829592
+                    + t * (-0.284496736
+                        + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+            (1.0 - p * (-x * x).exp()).copysign(x)
+        };
+        let n = (2.0 * half / dx).round() as usize;
+        let x: Vec<f64> = (0..=n).map(|i| -half + i as f64 * dx).collect();
+        let s2 = sigma * std::f64::consts::SQRT_2;
+        let v = x
+            .iter()
+            .map(|&x| 0.5 * (erf((x + 0.5 * width) / s2) - erf((x - 0.5 * width) / s2)) / width)
+            .collect();
+        (x, v)
+    }
+
+    #[test]
+    fn plain_line_profile_matches_the_per_sample_transform() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(a2, s2) in &[(0.03, 1.5), (0.005, 0.8)] {
+                let m = skin(b, a2, s2);
+                let xs: Vec<f64> = (0..=64).map(|i| -8.0 + 0.25 * i as f64).collect();
+                let grid = LineGrid::for_model(&m, 8.0, 0.0);
+                assert!(grid.nodes() < MAX_NODES);
+                let ev = ConvolvedLine::new(&xs, None, grid);
+                let mut out = vec![0.0; xs.len()];
+                ev.two_layer(&m, &mut out);
+                for (x, got) in xs.iter().zip(&out) {
+                    let want = m.line_profile(*x);
+                    assert!(
+                        ((got - want) / want).abs() < 1e-7,
+                        "{b:?} {a2} x {x}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn lsf_transform_of_a_sampled_gaussian_is_close_to_the_closed_form() {
+        let sigma = 0.05;
+        let (x, v) = box_gauss(1e-6, sigma, 0.002, 0.5);
+        let l = LineSpread::from_samples(&x, &v, 1e-9).unwrap();
+        for k in [0.0, 5.0, 20.0, 40.0] {
+            let (re, im) = l.transform(k);
+            let want = (-0.5 * (k * sigma).powi(2)).exp();
+            assert!((re - want).abs() < 2e-4, "k {k}: {re} vs {want}");
+            assert!(im.abs() < 1e-12);
+        }
+        assert!((l.transform(0.0).0 - 1.0).abs() < 1e-14);
+    }
+
+    #[test]
+    fn convolved_profile_matches_a_numerical_convolution() {
+        // Line width 0.1 mm blurred by σ = 0.04 mm, sampled at 0.01 mm, with a noisy tail and
+        // an offset centre (the centring must remove it).
+        let (x, mut v) = box_gauss(0.1, 0.04, 0.01, 0.6);
+        let mut state = 7u64;
+        for vi in v.iter_mut() {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let u = (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+            *vi += 1e-3 * u;
+        }
+        let shifted: Vec<f64> = x.iter().map(|x| x + 0.03).collect();
+        let l = LineSpread::from_samples(&shifted, &v, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        assert!(l.discarded_fraction() < 0.01, "{}", l.discarded_fraction());
+        let m = skin(Boundary::Classical, 0.03, 1.5);
+        let xs: Vec<f64> = [0.0, 0.02, 0.05, 0.1, 0.3, 1.0, 3.0, 7.0]
+            .iter()
+            .flat_map(|&x| [x, -x])
+            .collect();
+        let ev = ConvolvedLine::new(&xs, Some(&l), LineGrid::for_model(&m, 7.0, 0.6));
+        let mut out = vec![0.0; xs.len()];
+        ev.two_layer(&m, &mut out);
+        // Reference: the windowed interpolant (fine trapezoid on its own samples, refined ×4)
+        // convolved with the per-sample line profile.
+        let (lx, lh) = l.samples();
+        for (x, got) in xs.iter().zip(&out) {
+            let mut sum = 0.0;
+            for i in 1..lx.len() {
+                for q in 0..4 {
+                    let t = (q as f64 + 0.5) / 4.0;
+                    let d = lx[i] - lx[i - 1];
+                    let y = lx[i - 1] + t * d;
+                    let hy = lh[i - 1] + t * (lh[i] - lh[i - 1]);
+                    sum += hy * m.line_profile(x - y) * d / 4.0;
+                }
+            }
+            let rel = (got - sum) / sum;
+            assert!(rel.abs() < 2e-3, "x {x}: {got} vs {sum} ({rel:e})");
+        }
+        // The convolution blunts the peak and keeps the total.
+        assert!(out[0] < m.line_profile(0.0));
+    }
+
+    #[test]
+    fn bad_lsf_samples_are_refused() {
+        let x = [0.0, 1.0, 2.0];
+        for (xs, vs, needle) in [
+            (&x[..], &[0.0, 1.0][..], "lsf.values.len"),
+            (&x[..2], &[0.0, 1.0][..], "lsf.samples"),
+            (&[0.0, 0.0, 1.0][..], &[0.0, 1.0, 0.0][..], "lsf.x_mm"),
+            (&x[..], &[0.0, f64::NAN, 0.0][..], "lsf.value"),
+            (&x[..], &[-1.0, -1.0, -2.0][..], "lsf.peak"),
+        ] {
+            let e = LineSpread::from_samples(xs, vs, 1e-3).unwrap_err();
+            assert!(e.to_string().contains(needle), "{e}");
+        }
+    }
+}
