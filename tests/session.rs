@@ -47,14 +47,16 @@ fn merge(into: &mut toml::Table, from: toml::Table) {
     }
 }
 
-/// `a` and `b` equal, numbers to 1e-9 relative.
+/// `a` and `b` equal, numbers to 1e-7 relative: the refinement's inner solve for R1 (the
+/// pattern split) stops at 1e-12 and the uncertainties are finite differences through it, so
+/// a refit from the written CSV files agrees to ≈ 1e-9 there, not to the last digit.
 fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
     use serde_json::Value as V;
     match (a, b) {
         (V::Number(x), V::Number(y)) => {
             let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
             assert!(
-                (x - y).abs() <= 1e-9 * x.abs().max(y.abs()),
+                (x - y).abs() <= 1e-7 * x.abs().max(y.abs()),
                 "{at}: {x} vs {y}"
             );
         }
@@ -63,6 +65,12 @@ fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
             for (i, (p, q)) in x.iter().zip(y).enumerate() {
                 assert_json_close(p, q, &format!("{at}[{i}]"));
             }
+        }
+        // Which convergence test fired first (cost, step, gradient) can differ between two
+        // runs that agree to 1e-9; that both converged (or both did not) must not.
+        (V::Object(x), V::Object(y)) if at.ends_with(".stop") => {
+            let keys = |o: &serde_json::Map<String, V>| o.keys().cloned().collect::<Vec<_>>();
+            assert_eq!(keys(x), keys(y), "{at}");
         }
         (V::Object(x), V::Object(y)) => {
             assert_eq!(x.len(), y.len(), "{at}");
@@ -239,11 +247,22 @@ fn default_session_fits_every_channel_and_flags_what_no_two_layer_model_explains
     for (c, name) in chans.iter().zip(["R", "G", "B"]) {
         assert_eq!(c["channel"], name);
         // The default scene's kernel is a sum of Gaussians with R_indirect well above what a
-        // 0.5 mm top layer with R1 = R_direct can pass (R_ind(1 − R1) > T1²): the fit must say
-        // so, with its stages' diagnostics, and never report NaN layers.
+        // 0.5 mm top layer with R1 = R_direct can pass (R_ind(1 − R1) > T1²), so the seed
+        // fails; the refinement, which models the checkerboard's split, may match the totals,
+        // but not the profile's shape (reduced χ² in the thousands). The fit must say so, with
+        // its stages' diagnostics, and never report NaN layers.
         let fit = &c["fit"];
         assert!(fit.is_object(), "{c}");
         assert_eq!(fit["layers_from"], "none", "{name}: {fit}");
+        if let Some(problems) = fit["refined"]["problems"].as_array() {
+            assert!(
+                problems.iter().any(|p| {
+                    let p = p.as_str().unwrap_or("");
+                    p.contains("does not describe the profile") || p.contains("no σ't1")
+                }),
+                "{name}: {problems:?}"
+            );
+        }
         assert!(fit["layer1"].is_null() && fit["layer2"].is_null());
         assert!(!fit["seed"]["problems"].as_array().unwrap().is_empty());
         assert!(
@@ -613,4 +632,70 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
     let why = r.manifest.line_spread_missing.as_deref().unwrap();
     assert!(why.contains("no white reference"), "{why}");
     assert!(!r.dir.join("lsf-R.csv").exists());
+}
+
+/// The session's fit step on the two-layer rig with the top layer's spread: the refinement
+/// models the checkerboard's split at the pattern period (1.6 mm) and convolves with the white
+/// target's LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 = R_direct (the
+/// `total` constraint) is off by half; the split recovers R1 (measured: within 2 %) and layer
+/// 1's σ's (−8…−10 %). Layer 2 is not asserted: it carries 2–20 % of the light and the
+/// separated totals fall 2–3 % short of R1 + Î(0), which moves it by tens of percent
+/// (docs/fit.md, "The session's fit step").
+#[test]
+fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
+    let (_tmp, r) = two_layer_session();
+    let out = tempfile::tempdir().unwrap();
+    let fit = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
+        cfg.enabled = true;
+    })
+    .expect("refit");
+    assert_eq!(fit.channels.len(), 3);
+    // Blue (σa2 = 0.48 /mm: Î(0) is 5 % of the total) is not asserted: its refinement lands
+    // away from the truth (R1 −21 % on this rig); docs/fit.md says so.
+    for ch in fit.channels.iter().filter(|c| c.channel != "B") {
+        let truth = ch.truth.as_ref().expect("two-layer truth");
+        let report = ch
+            .fit
+            .as_ref()
+            .unwrap_or_else(|| panic!("{}: {:?}", ch.channel, ch.error));
+        let refined = report.refined.as_ref().expect("refined");
+        let i = &refined.inputs;
+        assert_eq!(i.constraint, "checker", "{}", ch.channel);
+        assert_eq!(i.period_mm, Some(1.6));
+        assert!(i.lsf, "{}: the white target's LSF is used", ch.channel);
+        assert_eq!(i.exclude_mean_free_paths, 0.0);
+        // The measured R_direct is about half of R1 at this period ...
+        assert!(
+            report.r_direct < 0.6 * truth.direct_reflectance,
+            "{report:?}"
+        );
+        // ... and the split gives R1 back.
+        let r1 = i.model_r1.expect("model R1");
+        assert!(
+            (r1 / truth.direct_reflectance - 1.0).abs() < 0.04,
+            "{}: model R1 {r1} vs {}",
+            ch.channel,
+            truth.direct_reflectance
+        );
+        let e = ch.relative_error.expect("relative error");
+        assert!(
+            e.top_sigma_s_prime.abs() < 0.15,
+            "{}: layer 1 σ's {:+.1} %",
+            ch.channel,
+            100.0 * e.top_sigma_s_prime
+        );
+    }
+    // `split = "total"` is the old constraint (R1 = R_direct).
+    let total = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
+        cfg.enabled = true;
+        cfg.split = "total".into();
+        cfg.lsf = false;
+    })
+    .expect("refit with total");
+    for ch in &total.channels {
+        if let Some(rf) = ch.fit.as_ref().and_then(|f| f.refined.as_ref()) {
+            assert_eq!(rf.inputs.constraint, "total");
+            assert!(!rf.inputs.lsf);
+        }
+    }
 }

@@ -241,6 +241,9 @@ fn run_session(dir: &std::path::Path, a: &FitArgs) -> Result<()> {
         if a.no_refine {
             cfg.refine = false;
         }
+        if a.pattern == Some(PatternArg::Total) {
+            cfg.split = "total".into();
+        }
     })
     .with_context(|| format!("fit of session {}", dir.display()))?;
     let mut json = serde_json::to_string_pretty(&fit).context("cannot serialise fit.json")?;

@@ -118,6 +118,13 @@ pub struct RefineSummary {
     pub model_r_indirect: Option<f64>,
 }
 
+/// Above this reduced χ² (profiles with per-sample uncertainties) the refined estimate is not
+/// valid: the residuals are about 30× the stated uncertainties, the model does not describe the
+/// profile. Noise-free simulated two-layer sessions, whose uncertainties come only from the
+/// spread along the line, reach 60–170; the default simulated scene (a Gaussian kernel, not a
+/// two-layer medium) about 3000.
+pub const MAX_REDUCED_CHI2: f64 = 1000.0;
+
 /// One-sigma uncertainties of one layer's parameters (propagated from the σ't covariance).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct LayerUncertainty {
@@ -628,6 +635,18 @@ pub fn refine_from_with(
     if !out.stop.converged() {
         problems.push(format!("refinement: {:?}", out.stop));
     }
+    // With per-sample uncertainties the reduced χ² says whether the two-layer model describes
+    // the profile at all; a profile from another kind of medium can still be matched in its
+    // totals, and its layers would mean nothing.
+    let poor_fit = lm.absolute_weights && out.reduced_chi2 > MAX_REDUCED_CHI2;
+    if poor_fit {
+        problems.push(format!(
+            "refinement: the two-layer model does not describe the profile: reduced χ² = {:.0} \
+             (above {MAX_REDUCED_CHI2}, i.e. residuals ≈ {:.0}× the samples' uncertainty)",
+            out.reduced_chi2,
+            out.reduced_chi2.sqrt()
+        ));
+    }
     if out.at_bound.iter().any(|&b| b) {
         problems.push(format!(
             "refinement: a σ't ended on the box [{lo}, {hi}] /mm: {:?}",
@@ -700,7 +719,8 @@ pub fn refine_from_with(
         valid: estimate.is_some()
             && out.stop.converged()
             && !out.at_bound.iter().any(|&b| b)
-            && !thin_top,
+            && !thin_top
+            && !poor_fit,
         estimate,
         uncertainties,
         thin_top,

@@ -255,6 +255,15 @@ impl SessionConfig {
             }
             other => invalid("latency", other.to_string()),
         })?;
+        if !matches!(self.fit.split.as_str(), "pattern" | "total") {
+            return Err(invalid(
+                "fit.split",
+                format!(
+                    "expected \"pattern\" or \"total\", got {:?}",
+                    self.fit.split
+                ),
+            ));
+        }
         let cal = &self.calibration;
         if !(cal.reflectance.is_finite() && cal.reflectance > 0.0 && cal.reflectance <= 1.0) {
             return Err(invalid(

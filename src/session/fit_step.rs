@@ -17,13 +17,13 @@ use crate::fit::maps::{
     compute_maps, Interface, MapInput, MapSet, MapTables, RegionIds, RegionParams,
     DEFAULT_TABLE_TOLERANCE,
 };
-use crate::fit::refine::refine;
+use crate::fit::refine::{refine_with, RefineInputs};
 use crate::fit::report::{svg, FitReport};
 use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::io::IoLayerError;
-use crate::model::Boundary;
+use crate::model::{Boundary, PatternKind, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
 
 /// `fit.json` of a session.
@@ -50,6 +50,13 @@ pub struct FitConfig {
     pub far_region: Option<String>,
     /// Run the joint refinement after the seed.
     pub refine: bool,
+    /// Convolve the refinement's model with the line spread function measured on the white
+    /// target (`lsf-<C>.csv`) when the session has one.
+    pub lsf: bool,
+    /// How the refinement uses the separated totals: `"pattern"` constrains the model's own
+    /// direct/global split at the separation pattern's period (falls back to `"total"` where
+    /// the pattern has no modelled split); `"total"` takes R1 = R_direct.
+    pub split: String,
 }
 
 impl Default for FitConfig {
@@ -61,6 +68,8 @@ impl Default for FitConfig {
             boundary: None,
             far_region: None,
             refine: true,
+            lsf: true,
+            split: "pattern".into(),
         }
     }
 }
@@ -99,6 +108,94 @@ impl FitConfig {
         s.validate()?;
         Ok(s)
     }
+}
+
+/// The split a max/min separation with `patterns` makes, as the refinement models it: the
+/// first high-frequency pattern's kind and period on the subject. `None` where no pattern has a
+/// modelled split (stripes with a fill other than ½, no period in mm).
+pub fn separation_response(
+    patterns: &[super::manifest::PatternEntry],
+) -> Option<SeparationResponse> {
+    use super::manifest::RecordedRole;
+    let p = patterns.iter().find(|p| {
+        matches!(
+            p.role,
+            RecordedRole::HighFrequency { .. }
+                | RecordedRole::Checker { .. }
+                | RecordedRole::Sinusoid { .. }
+        )
+    })?;
+    let half = (p.lit_fraction - 0.5).abs() < 1e-6;
+    let (kind, period) = match (&p.role, p.period_x_mm, p.period_y_mm) {
+        (RecordedRole::Checker { .. }, Some(x), _) => (PatternKind::Checker, x),
+        (RecordedRole::Sinusoid { .. }, x, y) => (PatternKind::Sinusoid, x.or(y)?),
+        (RecordedRole::HighFrequency { .. }, Some(x), Some(y)) if half && (x - y).abs() < 1e-9 => {
+            (PatternKind::Checker, x)
+        }
+        (RecordedRole::HighFrequency { .. }, x, None)
+        | (RecordedRole::HighFrequency { .. }, None, x)
+            if half =>
+        {
+            (PatternKind::Stripes, x?)
+        }
+        _ => return None,
+    };
+    SeparationResponse::new(kind, period).ok()
+}
+
+/// The refinement's inputs per channel (indexed by channel): the separation's split per
+/// `cfg.split`, and the white-target line spread function read from `dir` per `cfg.lsf`.
+/// A missing or unreadable LSF file leaves that channel without one and says why in the log.
+pub fn refine_inputs(
+    dir: &Path,
+    cfg: &FitConfig,
+    patterns: &[super::manifest::PatternEntry],
+    line_spread: Option<&super::manifest::LineSpreadRecord>,
+) -> Result<Vec<RefineInputs>, FitError> {
+    let response = match cfg.split.as_str() {
+        "pattern" => {
+            let r = separation_response(patterns);
+            if r.is_none() {
+                warn!("the separation pattern has no modelled split: the refinement takes R1 = R_direct");
+            }
+            r
+        }
+        "total" => None,
+        other => {
+            return Err(FitError::BadSetting {
+                name: "fit.split",
+                text: other.to_string(),
+                why: "expected \"pattern\" or \"total\"".into(),
+            })
+        }
+    };
+    let mut out = vec![
+        RefineInputs {
+            response,
+            ..RefineInputs::default()
+        };
+        CHANNEL_NAMES.len()
+    ];
+    if let (true, Some(rec)) = (cfg.lsf, line_spread) {
+        for ch in &rec.channels {
+            let Some(c) = CHANNEL_NAMES.iter().position(|n| *n == ch.channel) else {
+                continue;
+            };
+            let path = dir.join(&ch.file);
+            let lsf = std::fs::read_to_string(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|text| {
+                    Profile::parse_csv(&text, &path.display().to_string())
+                        .map_err(|e| e.to_string())
+                })
+                .and_then(|p| RefineInputs::lsf_from_profile(&p).map_err(|e| e.to_string()));
+            match lsf {
+                Ok(l) => out[c].lsf = Some(l),
+                Err(why) => warn!(channel = %ch.channel, "line spread function not used: {why}"),
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// The separation pattern's period on the subject (the first pattern with one), recorded
@@ -217,6 +314,7 @@ pub fn fit_channels(
     region_indirect: &[f64],
     settings: &SeedSettings,
     run_refine: bool,
+    inputs: &[RefineInputs],
     truth: Option<&[TwoLayerTruth]>,
     reflectance: Option<(&Image, &Image)>,
 ) -> Result<SessionFit, SessionError> {
@@ -234,7 +332,9 @@ pub fn fit_channels(
             let totals = Totals::new(rd, ri)?;
             let sd = seed(profile, totals, settings)?;
             let rf = if run_refine {
-                Some(refine(profile, totals, &sd, settings)?)
+                let none = RefineInputs::default();
+                let inputs = inputs.get(c).unwrap_or(&none);
+                Some(refine_with(profile, totals, &sd, settings, inputs)?)
             } else {
                 None
             };
@@ -371,6 +471,7 @@ pub fn refit_session(
         )),
         _ => None,
     };
+    let inputs = refine_inputs(dir, &cfg, &manifest.patterns, manifest.line_spread.as_ref())?;
     fit_channels(
         out,
         &refs,
@@ -378,6 +479,7 @@ pub fn refit_session(
         &m.region_mean_indirect,
         &settings,
         cfg.refine,
+        &inputs,
         truth.as_deref(),
         images.as_ref().map(|(a, b)| (a, b)),
     )
@@ -387,6 +489,96 @@ pub fn refit_session(
 mod tests {
     use super::*;
     use crate::model::{Medium, TwoLayer};
+    use crate::session::manifest::{PatternEntry, RecordedRole};
+
+    fn entry(role: RecordedRole, lit: f64, x: Option<f64>, y: Option<f64>) -> PatternEntry {
+        PatternEntry {
+            index: 0,
+            name: "p".into(),
+            role,
+            lit_fraction: lit,
+            period_x_px: x.map(|v| v * 10.0),
+            period_y_px: y.map(|v| v * 10.0),
+            period_x_mm: x,
+            period_y_mm: y,
+        }
+    }
+
+    #[test]
+    fn the_separation_pattern_gives_the_modelled_split() {
+        let white = entry(RecordedRole::White, 1.0, None, None);
+        let checker = RecordedRole::Checker {
+            square_px: 8,
+            offset_px: [0, 0],
+        };
+        let hf = RecordedRole::HighFrequency { lit_fraction: 0.5 };
+        let cases = [
+            (
+                entry(checker, 0.5, Some(1.6), Some(1.6)),
+                Some((PatternKind::Checker, 1.6)),
+            ),
+            (
+                entry(hf.clone(), 0.5, Some(1.2), Some(1.2)),
+                Some((PatternKind::Checker, 1.2)),
+            ),
+            (
+                entry(hf.clone(), 0.5, None, Some(0.8)),
+                Some((PatternKind::Stripes, 0.8)),
+            ),
+            (
+                entry(hf.clone(), 0.5, Some(0.9), None),
+                Some((PatternKind::Stripes, 0.9)),
+            ),
+            (
+                entry(
+                    RecordedRole::Sinusoid {
+                        phase_rad: 0.0,
+                        phases: 3,
+                    },
+                    0.5,
+                    Some(2.0),
+                    None,
+                ),
+                Some((PatternKind::Sinusoid, 2.0)),
+            ),
+            // A fill other than ½ has no modelled split; neither has a pattern without mm.
+            (
+                entry(
+                    RecordedRole::HighFrequency { lit_fraction: 0.25 },
+                    0.25,
+                    Some(1.0),
+                    None,
+                ),
+                None,
+            ),
+            (entry(hf, 0.5, None, None), None),
+        ];
+        for (p, want) in cases {
+            // The flat frames before it are skipped.
+            let got =
+                separation_response(&[white.clone(), p.clone()]).map(|r| (r.kind(), r.period_mm()));
+            assert_eq!(got, want, "{p:?}");
+        }
+        assert_eq!(separation_response(&[white]), None);
+    }
+
+    #[test]
+    fn an_unknown_split_is_a_setting_error() {
+        let cfg = FitConfig {
+            split: "both".into(),
+            ..FitConfig::default()
+        };
+        let e = refine_inputs(Path::new("."), &cfg, &[], None).unwrap_err();
+        assert!(e.to_string().contains("fit.split"), "{e}");
+        let none = FitConfig {
+            split: "total".into(),
+            ..FitConfig::default()
+        };
+        let inputs = refine_inputs(Path::new("."), &none, &[], None).unwrap();
+        assert!(inputs
+            .iter()
+            .all(|i| i.response.is_none() && i.lsf.is_none()));
+    }
 
     #[test]
     fn maps_of_forward_totals_are_valid_and_the_background_is_skipped() {

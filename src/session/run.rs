@@ -451,6 +451,12 @@ pub fn run_session(
             .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
         let profiles: Vec<(usize, &crate::fit::Profile)> =
             m.profiles.iter().map(|p| (p.channel, &p.profile)).collect();
+        let inputs = super::fit_step::refine_inputs(
+            dir,
+            &cfg.fit,
+            &manifest.patterns,
+            manifest.line_spread.as_ref(),
+        )?;
         fit = Some(super::fit_step::fit_channels(
             dir,
             &profiles,
@@ -458,6 +464,7 @@ pub fn run_session(
             &m.region_mean_indirect,
             &settings,
             cfg.fit.refine,
+            &inputs,
             truth.as_deref(),
             Some((&m.r_direct, &m.r_indirect)),
         )?);
