@@ -28,7 +28,7 @@
 //! with the sinc and spherical-Bessel j1 forms), so Ĥ decays like 1/k² and the integrand like
 //! K̂(k)/k².
 
-use super::error::{InputError, ModelError};
+use super::error::{check_above, InputError, ModelError};
 use super::TwoLayer;
 use std::f64::consts::PI;
 
@@ -145,15 +145,8 @@ impl LineSpread {
             .copied()
             .enumerate()
             .fold((0, 0.0f64), |b, (i, v)| if v > b.1 { (i, v) } else { b });
-        if peak <= 0.0 {
-            return Err(InputError::OutOfRange {
-                name: "lsf.peak",
-                value: peak,
-                bound_kind: "greater than",
-                bound: 0.0,
-            }
-            .into());
-        }
+        // Finite: every value was checked above.
+        check_above("lsf.peak", peak, 0.0, false)?;
         let cut = tail_fraction * peak;
         let lo = (0..peak_i).rev().find(|&i| clipped[i] <= cut).unwrap_or(0);
         let hi = (peak_i + 1..clipped.len())

@@ -25,7 +25,7 @@
 //! fall below 1e-17 of the first within the budget, the plain partial sum is used instead (its
 //! error is below the first omitted term by Leibniz's rule).
 
-use super::error::{InputError, ModelError};
+use super::error::{check_above, ModelError};
 use std::f64::consts::PI;
 
 /// Terms of the accelerated alternating sums.
@@ -132,22 +132,7 @@ fn alternating(a: impl Fn(usize) -> f64) -> (f64, f64) {
 impl SeparationResponse {
     /// A pattern of `period_mm` (> 0, finite) on the subject.
     pub fn new(kind: PatternKind, period_mm: f64) -> Result<Self, ModelError> {
-        if !period_mm.is_finite() {
-            return Err(InputError::NotFinite {
-                name: "period_mm",
-                value: period_mm,
-            }
-            .into());
-        }
-        if period_mm <= 0.0 {
-            return Err(InputError::OutOfRange {
-                name: "period_mm",
-                value: period_mm,
-                bound_kind: "greater than",
-                bound: 0.0,
-            }
-            .into());
-        }
+        let period_mm = check_above("period_mm", period_mm, 0.0, false)?;
         Ok(Self { kind, period_mm })
     }
 

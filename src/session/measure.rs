@@ -650,8 +650,10 @@ fn write_line_spread(
         let name = channels.get(m.channel).cloned().unwrap_or_default();
         let file = format!("{LSF_FILE_PREFIX}{name}.csv");
         let header = format!(
-            "# skinrig session line spread function, channel {name}: the profile's line on the              white reference target (reflectance {}), L in 1/mm for unit incident power per mm of              line, not normalised (area = the target's reflectance); line {:.4} mm wide, {:.5} mm              per camera px, {} µs
-",
+            "# skinrig session line spread function, channel {name}: the profile's line on the \
+             white reference target (reflectance {}), L in 1/mm for unit incident power per mm of \
+             line, not normalised (area = the target's reflectance); line {:.4} mm wide, {:.5} mm \
+             per camera px, {} µs\n",
             reference.reflectance(),
             settings.line_width_mm,
             settings.mm_per_camera_px,

@@ -399,8 +399,7 @@ pub fn run_session(
     if !cfg.calibration.white_reference {
         manifest.line_spread_missing =
             Some("no white reference in this session (calibration.white_reference = false)".into());
-    }
-    if cfg.calibration.white_reference {
+    } else {
         progress.set_message("measuring the profile");
         let geo = super::measure::ProfileGeometry {
             pitch_mm_per_px,
