@@ -447,29 +447,23 @@ fn a_folder_holding_a_session_is_never_overwritten() {
     assert_eq!(std::fs::read(r.dir.join("manifest.json")).unwrap(), before);
 }
 
-/// config/sim-two-layer.toml with a uniform, noise-free face and no fit step: the face's line
-/// profile is then the two-layer model's, blurred by the rig's optics.
+/// config/sim-phantom.toml (two-layer skin filling a uniform face, max/min separation),
+/// noise-free and with no fit step: the face's line profile is then the two-layer model's,
+/// blurred by the rig's optics.
 fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
     static S: OnceLock<(tempfile::TempDir, SessionReport)> = OnceLock::new();
     S.get_or_init(|| {
         let file = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/config/sim-two-layer.toml"
+            "/config/sim-phantom.toml"
         ))
         .unwrap();
-        let skin = "direct_rgb = [0.16, 0.10, 0.075]\nglobal_albedo_rgb = [0.46, 0.26, 0.17]\n";
-        let mut uniform = String::from(
-            "[sim.camera]\nnoise_free = true\n[sim.scene]\nvariation_amplitude = 0.0\n\
-             [fit]\nenabled = false\n",
-        );
-        for r in ["forehead", "cheeks", "lips", "eyebrows", "mole"] {
-            uniform.push_str(&format!("[sim.scene.{r}]\n{skin}"));
-        }
+        let uniform = "[sim.camera]\nnoise_free = true\n[fit]\nenabled = false\n";
         let base: toml::Table =
             toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
         let mut merged = base;
         merge(&mut merged, toml::from_str(&file).unwrap());
-        merge(&mut merged, toml::from_str(&uniform).unwrap());
+        merge(&mut merged, toml::from_str(uniform).unwrap());
         let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test")
             .expect("two-layer test config parses");
         let tmp = tempfile::tempdir().expect("tempdir");
@@ -634,13 +628,13 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
     assert!(!r.dir.join("lsf-R.csv").exists());
 }
 
-/// The session's fit step on the two-layer rig with the top layer's spread: the refinement
-/// models the checkerboard's split at the pattern period (1.6 mm) and convolves with the white
-/// target's LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 = R_direct (the
-/// `total` constraint) is off by half; the split recovers R1 (measured: within 2 %) and layer
-/// 1's σ's (−8…−10 %). Layer 2 is not asserted: it carries 2–20 % of the light and the
-/// separated totals fall 2–3 % short of R1 + Î(0), which moves it by tens of percent
-/// (docs/fit.md, "The session's fit step").
+/// The session's fit step on the two-layer phantom (noise-free) with the top layer's spread:
+/// the refinement models the checkerboard's split as the session made it (the 1.6 mm period,
+/// the set's 5 × 5 shifts, the optics' blur from the white target's LSF) and convolves the
+/// profile model with that LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 =
+/// R_direct (the `total` constraint) is off by half. Measured: every layer parameter within
+/// 1.6 % (R), 3.5 % (G), 4.3 % (B). Regression: the ideal split (continuous shifts, no blur)
+/// overstates the direct part by 11 % and biased layer 1's σ's by −10 % (docs/fit.md).
 #[test]
 fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     let (_tmp, r) = two_layer_session();
@@ -650,9 +644,8 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     })
     .expect("refit");
     assert_eq!(fit.channels.len(), 3);
-    // Blue (σa2 = 0.48 /mm: Î(0) is 5 % of the total) is not asserted: its refinement lands
-    // away from the truth (R1 −21 % on this rig); docs/fit.md says so.
-    for ch in fit.channels.iter().filter(|c| c.channel != "B") {
+    assert_eq!(fit.split_caveat, None, "the phantom separates by max/min");
+    for ch in &fit.channels {
         let truth = ch.truth.as_ref().expect("two-layer truth");
         let report = ch
             .fit
@@ -662,6 +655,7 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         let i = &refined.inputs;
         assert_eq!(i.constraint, "checker", "{}", ch.channel);
         assert_eq!(i.period_mm, Some(1.6));
+        assert_eq!(i.shifts, Some(25), "the set's shifts are modelled");
         assert!(i.lsf, "{}: the white target's LSF is used", ch.channel);
         assert_eq!(i.exclude_mean_free_paths, 0.0);
         // The measured R_direct is about half of R1 at this period ...
@@ -672,19 +666,41 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         // ... and the split gives R1 back.
         let r1 = i.model_r1.expect("model R1");
         assert!(
-            (r1 / truth.direct_reflectance - 1.0).abs() < 0.04,
+            (r1 / truth.direct_reflectance - 1.0).abs() < 0.02,
             "{}: model R1 {r1} vs {}",
             ch.channel,
             truth.direct_reflectance
         );
         let e = ch.relative_error.expect("relative error");
-        assert!(
-            e.top_sigma_s_prime.abs() < 0.15,
-            "{}: layer 1 σ's {:+.1} %",
-            ch.channel,
-            100.0 * e.top_sigma_s_prime
-        );
+        let tol = if ch.channel == "B" { 0.08 } else { 0.05 };
+        for (name, v) in [
+            ("layer 1 σa", e.top_sigma_a),
+            ("layer 1 σ's", e.top_sigma_s_prime),
+            ("layer 2 σa", e.bottom_sigma_a),
+            ("layer 2 σ's", e.bottom_sigma_s_prime),
+        ] {
+            assert!(
+                v.abs() < tol,
+                "{}: {name} {:+.1} % ({e:?})",
+                ch.channel,
+                100.0 * v
+            );
+        }
     }
+    // The ideal split (the refinement before the shifts and blur were modelled).
+    let ideal = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
+        cfg.enabled = true;
+        cfg.split = "pattern-ideal".into();
+    })
+    .expect("refit with the ideal split");
+    let red = &ideal.channels[0];
+    let rf = red.fit.as_ref().and_then(|f| f.refined.as_ref()).unwrap();
+    assert_eq!(rf.inputs.shifts, None);
+    let e = red.relative_error.expect("relative error");
+    assert!(
+        e.top_sigma_s_prime < -0.05,
+        "the ideal split biases σ's1 low: {e:?}"
+    );
     // `split = "total"` is the old constraint (R1 = R_direct).
     let total = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
         cfg.enabled = true;

@@ -116,6 +116,31 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             );
         }
     }
+    if let (Some(f), Some(m)) = (&report.fit, &report.measurement) {
+        // On two-layer skin the truth's "direct" is the top layer's whole light, which a
+        // max/min separation only partly calls direct: say how much, so the RMSE above reads
+        // as physics rather than a separation error.
+        let shares: Vec<String> = f
+            .channels
+            .iter()
+            .filter_map(|ch| {
+                let t = ch.truth.as_ref()?;
+                let c = ["R", "G", "B"].iter().position(|n| *n == ch.channel)?;
+                let rd = m.region_mean_direct.get(c)?;
+                Some(format!("{:.0}%", 100.0 * rd / t.direct_reflectance))
+            })
+            .collect();
+        if !shares.is_empty() {
+            println!(
+                "note        two-layer skin: the truth's direct is the top layer's whole R1; the \
+                 separation calls [{}] of it direct at this pattern (the fit models that split)",
+                shares.join(", ")
+            );
+        }
+        if let Some(c) = &f.split_caveat {
+            println!("note        {c}");
+        }
+    }
     if let Some(f) = &report.fit {
         for ch in &f.channels {
             match (&ch.fit, &ch.error) {

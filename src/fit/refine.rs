@@ -87,7 +87,7 @@ impl RefineInputs {
 
     /// "total" or the pattern's name.
     pub fn constraint_name(&self) -> &'static str {
-        self.response.map_or("total", |r| r.kind().name())
+        self.response.as_ref().map_or("total", |r| r.kind().name())
     }
 }
 
@@ -99,6 +99,9 @@ pub struct RefineSummary {
     pub constraint: &'static str,
     /// The pattern period of the split constraint (mm).
     pub period_mm: Option<f64>,
+    /// Shifts of a sampled split (the set's shifts and the optics' blur modelled); `None`: the
+    /// ideal split (continuous shifts, no blur) or no split.
+    pub shifts: Option<usize>,
     /// Whether the model was convolved with a line spread function.
     pub lsf: bool,
     /// LSF samples after windowing.
@@ -703,6 +706,7 @@ pub fn refine_from_with(
     let summary = RefineSummary {
         constraint: inputs.constraint_name(),
         period_mm: response.map(|r| r.period_mm()),
+        shifts: response.and_then(|r| r.sampled_shifts()),
         lsf: inputs.lsf.is_some(),
         lsf_samples: inputs.lsf.as_ref().map(|l| l.samples().0.len()),
         lsf_discarded_fraction: inputs.lsf.as_ref().map(|l| l.discarded_fraction()),
@@ -929,7 +933,11 @@ mod tests {
         let all = cases();
         let pos: Vec<f64> = uniform_positions(8.0, 64);
         for (ci, (truth, b)) in [all[0], all[3]].into_iter().enumerate() {
-            for (with_lsf, resp) in [(true, None), (true, Some(checker)), (false, Some(stripes))] {
+            for (with_lsf, resp) in [
+                (true, None),
+                (true, Some(checker.clone())),
+                (false, Some(stripes.clone())),
+            ] {
                 let settings = SeedSettings {
                     eta: truth.eta,
                     boundary: b,
@@ -941,14 +949,14 @@ mod tests {
                         .unwrap();
                 let inputs = RefineInputs {
                     lsf: l,
-                    response: resp,
+                    response: resp.clone(),
                     exclude_mean_free_paths: None,
                 };
                 let sd = seed(&p, totals, &settings).unwrap();
                 let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
                 let tag = format!(
                     "case {ci} {b:?} lsf {with_lsf} {:?}",
-                    resp.map(|r| r.kind())
+                    resp.as_ref().map(|r| r.kind())
                 );
                 let Some(e) = rf.estimate else {
                     panic!("{tag}: no estimate: {:?}", rf.problems);
@@ -1016,7 +1024,7 @@ mod tests {
                     .unwrap();
             let inputs = RefineInputs {
                 lsf: Some(lsf.clone()),
-                response: Some(resp),
+                response: Some(resp.clone()),
                 exclude_mean_free_paths: None,
             };
             let sd = seed(&p, totals, &settings).unwrap();

@@ -216,6 +216,21 @@ impl LineSpread {
     }
 }
 
+impl LineSpread {
+    /// The 2-D blur this LSF implies for a pattern shown by the same projector and seen by the
+    /// same camera (for [`crate::model::SeparationResponse::sampled`]): |Ĥ(k)| (an isotropic
+    /// PSF's transform equals its LSF's; the modulus, as a pattern's phase does not matter to
+    /// max/min) with the projected line's own width `line_width_mm` divided out,
+    /// sinc(k·w/2), where that is above ½, clamped to [0, 1]. Beyond sinc = ½ (k > 3.8/w) the
+    /// division is capped: there the optics have already taken the pattern's harmonics down to
+    /// well under a percent of D for millimetre periods.
+    pub fn blur_transform(&self, k_per_mm: f64, line_width_mm: f64) -> f64 {
+        let (re, im) = self.transform(k_per_mm);
+        let line = sinc(0.5 * k_per_mm * line_width_mm.max(0.0)).max(0.5);
+        (re.hypot(im) / line).clamp(0.0, 1.0)
+    }
+}
+
 /// A uniform k grid: step Δk and last node k_N (1/mm).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LineGrid {

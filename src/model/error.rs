@@ -42,6 +42,13 @@ pub enum InputError {
         lo: f64,
         hi: f64,
     },
+    /// A parameter that breaks a rule of its own (said in `why`).
+    #[error("parameter `{name}` = {value}: {why}")]
+    Rejected {
+        name: &'static str,
+        value: f64,
+        why: &'static str,
+    },
     /// A requested total (reflectance or transmittance) that the model cannot produce with any
     /// albedo in [0, 1] for the given fixed parameters.
     #[error(

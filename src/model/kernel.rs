@@ -63,17 +63,57 @@ pub(crate) fn line_fluence_difference(z1: f64, z2: f64, x: f64, sigma: f64) -> f
     if a1 == 0.0 {
         return f64::INFINITY;
     }
+    let delta = (z2 - z1) * (z2 + z1) / (a1 + a2);
     if sigma * a2 < 1e-8 {
         // K0(u) = −ln(u/2) − γ + O(u² ln u): the difference is ln(a2/a1) to O(u²).
-        let delta = (z2 - z1) * (z2 + z1) / (a1 + a2);
         return 2.0 * (delta / a1).ln_1p();
     }
-    2.0 * (bessel_k0(sigma * a1) - bessel_k0(sigma * a2))
+    let (u1, du) = (sigma * a1, sigma * delta);
+    if du.abs() < 1e-2 * u1.min(1.0) {
+        // Far from the line a2 − a1 ≈ (z2² − z1²)/2x is tiny and K0(u1) − K0(u2) cancels (at
+        // x = 28 mm in skin-like media 9 of 16 digits), so it is taken as ∫K1 over [u1, u2] by
+        // Simpson's rule: error below du⁵/2880·max|K1⁗| ≈ 3e-14 relative at the switch (the
+        // step is measured against u1 where K1 ~ 1/u curves faster, u1 < 1).
+        let k1 = crate::model::special::bessel_k1;
+        return 2.0 * du / 6.0 * (k1(u1) + 4.0 * k1(u1 + 0.5 * du) + k1(u1 + du));
+    }
+    2.0 * (bessel_k0(u1) - bessel_k0(sigma * a2))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Regression (proptest `dipole_values_are_finite_positive_and_decreasing`): far from the
+    /// line the K0 difference cancelled and the line profile was not monotone at 1e-12.
+    #[test]
+    fn line_fluence_difference_is_smooth_far_from_the_line() {
+        let (z1, z2, s) = (2.4e-4, 1.1e-3, 4.45);
+        let x = 28.08552967744481;
+        let a = line_fluence_difference(z1, z2, x, s);
+        let b = line_fluence_difference(z1, z2, x + 9.273888131832062e-9, s);
+        assert!(b <= a * (1.0 + 1e-12), "{a:e} -> {b:e}");
+        // Just below the switch (du = 1e-2) the plain difference has lost only two or three
+        // digits: the two forms agree there, so the switch is seamless.
+        for &(z1, z2, x, s) in &[
+            (0.1f64, 0.6f64, 35.0f64, 0.7f64),
+            (0.05, 0.3, 20.0, 2.0),
+            (0.2, 0.9, 40.0, 0.5),
+        ] {
+            let (a1, a2) = (x.hypot(z1), x.hypot(z2));
+            let du = s * (a2 - a1);
+            assert!(
+                (1e-3..1e-2).contains(&du),
+                "case not near the switch: du {du}"
+            );
+            let direct = 2.0 * (bessel_k0(s * a1) - bessel_k0(s * a2));
+            let got = line_fluence_difference(z1, z2, x, s);
+            assert!(
+                ((got - direct) / direct).abs() < 1e-10,
+                "{got:e} vs {direct:e}"
+            );
+        }
+    }
 
     #[test]
     fn fluence_difference_matches_naive_where_naive_is_fine() {

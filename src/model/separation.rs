@@ -24,9 +24,27 @@
 //! sum with [`CVZ_CHECK_TERMS`] terms, and reported in [`Split::error_estimate`]. Where the terms
 //! fall below 1e-17 of the first within the budget, the plain partial sum is used instead (its
 //! error is below the first omitted term by Leibniz's rule).
+//!
+//! **Sampled** ([`SeparationResponse::sampled`]): a rig shows the pattern at a few shifts only
+//! (the default set: 5 × 5 offsets of a 16 px period), and its optics blur the image, so a
+//! pixel's maximum is not the lit-cell centre's value. At a position x the maximum over the
+//! shifts is taken at the shift s* that puts x nearest a lit-cell centre, the minimum at the one
+//! nearest a dark-cell centre (s_*); the separation's D is the mean over x of
+//! F(x − s*) − F(x − s_*), F the blurred field of the unshifted pattern. F is a cosine series in
+//! the pattern's harmonics, so D = Σ_mn a_mn·B̂(k_mn)·K̂(k_mn)·w_mn with geometric weights
+//! w_mn = mean_x[cos cos(x − s*) − cos cos(x − s_*)] (2 for continuous shifts, which gives the
+//! series above), computed once on a grid of positions. Choosing the extremes by distance is
+//! exact where one shift is clearly nearest; where two nearly tie their values nearly tie too,
+//! so the error is of second order (tested against the true max/min of a Gaussian field: within
+//! 0.2 %). The mean of max + min is K̂(0) for *any* shift set: the minimum at x is the maximum
+//! at x + (P/2, 0) (which swaps lit and dark cells) with F(u + P/2) = K̂(0) − F(u), and x is
+//! uniform over the period; so only D needs weights, and direct + global = K̂(0) still.
+//! Harmonics run to [`SAMPLED_MAX_K_PER_MM`]; the error estimate is the summed magnitude of the
+//! terms in the last quarter of that range.
 
-use super::error::{check_above, ModelError};
+use super::error::{check_above, InputError, ModelError};
 use std::f64::consts::PI;
+use std::sync::Arc;
 
 /// Terms of the accelerated alternating sums.
 pub const CVZ_TERMS: usize = 24;
@@ -56,12 +74,47 @@ impl PatternKind {
     }
 }
 
-/// An ideal max/min separation with one pattern at one period on the subject.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// A max/min separation with one pattern at one period on the subject: ideal
+/// ([`SeparationResponse::new`]: continuous shifts, no blur), or as a rig samples it
+/// ([`SeparationResponse::sampled`]: the set's shifts and the optics' blur).
+#[derive(Debug, Clone, PartialEq)]
 pub struct SeparationResponse {
     kind: PatternKind,
     period_mm: f64,
+    /// `None`: the ideal series; else the sampled separation's harmonic weights.
+    sampled: Option<Arc<Sampled>>,
 }
+
+/// One harmonic (or the merged harmonics of one spatial frequency) of a sampled separation:
+/// D = Σ direct_weight·K̂(k).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Harmonic {
+    k_per_mm: f64,
+    direct_weight: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct Sampled {
+    harmonics: Vec<Harmonic>,
+    shifts: usize,
+    /// Harmonics with k above this are the tail of the error estimate.
+    tail_from_per_mm: f64,
+}
+
+/// Positions per period and axis at which a sampled checker's max/min is averaged.
+pub const SAMPLED_POSITIONS_2D: usize = 96;
+
+/// Positions per period at which sampled stripes' max/min is averaged.
+pub const SAMPLED_POSITIONS_1D: usize = 4096;
+
+/// A sampled separation's harmonics reach this spatial frequency (1/mm), or
+/// [`SAMPLED_MAX_HARMONIC`], whichever is lower: diffusion kernels decay like e^{−z_s k}, and
+/// z_s (the top layer's source depth, 1/σ't) is above 0.1 mm for skin, so K̂ has fallen below
+/// e^{−30} of K̂(0) there.
+pub const SAMPLED_MAX_K_PER_MM: f64 = 300.0;
+
+/// The highest harmonic number (radius √(m² + n²) for the checker) of a sampled separation.
+pub const SAMPLED_MAX_HARMONIC: usize = 191;
 
 /// The split a separation assigns to a kernel.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -133,7 +186,92 @@ impl SeparationResponse {
     /// A pattern of `period_mm` (> 0, finite) on the subject.
     pub fn new(kind: PatternKind, period_mm: f64) -> Result<Self, ModelError> {
         let period_mm = check_above("period_mm", period_mm, 0.0, false)?;
-        Ok(Self { kind, period_mm })
+        Ok(Self {
+            kind,
+            period_mm,
+            sampled: None,
+        })
+    }
+
+    /// The separation as a rig performs it (module notes, "Sampled"): the pattern shown at
+    /// `offsets` only (fractions of the period, `[x, y]`; y is ignored for stripes), the image
+    /// blurred by an isotropic PSF with transform `blur_hat` (1 at k = 0; the projector's and
+    /// the camera's blur and the camera pixel), max and min taken over the shifts at every
+    /// position and averaged over the period. For a sinusoid the N-phase estimate is exact for
+    /// any shifts, so only the blur enters.
+    pub fn sampled(
+        kind: PatternKind,
+        period_mm: f64,
+        offsets: &[[f64; 2]],
+        blur_hat: impl Fn(f64) -> f64,
+    ) -> Result<Self, ModelError> {
+        let period_mm = check_above("period_mm", period_mm, 0.0, false)?;
+        if offsets.is_empty() {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: 0.0,
+                why: "a sampled separation needs at least one shift",
+            }
+            .into());
+        }
+        if let Some(o) = offsets.iter().flatten().find(|o| !o.is_finite()) {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: *o,
+                why: "shift offsets must be finite fractions of the period",
+            }
+            .into());
+        }
+        let b0 = blur_hat(0.0);
+        if !(b0.is_finite() && (b0 - 1.0).abs() < 1e-6) {
+            return Err(InputError::Rejected {
+                name: "blur_hat(0)",
+                value: b0,
+                why: "the blur must conserve light (its transform is 1 at k = 0)",
+            }
+            .into());
+        }
+        let w = 2.0 * PI / period_mm;
+        let max_harmonic =
+            ((SAMPLED_MAX_K_PER_MM / w).floor() as usize).clamp(1, SAMPLED_MAX_HARMONIC);
+        let raw = match kind {
+            PatternKind::Sinusoid => vec![Harmonic {
+                k_per_mm: w,
+                direct_weight: 1.0,
+            }],
+            PatternKind::Stripes => stripes_harmonics(offsets, w, max_harmonic),
+            PatternKind::Checker => checker_harmonics(offsets, w, max_harmonic),
+        };
+        let mut harmonics = Vec::with_capacity(raw.len());
+        for h in raw {
+            let b = blur_hat(h.k_per_mm);
+            if !b.is_finite() {
+                return Err(InputError::Rejected {
+                    name: "blur_hat",
+                    value: h.k_per_mm,
+                    why: "the blur's transform is not finite at this k (1/mm)",
+                }
+                .into());
+            }
+            harmonics.push(Harmonic {
+                direct_weight: h.direct_weight * b,
+                ..h
+            });
+        }
+        Ok(Self {
+            kind,
+            period_mm,
+            sampled: Some(Arc::new(Sampled {
+                harmonics,
+                shifts: offsets.len(),
+                tail_from_per_mm: 0.75 * w * max_harmonic as f64,
+            })),
+        })
+    }
+
+    /// Whether this is a sampled separation; its number of shifts.
+    pub fn sampled_shifts(&self) -> Option<usize> {
+        self.sampled.as_ref().map(|s| s.shifts)
     }
 
     /// The pattern.
@@ -154,6 +292,17 @@ impl SeparationResponse {
     /// The direct part D of a kernel given by its Hankel transform `kernel_hat` (k in 1/mm),
     /// with the error estimate of the series (see the module notes).
     pub fn direct(&self, kernel_hat: impl Fn(f64) -> f64) -> (f64, f64) {
+        if let Some(s) = &self.sampled {
+            let (mut d, mut tail) = (0.0, 0.0);
+            for h in &s.harmonics {
+                let t = h.direct_weight * kernel_hat(h.k_per_mm);
+                d += t;
+                if h.k_per_mm >= s.tail_from_per_mm {
+                    tail += t.abs();
+                }
+            }
+            return (d, tail);
+        }
         let w = self.fundamental_per_mm();
         match self.kind {
             PatternKind::Sinusoid => (kernel_hat(w), 0.0),
@@ -191,6 +340,161 @@ impl SeparationResponse {
             error_estimate,
         }
     }
+}
+
+/// σ_m = (−1)^((m−1)/2) for odd m.
+fn sigma_odd(m: usize) -> f64 {
+    if (m / 2).is_multiple_of(2) {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// Periodic distance of a fraction of the period to 0.
+fn wrap(u: f64) -> f64 {
+    let f = u - u.round();
+    f.abs()
+}
+
+/// cos(2πm·u) for m = 0..=m_max by the Chebyshev recurrence.
+fn cos_table(u: f64, m_max: usize, out: &mut [f64]) {
+    let c1 = (2.0 * PI * u).cos();
+    out[0] = 1.0;
+    if m_max >= 1 {
+        out[1] = c1;
+    }
+    for m in 2..=m_max {
+        out[m] = 2.0 * c1 * out[m - 1] - out[m - 2];
+    }
+}
+
+/// Stripes (bars P/2, centred on a lit bar at u = 0): at each position the shift that puts it
+/// nearest a lit centre gives the maximum, nearest a dark centre (u = ½) the minimum. With
+/// F(u) = K̂(0)/2 + (2/π)Σ_{m odd} σ_m K̂(mω)cos(2πmu)/m, D = mean(F(u*) − F(u_*)).
+fn stripes_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic> {
+    let n = SAMPLED_POSITIONS_1D;
+    let mut dw = vec![0.0f64; m_max + 1];
+    let (mut ca, mut cb) = (vec![0.0; m_max + 1], vec![0.0; m_max + 1]);
+    for i in 0..n {
+        let x = (i as f64 + 0.5) / n as f64;
+        let (ulit, udark) = extremes_1d(x, offsets);
+        cos_table(ulit, m_max, &mut ca);
+        cos_table(udark, m_max, &mut cb);
+        for m in (1..=m_max).step_by(2) {
+            dw[m] += ca[m] - cb[m];
+        }
+    }
+    (1..=m_max)
+        .step_by(2)
+        .map(|m| {
+            let a = 2.0 / PI * sigma_odd(m) / m as f64 / n as f64;
+            Harmonic {
+                k_per_mm: w * m as f64,
+                direct_weight: a * dw[m],
+            }
+        })
+        .collect()
+}
+
+/// (x − s*, x − s_*): the position relative to the pattern shifted by the offset that puts it
+/// nearest a lit centre, and by the one nearest a dark centre (first wins a tie).
+fn extremes_1d(x: f64, offsets: &[[f64; 2]]) -> (f64, f64) {
+    let (mut best_lit, mut best_dark) = ((f64::MAX, 0.0), (f64::MAX, 0.0));
+    for o in offsets {
+        let u = x - o[0];
+        let dl = wrap(u);
+        let dd = wrap(u - 0.5);
+        if dl < best_lit.0 {
+            best_lit = (dl, u);
+        }
+        if dd < best_dark.0 {
+            best_dark = (dd, u);
+        }
+    }
+    (best_lit.1, best_dark.1)
+}
+
+/// Checker (squares P/2, lit centres at (0, 0) and (½, ½), dark at (½, 0) and (0, ½)): as
+/// [`stripes_harmonics`] with Euclidean distances, F(u) = K̂(0)/2 +
+/// (8/π²)Σ_{m,n odd} σ_mσ_n K̂(ω√(m² + n²))cos(2πmu_x)cos(2πnu_y)/(mn), harmonics inside the
+/// disc √(m² + n²) ≤ `m_max`, (m, n) and (n, m) merged.
+fn checker_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic> {
+    let g = SAMPLED_POSITIONS_2D;
+    let odd: Vec<usize> = (1..=m_max).step_by(2).collect();
+    let no = odd.len();
+    // Σ over positions of cos(2πm u*_x)cos(2πn u*_y) − the same at the minimum: rank-1
+    // updates over odd m, n.
+    let mut dw = vec![0.0f64; no * no];
+    let mut tabs = [
+        vec![0.0; m_max + 1],
+        vec![0.0; m_max + 1],
+        vec![0.0; m_max + 1],
+        vec![0.0; m_max + 1],
+    ];
+    let (mut ax, mut ay, mut bx, mut by) =
+        (vec![0.0; no], vec![0.0; no], vec![0.0; no], vec![0.0; no]);
+    for iy in 0..g {
+        for ix in 0..g {
+            let x = [(ix as f64 + 0.5) / g as f64, (iy as f64 + 0.5) / g as f64];
+            let (lit, dark) = extremes_2d(x, offsets);
+            for (t, u) in tabs.iter_mut().zip([lit[0], lit[1], dark[0], dark[1]]) {
+                cos_table(u, m_max, t);
+            }
+            for (j, &m) in odd.iter().enumerate() {
+                ax[j] = tabs[0][m];
+                ay[j] = tabs[1][m];
+                bx[j] = tabs[2][m];
+                by[j] = tabs[3][m];
+            }
+            for j in 0..no {
+                let (a, b) = (ax[j], bx[j]);
+                let row = j * no;
+                for l in 0..no {
+                    dw[row + l] += a * ay[l] - b * by[l];
+                }
+            }
+        }
+    }
+    let npos = (g * g) as f64;
+    let mut out = Vec::new();
+    for (j, &m) in odd.iter().enumerate() {
+        for (l, &n) in odd.iter().enumerate().skip(j) {
+            let r2 = (m * m + n * n) as f64;
+            if r2.sqrt() > m_max as f64 {
+                break;
+            }
+            let a = 8.0 / (PI * PI) * sigma_odd(m) * sigma_odd(n) / (m * n) as f64 / npos;
+            let d = if l == j {
+                dw[j * no + l]
+            } else {
+                dw[j * no + l] + dw[l * no + j]
+            };
+            out.push(Harmonic {
+                k_per_mm: w * r2.sqrt(),
+                direct_weight: a * d,
+            });
+        }
+    }
+    out
+}
+
+/// [`extremes_1d`] for the checker.
+fn extremes_2d(x: [f64; 2], offsets: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
+    let (mut best_lit, mut best_dark) = ((f64::MAX, [0.0; 2]), (f64::MAX, [0.0; 2]));
+    for o in offsets {
+        let u = [x[0] - o[0], x[1] - o[1]];
+        let d = |cx: f64, cy: f64| wrap(u[0] - cx).hypot(wrap(u[1] - cy));
+        let dl = d(0.0, 0.0).min(d(0.5, 0.5));
+        let dd = d(0.5, 0.0).min(d(0.0, 0.5));
+        if dl < best_lit.0 {
+            best_lit = (dl, u);
+        }
+        if dd < best_dark.0 {
+            best_dark = (dd, u);
+        }
+    }
+    (best_lit.1, best_dark.1)
 }
 
 #[cfg(test)]
@@ -316,6 +620,153 @@ mod tests {
             let (d, e) = r.direct(f);
             assert!(((d - 4.0 / PI * plain) / d).abs() < 1e-4, "P {p}: {d}");
             assert!(e < 1e-6, "P {p}: estimate {e:e}");
+        }
+    }
+
+    /// The shipped `nayar-checker` offsets (0, 3, 6, 10, 13 of 16 px), as fractions.
+    fn nayar_offsets() -> Vec<[f64; 2]> {
+        let o = [0.0, 3.0, 6.0, 10.0, 13.0];
+        o.iter()
+            .flat_map(|&y| o.iter().map(move |&x| [x / 16.0, y / 16.0]))
+            .collect()
+    }
+
+    /// Brute force for a Gaussian kernel: the field of the checker is separable, F(u) =
+    /// ½ + ½·g(u_x)·g(u_y) with g the Gaussian-blurred square wave (its Fourier series, to
+    /// below 1e-15); the true max and min over the shifts at every position of a fine grid,
+    /// averaged.
+    fn brute_force_sampled(period: f64, sigma: f64, offsets: &[[f64; 2]]) -> (f64, f64) {
+        let w = 2.0 * PI / period;
+        let terms: Vec<(f64, f64)> = (0..200)
+            .map(|j| {
+                let m = (2 * j + 1) as f64;
+                let a =
+                    4.0 / PI * sigma_odd(2 * j + 1) / m * (-0.5 * (m * w * sigma).powi(2)).exp();
+                (m * w, a)
+            })
+            .take_while(|&(_, a)| a.abs() > 1e-17)
+            .collect();
+        let g = |u: f64| -> f64 { terms.iter().map(|&(k, a)| a * (k * u).cos()).sum() };
+        let n = 240;
+        let (mut d, mut sum) = (0.0, 0.0);
+        for iy in 0..n {
+            for ix in 0..n {
+                let x = [(ix as f64 + 0.5) / n as f64, (iy as f64 + 0.5) / n as f64];
+                let (mut mx, mut mn) = (f64::MIN, f64::MAX);
+                for o in offsets {
+                    let v = 0.5 + 0.5 * g((x[0] - o[0]) * period) * g((x[1] - o[1]) * period);
+                    mx = mx.max(v);
+                    mn = mn.min(v);
+                }
+                d += mx - mn;
+                sum += mx + mn;
+            }
+        }
+        let np = (n * n) as f64;
+        (d / np, sum / np)
+    }
+
+    #[test]
+    fn sampled_checker_matches_the_max_and_min_over_its_shifts() {
+        for &(period, sigma) in &[(1.6, 0.08), (1.6, 0.2), (1.0, 0.1), (3.2, 0.3)] {
+            for offsets in [nayar_offsets(), vec![[0.0, 0.0], [0.5, 0.0], [0.2, 0.7]]] {
+                let r =
+                    SeparationResponse::sampled(PatternKind::Checker, period, &offsets, |_| 1.0)
+                        .unwrap();
+                let sp = r.split(gaussian_hat(sigma));
+                let (d, sum) = brute_force_sampled(period, sigma, &offsets);
+                // The harmonic weights fix each position's extremes by distance to the cell
+                // centres; the true extremes can differ where two shifts nearly tie, which
+                // costs a second-order amount.
+                assert!(
+                    (sp.direct - d).abs() < 2e-3 * d,
+                    "P {period} σ {sigma} {} shifts: {} vs {d}",
+                    offsets.len(),
+                    sp.direct
+                );
+                assert!(
+                    (sp.direct + sp.global - sum).abs() < 2e-3,
+                    "sum {} vs {sum}",
+                    sp.direct + sp.global
+                );
+                assert_eq!(r.sampled_shifts(), Some(offsets.len()));
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_shifts_lose_direct_light_and_blur_loses_more() {
+        let k = gaussian_hat(0.08);
+        let ideal = SeparationResponse::new(PatternKind::Checker, 1.6)
+            .unwrap()
+            .direct(&k)
+            .0;
+        let off = nayar_offsets();
+        let sampled = SeparationResponse::sampled(PatternKind::Checker, 1.6, &off, |_| 1.0)
+            .unwrap()
+            .direct(&k)
+            .0;
+        let blurred =
+            SeparationResponse::sampled(PatternKind::Checker, 1.6, &off, gaussian_hat(0.07))
+                .unwrap()
+                .direct(&k)
+                .0;
+        assert!(
+            sampled < ideal && blurred < sampled,
+            "{ideal} {sampled} {blurred}"
+        );
+    }
+
+    #[test]
+    fn dense_sampled_shifts_approach_the_ideal_series() {
+        let k = gaussian_hat(0.15);
+        for kind in [
+            PatternKind::Checker,
+            PatternKind::Stripes,
+            PatternKind::Sinusoid,
+        ] {
+            let n = 32;
+            let off: Vec<[f64; 2]> = (0..n * n)
+                .map(|i| [(i % n) as f64 / n as f64, (i / n) as f64 / n as f64])
+                .collect();
+            let ideal = SeparationResponse::new(kind, 1.6).unwrap().direct(&k).0;
+            let s = SeparationResponse::sampled(kind, 1.6, &off, |_| 1.0)
+                .unwrap()
+                .direct(&k)
+                .0;
+            assert!((s - ideal).abs() < 2e-3 * ideal, "{kind:?}: {s} vs {ideal}");
+        }
+        // The sinusoid's N-phase estimate sees only the blur.
+        let s = SeparationResponse::sampled(
+            PatternKind::Sinusoid,
+            2.0,
+            &[[0.0, 0.0]],
+            gaussian_hat(0.1),
+        )
+        .unwrap()
+        .direct(&k)
+        .0;
+        let w = PI;
+        assert!((s - (gaussian_hat(0.15)(w) * gaussian_hat(0.1)(w))).abs() < 1e-15);
+    }
+
+    #[test]
+    fn bad_sampling_is_refused() {
+        let cases: [(&[[f64; 2]], f64, &str); 3] = [
+            (&[], 1.0, "offsets"),
+            (&[[f64::NAN, 0.0]], 1.0, "offsets"),
+            (&[[0.0, 0.0]], 0.9, "blur_hat(0)"),
+        ];
+        for (off, b0, name) in cases {
+            let e = SeparationResponse::sampled(PatternKind::Checker, 1.6, off, |k| {
+                if k == 0.0 {
+                    b0
+                } else {
+                    1.0
+                }
+            })
+            .unwrap_err();
+            assert!(e.to_string().contains(name), "{e}");
         }
     }
 

@@ -255,11 +255,15 @@ impl SessionConfig {
             }
             other => invalid("latency", other.to_string()),
         })?;
-        if !matches!(self.fit.split.as_str(), "pattern" | "total") {
+        if !matches!(
+            self.fit.split.as_str(),
+            "pattern" | "pattern-ideal" | "total"
+        ) {
             return Err(invalid(
                 "fit.split",
                 format!(
-                    "expected \"pattern\" or \"total\", got {:?}",
+                    "{}, got {:?}",
+                    super::fit_step::SPLIT_CHOICES,
                     self.fit.split
                 ),
             ));

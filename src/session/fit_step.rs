@@ -54,8 +54,10 @@ pub struct FitConfig {
     /// target (`lsf-<C>.csv`) when the session has one.
     pub lsf: bool,
     /// How the refinement uses the separated totals: `"pattern"` constrains the model's own
-    /// direct/global split at the separation pattern's period (falls back to `"total"` where
-    /// the pattern has no modelled split); `"total"` takes R1 = R_direct.
+    /// direct/global split as this session's separation makes it (the pattern's period, the
+    /// set's shifts and the optics' blur from the LSF; falls back to `"total"` where the pattern
+    /// has no modelled split); `"pattern-ideal"` the split of an ideal separation at that
+    /// period (continuous shifts, no blur); `"total"` takes R1 = R_direct.
     pub split: String,
 }
 
@@ -151,27 +153,28 @@ pub fn refine_inputs(
     cfg: &FitConfig,
     patterns: &[super::manifest::PatternEntry],
     line_spread: Option<&super::manifest::LineSpreadRecord>,
+    line_width_mm: Option<f64>,
 ) -> Result<Vec<RefineInputs>, FitError> {
-    let response = match cfg.split.as_str() {
-        "pattern" => {
+    let (ideal, sampled) = match cfg.split.as_str() {
+        "pattern" | "pattern-ideal" => {
             let r = separation_response(patterns);
             if r.is_none() {
                 warn!("the separation pattern has no modelled split: the refinement takes R1 = R_direct");
             }
-            r
+            (r, cfg.split == "pattern")
         }
-        "total" => None,
+        "total" => (None, false),
         other => {
             return Err(FitError::BadSetting {
                 name: "fit.split",
                 text: other.to_string(),
-                why: "expected \"pattern\" or \"total\"".into(),
+                why: SPLIT_CHOICES.into(),
             })
         }
     };
     let mut out = vec![
         RefineInputs {
-            response,
+            response: ideal.clone(),
             ..RefineInputs::default()
         };
         CHANNEL_NAMES.len()
@@ -195,7 +198,67 @@ pub fn refine_inputs(
             }
         }
     }
+    if let (Some(r), true) = (&ideal, sampled) {
+        let offsets = pattern_offsets(patterns, r.kind());
+        let width = line_width_mm.unwrap_or(0.0);
+        out.par_iter_mut().try_for_each(|inp| {
+            let resp = match &inp.lsf {
+                Some(l) => SeparationResponse::sampled(r.kind(), r.period_mm(), &offsets, |k| {
+                    l.blur_transform(k, width)
+                }),
+                None => SeparationResponse::sampled(r.kind(), r.period_mm(), &offsets, |_| 1.0),
+            }?;
+            inp.response = Some(resp);
+            Ok::<(), FitError>(())
+        })?;
+    }
     Ok(out)
+}
+
+/// What `fit.split` accepts.
+pub const SPLIT_CHOICES: &str = "expected \"pattern\", \"pattern-ideal\" or \"total\"";
+
+/// Shifts the sampled split averages over where the manifest does not record them: this many
+/// equal steps of the period (per axis), close to continuous shifts.
+pub const DENSE_SHIFTS: usize = 32;
+
+/// The separation's shifts as fractions of the period, `[x, y]`: the recorded offsets of the
+/// checkerboards with the first one's square size; for stripes and sinusoids (whose shifts the
+/// manifest does not record) [`DENSE_SHIFTS`] equal steps.
+pub fn pattern_offsets(
+    patterns: &[super::manifest::PatternEntry],
+    kind: PatternKind,
+) -> Vec<[f64; 2]> {
+    use super::manifest::RecordedRole;
+    let dense = |n: usize| -> Vec<[f64; 2]> {
+        let f = |i: usize| i as f64 / n as f64;
+        match kind {
+            PatternKind::Checker => (0..n * n).map(|i| [f(i % n), f(i / n)]).collect(),
+            _ => (0..n).map(|i| [f(i), 0.0]).collect(),
+        }
+    };
+    if kind != PatternKind::Checker {
+        return dense(DENSE_SHIFTS);
+    }
+    let mut square = None;
+    let mut offsets = Vec::new();
+    for p in patterns {
+        if let RecordedRole::Checker {
+            square_px,
+            offset_px,
+        } = p.role
+        {
+            if *square.get_or_insert(square_px) == square_px && square_px > 0 {
+                let period = 2.0 * square_px as f64;
+                offsets.push([offset_px[0] as f64 / period, offset_px[1] as f64 / period]);
+            }
+        }
+    }
+    if offsets.is_empty() {
+        dense(DENSE_SHIFTS)
+    } else {
+        offsets
+    }
 }
 
 /// The separation pattern's period on the subject (the first pattern with one), recorded
@@ -240,6 +303,26 @@ pub struct SessionFit {
     pub channels: Vec<ChannelFit>,
     /// The per-pixel maps (`maps.exr`), for the channels with a fitted estimate.
     pub maps: Option<MapsRecord>,
+    /// Why the refinement's split model may not be what the separation did ([`split_caveat`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub split_caveat: Option<String>,
+}
+
+/// The refinement models the split of a max/min separation over the set's shifts. Other
+/// estimators assign a spread top layer's light differently: on the simulated two-layer rig the
+/// `fit` estimator calls about 2 % more of it direct than max/min, and `classify` about 2 %
+/// less, which the refinement then puts on the layers (docs/fit.md, "The session's fit step").
+pub fn split_caveat(estimator: crate::separate::EstimatorKind, split: &str) -> Option<String> {
+    use crate::separate::EstimatorKind;
+    let modelled = matches!(estimator, EstimatorKind::MaxMin | EstimatorKind::Sinusoid);
+    (split != "total" && !modelled).then(|| {
+        format!(
+            "the refinement models a max/min separation's split, but the images were separated \
+             by `{}`, which calls a few percent more or less of the top layer's light direct; \
+             for layer parameters set [separation] estimator = \"max-min\"",
+            estimator.name()
+        )
+    })
 }
 
 /// What `maps.exr` holds.
@@ -317,7 +400,11 @@ pub fn fit_channels(
     inputs: &[RefineInputs],
     truth: Option<&[TwoLayerTruth]>,
     reflectance: Option<(&Image, &Image)>,
+    split_caveat: Option<String>,
 ) -> Result<SessionFit, SessionError> {
+    if let Some(c) = &split_caveat {
+        warn!("{c}");
+    }
     let mut channels = Vec::new();
     let mut map_params: Vec<(usize, RegionParams)> = Vec::new();
     // The channels are independent fits and each refinement takes seconds: fit them at once,
@@ -404,6 +491,7 @@ pub fn fit_channels(
         settings: settings.clone(),
         channels,
         maps,
+        split_caveat,
     };
     let mut json = serde_json::to_string_pretty(&out).map_err(|e| SessionError::Manifest {
         dir: dir.to_path_buf(),
@@ -471,7 +559,13 @@ pub fn refit_session(
         )),
         _ => None,
     };
-    let inputs = refine_inputs(dir, &cfg, &manifest.patterns, manifest.line_spread.as_ref())?;
+    let inputs = refine_inputs(
+        dir,
+        &cfg,
+        &manifest.patterns,
+        manifest.line_spread.as_ref(),
+        Some(prof.line_width_mm),
+    )?;
     fit_channels(
         out,
         &refs,
@@ -482,6 +576,7 @@ pub fn refit_session(
         &inputs,
         truth.as_deref(),
         images.as_ref().map(|(a, b)| (a, b)),
+        split_caveat(manifest.config.separation.estimator, &cfg.split),
     )
 }
 
@@ -568,13 +663,13 @@ mod tests {
             split: "both".into(),
             ..FitConfig::default()
         };
-        let e = refine_inputs(Path::new("."), &cfg, &[], None).unwrap_err();
+        let e = refine_inputs(Path::new("."), &cfg, &[], None, None).unwrap_err();
         assert!(e.to_string().contains("fit.split"), "{e}");
         let none = FitConfig {
             split: "total".into(),
             ..FitConfig::default()
         };
-        let inputs = refine_inputs(Path::new("."), &none, &[], None).unwrap();
+        let inputs = refine_inputs(Path::new("."), &none, &[], None, None).unwrap();
         assert!(inputs
             .iter()
             .all(|i| i.response.is_none() && i.lsf.is_none()));

@@ -455,6 +455,11 @@ pub fn run_session(
             &cfg.fit,
             &manifest.patterns,
             manifest.line_spread.as_ref(),
+            manifest
+                .measurement
+                .as_ref()
+                .and_then(|r| r.profile.as_ref())
+                .map(|p| p.line_width_mm),
         )?;
         fit = Some(super::fit_step::fit_channels(
             dir,
@@ -466,6 +471,7 @@ pub fn run_session(
             &inputs,
             truth.as_deref(),
             Some((&m.r_direct, &m.r_indirect)),
+            super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
         )?);
     }
 
