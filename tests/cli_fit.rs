@@ -226,3 +226,148 @@ fn fit_with_an_lsf_and_a_checker_split_recovers_the_layers() {
     assert!(stderr(&o).contains("line profiles only"), "{}", stderr(&o));
     assert!(!stderr(&o).contains("panicked"));
 }
+
+/// `bench fit --lsf-rms-mm W --pattern P --period-mm X`: the header names the LSF (its RMS as
+/// windowed) and the split, the table has the seed and refined rows; without the flags there is
+/// no `inputs` line (the plain benchmark's output); bad combinations are refused by flag.
+#[test]
+fn bench_fit_with_an_lsf_and_a_pattern_says_what_it_used() {
+    let o = run(&[
+        "bench",
+        "fit",
+        "--seeds",
+        "1",
+        "--samples",
+        "32",
+        "--far-regions",
+        "outer:0.6667",
+        "--lsf-rms-mm",
+        "0.05",
+        "--pattern",
+        "checker",
+        "--period-mm",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    let inputs = out
+        .lines()
+        .find(|l| l.starts_with("# inputs: "))
+        .unwrap_or_else(|| panic!("no inputs line:\n{out}"));
+    assert!(
+        inputs.contains("LSF: Gaussian, RMS 0.05 mm")
+            && inputs.contains("forward model ∗ LSF")
+            && inputs.contains("checker split at P = 2 mm"),
+        "{inputs}"
+    );
+    let rows: Vec<&str> = out
+        .lines()
+        .filter(|l| l.starts_with("outer:0.6667"))
+        .collect();
+    assert_eq!(rows.len(), 2, "{out}");
+    assert!(
+        rows[0].contains(" seed ") && rows[1].contains(" refined "),
+        "{out}"
+    );
+    assert!(
+        rows[1].contains("1/1"),
+        "the refinement did not converge:\n{out}"
+    );
+
+    // LSF only: the totals line says `total`.
+    let o = run(&[
+        "bench",
+        "fit",
+        "--seeds",
+        "1",
+        "--samples",
+        "16",
+        "--far-regions",
+        "outer:0.6667",
+        "--no-refine",
+        "--lsf-rms-mm",
+        "0.1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("RMS 0.1 mm") && stdout(&o).contains("totals: total (R1 = R_direct)"),
+        "{}",
+        stdout(&o)
+    );
+
+    // Without the flags: no inputs line.
+    let o = run(&[
+        "bench",
+        "fit",
+        "--seeds",
+        "1",
+        "--samples",
+        "16",
+        "--far-regions",
+        "outer:0.6667",
+        "--no-refine",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("# inputs"), "{}", stdout(&o));
+
+    let bad = |extra: &[&str], needle: &str| {
+        let mut a = vec!["bench", "fit", "--seeds", "1", "--samples", "16"];
+        a.extend_from_slice(extra);
+        assert_clean_failure(&run(&a), &[needle]);
+    };
+    bad(&["--pattern", "checker"], "--period-mm");
+    bad(
+        &["--geometry", "point", "--lsf-rms-mm", "0.05"],
+        "line profiles only",
+    );
+    bad(&["--lsf-rms-mm", "0"], "--lsf-rms-mm");
+    bad(&["--pattern", "stripes", "--period-mm=-1"], "--period-mm");
+}
+
+/// `fit --profile --lsf --out`: fit.svg draws the refined model through the LSF and the
+/// unblurred model beside it, and names both.
+#[test]
+fn fit_svg_with_an_lsf_names_both_refined_curves() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = Truth::skin();
+    let (lx, lv) = box_gaussian_lsf(0.1, 0.04, 0.01);
+    let mut lsf_csv = String::from("x_mm,L\n");
+    for (x, v) in lx.iter().zip(&lv) {
+        lsf_csv.push_str(&format!("{x:e},{v:e}\n"));
+    }
+    let lsf_path = dir.path().join("lsf-G.csv");
+    std::fs::write(&lsf_path, &lsf_csv).unwrap();
+    let lsf = LineSpread::from_samples(&lx, &lv, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+    let pos = uniform_positions(8.0, 48);
+    let (p, totals) =
+        synthetic_measured_line(&truth, Boundary::Classical, &pos, Some(&lsf), None, None).unwrap();
+    let csv = dir.path().join("profile.csv");
+    std::fs::write(&csv, p.to_csv()).unwrap();
+    let out_dir = dir.path().join("out");
+    let (d, i) = (totals.r_direct.to_string(), totals.r_indirect.to_string());
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv.to_str().unwrap(),
+        "--direct",
+        &d,
+        "--indirect",
+        &i,
+        "--eta",
+        "1.4",
+        "--lsf",
+        lsf_path.to_str().unwrap(),
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let svg = std::fs::read_to_string(out_dir.join("fit.svg")).unwrap();
+    for needle in [
+        ">refined two-layer ∗ LSF<",
+        ">refined, no blur<",
+        r#"data-curve="refined" d="M"#,
+        r#"data-curve="refined-no-blur" d="M"#,
+    ] {
+        assert!(svg.contains(needle), "fit.svg lacks {needle}");
+    }
+}

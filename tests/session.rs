@@ -664,6 +664,14 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         assert_eq!(i.period_mm, Some(1.6));
         assert!(i.lsf, "{}: the white target's LSF is used", ch.channel);
         assert_eq!(i.exclude_mean_free_paths, 0.0);
+        // The plot draws what was fitted: the model through the LSF, and the unblurred one.
+        let plot = ch.plot.as_deref().expect("plot");
+        let svg = std::fs::read_to_string(out.path().join(plot)).unwrap();
+        assert!(
+            svg.contains(">refined two-layer ∗ LSF<")
+                && svg.contains(r#"data-curve="refined-no-blur" d="M"#),
+            "{plot}"
+        );
         // The measured R_direct is about half of R1 at this period ...
         assert!(
             report.r_direct < 0.6 * truth.direct_reflectance,
@@ -696,6 +704,9 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         if let Some(rf) = ch.fit.as_ref().and_then(|f| f.refined.as_ref()) {
             assert_eq!(rf.inputs.constraint, "total");
             assert!(!rf.inputs.lsf);
+            let plot = ch.plot.as_deref().expect("plot");
+            let svg = std::fs::read_to_string(out.path().join(plot)).unwrap();
+            assert!(!svg.contains("∗ LSF") && !svg.contains("no blur"), "{plot}");
         }
     }
 }

@@ -6,12 +6,15 @@ use std::fmt::Write as _;
 
 use anyhow::{ensure, Context, Result};
 use clap::Args;
-use skinrig::fit::bench::{bench_forward, bench_mc, ErrorStats, ForwardBenchConfig, McBenchConfig};
+use skinrig::fit::bench::{
+    bench_forward, bench_mc, bench_refine_inputs, line_spread_rms_mm, ErrorStats,
+    ForwardBenchConfig, McBenchConfig,
+};
 use skinrig::fit::report::boundary_name;
 use skinrig::fit::seed::FarRegion;
 use skinrig::model::Boundary;
 
-use super::fit::GeometryArg;
+use super::fit::{GeometryArg, PatternArg};
 use super::model::{emit, print_table, BoundaryArg};
 
 #[derive(Debug, Args)]
@@ -46,6 +49,17 @@ pub struct BenchFitArgs {
     /// Seed only (no refinement).
     #[arg(long)]
     pub no_refine: bool,
+    /// RMS width (mm) of a Gaussian line spread function: the profiles are the forward model
+    /// convolved with it and the refinement convolves with it too (line geometry only).
+    #[arg(long, value_name = "W")]
+    pub lsf_rms_mm: Option<f64>,
+    /// The separation pattern whose split at --period-mm gives the synthetic totals; the
+    /// refinement is told the response (total: R1 = R_direct, as without the flag).
+    #[arg(long, value_enum)]
+    pub pattern: Option<PatternArg>,
+    /// The period of --pattern on the subject, mm.
+    #[arg(long, value_name = "P", requires = "pattern")]
+    pub period_mm: Option<f64>,
     /// Also fit Monte Carlo profiles of epi/Skin1 (about a minute; the seed uses the first
     /// --far-regions entry).
     #[arg(long)]
@@ -63,6 +77,14 @@ pub struct BenchFitArgs {
 
 fn pct(s: &ErrorStats) -> String {
     format!("{:+.2}% ±{:.2}", 100.0 * s.bias, 100.0 * s.spread)
+}
+
+/// A width in mm to 4 decimals, trailing zeros dropped (the windowed LSF's RMS is the asked one
+/// to rounding).
+fn fmt_mm(v: f64) -> String {
+    let s = format!("{v:.4}");
+    let s = s.trim_end_matches('0');
+    s.trim_end_matches('.').to_string()
 }
 
 fn pct1(v: f64) -> String {
@@ -100,6 +122,24 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
     if let Some(n) = a.fixed_point_iterations {
         cfg.max_fixed_point_iterations = n;
     }
+    if let Some(w) = a.lsf_rms_mm {
+        ensure!(
+            w > 0.0 && w.is_finite(),
+            "--lsf-rms-mm must be a finite width > 0 (mm), got {w}"
+        );
+        ensure!(
+            cfg.geometry == skinrig::fit::Geometry::Line,
+            "--lsf-rms-mm applies to line profiles only (--geometry line), not --geometry point"
+        );
+        cfg.lsf_rms_mm = Some(w);
+    }
+    match (a.pattern.and_then(PatternArg::kind), a.period_mm) {
+        (Some(k), Some(p)) => cfg.split = Some((k, p)),
+        (Some(k), None) => anyhow::bail!("--pattern {} needs --period-mm", k.name()),
+        (None, _) => {}
+    }
+    // Built here too so that a bad period is refused before the run, and for the header.
+    let inputs = bench_refine_inputs(&cfg).context("--lsf-rms-mm / --pattern / --period-mm")?;
     let t = cfg.truth;
     let t0 = std::time::Instant::now();
     let rows = bench_forward(&cfg)?;
@@ -127,6 +167,26 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
         1 + cfg.max_fixed_point_iterations,
         secs
     )?;
+    if a.lsf_rms_mm.is_some() || a.pattern.is_some() {
+        let lsf = match &inputs.lsf {
+            Some(l) => format!(
+                "LSF: Gaussian, RMS {} mm as windowed ({} samples), profiles = forward model ∗ LSF, the refinement convolves with it (no source exclusion)",
+                fmt_mm(line_spread_rms_mm(l)),
+                l.samples().0.len()
+            ),
+            None => "LSF: none".to_string(),
+        };
+        let split = match (&inputs.response, a.period_mm) {
+            (Some(r), _) => format!(
+                "totals: the model's {} split at P = {} mm (R_direct = its direct part, R_indirect = the rest), the refinement constrains that split",
+                r.kind().name(),
+                r.period_mm()
+            ),
+            (None, Some(p)) => format!("totals: total (R1 = R_direct; --period-mm {p} unused)"),
+            (None, None) => "totals: total (R1 = R_direct)".to_string(),
+        };
+        writeln!(o, "# inputs: {lsf}; {split}")?;
+    }
     writeln!(
         o,
         "# cells: relative error bias ± spread (mean ± standard deviation over the seeds); times per profile on one core"

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use skinrig::fit::refine::{refine_with, RefineInputs};
-use skinrig::fit::report::{svg, FitReport};
+use skinrig::fit::report::{svg_with, FitReport};
 use skinrig::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use skinrig::fit::{Geometry, Profile};
 use skinrig::model::{PatternKind, SeparationResponse};
@@ -40,6 +40,18 @@ pub enum PatternArg {
     Stripes,
     /// Sinusoid of period P.
     Sinusoid,
+}
+
+impl PatternArg {
+    /// The pattern whose split is modelled; `None` for `total`.
+    pub fn kind(self) -> Option<PatternKind> {
+        match self {
+            PatternArg::Total => None,
+            PatternArg::Checker => Some(PatternKind::Checker),
+            PatternArg::Stripes => Some(PatternKind::Stripes),
+            PatternArg::Sinusoid => Some(PatternKind::Sinusoid),
+        }
+    }
 }
 
 /// Fit a two-layer model (a slab of --thickness-mm over a semi-infinite layer) to one profile.
@@ -174,7 +186,7 @@ pub fn run(a: FitArgs) -> Result<()> {
         )
     };
     let report = FitReport::new(&profile, &settings, &sd, rf.as_ref());
-    let plot = svg(&profile, &settings, &sd, rf.as_ref());
+    let plot = svg_with(&profile, &settings, &sd, rf.as_ref(), inputs.lsf.as_ref());
     let mut json = serde_json::to_string_pretty(&report).context("cannot serialise fit.json")?;
     json.push('\n');
     if let Some(dir) = &a.out {
@@ -202,12 +214,7 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
         }
         None => None,
     };
-    let kind = match a.pattern {
-        None | Some(PatternArg::Total) => None,
-        Some(PatternArg::Checker) => Some(PatternKind::Checker),
-        Some(PatternArg::Stripes) => Some(PatternKind::Stripes),
-        Some(PatternArg::Sinusoid) => Some(PatternKind::Sinusoid),
-    };
+    let kind = a.pattern.and_then(PatternArg::kind);
     let response = match (kind, a.period_mm) {
         (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),
         (Some(_), None) => bail!("--pattern needs --period-mm"),

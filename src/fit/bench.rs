@@ -8,11 +8,11 @@ use serde::Serialize;
 
 use super::error::FitError;
 use super::profile::{Geometry, Profile, ProfileSample};
-use super::refine::refine;
+use super::refine::{refine, refine_with, RefineInputs};
 use super::seed::{seed, two_layer_value, FarRegion, SeedSettings, Totals, TwoLayerEstimate};
 use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::mc::{self, Grid, Layer, McConfig};
-use crate::model::{Boundary, Medium, SeparationResponse, TwoLayer};
+use crate::model::{Boundary, Medium, PatternKind, SeparationResponse, TwoLayer};
 
 /// Known two-layer parameters (both layers of index `eta`, index-matched interface).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -209,6 +209,64 @@ pub fn box_gaussian_lsf(width_mm: f64, sigma_mm: f64, spacing_mm: f64) -> (Vec<f
     (x, v.iter().map(|a| a / peak).collect())
 }
 
+/// The RMS width (mm) of a line spread function: √(∫x²h dx) of its interpolant about its
+/// centroid (0 after [`LineSpread::from_samples`] centres it); exact per linear segment
+/// (Simpson's rule on the cubic x²·h).
+pub fn line_spread_rms_mm(lsf: &LineSpread) -> f64 {
+    let (x, h) = lsf.samples();
+    let mut m2 = 0.0;
+    for i in 1..x.len() {
+        let (xa, xb) = (x[i - 1], x[i]);
+        let xm = 0.5 * (xa + xb);
+        let hm = 0.5 * (h[i - 1] + h[i]);
+        m2 += (xb - xa) / 6.0 * (xa * xa * h[i - 1] + 4.0 * xm * xm * hm + xb * xb * h[i]);
+    }
+    m2.max(0.0).sqrt()
+}
+
+/// Samples per standard deviation of [`gaussian_lsf`]'s Gaussian.
+const GAUSSIAN_LSF_SAMPLES_PER_SIGMA: f64 = 10.0;
+
+/// A Gaussian line spread function whose RMS width is `rms_mm` *as the refinement uses it*:
+/// Gaussian samples every σ/10 over ±6σ (unnormalised, peak 1, like a measured `lsf-<C>.csv`)
+/// through [`LineSpread::from_samples`] with its default tail fraction; σ is set so that the
+/// windowed function's RMS ([`line_spread_rms_mm`]) is `rms_mm` (the window at 1e-3 of the
+/// peak cuts the tails at about 3.7σ, so σ is about 1 % above `rms_mm`; the samples scale with
+/// σ, so one correction is exact).
+pub fn gaussian_lsf(rms_mm: f64) -> Result<LineSpread, FitError> {
+    if !(rms_mm > 0.0 && rms_mm.is_finite()) {
+        return Err(FitError::BadParameter {
+            name: "lsf_rms_mm",
+            value: rms_mm,
+            why: "the LSF's RMS width must be finite and > 0 (mm)",
+        });
+    }
+    let build = |sigma: f64| -> Result<LineSpread, FitError> {
+        let dx = sigma / GAUSSIAN_LSF_SAMPLES_PER_SIGMA;
+        let n = (6.0 * GAUSSIAN_LSF_SAMPLES_PER_SIGMA) as i64;
+        let x: Vec<f64> = (-n..=n).map(|i| i as f64 * dx).collect();
+        let v: Vec<f64> = x
+            .iter()
+            .map(|&u| (-0.5 * (u / sigma).powi(2)).exp())
+            .collect();
+        Ok(LineSpread::from_samples(
+            &x,
+            &v,
+            LineSpread::DEFAULT_TAIL_FRACTION,
+        )?)
+    };
+    let first = build(rms_mm)?;
+    let got = line_spread_rms_mm(&first);
+    if !(got > 0.0 && got.is_finite()) {
+        return Err(FitError::BadParameter {
+            name: "lsf_rms_mm",
+            value: rms_mm,
+            why: "the sampled Gaussian LSF has no width (too small a value for f64)",
+        });
+    }
+    build(rms_mm * rms_mm / got)
+}
+
 /// A measured line profile as the rig would see it: the forward model of `truth` convolved
 /// with `lsf` (if any) at `positions`, on a grid three times finer and 1.5 times longer than the
 /// refinement's (so the fit does not see its own quadrature), with optional noise; and the
@@ -325,6 +383,33 @@ pub struct ForwardBenchConfig {
     pub refine: bool,
     /// Extra fixed-point passes of the seed.
     pub max_fixed_point_iterations: usize,
+    /// RMS width (mm) of a Gaussian line spread function ([`gaussian_lsf`]): the profiles are
+    /// the forward model convolved with it ([`synthetic_measured_line`]) and the refinement is
+    /// given it (line geometry only). `None`: unblurred profiles, no LSF.
+    pub lsf_rms_mm: Option<f64>,
+    /// The separation pattern and its period on the subject (mm): the synthetic totals are the
+    /// model's split at that period and the refinement is given the response. `None`: R_direct
+    /// = R1, R_indirect = Î(0) (the `total` constraint).
+    #[serde(serialize_with = "serialize_split")]
+    pub split: Option<(PatternKind, f64)>,
+}
+
+fn serialize_split<S: serde::Serializer>(
+    v: &Option<(PatternKind, f64)>,
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    match v {
+        Some((k, p)) => s.serialize_some(&(k.name(), p)),
+        None => s.serialize_none(),
+    }
+}
+
+impl ForwardBenchConfig {
+    /// Whether the profiles and the fit are the plain ones (no LSF, no split): the original
+    /// benchmark, whose data come from [`synthetic_profile`].
+    pub fn is_plain(&self) -> bool {
+        self.lsf_rms_mm.is_none() && self.split.is_none()
+    }
 }
 
 impl Default for ForwardBenchConfig {
@@ -345,6 +430,78 @@ impl Default for ForwardBenchConfig {
             noise_floor: 1e-4,
             refine: true,
             max_fixed_point_iterations: SeedSettings::default().max_fixed_point_iterations,
+            lsf_rms_mm: None,
+            split: None,
+        }
+    }
+}
+
+/// The refinement's inputs of a benchmark configuration: its Gaussian LSF and its separation
+/// response (both `None` for a plain one: [`RefineInputs::default`]).
+pub fn bench_refine_inputs(cfg: &ForwardBenchConfig) -> Result<RefineInputs, FitError> {
+    let lsf = match cfg.lsf_rms_mm {
+        Some(w) => {
+            if cfg.geometry != Geometry::Line {
+                return Err(FitError::BadParameter {
+                    name: "lsf_rms_mm",
+                    value: w,
+                    why: "a line spread function applies to line profiles only; the benchmark's geometry is point",
+                });
+            }
+            Some(gaussian_lsf(w)?)
+        }
+        None => None,
+    };
+    let response = match cfg.split {
+        Some((kind, period_mm)) => Some(SeparationResponse::new(kind, period_mm)?),
+        None => None,
+    };
+    Ok(RefineInputs {
+        lsf,
+        response,
+        exclude_mean_free_paths: None,
+    })
+}
+
+/// One noisy benchmark profile and its totals: [`synthetic_profile`] for a plain configuration
+/// (unchanged), else the line the rig would measure ([`synthetic_measured_line`], through the
+/// LSF, totals split at the period) or, for point profiles with a split, the plain profile
+/// with the split's totals.
+fn bench_profile(
+    cfg: &ForwardBenchConfig,
+    inputs: &RefineInputs,
+    positions: &[f64],
+    noise: Noise,
+) -> Result<(Profile, Totals), FitError> {
+    if cfg.is_plain() {
+        return synthetic_profile(
+            &cfg.truth,
+            cfg.boundary,
+            cfg.geometry,
+            positions,
+            Some(noise),
+        );
+    }
+    // As in synthetic_profile: without any noise the profile carries no stderr (unit weights).
+    let noise = (noise.relative > 0.0 || noise.floor_relative_to_peak > 0.0).then_some(noise);
+    match cfg.geometry {
+        Geometry::Line => synthetic_measured_line(
+            &cfg.truth,
+            cfg.boundary,
+            positions,
+            inputs.lsf.as_ref(),
+            inputs.response.as_ref(),
+            noise,
+        ),
+        Geometry::Point => {
+            let (p, totals) =
+                synthetic_profile(&cfg.truth, cfg.boundary, cfg.geometry, positions, noise)?;
+            let Some(r) = inputs.response.as_ref() else {
+                return Ok((p, totals));
+            };
+            let model = cfg.truth.model(cfg.boundary)?;
+            let sp = r.split(|k| model.hankel(k));
+            Ok((p, Totals::new(sp.direct, sp.global)?))
         }
     }
 }
@@ -388,8 +545,12 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Bias and spread of the seed and the refined fit over `seeds` noisy profiles, per far region
-/// and sample count, with the fit times (sequential, one core).
+/// and sample count, with the fit times (sequential, one core). With
+/// [`ForwardBenchConfig::lsf_rms_mm`] / [`ForwardBenchConfig::split`] the profiles are blurred
+/// and the totals split as the rig would measure them, and the refinement is given the same
+/// LSF and response ([`bench_refine_inputs`]); the seed never sees either.
 pub fn bench_forward(cfg: &ForwardBenchConfig) -> Result<Vec<ForwardBenchRow>, FitError> {
+    let inputs = bench_refine_inputs(cfg)?;
     let mut rows = Vec::new();
     for &far_region in &cfg.far_regions {
         for &n in &cfg.sample_counts {
@@ -412,8 +573,7 @@ pub fn bench_forward(cfg: &ForwardBenchConfig) -> Result<Vec<ForwardBenchRow>, F
                     floor_relative_to_peak: cfg.noise_floor,
                     seed: 1000 + k as u64,
                 };
-                let (p, totals) =
-                    synthetic_profile(&cfg.truth, cfg.boundary, cfg.geometry, &pos, Some(noise))?;
+                let (p, totals) = bench_profile(cfg, &inputs, &pos, noise)?;
                 let t0 = Instant::now();
                 let sd = match seed(&p, totals, &settings) {
                     Ok(s) => s,
@@ -430,7 +590,7 @@ pub fn bench_forward(cfg: &ForwardBenchConfig) -> Result<Vec<ForwardBenchRow>, F
                 }
                 if cfg.refine {
                     let t1 = Instant::now();
-                    let rf = refine(&p, totals, &sd, &settings)?;
+                    let rf = refine_with(&p, totals, &sd, &settings, &inputs)?;
                     ref_ms.push(t1.elapsed().as_secs_f64() * 1e3);
                     if let (true, Some(e)) = (rf.valid, &rf.estimate) {
                         refined_valid += 1;
@@ -612,4 +772,87 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
         }
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The RMS of a box of width w ∗ a Gaussian of σ is √(w²/12 + σ²) (less the 1e-3 tails the
+    /// window drops); the Gaussian LSF's windowed RMS is the asked width to rounding.
+    #[test]
+    fn lsf_rms_widths() {
+        let (x, v) = box_gaussian_lsf(0.1, 0.04, 0.002);
+        let l = LineSpread::from_samples(&x, &v, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let want = (0.1f64.powi(2) / 12.0 + 0.04f64.powi(2)).sqrt();
+        let got = line_spread_rms_mm(&l);
+        assert!((got - want).abs() < 0.01 * want, "{got} vs {want}");
+        for w in [0.01, 0.05, 0.3] {
+            let g = gaussian_lsf(w).unwrap();
+            let r = line_spread_rms_mm(&g);
+            assert!((r - w).abs() < 1e-9 * w, "{w}: {r}");
+        }
+        for bad in [0.0, -0.1, f64::NAN, f64::INFINITY] {
+            let e = gaussian_lsf(bad).unwrap_err().to_string();
+            assert!(e.contains("lsf_rms_mm"), "{e}");
+        }
+    }
+
+    /// A plain configuration's inputs are the default refinement's; an LSF with point profiles
+    /// is refused by name; a bad period is refused.
+    #[test]
+    fn bench_inputs_follow_the_configuration() {
+        let plain = ForwardBenchConfig::default();
+        assert!(plain.is_plain());
+        assert_eq!(
+            bench_refine_inputs(&plain).unwrap(),
+            RefineInputs::default()
+        );
+        let point = ForwardBenchConfig {
+            geometry: Geometry::Point,
+            lsf_rms_mm: Some(0.05),
+            ..ForwardBenchConfig::default()
+        };
+        let e = bench_refine_inputs(&point).unwrap_err().to_string();
+        assert!(
+            e.contains("lsf_rms_mm") && e.contains("line profiles only"),
+            "{e}"
+        );
+        let bad = ForwardBenchConfig {
+            split: Some((PatternKind::Checker, -1.0)),
+            ..ForwardBenchConfig::default()
+        };
+        assert!(bench_refine_inputs(&bad).is_err());
+    }
+
+    /// One noisy profile through a 0.05 mm LSF with a checker split at 2 mm: the refinement
+    /// given both converges near the truth; the totals are the split's, not (R1, Î(0)).
+    #[test]
+    fn bench_with_lsf_and_split_recovers_the_truth() {
+        let cfg = ForwardBenchConfig {
+            seeds: 1,
+            sample_counts: vec![48],
+            far_regions: vec![FarRegion::default()],
+            lsf_rms_mm: Some(0.05),
+            split: Some((PatternKind::Checker, 2.0)),
+            ..ForwardBenchConfig::default()
+        };
+        let inputs = bench_refine_inputs(&cfg).unwrap();
+        let pos = uniform_positions(cfg.extent_mm, 48);
+        let noise = Noise {
+            relative: cfg.noise_relative,
+            floor_relative_to_peak: cfg.noise_floor,
+            seed: 1000,
+        };
+        let (_, totals) = bench_profile(&cfg, &inputs, &pos, noise).unwrap();
+        let model = cfg.truth.model(cfg.boundary).unwrap();
+        assert!((totals.r_direct - model.direct_reflectance()).abs() > 1e-3);
+        let rows = bench_forward(&cfg).unwrap();
+        assert_eq!(rows.len(), 1);
+        let r = &rows[0];
+        assert_eq!((r.fits, r.refined_valid), (1, 1), "{r:?}");
+        for s in &r.refined {
+            assert!(s.worst < 0.15, "{r:?}");
+        }
+    }
 }

@@ -1,6 +1,11 @@
 //! What `skinrig fit --profile` writes: the serialisable [`FitReport`] (`fit.json`) and a
 //! hand-written SVG plot of the measured profile against every model stage (`fit.svg`).
 //!
+//! The plot draws each stage as it was fitted: the seed's stages are fitted unblurred (the seed
+//! never sees the line spread function; it drops the samples nearest the source, where the blur
+//! matters most), the refinement with an LSF is fitted as the model convolved with it, so its
+//! curve is the convolved model, with the unblurred refined model beside it for comparison.
+//!
 //! The report's `layer1`/`layer2` are the refined estimate when the refinement converged,
 //! else the seed's (`layers_from` says which); both estimates are in `seed` and `refined`.
 //! Non-finite numbers never appear: a value that does not exist is `null`.
@@ -15,7 +20,8 @@ use super::refine::{two_layer_model, LayerUncertainty, RefineSummary, Refined};
 use super::seed::{
     slab_value, two_layer_value, FarRegion, LayerEstimate, SeedResult, SeedSettings, StageFit,
 };
-use crate::model::Boundary;
+use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
+use crate::model::{Boundary, TwoLayer};
 
 /// One layer's parameters with their uncertainties (one sigma; `null` where unknown).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -311,14 +317,53 @@ fn xml_escape(s: &str) -> String {
         .replace('>', "&gt;")
 }
 
-/// The SVG plot: log-y against position, measured samples with error bars, the far dipole
-/// stage (the final far model), the near slab stage, the seed's sum and the refined model.
-/// A curve that cannot be evaluated is left out; the plot itself always exists.
+/// The SVG plot without an LSF: [`svg_with`] with `None` (a refinement that used one is then
+/// drawn unblurred and labelled so).
 pub fn svg(
     profile: &Profile,
     settings: &SeedSettings,
     seed: &SeedResult,
     refined: Option<&Refined>,
+) -> String {
+    svg_with(profile, settings, seed, refined, None)
+}
+
+/// Legend label of the refined model as fitted with an LSF.
+pub const LABEL_REFINED_LSF: &str = "refined two-layer ∗ LSF";
+/// Legend label of the refined model without an LSF (the fitted curve when none was used).
+pub const LABEL_REFINED: &str = "refined two-layer";
+/// Legend label of the unblurred refined model drawn beside [`LABEL_REFINED_LSF`].
+pub const LABEL_REFINED_NO_BLUR: &str = "refined, no blur";
+/// Legend label of the refined model when the refinement used an LSF the plot was not given.
+pub const LABEL_REFINED_LSF_MISSING: &str = "refined, no blur (LSF not drawn)";
+
+/// The model's line profile convolved with `lsf` at `xs` (signed positions, mm), on the k grid
+/// the refinement's evaluator would choose for it; `None` where a value is not positive.
+fn convolved_curve(model: &TwoLayer, lsf: &LineSpread, xs: &[f64]) -> Vec<Option<f64>> {
+    let x_max = xs.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    let grid = LineGrid::for_model(model, x_max, lsf.half_support_mm());
+    let ev = ConvolvedLine::new(xs, Some(lsf), grid);
+    let mut v = vec![0.0; xs.len()];
+    ev.two_layer(model, &mut v);
+    v.into_iter()
+        .map(|v| (v.is_finite() && v > 0.0).then_some(v))
+        .collect()
+}
+
+/// The SVG plot: log-y against position, measured samples with error bars, the far dipole
+/// stage (the final far model), the near slab stage, the seed's sum and the refined model.
+/// When the refinement was convolved with a line spread function (`refined.inputs.lsf`) and
+/// `lsf` is that function (line profiles), the refined curve is the convolved model — what
+/// was fitted — and the unblurred refined model is drawn thinner and dashed beside it. The seed
+/// stages are always unblurred: that is how the seed fits them. A curve that cannot be
+/// evaluated is left out; the plot itself always exists. Each curve's `<path>` carries a
+/// `data-curve` attribute (`far`, `slab`, `seed-sum`, `refined`, `refined-no-blur`).
+pub fn svg_with(
+    profile: &Profile,
+    settings: &SeedSettings,
+    seed: &SeedResult,
+    refined: Option<&Refined>,
+    lsf: Option<&LineSpread>,
 ) -> String {
     let g = profile.geometry();
     let b = settings.boundary;
@@ -358,6 +403,14 @@ pub fn svg(
     let refined_curve = refined_model
         .as_ref()
         .map(|m| eval(&|x| Some(two_layer_value(m, g, x))));
+    let fitted_with_lsf = refined.is_some_and(|r| r.inputs.lsf);
+    // What the refinement fitted: the convolved model where it used the LSF and the plot has it.
+    let refined_lsf_curve = match (&refined_model, lsf) {
+        (Some(m), Some(l)) if fitted_with_lsf && g == Geometry::Line => {
+            Some(convolved_curve(m, l, &xs))
+        }
+        _ => None,
+    };
 
     // The y range: the measured positive values (and their bars), at least one decade.
     let mut ymax = f64::MIN_POSITIVE;
@@ -463,8 +516,13 @@ pub fn svg(
         let _ = writeln!(o, r#"<circle cx="{x:.1}" cy="{y:.1}" r="2"/>"#);
     }
     let _ = writeln!(o, "</g>");
-    let mut legend: Vec<(&str, &str, &str)> = vec![("measured", "#000", "")];
-    let path = |o: &mut String, c: &[Option<f64>], color: &str, dash: &str| {
+    let mut legend: Vec<(&str, &str, &str, f64)> = vec![("measured", "#000", "", 1.6)];
+    let path = |o: &mut String,
+                c: &[Option<f64>],
+                id: &str,
+                color: &str,
+                dash: &str,
+                width: f64| {
         let mut d = String::new();
         let mut pen = false;
         for (x, v) in xs.iter().zip(c) {
@@ -485,7 +543,7 @@ pub fn svg(
         if !d.is_empty() {
             let _ = writeln!(
                 o,
-                r#"<path d="{d}" fill="none" stroke="{color}" stroke-width="1.6" stroke-dasharray="{dash}" clip-path="url(#plot)"/>"#
+                r#"<path data-curve="{id}" d="{d}" fill="none" stroke="{color}" stroke-width="{width}" stroke-dasharray="{dash}" clip-path="url(#plot)"/>"#
             );
         }
     };
@@ -498,22 +556,36 @@ pub fn svg(
     } else {
         "dipole (step 1)"
     };
-    path(&mut o, &far_curve, "#1f77b4", "6 3");
-    legend.push((far_label, "#1f77b4", "6 3"));
+    path(&mut o, &far_curve, "far", "#1f77b4", "6 3", 1.6);
+    legend.push((far_label, "#1f77b4", "6 3", 1.6));
     if let Some(c) = &slab_curve {
-        path(&mut o, c, "#2ca02c", "2 3");
-        legend.push(("slab (step 2)", "#2ca02c", "2 3"));
+        path(&mut o, c, "slab", "#2ca02c", "2 3", 1.6);
+        legend.push(("slab (step 2)", "#2ca02c", "2 3", 1.6));
     }
     if let Some(c) = &sum_curve {
-        path(&mut o, c, "#ff7f0e", "");
-        legend.push(("seed sum", "#ff7f0e", ""));
+        path(&mut o, c, "seed-sum", "#ff7f0e", "", 1.6);
+        legend.push(("seed sum", "#ff7f0e", "", 1.6));
     }
-    if let Some(c) = &refined_curve {
-        path(&mut o, c, "#d62728", "");
-        legend.push(("refined two-layer", "#d62728", ""));
+    match (&refined_lsf_curve, &refined_curve) {
+        (Some(conv), Some(plain)) => {
+            path(&mut o, plain, "refined-no-blur", "#d62728", "4 2", 0.9);
+            path(&mut o, conv, "refined", "#d62728", "", 1.6);
+            legend.push((LABEL_REFINED_LSF, "#d62728", "", 1.6));
+            legend.push((LABEL_REFINED_NO_BLUR, "#d62728", "4 2", 0.9));
+        }
+        (_, Some(plain)) => {
+            path(&mut o, plain, "refined", "#d62728", "", 1.6);
+            let label = if fitted_with_lsf && g == Geometry::Line {
+                LABEL_REFINED_LSF_MISSING
+            } else {
+                LABEL_REFINED
+            };
+            legend.push((label, "#d62728", "", 1.6));
+        }
+        _ => {}
     }
     let lx = ml + pw + 15.0;
-    for (i, (name, color, dash)) in legend.iter().enumerate() {
+    for (i, (name, color, dash, width)) in legend.iter().enumerate() {
         let y = mt + 15.0 + 20.0 * i as f64;
         if i == 0 {
             let _ = writeln!(
@@ -524,7 +596,7 @@ pub fn svg(
         } else {
             let _ = writeln!(
                 o,
-                r#"<line x1="{lx:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="{color}" stroke-width="1.6" stroke-dasharray="{dash}"/>"#,
+                r#"<line x1="{lx:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="{color}" stroke-width="{width}" stroke-dasharray="{dash}"/>"#,
                 lx + 24.0
             );
         }
@@ -546,7 +618,12 @@ pub fn svg(
     } else {
         "seed: INVALID".to_string()
     };
-    for (i, t) in [seed_status, status].iter().enumerate() {
+    let mut notes = vec![seed_status, status];
+    if fitted_with_lsf {
+        // The seed never sees the LSF; its curves are unblurred by construction.
+        notes.push("seed stages: no blur".to_string());
+    }
+    for (i, t) in notes.iter().enumerate() {
         let _ = writeln!(
             o,
             r#"<text x="{lx:.1}" y="{:.1}">{}</text>"#,
@@ -556,4 +633,115 @@ pub fn svg(
     }
     o.push_str("</svg>\n");
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::bench::{box_gaussian_lsf, synthetic_measured_line, uniform_positions, Truth};
+    use crate::fit::refine::{refine_with, RefineInputs};
+    use crate::fit::seed::seed;
+
+    /// The first point (x, y) of the `<path data-curve="{id}">`, in pixels.
+    fn first_point(svg: &str, id: &str) -> Option<(f64, f64)> {
+        let tag = format!(r#"data-curve="{id}" d="M"#);
+        let rest = &svg[svg.find(&tag)? + tag.len()..];
+        let pt = rest.split(' ').next()?;
+        let (x, y) = pt.split_once(',')?;
+        Some((x.parse().ok()?, y.parse().ok()?))
+    }
+
+    /// The first measured sample's circle centre, in pixels.
+    fn first_sample(svg: &str) -> (f64, f64) {
+        let rest = &svg[svg.find(r#"<circle cx=""#).unwrap() + 12..];
+        let x: f64 = rest[..rest.find('"').unwrap()].parse().unwrap();
+        let rest = &rest[rest.find(r#"cy=""#).unwrap() + 4..];
+        let y: f64 = rest[..rest.find('"').unwrap()].parse().unwrap();
+        (x, y)
+    }
+
+    /// Pixels per decade of the y axis, from the first two decade grid lines.
+    fn px_per_decade(svg: &str) -> f64 {
+        let ys: Vec<f64> = svg
+            .lines()
+            .filter(|l| l.contains(r##"stroke="#ddd""##))
+            .take(2)
+            .map(|l| {
+                let r = &l[l.find(r#"y1=""#).unwrap() + 4..];
+                r[..r.find('"').unwrap()].parse().unwrap()
+            })
+            .collect();
+        (ys[0] - ys[1]).abs()
+    }
+
+    /// value(curve)/value(sample) at the first sample (the peak: the curves start there).
+    fn ratio_at_peak(svg: &str, id: &str) -> Option<f64> {
+        let (cx, cy) = first_sample(svg);
+        let (x, y) = first_point(svg, id)?;
+        assert!(
+            (x - cx).abs() < 0.05,
+            "{id}: the curve starts at {x}, the sample at {cx}"
+        );
+        Some(10f64.powf((cy - y) / px_per_decade(svg)))
+    }
+
+    /// A noise-free line profile through a 0.2 mm line ∗ σ = 0.06 mm LSF, refined with that LSF:
+    /// the plotted refined curve is the convolved model (within 2 % of the measured peak; the
+    /// unblurred model, which the plot used to draw as "refined", is 9 % above it there), the
+    /// legend names both refined curves and says the seed is unblurred. Without the LSF the plot
+    /// says the blur is not drawn; a refinement without an LSF keeps the one plain curve.
+    #[test]
+    fn plot_draws_the_refined_model_through_the_lsf_it_was_fitted_with() {
+        let truth = Truth::skin();
+        let b = Boundary::Classical;
+        let (lx, lv) = box_gaussian_lsf(0.2, 0.06, 0.01);
+        let lsf = LineSpread::from_samples(&lx, &lv, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let pos = uniform_positions(8.0, 64);
+        let (p, totals) = synthetic_measured_line(&truth, b, &pos, Some(&lsf), None, None).unwrap();
+        let settings = SeedSettings {
+            eta: truth.eta,
+            boundary: b,
+            ..SeedSettings::default()
+        };
+        let sd = seed(&p, totals, &settings).unwrap();
+        let inputs = RefineInputs {
+            lsf: Some(lsf.clone()),
+            ..RefineInputs::default()
+        };
+        let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
+        assert!(rf.valid, "{:?}", rf.problems);
+
+        let plot = svg_with(&p, &settings, &sd, Some(&rf), Some(&lsf));
+        assert!(!plot.contains("NaN"));
+        let conv = ratio_at_peak(&plot, "refined").unwrap();
+        let plain = ratio_at_peak(&plot, "refined-no-blur").unwrap();
+        println!("at the peak: refined ∗ LSF / measured = {conv}, unblurred / measured = {plain}");
+        assert!(
+            (conv - 1.0).abs() < 0.02,
+            "refined ∗ LSF at the peak: {conv}"
+        );
+        assert!(plain > 1.05, "the unblurred model at the peak: {plain}");
+        for label in [
+            LABEL_REFINED_LSF,
+            LABEL_REFINED_NO_BLUR,
+            "seed stages: no blur",
+        ] {
+            assert!(plot.contains(&format!(">{label}<")), "legend lacks {label}");
+        }
+
+        // The plot not given the LSF draws the unblurred model and says so.
+        let bare = svg(&p, &settings, &sd, Some(&rf));
+        assert!(bare.contains(&format!(">{LABEL_REFINED_LSF_MISSING}<")));
+        assert!(first_point(&bare, "refined-no-blur").is_none());
+        let bare_ratio = ratio_at_peak(&bare, "refined").unwrap();
+        assert!((bare_ratio - plain).abs() < 0.01 * plain);
+
+        // A refinement without an LSF: one refined curve, labelled as before, even when the
+        // plot is handed an LSF (it draws what was fitted).
+        let rf0 = refine_with(&p, totals, &sd, &settings, &RefineInputs::default()).unwrap();
+        let plot0 = svg_with(&p, &settings, &sd, Some(&rf0), Some(&lsf));
+        assert!(plot0.contains(&format!(">{LABEL_REFINED}<")));
+        assert!(!plot0.contains("∗ LSF") && !plot0.contains("no blur"));
+        assert!(first_point(&plot0, "refined-no-blur").is_none());
+    }
 }

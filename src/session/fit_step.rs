@@ -18,7 +18,7 @@ use crate::fit::maps::{
     DEFAULT_TABLE_TOLERANCE,
 };
 use crate::fit::refine::{refine_with, RefineInputs};
-use crate::fit::report::{svg, FitReport};
+use crate::fit::report::{svg_with, FitReport};
 use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
@@ -331,16 +331,17 @@ pub fn fit_channels(
             );
             let totals = Totals::new(rd, ri)?;
             let sd = seed(profile, totals, settings)?;
+            let none = RefineInputs::default();
+            let inputs = inputs.get(c).unwrap_or(&none);
             let rf = if run_refine {
-                let none = RefineInputs::default();
-                let inputs = inputs.get(c).unwrap_or(&none);
                 Some(refine_with(profile, totals, &sd, settings, inputs)?)
             } else {
                 None
             };
+            // The plot draws the refined model as fitted: through this channel's LSF.
             Ok((
                 FitReport::new(profile, settings, &sd, rf.as_ref()),
-                svg(profile, settings, &sd, rf.as_ref()),
+                svg_with(profile, settings, &sd, rf.as_ref(), inputs.lsf.as_ref()),
             ))
         })
         .collect();
