@@ -82,7 +82,7 @@ fn fold_serial(max: &mut [f32], min: &mut [f32], frame: &[f32]) {
 /// [`fold_serial`] that also reports whether every sample was finite, in the same pass:
 /// `v · 0` is ±0 for finite v and NaN for NaN and ±∞, and NaN survives the lane sums. The
 /// lane-array form lets LLVM keep the sums in vector registers.
-#[inline]
+#[inline(always)]
 pub(crate) fn fold_checked(max: &mut [f32], min: &mut [f32], frame: &[f32]) -> bool {
     let n = max.len().min(min.len()).min(frame.len());
     let (max, min, frame) = (&mut max[..n], &mut min[..n], &frame[..n]);
@@ -112,6 +112,44 @@ pub(crate) fn fold_checked(max: &mut [f32], min: &mut [f32], frame: &[f32]) -> b
     acc.iter().sum::<f32>() + tail == 0.0
 }
 
+/// [`fold_checked_tiles_portable`], compiled for AVX2 where the CPU has it (x86_64; checked at
+/// run time, a cached load), else as built. The hot loops are written as plain lane arrays for
+/// the baseline target (SSE2 on x86_64), where 16 lanes of max, min and finiteness sum take
+/// more than the 16 XMM registers: the compiled loop spills and copies registers, and with two
+/// threads on a 2-core machine it is bound by instructions, not memory (`perf annotate` of
+/// `skinrig bench throughput`). The AVX2 build holds 16 lanes in two YMM registers with
+/// three-operand instructions. Same operations in the same order, so bit-identical results.
+#[inline]
+pub(crate) fn fold_checked_tiles(
+    max: &mut [f32],
+    min: &mut [f32],
+    frames: &[&[f32]],
+    finite: &mut [bool],
+    init: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the function's only requirement is that the CPU supports AVX2, which was
+        // checked just above; its body is safe code.
+        unsafe { fold_checked_tiles_avx2(max, min, frames, finite, init) };
+        return;
+    }
+    fold_checked_tiles_portable(max, min, frames, finite, init);
+}
+
+/// [`fold_checked_tiles_portable`] with AVX2 code generation (its callees are inlined).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fold_checked_tiles_avx2(
+    max: &mut [f32],
+    min: &mut [f32],
+    frames: &[&[f32]],
+    finite: &mut [bool],
+    init: bool,
+) {
+    fold_checked_tiles_portable(max, min, frames, finite, init);
+}
+
 /// [`fold_checked`] over several frames, tile by tile: each tile of the running max/min stays in
 /// L1 while every frame's matching tile streams past it, so the state is read and written once
 /// per batch and each frame sample is read once. `finite[j]` is cleared when frame j has a
@@ -121,9 +159,10 @@ pub(crate) fn fold_checked(max: &mut [f32], min: &mut [f32], frame: &[f32]) -> b
 /// With `init` the state holds nothing yet: each tile starts as a copy of the first frame's
 /// tile, which is what folding that frame into −∞/+∞ would give, bit for bit (`v > −∞` for
 /// every non-NaN v, and a NaN is reported anyway) — without reading the state or first
-/// filling it, two frame-sizes of memory traffic saved.
-#[inline]
-pub(crate) fn fold_checked_tiles(
+/// filling it, two frame-sizes of memory traffic saved. The registers then start from the
+/// first frame's samples directly, so the state is only written, once.
+#[inline(always)]
+fn fold_checked_tiles_portable(
     max: &mut [f32],
     min: &mut [f32],
     frames: &[&[f32]],
@@ -138,6 +177,19 @@ pub(crate) fn fold_checked_tiles(
         .enumerate()
     {
         let start = t * BATCH_TILE_SAMPLES;
+        let tile: Option<Vec<&[f32]>> = frames
+            .iter()
+            .map(|f| f.get(start..start + mx.len()))
+            .collect();
+        if let Some(tile) = tile.as_ref().filter(|t| !t.is_empty()) {
+            if !fold_tile_registers(mx, mn, tile, init) {
+                // Error path only: say which frames hold the non-finite samples.
+                for (ft, ok) in tile.iter().zip(finite.iter_mut()) {
+                    *ok &= all_finite(ft);
+                }
+            }
+            continue;
+        }
         if init {
             let first = frames.first().and_then(|f| f.get(start..start + mx.len()));
             if let Some(ft) = first {
@@ -148,25 +200,12 @@ pub(crate) fn fold_checked_tiles(
                 mn.fill(f32::INFINITY);
             }
         }
-        let tile: Option<Vec<&[f32]>> = frames
-            .iter()
-            .map(|f| f.get(start..start + mx.len()))
-            .collect();
-        match tile {
-            Some(tile) if !fold_tile_registers(mx, mn, &tile) => {
-                // Error path only: say which frames hold the non-finite samples.
-                for (ft, ok) in tile.iter().zip(finite.iter_mut()) {
-                    *ok &= all_finite(ft);
-                }
-            }
-            Some(_) => {}
-            // A frame shorter than the state (not reachable from the separator).
-            None => {
-                for (f, ok) in frames.iter().zip(finite.iter_mut()) {
-                    let end = (start + mx.len()).min(f.len());
-                    if let Some(ft) = f.get(start..end) {
-                        *ok &= fold_checked(mx, mn, ft);
-                    }
+        // No frames, or a frame shorter than the state (not reachable from the separator).
+        if tile.is_none() {
+            for (f, ok) in frames.iter().zip(finite.iter_mut()) {
+                let end = (start + mx.len()).min(f.len());
+                if let Some(ft) = f.get(start..end) {
+                    *ok &= fold_checked(mx, mn, ft);
                 }
             }
         }
@@ -178,9 +217,14 @@ pub(crate) fn fold_checked_tiles(
 /// one max, one min and the finiteness accumulation — no state loads or stores, which bound
 /// the speed once the data is in cache. Frames are folded in order per sample (bit-identical
 /// to one-by-one folds). Returns whether every sample was finite.
-#[inline]
-fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) -> bool {
+///
+/// With `init` the state is not read: each block's registers start as the first frame's
+/// samples (folding that frame into them again changes no bit: `v > v` is false), which is
+/// what folding it into −∞/+∞ gives. `frames` must then be non-empty and as long as the state.
+#[inline(always)]
+fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]], init: bool) -> bool {
     let n = max.len().min(min.len());
+    let first = if init { frames.first() } else { None };
     let mut acc = [0.0f32; LANES];
     let blocks = n / LANES;
     for b in 0..blocks {
@@ -190,8 +234,16 @@ fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) -> b
         };
         let mut mx = [0.0f32; LANES];
         let mut mn = [0.0f32; LANES];
-        mx.copy_from_slice(mxs);
-        mn.copy_from_slice(mns);
+        match first.and_then(|f| f.get(r.clone())) {
+            Some(f0) => {
+                mx.copy_from_slice(f0);
+                mn.copy_from_slice(f0);
+            }
+            None => {
+                mx.copy_from_slice(mxs);
+                mn.copy_from_slice(mns);
+            }
+        }
         for f in frames {
             let Some(v) = f.get(r.clone()) else { continue };
             let v: &[f32; LANES] = match v.try_into() {
@@ -210,6 +262,10 @@ fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) -> b
     let mut ok = acc.iter().sum::<f32>() == 0.0;
     let tail = blocks * LANES;
     if let (Some(mxt), Some(mnt)) = (max.get_mut(tail..n), min.get_mut(tail..n)) {
+        if let Some(f0) = first.and_then(|f| f.get(tail..n)) {
+            mxt.copy_from_slice(f0);
+            mnt.copy_from_slice(f0);
+        }
         for f in frames {
             if let Some(ft) = f.get(tail..n) {
                 ok &= fold_checked(mxt, mnt, ft);
@@ -220,7 +276,7 @@ fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]]) -> b
 }
 
 /// Whether every sample is finite, vectorised like [`fold_checked`].
-#[inline]
+#[inline(always)]
 pub(crate) fn all_finite(samples: &[f32]) -> bool {
     let mut acc = [0.0f32; LANES];
     let mut it = samples.chunks_exact(LANES);
@@ -423,10 +479,27 @@ mod tests {
                 fold_checked_tiles(&mut mx, &mut mn, &refs, &mut ok, false);
             }
             prop_assert_eq!(&ok, &rok);
+            let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             if rok.iter().all(|o| *o) {
-                let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 prop_assert_eq!(b(&mx), b(&rmx));
                 prop_assert_eq!(b(&mn), b(&rmn));
+            }
+            // The build for the baseline target agrees bit for bit with the dispatched one
+            // (AVX2 on most x86_64 machines), flags included.
+            let (mut px, mut pn) = (vec![0.0; len], vec![0.0; len]);
+            let mut pok = vec![true; k];
+            if split > 0 {
+                fold_checked_tiles_portable(&mut px, &mut pn, &refs[..split], &mut pok[..split], true);
+                fold_checked_tiles_portable(&mut px, &mut pn, &refs[split..], &mut pok[split..], false);
+            } else {
+                px.fill(f32::NEG_INFINITY);
+                pn.fill(f32::INFINITY);
+                fold_checked_tiles_portable(&mut px, &mut pn, &refs, &mut pok, false);
+            }
+            prop_assert_eq!(&pok, &ok);
+            if rok.iter().all(|o| *o) {
+                prop_assert_eq!(b(&px), b(&mx));
+                prop_assert_eq!(b(&pn), b(&mn));
             }
         }
     }

@@ -1672,7 +1672,45 @@ impl Separator {
 /// the loop vectorises. On a non-finite or out-of-f32 result returns the first bad sample's
 /// index in the run, which value it was (checked in the order direct, global, L+, L−) and the
 /// value; the outputs are then partly written, and `finish` drops them.
+///
+/// Compiled for AVX2 where the CPU has it (x86_64, checked at run time), else as built: the
+/// loop converts to f64 and divides, and twice the lanes per instruction halve its
+/// instruction count. The same IEEE operations in the same order (no contraction into FMA),
+/// so the outputs are bit-identical either way.
 fn solve_max_min_run(
+    solver: &TwoByTwo,
+    lp: &mut [f32],
+    lm: &mut [f32],
+    direct: &mut [f32],
+    global: &mut [f32],
+    dark: Option<&[f32]>,
+) -> Result<(), (usize, &'static str, f64)> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the function's only requirement is that the CPU supports AVX2, which was
+        // checked just above; its body is safe code.
+        return unsafe { solve_max_min_run_avx2(solver, lp, lm, direct, global, dark) };
+    }
+    solve_max_min_run_portable(solver, lp, lm, direct, global, dark)
+}
+
+/// [`solve_max_min_run_portable`] with AVX2 code generation.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn solve_max_min_run_avx2(
+    solver: &TwoByTwo,
+    lp: &mut [f32],
+    lm: &mut [f32],
+    direct: &mut [f32],
+    global: &mut [f32],
+    dark: Option<&[f32]>,
+) -> Result<(), (usize, &'static str, f64)> {
+    solve_max_min_run_portable(solver, lp, lm, direct, global, dark)
+}
+
+/// The body of [`solve_max_min_run`].
+#[inline(always)]
+fn solve_max_min_run_portable(
     solver: &TwoByTwo,
     lp: &mut [f32],
     lm: &mut [f32],

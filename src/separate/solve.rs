@@ -31,7 +31,7 @@ impl TwoByTwo {
     }
 
     /// (Ld, Lg) from (L+, L−).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn solve(&self, l_plus: f64, l_minus: f64) -> (f64, f64) {
         let ld = (self.g_minus * l_plus - self.g_plus * l_minus) / self.det;
         let lg = (l_minus - self.b * l_plus) / self.det;

@@ -716,3 +716,46 @@ fn black_level_estimate_rejects_swapped_frames() {
         "{e}"
     );
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+
+    /// The max-min solve dispatched at run time (AVX2 where available) gives the same bits as
+    /// the build for the baseline target, with and without a dark frame, and fails at the same
+    /// sample on a non-finite result.
+    #[test]
+    fn max_min_solve_is_bit_identical_across_builds(
+        len in 1usize..300,
+        alpha in 0.2f64..0.8,
+        b in 0.0f64..0.3,
+        seed in any::<u64>(),
+        with_dark in any::<bool>(),
+        bad in prop::option::of(any::<prop::sample::Index>()),
+    ) {
+        let mut s = seed | 1;
+        let mut next = || {
+            s ^= s << 13; s ^= s >> 7; s ^= s << 17;
+            (s >> 40) as f32 / 7.0 - 100.0
+        };
+        let mut lp: Vec<f32> = (0..len).map(|_| next()).collect();
+        let lm: Vec<f32> = (0..len).map(|_| next()).collect();
+        let dark: Vec<f32> = (0..len).map(|_| next() * 0.01).collect();
+        if let Some(at) = bad {
+            lp[at.index(len)] = f32::MAX;
+        }
+        let dk = with_dark.then_some(dark.as_slice());
+        let solver = TwoByTwo::new(alpha, b);
+        let (mut p1, mut m1, mut d1, mut g1) = (lp.clone(), lm.clone(), vec![0.0; len], vec![0.0; len]);
+        let (mut p2, mut m2, mut d2, mut g2) = (lp, lm, vec![0.0; len], vec![0.0; len]);
+        let r1 = solve_max_min_run(&solver, &mut p1, &mut m1, &mut d1, &mut g1, dk);
+        let r2 = solve_max_min_run_portable(&solver, &mut p2, &mut m2, &mut d2, &mut g2, dk);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        prop_assert_eq!(r1.map_err(|(j, w, _)| (j, w)), r2.map_err(|(j, w, _)| (j, w)));
+        if r1.is_ok() {
+            prop_assert_eq!(bits(&d1), bits(&d2));
+            prop_assert_eq!(bits(&g1), bits(&g2));
+            prop_assert_eq!(bits(&p1), bits(&p2));
+            prop_assert_eq!(bits(&m1), bits(&m2));
+        }
+    }
+}
