@@ -181,6 +181,54 @@ fn fit_with_an_lsf_and_a_checker_split_recovers_the_layers() {
             j[layer][key]
         );
     }
+    // --shifts: the split as a rig's max/min makes it (5 × 5 equal shifts, the LSF's blur).
+    let offsets: Vec<[f64; 2]> = (0..25)
+        .map(|i| [(i % 5) as f64 / 5.0, (i / 5) as f64 / 5.0])
+        .collect();
+    let sampled = SeparationResponse::sampled(PatternKind::Checker, 2.0, &offsets, |k| {
+        lsf.blur_transform(k, 0.0)
+    })
+    .unwrap();
+    let (ps, ts) = synthetic_measured_line(
+        &truth,
+        Boundary::Classical,
+        &pos,
+        Some(&lsf),
+        Some(&sampled),
+        None,
+    )
+    .unwrap();
+    // The same layers give less direct light through the shifts and the blur.
+    assert!(
+        ts.r_direct < totals.r_direct,
+        "{} vs {}",
+        ts.r_direct,
+        totals.r_direct
+    );
+    let scsv = dir.path().join("profile-sampled.csv");
+    std::fs::write(&scsv, ps.to_csv()).unwrap();
+    let mut a = args("checker");
+    a[2] = scsv.to_str().unwrap().into();
+    a[4] = ts.r_direct.to_string();
+    a[6] = ts.r_indirect.to_string();
+    a.extend(["--shifts".to_string(), "5".into()]);
+    let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["refined"]["inputs"]["shifts"], 25);
+    for (layer, key, want) in [
+        ("layer1", "sigma_a_per_mm", 0.3),
+        ("layer1", "sigma_s_prime_per_mm", 4.0),
+        ("layer2", "sigma_a_per_mm", 0.03),
+        ("layer2", "sigma_s_prime_per_mm", 1.5),
+    ] {
+        assert!(
+            rel(&j[layer][key], want) < 0.01,
+            "--shifts: {layer}.{key}: {}",
+            j[layer][key]
+        );
+    }
+
     // `total` keeps R1 = R_direct and records it.
     let a = args("total");
     let o = run(&a.iter().map(String::as_str).collect::<Vec<_>>());

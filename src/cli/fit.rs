@@ -102,6 +102,25 @@ pub struct FitArgs {
     /// the model whose split at --period-mm matches them (default: total, R1 = R_direct).
     #[arg(long, value_enum, requires = "period_mm", conflicts_with = "session")]
     pub pattern: Option<PatternArg>,
+    /// Model the split as the rig's max/min made it: the pattern shown at N equal shifts per
+    /// axis and, with --lsf, blurred by the optics that LSF implies. Without it: the ideal
+    /// split (continuous shifts, no blur).
+    #[arg(
+        long,
+        value_name = "N",
+        requires = "pattern",
+        conflicts_with = "session"
+    )]
+    pub shifts: Option<usize>,
+    /// The projected line's width on the subject, mm, divided out of --lsf for the split's
+    /// blur (the LSF contains the line's own width; the separation's pattern does not).
+    #[arg(
+        long,
+        value_name = "W",
+        requires = "shifts",
+        conflicts_with = "session"
+    )]
+    pub line_width_mm: Option<f64>,
     /// A line spread function (`x_mm,L[,stderr]`, e.g. lsf-<C>.csv; any normalisation): the
     /// model is convolved with it and fitted to the whole profile (line profiles only).
     #[arg(long, value_name = "FILE", conflicts_with = "session")]
@@ -216,6 +235,28 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
     };
     let kind = a.pattern.and_then(PatternArg::kind);
     let response = match (kind, a.period_mm) {
+        (Some(k), Some(p)) if a.shifts.is_some() => {
+            let n = a.shifts.unwrap_or(1);
+            if n == 0 {
+                bail!("--shifts must be at least 1");
+            }
+            let f = |i: usize| i as f64 / n as f64;
+            let offsets: Vec<[f64; 2]> = match k {
+                PatternKind::Checker => (0..n * n).map(|i| [f(i % n), f(i / n)]).collect(),
+                _ => (0..n).map(|i| [f(i), 0.0]).collect(),
+            };
+            let width = a.line_width_mm.unwrap_or(0.0);
+            if !(width.is_finite() && width >= 0.0) {
+                bail!("--line-width-mm must be finite and ≥ 0, got {width}");
+            }
+            let r = match &lsf {
+                Some(l) => {
+                    SeparationResponse::sampled(k, p, &offsets, |q| l.blur_transform(q, width))
+                }
+                None => SeparationResponse::sampled(k, p, &offsets, |_| 1.0),
+            };
+            Some(r.context("--period-mm / --shifts")?)
+        }
         (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),
         (Some(_), None) => bail!("--pattern needs --period-mm"),
         (None, _) => None,
