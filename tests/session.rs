@@ -634,7 +634,7 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
 /// profile model with that LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 =
 /// R_direct (the `total` constraint) is off by half. Measured: every layer parameter within
 /// 1.6 % (R), 3.5 % (G), 4.3 % (B). Regression: the ideal split (continuous shifts, no blur)
-/// overstates the direct part by 11 % and biased layer 1's σ's by −10 % (docs/fit.md).
+/// overstates the direct part by 12 % and biased layer 1's σ's by −10 % (docs/fit.md).
 #[test]
 fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     let (_tmp, r) = two_layer_session();
@@ -679,6 +679,18 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
             ch.channel,
             truth.direct_reflectance
         );
+        // The split model alone, at the true layers, predicts what the separation measured;
+        // the ideal split would not (12 % more direct light).
+        let ts = ch.truth_split.expect("truth split");
+        assert!(ts.sampled);
+        assert!(
+            (ts.r_direct / report.r_direct - 1.0).abs() < 0.02,
+            "{}: split model {} vs measured {}",
+            ch.channel,
+            ts.r_direct,
+            report.r_direct
+        );
+        assert!(ts.ideal_r_direct > 1.08 * ts.r_direct, "{ts:?}");
         let e = ch.relative_error.expect("relative error");
         let tol = if ch.channel == "B" { 0.08 } else { 0.05 };
         for (name, v) in [

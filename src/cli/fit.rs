@@ -221,6 +221,10 @@ pub fn run(a: FitArgs) -> Result<()> {
     emit(&json)
 }
 
+/// Most shifts per axis `--shifts` takes (the checker's set is N², and building the split's
+/// weights costs ~N² per position).
+const MAX_SHIFTS: usize = 64;
+
 /// --lsf, --pattern/--period-mm and --exclude-mean-free-paths as the refinement's inputs.
 fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
     let lsf = match &a.lsf {
@@ -234,11 +238,17 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
         None => None,
     };
     let kind = a.pattern.and_then(PatternArg::kind);
+    if a.shifts.is_some() && kind.is_none() {
+        bail!("--shifts models a pattern's split: it needs --pattern checker|stripes|sinusoid");
+    }
+    if a.line_width_mm.is_some() && a.lsf.is_none() {
+        bail!("--line-width-mm is divided out of --lsf: give --lsf too");
+    }
     let response = match (kind, a.period_mm) {
         (Some(k), Some(p)) if a.shifts.is_some() => {
             let n = a.shifts.unwrap_or(1);
-            if n == 0 {
-                bail!("--shifts must be at least 1");
+            if !(1..=MAX_SHIFTS).contains(&n) {
+                bail!("--shifts must be in 1..={MAX_SHIFTS} (per axis), got {n}");
             }
             let f = |i: usize| i as f64 / n as f64;
             let offsets: Vec<[f64; 2]> = match k {

@@ -124,8 +124,10 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             .channels
             .iter()
             .filter_map(|ch| {
-                let t = ch.truth.as_ref()?;
-                let c = ["R", "G", "B"].iter().position(|n| *n == ch.channel)?;
+                let t = ch.truth.as_ref().filter(|t| t.direct_reflectance > 0.0)?;
+                let c = skinrig::session::fit_step::CHANNEL_NAMES
+                    .iter()
+                    .position(|n| *n == ch.channel)?;
                 let rd = m.region_mean_direct.get(c)?;
                 Some(format!("{:.0}%", 100.0 * rd / t.direct_reflectance))
             })
@@ -133,8 +135,19 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         if !shares.is_empty() {
             println!(
                 "note        two-layer skin: the truth's direct is the top layer's whole R1; the \
-                 separation calls [{}] of it direct at this pattern (the fit models that split)",
+                 separation calls [{}] of it direct at this pattern",
                 shares.join(", ")
+            );
+        }
+        let expected: Vec<String> = f
+            .channels
+            .iter()
+            .filter_map(|ch| ch.truth_split.map(|t| format!("{:.4}", t.r_direct)))
+            .collect();
+        if !expected.is_empty() {
+            println!(
+                "split model R_direct of the true layers [{}] (fit.json truth_split; measured above)",
+                expected.join(", ")
             );
         }
         if let Some(c) = &f.split_caveat {

@@ -72,10 +72,14 @@ pub(crate) fn line_fluence_difference(z1: f64, z2: f64, x: f64, sigma: f64) -> f
     if du.abs() < 1e-2 * u1.min(1.0) {
         // Far from the line a2 − a1 ≈ (z2² − z1²)/2x is tiny and K0(u1) − K0(u2) cancels (at
         // x = 28 mm in skin-like media 9 of 16 digits), so it is taken as ∫K1 over [u1, u2] by
-        // Simpson's rule: error below du⁵/2880·max|K1⁗| ≈ 3e-14 relative at the switch (the
-        // step is measured against u1 where K1 ~ 1/u curves faster, u1 < 1).
+        // 3-point Gauss–Legendre: K1 is completely monotone and the step is below 1 % of
+        // min(1, u1), so the rule's error (∝ du⁶·K1⁽⁶⁾/K1) is below 1e-15 relative at the
+        // switch, where the plain difference has lost only two digits (≈ 1e-14): no jump.
         let k1 = crate::model::special::bessel_k1;
-        return 2.0 * du / 6.0 * (k1(u1) + 4.0 * k1(u1 + 0.5 * du) + k1(u1 + du));
+        let h = 0.5 * du;
+        let c = u1 + h;
+        let d = h * (0.6f64).sqrt();
+        return 2.0 * h * (5.0 * k1(c - d) + 8.0 * k1(c) + 5.0 * k1(c + d)) / 9.0;
     }
     2.0 * (bessel_k0(u1) - bessel_k0(sigma * a2))
 }
@@ -99,6 +103,9 @@ mod tests {
             (0.1f64, 0.6f64, 35.0f64, 0.7f64),
             (0.05, 0.3, 20.0, 2.0),
             (0.2, 0.9, 40.0, 0.5),
+            // u1 ≈ 1 (red light about 7–10 mm out), where Simpson's rule was 1.4e-10 off.
+            (0.1, 1.42, 10.0, 0.1),
+            (0.1, 0.5, 5.0, 0.3),
         ] {
             let (a1, a2) = (x.hypot(z1), x.hypot(z2));
             let du = s * (a2 - a1);

@@ -34,9 +34,11 @@
 //! the pattern's harmonics, so D = Σ_mn a_mn·B̂(k_mn)·K̂(k_mn)·w_mn with geometric weights
 //! w_mn = mean_x[cos cos(x − s*) − cos cos(x − s_*)] (2 for continuous shifts, which gives the
 //! series above), computed once on a grid of positions. Choosing the extremes by distance is
-//! exact where one shift is clearly nearest; where two nearly tie their values nearly tie too,
-//! so the error is of second order (tested against the true max/min of a Gaussian field: within
-//! 0.2 %). The mean of max + min is K̂(0) for *any* shift set: the minimum at x is the maximum
+//! exact where one shift is clearly nearest and the field's level sets near the centre are round;
+//! where two shifts nearly tie their values nearly tie too, so the error is of second order
+//! (the blurred checker's level sets are rounded squares away from the centre; tested against
+//! the true max/min of Gaussian fields: within 0.2 %, the sparse 3-shift set being the worst).
+//! The mean of max + min is K̂(0) for *any* shift set: the minimum at x is the maximum
 //! at x + (P/2, 0) (which swaps lit and dark cells) with F(u + P/2) = K̂(0) − F(u), and x is
 //! uniform over the period; so only D needs weights, and direct + global = K̂(0) still.
 //! Harmonics run to [`SAMPLED_MAX_K_PER_MM`]; the error estimate is the summed magnitude of the
@@ -101,7 +103,9 @@ struct Sampled {
     tail_from_per_mm: f64,
 }
 
-/// Positions per period and axis at which a sampled checker's max/min is averaged.
+/// Least positions per period and axis at which a sampled checker's max/min is averaged; more
+/// where the harmonics go higher (2·m_max + 2: the midpoint sums alias harmonic m onto
+/// g − m, so g must exceed twice the highest).
 pub const SAMPLED_POSITIONS_2D: usize = 96;
 
 /// Positions per period at which sampled stripes' max/min is averaged.
@@ -114,7 +118,7 @@ pub const SAMPLED_POSITIONS_1D: usize = 4096;
 pub const SAMPLED_MAX_K_PER_MM: f64 = 300.0;
 
 /// The highest harmonic number (radius √(m² + n²) for the checker) of a sampled separation.
-pub const SAMPLED_MAX_HARMONIC: usize = 191;
+pub const SAMPLED_MAX_HARMONIC: usize = 127;
 
 /// The split a separation assigns to a kernel.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -197,8 +201,8 @@ impl SeparationResponse {
     /// `offsets` only (fractions of the period, `[x, y]`; y is ignored for stripes), the image
     /// blurred by an isotropic PSF with transform `blur_hat` (1 at k = 0; the projector's and
     /// the camera's blur and the camera pixel), max and min taken over the shifts at every
-    /// position and averaged over the period. For a sinusoid the N-phase estimate is exact for
-    /// any shifts, so only the blur enters.
+    /// position and averaged over the period. For a sinusoid the N-phase estimate (N ≥ 3
+    /// equally spaced phases) is exact, so only the blur enters.
     pub fn sampled(
         kind: PatternKind,
         period_mm: f64,
@@ -219,6 +223,14 @@ impl SeparationResponse {
                 name: "offsets",
                 value: *o,
                 why: "shift offsets must be finite fractions of the period",
+            }
+            .into());
+        }
+        if kind == PatternKind::Sinusoid && offsets.len() < 3 {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: offsets.len() as f64,
+                why: "an N-phase sinusoid separation needs at least 3 phases",
             }
             .into());
         }
@@ -420,7 +432,7 @@ fn extremes_1d(x: f64, offsets: &[[f64; 2]]) -> (f64, f64) {
 /// (8/π²)Σ_{m,n odd} σ_mσ_n K̂(ω√(m² + n²))cos(2πmu_x)cos(2πnu_y)/(mn), harmonics inside the
 /// disc √(m² + n²) ≤ `m_max`, (m, n) and (n, m) merged.
 fn checker_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic> {
-    let g = SAMPLED_POSITIONS_2D;
+    let g = SAMPLED_POSITIONS_2D.max(2 * m_max + 2);
     let odd: Vec<usize> = (1..=m_max).step_by(2).collect();
     let no = odd.len();
     // Σ over positions of cos(2πm u*_x)cos(2πn u*_y) − the same at the minimum: rank-1
@@ -434,6 +446,15 @@ fn checker_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic
     ];
     let (mut ax, mut ay, mut bx, mut by) =
         (vec![0.0; no], vec![0.0; no], vec![0.0; no], vec![0.0; no]);
+    // disc[j]: one past the last l with √(m_j² + m_l²) ≤ m_max.
+    let disc: Vec<usize> = odd
+        .iter()
+        .map(|&m| {
+            odd.iter()
+                .position(|&n| ((m * m + n * n) as f64).sqrt() > m_max as f64)
+                .unwrap_or(no)
+        })
+        .collect();
     for iy in 0..g {
         for ix in 0..g {
             let x = [(ix as f64 + 0.5) / g as f64, (iy as f64 + 0.5) / g as f64];
@@ -447,11 +468,12 @@ fn checker_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic
                 bx[j] = tabs[2][m];
                 by[j] = tabs[3][m];
             }
+            // Only (m, n) inside the disc with n ≥ m are kept: both orders go into (j, l).
             for j in 0..no {
-                let (a, b) = (ax[j], bx[j]);
                 let row = j * no;
-                for l in 0..no {
-                    dw[row + l] += a * ay[l] - b * by[l];
+                let (axj, ayj, bxj, byj) = (ax[j], ay[j], bx[j], by[j]);
+                for l in j..disc[j] {
+                    dw[row + l] += axj * ay[l] + ax[l] * ayj - bxj * by[l] - bx[l] * byj;
                 }
             }
         }
@@ -465,10 +487,11 @@ fn checker_harmonics(offsets: &[[f64; 2]], w: f64, m_max: usize) -> Vec<Harmonic
                 break;
             }
             let a = 8.0 / (PI * PI) * sigma_odd(m) * sigma_odd(n) / (m * n) as f64 / npos;
+            // The diagonal got both orders of the same term.
             let d = if l == j {
-                dw[j * no + l]
+                0.5 * dw[j * no + l]
             } else {
-                dw[j * no + l] + dw[l * no + j]
+                dw[j * no + l]
             };
             out.push(Harmonic {
                 k_per_mm: w * r2.sqrt(),
@@ -740,7 +763,7 @@ mod tests {
         let s = SeparationResponse::sampled(
             PatternKind::Sinusoid,
             2.0,
-            &[[0.0, 0.0]],
+            &[[0.0, 0.0], [1.0 / 3.0, 0.0], [2.0 / 3.0, 0.0]],
             gaussian_hat(0.1),
         )
         .unwrap()
@@ -748,6 +771,23 @@ mod tests {
         .0;
         let w = PI;
         assert!((s - (gaussian_hat(0.15)(w) * gaussian_hat(0.1)(w))).abs() < 1e-15);
+    }
+
+    /// Regression (review): at wide periods the harmonics reach m = 127 and a 96-point grid of
+    /// positions aliased m onto 96 − m (D off by 0.3–0.6 %, above K̂(0) for a delta kernel).
+    #[test]
+    fn wide_periods_keep_the_position_grid_above_twice_the_highest_harmonic() {
+        let three = [[0.0, 0.0], [0.5, 0.0], [0.2, 0.7]];
+        let r = SeparationResponse::sampled(PatternKind::Checker, 10.0, &three, |_| 1.0).unwrap();
+        let d = r.direct(gaussian_hat(0.05)).0;
+        let (want, _) = brute_force_sampled(10.0, 0.05, &three);
+        assert!((d - want).abs() < 5e-4 * want, "{d} vs {want}");
+        // A delta kernel is all direct, whatever the shifts (each position's extremes are a lit
+        // and a dark cell's interior).
+        let r = SeparationResponse::sampled(PatternKind::Checker, 5.0, &nayar_offsets(), |_| 1.0)
+            .unwrap();
+        let d = r.direct(|_| 1.0).0;
+        assert!(d <= 1.0 + 1e-3 && d > 0.99, "{d}");
     }
 
     #[test]
@@ -768,6 +808,9 @@ mod tests {
             .unwrap_err();
             assert!(e.to_string().contains(name), "{e}");
         }
+        let e = SeparationResponse::sampled(PatternKind::Sinusoid, 1.6, &[[0.0, 0.0]], |_| 1.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("3 phases"), "{e}");
     }
 
     #[test]

@@ -201,6 +201,9 @@ pub fn refine_inputs(
     if let (Some(r), true) = (&ideal, sampled) {
         let offsets = pattern_offsets(patterns, r.kind());
         let width = line_width_mm.unwrap_or(0.0);
+        if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
+            warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
+        }
         out.par_iter_mut().try_for_each(|inp| {
             let resp = match &inp.lsf {
                 Some(l) => SeparationResponse::sampled(r.kind(), r.period_mm(), &offsets, |k| {
@@ -284,6 +287,52 @@ pub struct ChannelFit {
     pub truth: Option<TwoLayerTruth>,
     /// (recovered − true)/true of the layer parameters, where both exist.
     pub relative_error: Option<LayerErrors>,
+    /// What the refinement's split model says the separation should have measured on the
+    /// simulated skin (two-layer simulated rig with a split constraint only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth_split: Option<TruthSplit>,
+}
+
+/// The true layers' direct/global split by the refinement's separation model: compare
+/// `r_direct` with the measured region mean to see how well the model describes the rig's
+/// separation, independently of the fit.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TruthSplit {
+    /// The model's direct part for the true layers (the refinement's response: the set's
+    /// shifts and the optics' blur where `sampled`).
+    pub r_direct: f64,
+    /// R1 + Î(0) − r_direct.
+    pub r_indirect: f64,
+    /// The ideal separation's direct part at the same period (continuous shifts, no blur).
+    pub ideal_r_direct: f64,
+    /// Whether `r_direct` is from the sampled response.
+    pub sampled: bool,
+}
+
+/// [`TruthSplit`] of one channel's truth under `response`.
+pub fn truth_split(t: &TwoLayerTruth, response: &SeparationResponse) -> Option<TruthSplit> {
+    let top =
+        crate::model::Medium::new(t.top_sigma_a_per_mm, t.top_sigma_s_prime_per_mm, t.eta).ok()?;
+    let bottom = crate::model::Medium::new(
+        t.bottom_sigma_a_per_mm,
+        t.bottom_sigma_s_prime_per_mm,
+        t.eta,
+    )
+    .ok()?;
+    let m = crate::model::TwoLayer::index_matched(top, t.thickness_mm, bottom, t.boundary.model())
+        .ok()?;
+    let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
+    let split = response.split(k_hat);
+    let ideal = SeparationResponse::new(response.kind(), response.period_mm())
+        .ok()?
+        .direct(k_hat)
+        .0;
+    Some(TruthSplit {
+        r_direct: split.direct,
+        r_indirect: split.global,
+        ideal_r_direct: ideal,
+        sampled: response.sampled_shifts().is_some(),
+    })
 }
 
 /// Relative errors of the recovered layer parameters against the simulator's.
@@ -442,7 +491,11 @@ pub fn fit_channels(
             plot: None,
             truth: t.clone(),
             relative_error: None,
+            truth_split: None,
         };
+        if let (Some(t), Some(r)) = (&t, inputs.get(c).and_then(|i| i.response.as_ref())) {
+            entry.truth_split = truth_split(t, r);
+        }
         match outcome {
             Ok((report, plot)) => {
                 let file = format!("fit-{name}.svg");
