@@ -452,7 +452,8 @@ pub fn fit_channels(
     split_caveat: Option<String>,
 ) -> Result<SessionFit, SessionError> {
     if let Some(c) = &split_caveat {
-        warn!("{c}");
+        // The summary and fit.json carry it; a warning on every default run would alarm.
+        info!("{c}");
     }
     let mut channels = Vec::new();
     let mut map_params: Vec<(usize, RegionParams)> = Vec::new();
