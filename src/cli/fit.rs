@@ -250,21 +250,12 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
             if !(1..=MAX_SHIFTS).contains(&n) {
                 bail!("--shifts must be in 1..={MAX_SHIFTS} (per axis), got {n}");
             }
-            let f = |i: usize| i as f64 / n as f64;
-            let offsets: Vec<[f64; 2]> = match k {
-                PatternKind::Checker => (0..n * n).map(|i| [f(i % n), f(i / n)]).collect(),
-                _ => (0..n).map(|i| [f(i), 0.0]).collect(),
-            };
+            let offsets = SeparationResponse::equal_offsets(k, n);
             let width = a.line_width_mm.unwrap_or(0.0);
             if !(width.is_finite() && width >= 0.0) {
                 bail!("--line-width-mm must be finite and ≥ 0, got {width}");
             }
-            let r = match &lsf {
-                Some(l) => {
-                    SeparationResponse::sampled(k, p, &offsets, |q| l.blur_transform(q, width))
-                }
-                None => SeparationResponse::sampled(k, p, &offsets, |_| 1.0),
-            };
+            let r = SeparationResponse::sampled_through(k, p, &offsets, lsf.as_ref(), width);
             Some(r.context("--period-mm / --shifts")?)
         }
         (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),

@@ -44,6 +44,7 @@
 //! Harmonics run to [`SAMPLED_MAX_K_PER_MM`]; the error estimate is the summed magnitude of the
 //! terms in the last quarter of that range.
 
+use super::convolved::LineSpread;
 use super::error::{check_above, InputError, ModelError};
 use std::f64::consts::PI;
 use std::sync::Arc;
@@ -279,6 +280,34 @@ impl SeparationResponse {
                 tail_from_per_mm: 0.75 * w * max_harmonic as f64,
             })),
         })
+    }
+
+    /// [`SeparationResponse::sampled`] blurred by the optics a measured line spread function
+    /// implies ([`LineSpread::blur_transform`], the projected line's `line_width_mm` divided
+    /// out), or unblurred without one.
+    pub fn sampled_through(
+        kind: PatternKind,
+        period_mm: f64,
+        offsets: &[[f64; 2]],
+        lsf: Option<&LineSpread>,
+        line_width_mm: f64,
+    ) -> Result<Self, ModelError> {
+        match lsf {
+            Some(l) => Self::sampled(kind, period_mm, offsets, |k| {
+                l.blur_transform(k, line_width_mm)
+            }),
+            None => Self::sampled(kind, period_mm, offsets, |_| 1.0),
+        }
+    }
+
+    /// `n` equal steps of the period as shift offsets: an n × n grid for the checker, n steps
+    /// along x otherwise.
+    pub fn equal_offsets(kind: PatternKind, n: usize) -> Vec<[f64; 2]> {
+        let f = |i: usize| i as f64 / n as f64;
+        match kind {
+            PatternKind::Checker => (0..n * n).map(|i| [f(i % n), f(i / n)]).collect(),
+            _ => (0..n).map(|i| [f(i), 0.0]).collect(),
+        }
     }
 
     /// Whether this is a sampled separation; its number of shifts.

@@ -205,12 +205,13 @@ pub fn refine_inputs(
             warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
         }
         out.par_iter_mut().try_for_each(|inp| {
-            let resp = match &inp.lsf {
-                Some(l) => SeparationResponse::sampled(r.kind(), r.period_mm(), &offsets, |k| {
-                    l.blur_transform(k, width)
-                }),
-                None => SeparationResponse::sampled(r.kind(), r.period_mm(), &offsets, |_| 1.0),
-            }?;
+            let resp = SeparationResponse::sampled_through(
+                r.kind(),
+                r.period_mm(),
+                &offsets,
+                inp.lsf.as_ref(),
+                width,
+            )?;
             inp.response = Some(resp);
             Ok::<(), FitError>(())
         })?;
@@ -233,15 +234,8 @@ pub fn pattern_offsets(
     kind: PatternKind,
 ) -> Vec<[f64; 2]> {
     use super::manifest::RecordedRole;
-    let dense = |n: usize| -> Vec<[f64; 2]> {
-        let f = |i: usize| i as f64 / n as f64;
-        match kind {
-            PatternKind::Checker => (0..n * n).map(|i| [f(i % n), f(i / n)]).collect(),
-            _ => (0..n).map(|i| [f(i), 0.0]).collect(),
-        }
-    };
     if kind != PatternKind::Checker {
-        return dense(DENSE_SHIFTS);
+        return SeparationResponse::equal_offsets(kind, DENSE_SHIFTS);
     }
     let mut square = None;
     let mut offsets = Vec::new();
@@ -258,7 +252,7 @@ pub fn pattern_offsets(
         }
     }
     if offsets.is_empty() {
-        dense(DENSE_SHIFTS)
+        SeparationResponse::equal_offsets(kind, DENSE_SHIFTS)
     } else {
         offsets
     }
@@ -311,16 +305,7 @@ pub struct TruthSplit {
 
 /// [`TruthSplit`] of one channel's truth under `response`.
 pub fn truth_split(t: &TwoLayerTruth, response: &SeparationResponse) -> Option<TruthSplit> {
-    let top =
-        crate::model::Medium::new(t.top_sigma_a_per_mm, t.top_sigma_s_prime_per_mm, t.eta).ok()?;
-    let bottom = crate::model::Medium::new(
-        t.bottom_sigma_a_per_mm,
-        t.bottom_sigma_s_prime_per_mm,
-        t.eta,
-    )
-    .ok()?;
-    let m = crate::model::TwoLayer::index_matched(top, t.thickness_mm, bottom, t.boundary.model())
-        .ok()?;
+    let m = t.model().ok()?;
     let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
     let split = response.split(k_hat);
     let ideal = SeparationResponse::new(response.kind(), response.period_mm())

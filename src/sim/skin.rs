@@ -139,18 +139,14 @@ impl TwoLayerSkin {
 
     /// The two-layer model of one channel.
     pub fn model(&self, channel: SceneChannel) -> Result<TwoLayer, SimError> {
-        let c = self.channel(channel);
         let key = format!("scene.two_layer.{}", channel.name());
-        let top = Medium::new(c.top_sigma_a_per_mm, c.top_sigma_s_prime_per_mm, self.eta)
-            .map_err(|e| bad(format!("{key}.top"), format!("{c:?}"), e.to_string()))?;
-        let bottom = Medium::new(
-            c.bottom_sigma_a_per_mm,
-            c.bottom_sigma_s_prime_per_mm,
+        channel_model(
+            self.channel(channel),
+            self.thickness_mm,
             self.eta,
+            self.boundary,
+            &key,
         )
-        .map_err(|e| bad(format!("{key}.bottom"), format!("{c:?}"), e.to_string()))?;
-        TwoLayer::index_matched(top, self.thickness_mm, bottom, self.boundary.model())
-            .map_err(|e| bad(key, format!("{c:?}"), e.to_string()))
     }
 
     /// Range checks (the models' own checks run when the rig is built).
@@ -236,6 +232,36 @@ pub struct TwoLayerTruth {
     /// sampled kernel is renormalised to 1, so the direct total is R1 exactly).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub direct_kernel_energy_in_radius: Option<f64>,
+}
+
+/// The index-matched two-layer model of one channel's coefficients (`key` names them in errors).
+fn channel_model(
+    c: &TwoLayerChannel,
+    thickness_mm: f64,
+    eta: f64,
+    boundary: SkinBoundary,
+    key: &str,
+) -> Result<TwoLayer, SimError> {
+    let top = Medium::new(c.top_sigma_a_per_mm, c.top_sigma_s_prime_per_mm, eta)
+        .map_err(|e| bad(format!("{key}.top"), format!("{c:?}"), e.to_string()))?;
+    let bottom = Medium::new(c.bottom_sigma_a_per_mm, c.bottom_sigma_s_prime_per_mm, eta)
+        .map_err(|e| bad(format!("{key}.bottom"), format!("{c:?}"), e.to_string()))?;
+    TwoLayer::index_matched(top, thickness_mm, bottom, boundary.model())
+        .map_err(|e| bad(key, format!("{c:?}"), e.to_string()))
+}
+
+impl TwoLayerTruth {
+    /// The model these true layers are (as [`TwoLayerSkin::model`] built it).
+    pub fn model(&self) -> Result<TwoLayer, SimError> {
+        let c = TwoLayerChannel {
+            top_sigma_a_per_mm: self.top_sigma_a_per_mm,
+            top_sigma_s_prime_per_mm: self.top_sigma_s_prime_per_mm,
+            bottom_sigma_a_per_mm: self.bottom_sigma_a_per_mm,
+            bottom_sigma_s_prime_per_mm: self.bottom_sigma_s_prime_per_mm,
+        };
+        let key = format!("truth.two_layer.{}", self.channel);
+        channel_model(&c, self.thickness_mm, self.eta, self.boundary, &key)
+    }
 }
 
 /// The direct (top-layer) kernel `Kd = R1(r)/R1` sampled on the projector grid.
