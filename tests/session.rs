@@ -196,9 +196,9 @@ fn default_session_measures_a_calibrated_line_profile() {
         .measurement
         .as_ref()
         .expect("the session returns its measurement");
-    assert_eq!(m.profiles.len(), 3);
+    assert_eq!(m.regions[0].profiles.len(), 3);
     let rec = r.manifest.measurement.as_ref().unwrap();
-    let prof = rec.profile.as_ref().unwrap();
+    let prof = rec.regions[0].profile.as_ref().unwrap();
     assert_eq!(prof.mm_per_camera_px_source, "simulated geometry");
     assert!((prof.line_width_mm - 0.2).abs() < 1e-12);
     assert_eq!(prof.exposures_us.len(), 4);
@@ -213,19 +213,19 @@ fn default_session_measures_a_calibrated_line_profile() {
     let truth: serde_json::Value = r.manifest.sim.as_ref().unwrap().truth.clone();
     let dn: Vec<f64> = serde_json::from_value(truth["dn_per_unit_radiance"].clone()).unwrap();
     let gt = read_image(&r.dir.join("truth/direct.exr")).unwrap();
-    let region = skinrig::fit::measure::PixelRect::from_array(rec.region_px);
+    let region = skinrig::fit::measure::PixelRect::from_array(rec.regions[0].region_px);
     let gt_mean = skinrig::fit::measure::region_mean(&gt, &region, None).unwrap();
     for c in 0..3 {
         let want = gt_mean[c] / dn[c];
-        let got = m.region_mean_direct[c];
+        let got = m.regions[0].mean_direct[c];
         assert!(
             (got / want - 1.0).abs() < 0.03,
             "channel {c}: {got} vs {want}"
         );
         assert!(
-            m.region_mean_indirect[c] > 0.05,
+            m.regions[0].mean_indirect[c] > 0.05,
             "{:?}",
-            m.region_mean_indirect
+            m.regions[0].mean_indirect
         );
     }
     let rd = read_image(&r.dir.join("r_direct.exr")).unwrap();
@@ -239,10 +239,10 @@ fn default_session_fits_every_channel_and_flags_what_no_two_layer_model_explains
         .fit
         .as_ref()
         .expect("the default session runs the fit step");
-    assert_eq!(f.channels.len(), 3);
+    assert_eq!(f.regions[0].channels.len(), 3);
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(r.dir.join("fit.json")).unwrap()).unwrap();
-    let chans = json["channels"].as_array().unwrap();
+    let chans = json["regions"][0]["channels"].as_array().unwrap();
     assert_eq!(chans.len(), 3);
     for (c, name) in chans.iter().zip(["R", "G", "B"]) {
         assert_eq!(c["channel"], name);
@@ -483,12 +483,12 @@ fn read_profile(dir: &Path, file: &str) -> skinrig::fit::Profile {
 fn two_layer_session_writes_the_white_targets_line_spread_function() {
     let (_tmp, r) = two_layer_session();
     assert_eq!(r.frames, 40);
-    let lsf = r
-        .manifest
+    let region = &r.manifest.measurement.as_ref().unwrap().regions[0];
+    let lsf = region
         .line_spread
         .as_ref()
         .expect("the manifest names the LSF");
-    assert!(r.manifest.line_spread_missing.is_none());
+    assert!(region.line_spread_missing.is_none() && r.manifest.line_spread_missing.is_none());
     assert!(r.dir.join(&lsf.frame).is_file());
     let role = &r
         .manifest
@@ -541,7 +541,10 @@ fn two_layer_face_profile_is_the_model_convolved_with_the_white_target_lsf() {
     let (_tmp, r) = two_layer_session();
     let skin = r.manifest.config.sim.scene.two_layer.clone().unwrap();
     assert!(skin.direct_spread);
-    let lsf_rec = r.manifest.line_spread.as_ref().unwrap();
+    let lsf_rec = r.manifest.measurement.as_ref().unwrap().regions[0]
+        .line_spread
+        .as_ref()
+        .unwrap();
     let mut worst = Vec::new();
     for (c, ch) in skinrig::sim::SceneChannel::ALL.iter().enumerate() {
         let m = skin.model(*ch).unwrap();
@@ -622,7 +625,7 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
     );
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
-    assert!(r.manifest.line_spread.is_none() && r.manifest.measurement.is_none());
+    assert!(r.manifest.measurement.is_none());
     let why = r.manifest.line_spread_missing.as_deref().unwrap();
     assert!(why.contains("no white reference"), "{why}");
     assert!(!r.dir.join("lsf-R.csv").exists());
@@ -643,9 +646,9 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         cfg.enabled = true;
     })
     .expect("refit");
-    assert_eq!(fit.channels.len(), 3);
+    assert_eq!(fit.regions[0].channels.len(), 3);
     assert_eq!(fit.split_caveat, None, "the phantom separates by max/min");
-    for ch in &fit.channels {
+    for ch in &fit.regions[0].channels {
         let truth = ch.truth.as_ref().expect("two-layer truth");
         let report = ch
             .fit
@@ -713,7 +716,7 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         cfg.split = "pattern-ideal".into();
     })
     .expect("refit with the ideal split");
-    let red = &ideal.channels[0];
+    let red = &ideal.regions[0].channels[0];
     let rf = red.fit.as_ref().and_then(|f| f.refined.as_ref()).unwrap();
     assert_eq!(rf.inputs.shifts, None);
     let e = red.relative_error.expect("relative error");
@@ -728,7 +731,7 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         cfg.lsf = false;
     })
     .expect("refit with total");
-    for ch in &total.channels {
+    for ch in &total.regions[0].channels {
         if let Some(rf) = ch.fit.as_ref().and_then(|f| f.refined.as_ref()) {
             assert_eq!(rf.inputs.constraint, "total");
             assert!(!rf.inputs.lsf);
@@ -737,4 +740,88 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
             assert!(!svg.contains("∗ LSF") && !svg.contains("no blur"), "{plot}");
         }
     }
+}
+
+/// Two profile regions on two lines of `profile-line` (x = 256 and 384 projector px) over the
+/// noise-free phantom: each region is captured on its own line, with its own line spread
+/// function, and fitted on its own; the maps give each pixel its nearest region's length
+/// scales. The phantom is uniform, so both regions must recover the same skin. Measured (6 mm
+/// half-width, which cuts red's tail at 2.7 decades): layer 1 within 5.6 %, layer 2 within
+/// 9.5 % in every channel and region.
+#[test]
+fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
+    let file = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/sim-phantom.toml"
+    ))
+    .unwrap();
+    let regions = "[sim.camera]\nnoise_free = true\n\
+        [profile]\npattern_set = \"profile-line\"\nhalf_width_mm = 6.0\n\
+        [[profile.regions]]\nname = \"left\"\nregion_px = [121, 173, 253, 211]\nline_index = 1\n\
+        [[profile.regions]]\nname = \"right\"\nregion_px = [262, 173, 394, 211]\nline_index = 2\n";
+    let mut merged: toml::Table =
+        toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    merge(&mut merged, toml::from_str(&file).unwrap());
+    merge(&mut merged, toml::from_str(regions).unwrap());
+    let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test").unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
+    // The default 40 frames, plus the second line over the 4-exposure bracket and on the target.
+    assert_eq!(r.frames, 45);
+    let m = r.manifest.measurement.as_ref().unwrap();
+    assert_eq!(m.regions.len(), 2);
+    for (reg, (name, line)) in m.regions.iter().zip([("left", 1), ("right", 2)]) {
+        assert_eq!(reg.name, name);
+        let prof = reg.profile.as_ref().unwrap();
+        assert_eq!(prof.line_index, line);
+        // Each region found its own line, inside its rectangle.
+        let c = prof.line_fit.centre_px;
+        assert!(
+            c > reg.region_px[0] as f64 + 40.0 && c < reg.region_px[2] as f64 - 40.0,
+            "{name}: line at {c} px"
+        );
+        let lsf = reg.line_spread.as_ref().expect("each region's LSF");
+        for (ch, p) in lsf.channels.iter().zip(&prof.channels) {
+            assert_eq!(ch.file, format!("lsf-{name}-{}.csv", ch.channel));
+            assert_eq!(p.file, format!("profile-{name}-{}.csv", p.channel));
+            assert!(r.dir.join(&ch.file).is_file() && r.dir.join(&p.file).is_file());
+            assert!(ch.centroid_mm.abs() < 0.02, "{ch:?}");
+        }
+    }
+    assert_eq!(
+        std::fs::read_to_string(r.dir.join("profile.csv")).unwrap(),
+        std::fs::read_to_string(r.dir.join("profile-left-R.csv")).unwrap()
+    );
+    assert!(!r.dir.join("profile-R.csv").exists());
+    let f = r.fit.as_ref().unwrap();
+    assert_eq!(f.regions.len(), 2);
+    for reg in &f.regions {
+        assert_eq!(reg.channels.len(), 3);
+        for ch in &reg.channels {
+            let e = ch
+                .relative_error
+                .unwrap_or_else(|| panic!("{} {}: {:?}", reg.name, ch.channel, ch.error));
+            assert_eq!(
+                ch.plot.as_deref(),
+                Some(format!("fit-{}-{}.svg", reg.name, ch.channel).as_str())
+            );
+            for (what, v, tol) in [
+                ("σa1", e.top_sigma_a, 0.07),
+                ("σ's1", e.top_sigma_s_prime, 0.07),
+                ("σa2", e.bottom_sigma_a, 0.12),
+                ("σ's2", e.bottom_sigma_s_prime, 0.12),
+            ] {
+                assert!(v.abs() < tol, "{} {}: {what} {v:+.3}", reg.name, ch.channel);
+            }
+        }
+    }
+    let maps = f.maps.as_ref().expect("maps");
+    assert_eq!(maps.channels, ["R", "G", "B"]);
+    assert!(maps.regions.iter().all(|r| r == &["left", "right"]));
+    // Refitting the folder finds both regions again.
+    let out = tempfile::tempdir().unwrap();
+    let again = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |_| {}).unwrap();
+    let names: Vec<&str> = again.regions.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["left", "right"]);
+    assert!(out.path().join("fit-right-B.svg").is_file());
 }

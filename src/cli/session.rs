@@ -94,110 +94,16 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             e.pixels
         );
     }
+    let fit_regions = report.fit.as_ref().map(|f| f.regions.as_slice());
     if let Some(m) = &report.measurement {
-        let fmt = |v: &[f64]| {
-            v.iter()
-                .map(|x| format!("{x:.3}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
-        println!(
-            "reflectance region mean R_direct [{}], R_indirect [{}] (white reference)",
-            fmt(&m.region_mean_direct),
-            fmt(&m.region_mean_indirect)
-        );
-        for p in &m.profiles {
-            println!(
-                "profile     channel {}: {} samples, {:.2} decades, ∫L dx = {:.3}",
-                p.channel,
-                p.profile.samples().len(),
-                p.dynamic_range_decades.unwrap_or(0.0),
-                p.total_reflectance
-            );
+        let several = m.regions.len() > 1;
+        for (i, reg) in m.regions.iter().enumerate() {
+            let fit = fit_regions.and_then(|f| f.iter().find(|r| r.name == reg.name));
+            print_region(reg, fit, several, i == 0);
         }
     }
-    if let (Some(f), Some(m)) = (&report.fit, &report.measurement) {
-        // On two-layer skin the truth's "direct" is the top layer's whole light, which a
-        // max/min separation only partly calls direct: say how much, so the RMSE above reads
-        // as physics rather than a separation error.
-        let shares: Vec<String> = f
-            .channels
-            .iter()
-            .filter_map(|ch| {
-                let t = ch.truth.as_ref().filter(|t| t.direct_reflectance > 0.0)?;
-                let c = skinrig::session::fit_step::CHANNEL_NAMES
-                    .iter()
-                    .position(|n| *n == ch.channel)?;
-                let rd = m.region_mean_direct.get(c)?;
-                Some(format!("{:.0}%", 100.0 * rd / t.direct_reflectance))
-            })
-            .collect();
-        if !shares.is_empty() {
-            println!(
-                "note        two-layer skin: the truth's direct is the top layer's whole R1; the \
-                 separation calls [{}] of it direct at this pattern",
-                shares.join(", ")
-            );
-        }
-        let expected: Vec<String> = f
-            .channels
-            .iter()
-            .filter_map(|ch| ch.truth_split.map(|t| format!("{:.4}", t.r_direct)))
-            .collect();
-        if !expected.is_empty() {
-            println!(
-                "split model R_direct of the true layers [{}] (fit.json truth_split; measured above)",
-                expected.join(", ")
-            );
-        }
-        if let Some(c) = &f.split_caveat {
-            println!("note        {c}");
-        }
-    }
-    if let Some(f) = &report.fit {
-        for ch in &f.channels {
-            match (&ch.fit, &ch.error) {
-                (Some(r), _) => {
-                    let layer = |l: &Option<skinrig::fit::report::LayerReport>| {
-                        l.as_ref().map_or("-".to_string(), |l| {
-                            format!(
-                                "σa {:.4} σ's {:.3} /mm",
-                                l.sigma_a_per_mm, l.sigma_s_prime_per_mm
-                            )
-                        })
-                    };
-                    println!(
-                        "fit         {}: layer 1 {}, layer 2 {} ({})",
-                        ch.channel,
-                        layer(&r.layer1),
-                        layer(&r.layer2),
-                        r.layers_from
-                    );
-                    if r.layer1.is_none() {
-                        // Say why: the refinement's last word, else the seed's.
-                        let why = r
-                            .refined
-                            .as_ref()
-                            .and_then(|f| f.problems.iter().find(|p| p.contains("reproduces")))
-                            .or(r.seed.problems.first());
-                        if let Some(why) = why {
-                            println!("  no valid estimate: {why}");
-                        }
-                    }
-                    if let Some(e) = ch.relative_error {
-                        println!(
-                            "  vs truth  layer 1 σa {:+.1}% σ's {:+.1}%, layer 2 σa {:+.1}% σ's {:+.1}%",
-                            100.0 * e.top_sigma_a,
-                            100.0 * e.top_sigma_s_prime,
-                            100.0 * e.bottom_sigma_a,
-                            100.0 * e.bottom_sigma_s_prime
-                        );
-                    }
-                }
-                (None, Some(e)) => println!("fit         {}: failed: {e}", ch.channel),
-                (None, None) => {}
-            }
-        }
+    if let Some(c) = report.fit.as_ref().and_then(|f| f.split_caveat.as_ref()) {
+        println!("note        {c}");
     }
     let mut extra = String::new();
     if report.measurement.is_some() {
@@ -214,4 +120,119 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         report.dir.display()
     );
     Ok(())
+}
+
+/// One profile region's lines of the summary: its totals, profiles and fits.
+fn print_region(
+    reg: &skinrig::session::measure::RegionMeasurement,
+    fit: Option<&skinrig::session::fit_step::RegionFit>,
+    several: bool,
+    first: bool,
+) {
+    let fmt = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if several {
+        let r = &reg.region;
+        println!(
+            "region      {} (camera px [{}, {}, {}, {}])",
+            reg.name, r.x0, r.y0, r.x1, r.y1
+        );
+    }
+    println!(
+        "reflectance region mean R_direct [{}], R_indirect [{}] (white reference)",
+        fmt(&reg.mean_direct),
+        fmt(&reg.mean_indirect)
+    );
+    for p in &reg.profiles {
+        println!(
+            "profile     channel {}: {} samples, {:.2} decades, ∫L dx = {:.3}",
+            p.channel,
+            p.profile.samples().len(),
+            p.dynamic_range_decades.unwrap_or(0.0),
+            p.total_reflectance
+        );
+    }
+    let Some(f) = fit else {
+        return;
+    };
+    // On two-layer skin the truth's "direct" is the top layer's whole light, which a max/min
+    // separation only partly calls direct: say how much, so the RMSE above reads as physics
+    // rather than a separation error. Once: every region has the same truth.
+    let shares: Vec<String> = f
+        .channels
+        .iter()
+        .filter_map(|ch| {
+            let t = ch.truth.as_ref().filter(|t| t.direct_reflectance > 0.0)?;
+            let c = skinrig::session::fit_step::CHANNEL_NAMES
+                .iter()
+                .position(|n| *n == ch.channel)?;
+            let rd = reg.mean_direct.get(c)?;
+            Some(format!("{:.0}%", 100.0 * rd / t.direct_reflectance))
+        })
+        .collect();
+    if !shares.is_empty() && first {
+        println!(
+            "note        two-layer skin: the truth's direct is the top layer's whole R1; the \
+             separation calls [{}] of it direct at this pattern",
+            shares.join(", ")
+        );
+    }
+    let expected: Vec<String> = f
+        .channels
+        .iter()
+        .filter_map(|ch| ch.truth_split.map(|t| format!("{:.4}", t.r_direct)))
+        .collect();
+    if !expected.is_empty() {
+        println!(
+            "split model R_direct of the true layers [{}] (fit.json truth_split; measured above)",
+            expected.join(", ")
+        );
+    }
+    for ch in &f.channels {
+        match (&ch.fit, &ch.error) {
+            (Some(r), _) => {
+                let layer = |l: &Option<skinrig::fit::report::LayerReport>| {
+                    l.as_ref().map_or("-".to_string(), |l| {
+                        format!(
+                            "σa {:.4} σ's {:.3} /mm",
+                            l.sigma_a_per_mm, l.sigma_s_prime_per_mm
+                        )
+                    })
+                };
+                println!(
+                    "fit         {}: layer 1 {}, layer 2 {} ({})",
+                    ch.channel,
+                    layer(&r.layer1),
+                    layer(&r.layer2),
+                    r.layers_from
+                );
+                if r.layer1.is_none() {
+                    // Say why: the refinement's last word, else the seed's.
+                    let why = r
+                        .refined
+                        .as_ref()
+                        .and_then(|f| f.problems.iter().find(|p| p.contains("reproduces")))
+                        .or(r.seed.problems.first());
+                    if let Some(why) = why {
+                        println!("  no valid estimate: {why}");
+                    }
+                }
+                if let Some(e) = ch.relative_error {
+                    println!(
+                        "  vs truth  layer 1 σa {:+.1}% σ's {:+.1}%, layer 2 σa {:+.1}% σ's {:+.1}%",
+                        100.0 * e.top_sigma_a,
+                        100.0 * e.top_sigma_s_prime,
+                        100.0 * e.bottom_sigma_a,
+                        100.0 * e.bottom_sigma_s_prime
+                    );
+                }
+            }
+            (None, Some(e)) => println!("fit         {}: failed: {e}", ch.channel),
+            (None, None) => {}
+        }
+    }
 }

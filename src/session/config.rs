@@ -131,13 +131,19 @@ pub struct ProfileConfig {
     pub enabled: bool,
     /// A set with line frames and a black frame (shipped name or path).
     pub pattern_set: String,
-    /// Which of the set's line frames to use (0 = the first).
+    /// Which of the set's line frames to use (0 = the first), for the one region of
+    /// `region_px`.
     pub line_index: usize,
     /// The exposure bracket, µs: each gets a dark, a black and a line frame.
     pub exposures_us: Vec<f64>,
     /// Rectangle of camera pixels `[x0, y0, x1, y1]` (ends exclusive) to average over: the line
-    /// runs through it and it reaches `half_width_mm` to both sides.
+    /// runs through it and it reaches `half_width_mm` to both sides. The session's one profile
+    /// region, unless `regions` lists several.
     pub region_px: [usize; 4],
+    /// Several profile regions (`[[profile.regions]]`), each fitted on its own: the face's
+    /// regions differ, and one fit across them mixes them. Empty: one region, `region_px`
+    /// with `line_index`, named [`DEFAULT_REGION_NAME`].
+    pub regions: Vec<ProfileRegion>,
     /// The line's direction in the camera image.
     pub axis: crate::fit::measure::LineAxis,
     /// Profile extent to each side of the line, mm.
@@ -167,7 +173,60 @@ impl Default for ProfileConfig {
             mm_per_camera_px: None,
             noise_floor_dn: 2.0,
             primary_channel: 0,
+            regions: Vec::new(),
         }
+    }
+}
+
+/// Name of the one profile region of a config without `[[profile.regions]]`.
+pub const DEFAULT_REGION_NAME: &str = "profile";
+
+/// One `[[profile.regions]]` entry: a rectangle the profile is averaged over, with the line
+/// that runs through it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProfileRegion {
+    /// Names the region in `fit.json` and in its files (`profile-<name>-<C>.csv`): letters,
+    /// digits, `-` and `_`.
+    pub name: String,
+    /// Camera pixels `[x0, y0, x1, y1]` (ends exclusive).
+    pub region_px: [usize; 4],
+    /// Which of the set's line frames runs through it; default `profile.line_index`.
+    #[serde(default)]
+    pub line_index: Option<usize>,
+}
+
+impl ProfileConfig {
+    /// The profile regions: `regions`, or the one of `region_px` and `line_index`, each with
+    /// its line index resolved.
+    pub fn resolved_regions(&self) -> Vec<ProfileRegion> {
+        if self.regions.is_empty() {
+            return vec![ProfileRegion {
+                name: DEFAULT_REGION_NAME.into(),
+                region_px: self.region_px,
+                line_index: Some(self.line_index),
+            }];
+        }
+        self.regions
+            .iter()
+            .map(|r| ProfileRegion {
+                line_index: Some(r.line_index.unwrap_or(self.line_index)),
+                ..r.clone()
+            })
+            .collect()
+    }
+
+    /// The distinct line indices the regions use, in order of first use: the lines the
+    /// session captures.
+    pub fn line_indices(&self) -> Vec<usize> {
+        let mut out: Vec<usize> = Vec::new();
+        for r in self.resolved_regions() {
+            let i = r.line_index.unwrap_or(self.line_index);
+            if !out.contains(&i) {
+                out.push(i);
+            }
+        }
+        out
     }
 }
 
@@ -310,12 +369,43 @@ impl SessionConfig {
                     format!("every exposure must be > 0 µs, got {e}"),
                 ));
             }
-            let [x0, y0, x1, y1] = pr.region_px;
-            if x0 >= x1 || y0 >= y1 {
+            if !pr.regions.is_empty() && pr.region_px != ProfileConfig::default().region_px {
                 return Err(invalid(
                     "profile.region_px",
-                    format!("[{x0}, {y0}, {x1}, {y1}] is empty: needs x0 < x1 and y0 < y1"),
+                    "is not used with [[profile.regions]]: give each region its region_px".into(),
                 ));
+            }
+            let keyed = |i: usize, k: &str| {
+                if pr.regions.is_empty() {
+                    format!("profile.{k}")
+                } else {
+                    format!("profile.regions[{i}].{k}")
+                }
+            };
+            for (i, r) in pr.resolved_regions().iter().enumerate() {
+                let [x0, y0, x1, y1] = r.region_px;
+                if x0 >= x1 || y0 >= y1 {
+                    return Err(invalid(
+                        &keyed(i, "region_px"),
+                        format!("[{x0}, {y0}, {x1}, {y1}] is empty: needs x0 < x1 and y0 < y1"),
+                    ));
+                }
+                let ok = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
+                if r.name.is_empty() || !r.name.chars().all(ok) {
+                    return Err(invalid(
+                        &keyed(i, "name"),
+                        format!(
+                            "{:?}: a region name is part of file names: letters, digits, - and _",
+                            r.name
+                        ),
+                    ));
+                }
+                if pr.resolved_regions()[..i].iter().any(|o| o.name == r.name) {
+                    return Err(invalid(
+                        &keyed(i, "name"),
+                        format!("{:?} names two regions", r.name),
+                    ));
+                }
             }
             for (key, v) in [
                 ("profile.half_width_mm", Some(pr.half_width_mm)),
@@ -347,5 +437,74 @@ impl SessionConfig {
             other => invalid("sim", other.to_string()),
         })?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(extra: &str) -> Result<SessionConfig, ConfigError> {
+        SessionConfig::from_toml_str(&format!("{DEFAULT_CONFIG_TOML}\n{extra}"), "test.toml")
+    }
+
+    const TWO: &str = "[[profile.regions]]\nname = \"left\"\nregion_px = [10, 20, 30, 40]\n\
+                       line_index = 2\n[[profile.regions]]\nname = \"right_2\"\n\
+                       region_px = [50, 20, 90, 40]\n";
+
+    #[test]
+    fn one_region_without_a_list_and_the_listed_ones_with_their_lines() {
+        let one = SessionConfig::embedded_default().unwrap();
+        let r = one.profile.resolved_regions();
+        assert_eq!(r.len(), 1);
+        assert_eq!(r[0].name, DEFAULT_REGION_NAME);
+        assert_eq!(r[0].region_px, one.profile.region_px);
+        assert_eq!(one.profile.line_indices(), [0]);
+        let two = parse(TWO).unwrap();
+        let r = two.profile.resolved_regions();
+        assert_eq!(
+            r.iter().map(|r| r.name.as_str()).collect::<Vec<_>>(),
+            ["left", "right_2"]
+        );
+        // The second region takes profile.line_index; the lines are captured in first use.
+        assert_eq!(r[1].line_index, Some(0));
+        assert_eq!(two.profile.line_indices(), [2, 0]);
+    }
+
+    #[test]
+    fn bad_regions_name_their_key() {
+        let cases = [
+            (
+                TWO.replace("right_2", "left"),
+                "profile.regions[1].name",
+                "names two regions",
+            ),
+            (
+                TWO.replace("right_2", "cheek/left"),
+                "profile.regions[1].name",
+                "file names",
+            ),
+            (
+                TWO.replace("[50, 20, 90, 40]", "[50, 20, 50, 40]"),
+                "profile.regions[1].region_px",
+                "is empty",
+            ),
+        ];
+        for (text, key, why) in &cases {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains(why), "{e}");
+        }
+        // The one-region key beside a list is refused rather than silently unused.
+        let text = DEFAULT_CONFIG_TOML.replace(
+            "region_px = [168, 148, 345, 186]",
+            "region_px = [1, 2, 300, 200]",
+        );
+        let e = SessionConfig::from_toml_str(&format!("{text}\n{TWO}"), "t")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("profile.region_px") && e.contains("[[profile.regions]]"),
+            "{e}"
+        );
     }
 }

@@ -1,6 +1,7 @@
-//! The session's fit step: per channel, the seed procedure and the joint refinement on the
-//! measured line profile, with the profile region's calibrated totals; `fit.json` and one
-//! `fit-<channel>.svg` per channel.
+//! The session's fit step: per profile region and channel, the seed procedure and the joint
+//! refinement on the measured line profile, with the region's calibrated totals; `fit.json`,
+//! one `fit-<channel>.svg` per channel (`fit-<region>-<channel>.svg` with several regions) and
+//! the per-pixel maps, each pixel with its nearest region's length scales.
 //!
 //! A channel whose fit fails (a profile too short, totals no two-layer model produces) is
 //! recorded with its error in `fit.json`; it does not fail the session, whose frames and
@@ -334,7 +335,8 @@ pub struct LayerErrors {
 pub struct SessionFit {
     /// The settings every channel was fitted with.
     pub settings: SeedSettings,
-    pub channels: Vec<ChannelFit>,
+    /// Per profile region, in config order, every channel's fit.
+    pub regions: Vec<RegionFit>,
     /// The per-pixel maps (`maps.exr`), for the channels with a fitted estimate.
     pub maps: Option<MapsRecord>,
     /// Why the refinement's split model may not be what the separation did ([`split_caveat`]).
@@ -359,55 +361,130 @@ pub fn split_caveat(estimator: crate::separate::EstimatorKind, split: &str) -> O
     })
 }
 
+/// One profile region's fits in `fit.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegionFit {
+    /// The region's name (`profile` for the one region of `profile.region_px`).
+    pub name: String,
+    /// Camera pixels `[x0, y0, x1, y1]` (ends exclusive).
+    pub region_px: [usize; 4],
+    /// The measured totals the fits were constrained by, per channel.
+    pub r_direct: Vec<f64>,
+    /// R_indirect per channel.
+    pub r_indirect: Vec<f64>,
+    pub channels: Vec<ChannelFit>,
+}
+
+/// How `maps.exr` gives each pixel its region's length scales.
+pub const MAP_ASSIGNMENT: &str = "each pixel takes the fitted length scales of the nearest \
+    profile region with a fit in its channel (distance to the region's rectangle; inside it, \
+    that region; ties to the first)";
+
 /// What `maps.exr` holds.
 #[derive(Debug, Clone, Serialize)]
 pub struct MapsRecord {
     pub file: String,
-    /// Channels with maps (those whose fit gave both layers).
+    /// Channels with maps (those whose fit gave both layers in some region).
     pub channels: Vec<String>,
+    /// Per channel, the regions whose length scales the map uses.
+    pub regions: Vec<Vec<String>>,
+    /// How pixels are given a region ([`MAP_ASSIGNMENT`]).
+    pub assignment: String,
     /// Per channel, pixels per status (`valid`, `masked`, `km_invalid`, …).
     pub status_counts: Vec<Vec<(String, u64)>>,
 }
 
-/// Per-pixel maps of every channel with fitted length scales: the profile region's σ't1 and
-/// σ't2 applied to the whole face (one region), pixels with no light in both reflectance
-/// images (background) skipped.
+/// Per pixel, the index into `rects` of the nearest rectangle (see [`MAP_ASSIGNMENT`]).
+fn nearest_region(width: usize, height: usize, rects: &[[usize; 4]]) -> Vec<u8> {
+    let gap = |v: usize, lo: usize, hi: usize| -> usize {
+        if v < lo {
+            lo - v
+        } else if v >= hi {
+            v + 1 - hi
+        } else {
+            0
+        }
+    };
+    let mut out = vec![0u8; width * height];
+    if rects.len() < 2 {
+        return out;
+    }
+    for y in 0..height {
+        for x in 0..width {
+            let mut best = (usize::MAX, 0);
+            for (i, r) in rects.iter().enumerate() {
+                let (dx, dy) = (gap(x, r[0], r[2]), gap(y, r[1], r[3]));
+                let d = dx * dx + dy * dy;
+                if d < best.0 {
+                    best = (d, i);
+                }
+            }
+            out[y * width + x] = u8::try_from(best.1).unwrap_or(u8::MAX);
+        }
+    }
+    out
+}
+
+/// Most profile regions a map can use (region ids are `u8`).
+pub const MAX_MAP_REGIONS: usize = 255;
+
+/// One channel's maps input: its fitted regions' rectangles, names and length scales.
+struct ChannelMapRegions {
+    channel: usize,
+    rects: Vec<[usize; 4]>,
+    names: Vec<String>,
+    params: Vec<RegionParams>,
+}
+
+/// Per-pixel maps of every channel with fitted length scales, each pixel with its region's
+/// ([`MAP_ASSIGNMENT`]); pixels with no light in both reflectance images (background) skipped.
 fn write_maps(
     dir: &Path,
     r_direct: &Image,
     r_indirect: &Image,
-    params: &[(usize, RegionParams)],
+    per_channel: &[ChannelMapRegions],
 ) -> Result<MapsRecord, SessionError> {
     let (w, h, c) = r_direct.shape();
     let mut sets = Vec::new();
-    for &(ch, p) in params {
-        if ch >= c || r_indirect.shape() != (w, h, c) {
+    let mut used = Vec::new();
+    for cm in per_channel {
+        let ch = cm.channel;
+        if ch >= c || r_indirect.shape() != (w, h, c) || cm.params.is_empty() {
             continue;
         }
+        let n = cm.params.len().min(MAX_MAP_REGIONS);
         let (rd, ri) = (r_direct.channel_plane(ch), r_indirect.channel_plane(ch));
         let skip: Vec<bool> = rd
             .iter()
             .zip(&ri)
             .map(|(a, b)| *a == 0.0 && *b == 0.0)
             .collect();
-        let tables = MapTables::new(&[p], DEFAULT_TABLE_TOLERANCE)?;
+        let tables = MapTables::new(&cm.params[..n], DEFAULT_TABLE_TOLERANCE)?;
+        let ids = nearest_region(w, h, &cm.rects[..n]);
         let input = MapInput {
             width: w,
             height: h,
             r_direct: &rd,
             r_indirect: &ri,
             skip: Some(&skip),
-            regions: RegionIds::Single,
+            regions: if n > 1 {
+                RegionIds::U8(&ids)
+            } else {
+                RegionIds::Single
+            },
         };
         let set = compute_maps(&input, &tables)?;
         let name = CHANNEL_NAMES.get(ch).copied().unwrap_or("Y");
         sets.push((name, set));
+        used.push(cm.names[..n].to_vec());
     }
     let refs: Vec<(&str, &MapSet)> = sets.iter().map(|(n, s)| (*n, s)).collect();
     crate::io::write_map_sets(dir, &refs, crate::io::ExrCompression::default())?;
     Ok(MapsRecord {
         file: crate::io::MAPS_EXR.to_string(),
         channels: sets.iter().map(|(n, _)| n.to_string()).collect(),
+        regions: used,
+        assignment: MAP_ASSIGNMENT.into(),
         status_counts: sets
             .iter()
             .map(|(_, s)| {
@@ -420,18 +497,32 @@ fn write_maps(
     })
 }
 
-/// Fits every channel's profile with its region totals and writes `fit.json` and the plots.
+/// One profile region's fit inputs.
+pub struct RegionInput<'a> {
+    /// Its name.
+    pub name: String,
+    /// Camera pixels `[x0, y0, x1, y1]`.
+    pub region_px: [usize; 4],
+    /// `(channel, profile)` pairs.
+    pub profiles: Vec<(usize, &'a Profile)>,
+    /// Measured R_direct per channel over the region.
+    pub r_direct: Vec<f64>,
+    /// Measured R_indirect per channel.
+    pub r_indirect: Vec<f64>,
+    /// The refinement's inputs per channel ([`refine_inputs`]).
+    pub inputs: Vec<RefineInputs>,
+}
+
+/// Fits every region's channel profiles with the region's totals and writes `fit.json`, the
+/// plots (`fit-<C>.svg`, or `fit-<region>-<C>.svg` with several regions) and the maps.
 // The session and `fit --session` pass their pieces from different owners (a live
 // measurement, files read back), so they are arguments rather than one borrowed struct.
 #[allow(clippy::too_many_arguments)]
-pub fn fit_channels(
+pub fn fit_regions(
     dir: &Path,
-    profiles: &[(usize, &Profile)],
-    region_direct: &[f64],
-    region_indirect: &[f64],
+    regions: &[RegionInput],
     settings: &SeedSettings,
     run_refine: bool,
-    inputs: &[RefineInputs],
     truth: Option<&[TwoLayerTruth]>,
     reflectance: Option<(&Image, &Image)>,
     split_caveat: Option<String>,
@@ -440,21 +531,26 @@ pub fn fit_channels(
         // The summary and fit.json carry it; a warning on every default run would alarm.
         info!("{c}");
     }
-    let mut channels = Vec::new();
-    let mut map_params: Vec<(usize, RegionParams)> = Vec::new();
-    // The channels are independent fits and each refinement takes seconds: fit them at once,
-    // then write their files in channel order.
-    let outcomes: Vec<Result<(FitReport, String), FitError>> = profiles
+    let several = regions.len() > 1;
+    // Every (region, channel) is an independent fit and a refinement takes seconds: fit them
+    // all at once, then write their files in order.
+    let jobs: Vec<(usize, usize, &Profile)> = regions
+        .iter()
+        .enumerate()
+        .flat_map(|(r, reg)| reg.profiles.iter().map(move |&(c, p)| (r, c, p)))
+        .collect();
+    let outcomes: Vec<Result<(FitReport, String), FitError>> = jobs
         .par_iter()
-        .map(|&(c, profile)| {
+        .map(|&(r, c, profile)| {
+            let reg = &regions[r];
             let (rd, ri) = (
-                region_direct.get(c).copied().unwrap_or(f64::NAN),
-                region_indirect.get(c).copied().unwrap_or(f64::NAN),
+                reg.r_direct.get(c).copied().unwrap_or(f64::NAN),
+                reg.r_indirect.get(c).copied().unwrap_or(f64::NAN),
             );
             let totals = Totals::new(rd, ri)?;
             let sd = seed(profile, totals, settings)?;
             let none = RefineInputs::default();
-            let inputs = inputs.get(c).unwrap_or(&none);
+            let inputs = reg.inputs.get(c).unwrap_or(&none);
             let rf = if run_refine {
                 Some(refine_with(profile, totals, &sd, settings, inputs)?)
             } else {
@@ -467,7 +563,19 @@ pub fn fit_channels(
             ))
         })
         .collect();
-    for (&(c, _), outcome) in profiles.iter().zip(outcomes) {
+    let mut out_regions: Vec<RegionFit> = regions
+        .iter()
+        .map(|reg| RegionFit {
+            name: reg.name.clone(),
+            region_px: reg.region_px,
+            r_direct: reg.r_direct.clone(),
+            r_indirect: reg.r_indirect.clone(),
+            channels: Vec::new(),
+        })
+        .collect();
+    let mut map_regions: Vec<ChannelMapRegions> = Vec::new();
+    for (&(r, c, _), outcome) in jobs.iter().zip(outcomes) {
+        let reg = &regions[r];
         let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
         let t = truth.and_then(|t| t.get(c)).cloned();
         let mut entry = ChannelFit {
@@ -479,14 +587,13 @@ pub fn fit_channels(
             relative_error: None,
             truth_split: None,
         };
-        if let (Some(t), Some(r)) = (&t, inputs.get(c).and_then(|i| i.response.as_ref())) {
-            entry.truth_split = truth_split(t, r);
+        if let (Some(t), Some(resp)) = (&t, reg.inputs.get(c).and_then(|i| i.response.as_ref())) {
+            entry.truth_split = truth_split(t, resp);
         }
         match outcome {
             Ok((report, plot)) => {
-                let file = format!("fit-{name}.svg");
-                let path = dir.join(&file);
-                crate::io::write_text(&path, &plot)?;
+                let file = super::measure::region_file("fit", &reg.name, several, &name, "svg");
+                crate::io::write_text(&dir.join(&file), &plot)?;
                 entry.plot = Some(file);
                 if let (Some(t), Some(l1), Some(l2)) = (&t, &report.layer1, &report.layer2) {
                     let rel = |got: f64, want: f64| (got - want) / want;
@@ -501,35 +608,48 @@ pub fn fit_channels(
                     });
                 }
                 if let (Some(l1), Some(l2)) = (&report.layer1, &report.layer2) {
-                    map_params.push((
-                        c,
-                        RegionParams {
-                            sigma_t_prime1_per_mm: l1.sigma_t_prime_per_mm,
-                            thickness_mm: settings.thickness_mm,
-                            sigma_t_prime2_per_mm: l2.sigma_t_prime_per_mm,
-                            eta: settings.eta,
-                            interface: Interface::IndexMatched { eta2: settings.eta },
-                            boundary: settings.boundary,
-                        },
-                    ));
+                    let k = match map_regions.iter().position(|m| m.channel == c) {
+                        Some(k) => k,
+                        None => {
+                            map_regions.push(ChannelMapRegions {
+                                channel: c,
+                                rects: Vec::new(),
+                                names: Vec::new(),
+                                params: Vec::new(),
+                            });
+                            map_regions.len() - 1
+                        }
+                    };
+                    let m = &mut map_regions[k];
+                    m.rects.push(reg.region_px);
+                    m.names.push(reg.name.clone());
+                    m.params.push(RegionParams {
+                        sigma_t_prime1_per_mm: l1.sigma_t_prime_per_mm,
+                        thickness_mm: settings.thickness_mm,
+                        sigma_t_prime2_per_mm: l2.sigma_t_prime_per_mm,
+                        eta: settings.eta,
+                        interface: Interface::IndexMatched { eta2: settings.eta },
+                        boundary: settings.boundary,
+                    });
                 }
-                info!(channel = %name, layers_from = report.layers_from, "profile fitted");
+                info!(region = %reg.name, channel = %name, layers_from = report.layers_from, "profile fitted");
                 entry.fit = Some(report);
             }
             Err(e) => {
-                warn!(channel = %name, error = %e, "fit failed");
+                warn!(region = %reg.name, channel = %name, error = %e, "fit failed");
                 entry.error = Some(e.to_string());
             }
         }
-        channels.push(entry);
+        out_regions[r].channels.push(entry);
     }
+    map_regions.sort_by_key(|m| m.channel);
     let maps = match reflectance {
-        Some((rd, ri)) if !map_params.is_empty() => Some(write_maps(dir, rd, ri, &map_params)?),
+        Some((rd, ri)) if !map_regions.is_empty() => Some(write_maps(dir, rd, ri, &map_regions)?),
         _ => None,
     };
     let out = SessionFit {
         settings: settings.clone(),
-        channels,
+        regions: out_regions,
         maps,
         split_caveat,
     };
@@ -543,9 +663,9 @@ pub fn fit_channels(
     Ok(out)
 }
 
-/// Fits a captured session folder again (`skinrig fit --session DIR`): the profiles
-/// (`profile-<channel>.csv`) and region totals its manifest records, with its `[fit]` settings
-/// as `adjust` leaves them; writes `fit.json` and the plots into `out`.
+/// Fits a captured session folder again (`skinrig fit --session DIR`): every profile region's
+/// profiles and totals its manifest records, with its `[fit]` settings as `adjust` leaves
+/// them; writes `fit.json`, the plots and the maps into `out`.
 pub fn refit_session(
     dir: &Path,
     out: &Path,
@@ -559,10 +679,11 @@ pub fn refit_session(
     let m = manifest.measurement.as_ref().ok_or_else(|| {
         no("the session has no measurement (no white reference or profile): nothing to fit".into())
     })?;
-    let prof = m
-        .profile
-        .as_ref()
-        .ok_or_else(|| no("the session measured no line profile: nothing to fit".into()))?;
+    if m.regions.iter().all(|r| r.profile.is_none()) {
+        return Err(no(
+            "the session measured no line profile: nothing to fit".into()
+        ));
+    }
     let truth: Option<Vec<TwoLayerTruth>> = manifest
         .sim
         .as_ref()
@@ -572,26 +693,50 @@ pub fn refit_session(
     adjust(&mut cfg);
     let period_mm = pattern_period_mm(&manifest.patterns);
     let settings = cfg.resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
-    let mut profiles = Vec::new();
-    for rec in &prof.channels {
-        let c = CHANNEL_NAMES
-            .iter()
-            .position(|n| *n == rec.channel)
-            .unwrap_or(0);
-        let path = dir.join(&rec.file);
-        let text = std::fs::read_to_string(&path).map_err(|source| IoLayerError::Io {
-            path: path.clone(),
-            action: "read",
-            source,
-        })?;
-        profiles.push((c, Profile::parse_csv(&text, &path.display().to_string())?));
+    // Read every region's profiles first: the inputs borrow them.
+    let mut read: Vec<Vec<(usize, Profile)>> = Vec::new();
+    for reg in &m.regions {
+        let mut profiles = Vec::new();
+        for rec in reg.profile.iter().flat_map(|p| &p.channels) {
+            let c = CHANNEL_NAMES
+                .iter()
+                .position(|n| *n == rec.channel)
+                .unwrap_or(0);
+            let path = dir.join(&rec.file);
+            let text = std::fs::read_to_string(&path).map_err(|source| IoLayerError::Io {
+                path: path.clone(),
+                action: "read",
+                source,
+            })?;
+            profiles.push((c, Profile::parse_csv(&text, &path.display().to_string())?));
+        }
+        read.push(profiles);
     }
     std::fs::create_dir_all(out).map_err(|source| IoLayerError::Io {
         path: out.to_path_buf(),
         action: "create the output folder",
         source,
     })?;
-    let refs: Vec<(usize, &Profile)> = profiles.iter().map(|(c, p)| (*c, p)).collect();
+    let mut regions = Vec::new();
+    for (reg, profiles) in m.regions.iter().zip(&read) {
+        let Some(prof) = &reg.profile else {
+            continue;
+        };
+        regions.push(RegionInput {
+            name: reg.name.clone(),
+            region_px: reg.region_px,
+            profiles: profiles.iter().map(|(c, p)| (*c, p)).collect(),
+            r_direct: reg.mean_direct.clone(),
+            r_indirect: reg.mean_indirect.clone(),
+            inputs: refine_inputs(
+                dir,
+                &cfg,
+                &manifest.patterns,
+                reg.line_spread.as_ref(),
+                Some(prof.line_width_mm),
+            )?,
+        });
+    }
     let images = match m.reflectance_files.as_slice() {
         [rd, ri, ..] => Some((
             crate::io::read_image(&dir.join(rd))?,
@@ -599,21 +744,11 @@ pub fn refit_session(
         )),
         _ => None,
     };
-    let inputs = refine_inputs(
-        dir,
-        &cfg,
-        &manifest.patterns,
-        manifest.line_spread.as_ref(),
-        Some(prof.line_width_mm),
-    )?;
-    fit_channels(
+    fit_regions(
         out,
-        &refs,
-        &m.region_mean_direct,
-        &m.region_mean_indirect,
+        &regions,
         &settings,
         cfg.refine,
-        &inputs,
         truth.as_deref(),
         images.as_ref().map(|(a, b)| (a, b)),
         split_caveat(manifest.config.separation.estimator, &cfg.split),
@@ -716,6 +851,22 @@ mod tests {
     }
 
     #[test]
+    fn each_pixel_takes_the_nearest_region() {
+        // Two rectangles in a 10 × 3 image: [1, 0, 3, 3) and [6, 1, 8, 2).
+        let ids = nearest_region(10, 3, &[[1, 0, 3, 3], [6, 1, 8, 2]]);
+        let row = |y: usize| ids[y * 10..(y + 1) * 10].to_vec();
+        assert_eq!(row(1), [0, 0, 0, 0, 0, 1, 1, 1, 1, 1]);
+        // x = 4 is 2 px from the first, 2 px (and 1 row) from the second: the first.
+        assert_eq!(row(0), [0, 0, 0, 0, 0, 1, 1, 1, 1, 1]);
+        // Inside a rectangle is that region, even where they overlap: the first listed.
+        assert_eq!(
+            nearest_region(4, 1, &[[0, 0, 3, 1], [1, 0, 4, 1]]),
+            [0, 0, 0, 1]
+        );
+        assert_eq!(nearest_region(3, 2, &[[0, 0, 1, 1]]), [0; 6]);
+    }
+
+    #[test]
     fn maps_of_forward_totals_are_valid_and_the_background_is_skipped() {
         let (top, bottom) = (
             Medium::new(0.3, 4.0, 1.4).unwrap(),
@@ -743,7 +894,13 @@ mod tests {
             boundary: Boundary::PartialCurrent,
         };
         let dir = tempfile::tempdir().unwrap();
-        let rec = write_maps(dir.path(), &img(rd), &img(ri), &[(1, params)]).unwrap();
+        let one = ChannelMapRegions {
+            channel: 1,
+            rects: vec![[0, 0, w, h]],
+            names: vec!["profile".into()],
+            params: vec![params],
+        };
+        let rec = write_maps(dir.path(), &img(rd), &img(ri), &[one]).unwrap();
         assert_eq!(rec.channels, ["G"]);
         let counts: std::collections::HashMap<_, _> =
             rec.status_counts[0].iter().cloned().collect();

@@ -11,7 +11,7 @@ use super::config::SessionConfig;
 use crate::rig::{AcceptedCameraSettings, CameraInfo, ProjectorInfo};
 
 /// Manifest format tag; bump on incompatible changes.
-pub const MANIFEST_FORMAT: &str = "skinrig-session/1";
+pub const MANIFEST_FORMAT: &str = "skinrig-session/2";
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const JOURNAL_FILE: &str = "journal.jsonl";
 
@@ -204,11 +204,8 @@ pub struct Manifest {
     /// Albedo calibration and the line profile (absent in sessions without them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub measurement: Option<MeasurementRecord>,
-    /// The line spread function measured on the white reference target (`lsf-<C>.csv`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub line_spread: Option<LineSpreadRecord>,
-    /// Why the session has no line spread function (no white reference, no profile line, or
-    /// its extraction failed); absent when it has one.
+    /// Why the session has no line spread function at all (no white reference); each
+    /// region's own is in `measurement.regions[].line_spread`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub line_spread_missing: Option<String>,
 }
@@ -277,9 +274,13 @@ pub struct ProfileChannelRecord {
 pub struct ProfileRecord {
     /// `line` (the CSV's geometry).
     pub geometry: String,
-    /// The primary channel's copy, what `skinrig fit --profile` reads by default.
+    /// The primary channel's profile: `profile.csv` (the first region's copy, what `skinrig
+    /// fit --profile` reads by default), else the region's `profile-<region>-<C>.csv`.
     pub file: String,
     pub pattern: String,
+    /// Which line frame of `profile.pattern_set` (0 = the first).
+    #[serde(default)]
+    pub line_index: usize,
     pub line_width_px: f64,
     /// Line width on the subject: `line_width_px · pitch_mm_per_px`.
     pub line_width_mm: f64,
@@ -304,12 +305,33 @@ pub struct MeasurementRecord {
     pub white_reference: WhiteReferenceRecord,
     /// `r_direct.exr`, `r_indirect.exr`: the separated images as reflectance.
     pub reflectance_files: Vec<String>,
-    /// Mean calibrated direct and indirect reflectance per channel over the profile region
-    /// (background pixels skipped).
+    /// The profile regions (`[[profile.regions]]`, or the one of `profile.region_px`), in
+    /// config order; without a profile one region, the whole frame, with its totals only.
+    pub regions: Vec<RegionRecord>,
+}
+
+/// One profile region of a session: its totals, its profile and its line spread function.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegionRecord {
+    /// The region's name (`profile` for the one region of `profile.region_px`).
+    pub name: String,
+    /// Camera pixels `[x0, y0, x1, y1]` (ends exclusive).
     pub region_px: [usize; 4],
-    pub region_mean_direct: Vec<f64>,
-    pub region_mean_indirect: Vec<f64>,
+    /// Mean calibrated direct reflectance per channel over the region (background pixels
+    /// skipped).
+    pub mean_direct: Vec<f64>,
+    /// Mean calibrated indirect reflectance per channel over the region.
+    pub mean_indirect: Vec<f64>,
+    /// The line profile across the region's line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub profile: Option<ProfileRecord>,
+    /// The region's line on the white reference target (`lsf-<C>.csv`, or
+    /// `lsf-<region>-<C>.csv` with several regions), averaged over the same rectangle.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line_spread: Option<LineSpreadRecord>,
+    /// Why the region has no line spread function; absent when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line_spread_missing: Option<String>,
 }
 
 /// Append-only journal: one JSON line per frame, written after the frame's file is in place,

@@ -14,7 +14,7 @@ use tracing::{info, warn};
 use super::config::{ConfigError, SessionConfig};
 use super::manifest::{
     FrameEntry, Journal, LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord,
-    ProfileChannelRecord, ProfileRecord, RecordedRole, WhiteReferenceRecord,
+    ProfileChannelRecord, ProfileRecord, RecordedRole, RegionRecord, WhiteReferenceRecord,
 };
 use super::run::SessionError;
 use crate::fit::measure::{
@@ -34,15 +34,35 @@ pub const R_DIRECT_FILE: &str = "r_direct.exr";
 pub const R_INDIRECT_FILE: &str = "r_indirect.exr";
 /// The primary channel's line profile.
 pub const PROFILE_FILE: &str = "profile.csv";
-/// The line spread function of channel `C` is `lsf-<C>.csv`.
-pub const LSF_FILE_PREFIX: &str = "lsf-";
+/// The line spread function of channel `C` is `lsf-<C>.csv` (see [`region_file`]).
+pub const LSF_PREFIX: &str = "lsf";
 
-/// Extra rasters the measurement stage uploads after the pattern set's: line, white, black.
+/// Extra rasters the measurement stage uploads after the pattern set's: the first line,
+/// white, black, then the other lines ([`extra_of_line`]).
 pub const EXTRA_LINE: usize = 0;
 /// Index (among the extras) of the full-white raster.
 pub const EXTRA_WHITE: usize = 1;
 /// Index (among the extras) of the full-black raster.
 pub const EXTRA_BLACK: usize = 2;
+
+/// The extra raster of the session's `j`-th captured line: the first keeps [`EXTRA_LINE`]
+/// (one-line sessions keep their raster order), the others follow the black.
+pub fn extra_of_line(j: usize) -> usize {
+    if j == 0 {
+        EXTRA_LINE
+    } else {
+        EXTRA_BLACK + j
+    }
+}
+
+/// The captured line an extra raster shows, if it is one.
+pub fn line_of_extra(extra: usize) -> Option<usize> {
+    match extra {
+        EXTRA_LINE => Some(0),
+        EXTRA_WHITE | EXTRA_BLACK => None,
+        e => Some(e - EXTRA_BLACK),
+    }
+}
 
 /// What the operator does between captures.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -69,21 +89,26 @@ pub enum MeasurementStep {
     },
 }
 
-/// The measurement stage of `cfg`: for each bracket exposure a black and a line frame of the
-/// subject, then the white target (placed by the operator) under white and black at
-/// `calibration.exposure_us`, a dark frame there, then the profile's line on it (the line
-/// spread function; its black is the target's black frame).
+/// The measurement stage of `cfg`: for each bracket exposure a black frame and a frame of
+/// each line the profile regions use, then the white target (placed by the operator) under
+/// white and black at `calibration.exposure_us`, a dark frame there, then each line on it (the
+/// line spread functions; their black is the target's black frame).
 pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
     let mut plan = Vec::new();
-    if cfg.profile.enabled {
-        for &e in &cfg.profile.exposures_us {
-            plan.push(MeasurementStep::Exposure { exposure_us: e });
+    let lines = if cfg.profile.enabled {
+        cfg.profile.line_indices().len()
+    } else {
+        0
+    };
+    for &e in cfg.profile.exposures_us.iter().filter(|_| lines > 0) {
+        plan.push(MeasurementStep::Exposure { exposure_us: e });
+        plan.push(MeasurementStep::Capture {
+            extra: EXTRA_BLACK,
+            role: RecordedRole::ProfileBlack,
+        });
+        for j in 0..lines {
             plan.push(MeasurementStep::Capture {
-                extra: EXTRA_BLACK,
-                role: RecordedRole::ProfileBlack,
-            });
-            plan.push(MeasurementStep::Capture {
-                extra: EXTRA_LINE,
+                extra: extra_of_line(j),
                 role: RecordedRole::ProfileLine,
             });
         }
@@ -109,9 +134,9 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
         plan.push(MeasurementStep::Dark);
         // Last, so that every frame before it keeps its capture index (and a simulated rig
         // its noise streams) from sessions without it.
-        if cfg.profile.enabled {
+        for j in 0..lines {
             plan.push(MeasurementStep::Capture {
-                extra: EXTRA_LINE,
+                extra: extra_of_line(j),
                 role: RecordedRole::ReferenceLine,
             });
         }
@@ -123,9 +148,11 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
     plan
 }
 
-/// The profile's line pattern, resolved from the config.
+/// A profile line pattern, resolved from the config.
 #[derive(Debug, Clone)]
 pub struct ProfileLine {
+    /// Its index among the set's line frames (`line_index`).
+    pub line_index: usize,
     /// The line pattern.
     pub pattern: Pattern,
     /// Its width in projector pixels.
@@ -143,10 +170,11 @@ fn invalid(key: &str, message: String) -> SessionError {
     .into()
 }
 
-/// Resolves `profile.pattern_set` and picks its `line_index`-th line frame.
-pub fn resolve_line(cfg: &SessionConfig) -> Result<Option<ProfileLine>, SessionError> {
+/// Resolves `profile.pattern_set` and picks the line frames the profile regions use, in the
+/// order of [`crate::session::config::ProfileConfig::line_indices`] (empty without a profile).
+pub fn resolve_lines(cfg: &SessionConfig) -> Result<Vec<ProfileLine>, SessionError> {
     if !cfg.profile.enabled {
-        return Ok(None);
+        return Ok(Vec::new());
     }
     let set = PatternSet::resolve(&cfg.profile.pattern_set)?;
     let lines: Vec<&Pattern> = set
@@ -154,37 +182,43 @@ pub fn resolve_line(cfg: &SessionConfig) -> Result<Option<ProfileLine>, SessionE
         .iter()
         .filter(|p| p.role() == PatternRole::Line)
         .collect();
-    let p = lines.get(cfg.profile.line_index).ok_or_else(|| {
-        invalid(
-            "profile.line_index",
-            format!(
-                "{} but set '{}' has {} line frame(s)",
-                cfg.profile.line_index,
-                set.name,
-                lines.len()
-            ),
-        )
-    })?;
-    let PatternKind::Line { width_px, .. } = p.kind else {
-        return Err(invalid("profile.pattern_set", "not a line pattern".into()));
-    };
-    Ok(Some(ProfileLine {
-        pattern: (*p).clone(),
-        width_px,
-        gamma: set.gamma.clone(),
-    }))
+    let mut out = Vec::new();
+    for index in cfg.profile.line_indices() {
+        let p = lines.get(index).ok_or_else(|| {
+            invalid(
+                "profile.line_index",
+                format!(
+                    "{index} but set '{}' has {} line frame(s)",
+                    set.name,
+                    lines.len()
+                ),
+            )
+        })?;
+        let PatternKind::Line { width_px, .. } = p.kind else {
+            return Err(invalid("profile.pattern_set", "not a line pattern".into()));
+        };
+        out.push(ProfileLine {
+            line_index: index,
+            pattern: (*p).clone(),
+            width_px,
+            gamma: set.gamma.clone(),
+        });
+    }
+    Ok(out)
 }
 
-/// The extra rasters (line, white, black) at the projector's size.
-pub fn extra_rasters(line: Option<&ProfileLine>, width: u32, height: u32) -> Vec<PatternRaster> {
+/// The extra rasters at the projector's size: the first line, white, black, then the other
+/// lines (see [`extra_of_line`]).
+pub fn extra_rasters(lines: &[ProfileLine], width: u32, height: u32) -> Vec<PatternRaster> {
     let n = width as usize * height as usize;
-    let line_raster = match line {
-        Some(l) => PatternRaster {
-            name: l.pattern.name.clone(),
-            width,
-            height,
-            data: l.pattern.render_u8(width, height, &l.gamma),
-        },
+    let raster = |l: &ProfileLine| PatternRaster {
+        name: l.pattern.name.clone(),
+        width,
+        height,
+        data: l.pattern.render_u8(width, height, &l.gamma),
+    };
+    let first = match lines.first() {
+        Some(l) => raster(l),
         None => PatternRaster {
             name: "no-line".into(),
             width,
@@ -192,8 +226,8 @@ pub fn extra_rasters(line: Option<&ProfileLine>, width: u32, height: u32) -> Vec
             data: vec![0; n],
         },
     };
-    vec![
-        line_raster,
+    let mut out = vec![
+        first,
         PatternRaster {
             name: "reference-white".into(),
             width,
@@ -206,14 +240,16 @@ pub fn extra_rasters(line: Option<&ProfileLine>, width: u32, height: u32) -> Vec
             height,
             data: vec![0; n],
         },
-    ]
+    ];
+    out.extend(lines.iter().skip(1).map(raster));
+    out
 }
 
-/// One bracket step: exposure (µs), the black frame and the line frame.
-pub type BracketStep = (f64, Option<Image>, Option<Image>);
+/// One bracket step: exposure (µs), the black frame and each captured line's frame.
+pub type BracketStep = (f64, Option<Image>, Vec<Option<Image>>);
 
-/// Checks, before anything is captured, that the profile's line lands on the projector and its
-/// region inside the camera frame (config errors, naming the key).
+/// Checks, before anything is captured, that every profile line lands on the projector and
+/// every region inside the camera frame (config errors, naming the key).
 pub fn check_fits(
     cfg: &SessionConfig,
     extras: &[PatternRaster],
@@ -223,24 +259,34 @@ pub fn check_fits(
     if !cfg.profile.enabled {
         return Ok(());
     }
-    if extras
-        .get(EXTRA_LINE)
-        .is_none_or(|r| r.data.iter().all(|&v| v == 0))
-    {
-        return Err(invalid(
-            "profile.pattern_set",
-            format!(
-                "line {} of '{}' lights no pixel of the {}x{} projector",
-                cfg.profile.line_index,
-                cfg.profile.pattern_set,
-                extras.first().map_or(0, |r| r.width),
-                extras.first().map_or(0, |r| r.height)
-            ),
-        ));
+    for (j, index) in cfg.profile.line_indices().into_iter().enumerate() {
+        if extras
+            .get(extra_of_line(j))
+            .is_none_or(|r| r.data.iter().all(|&v| v == 0))
+        {
+            return Err(invalid(
+                "profile.pattern_set",
+                format!(
+                    "line {index} of '{}' lights no pixel of the {}x{} projector",
+                    cfg.profile.pattern_set,
+                    extras.first().map_or(0, |r| r.width),
+                    extras.first().map_or(0, |r| r.height)
+                ),
+            ));
+        }
     }
-    PixelRect::from_array(cfg.profile.region_px)
-        .check(camera_width, camera_height)
-        .map_err(|e| invalid("profile.region_px", e.to_string()))
+    let several = !cfg.profile.regions.is_empty();
+    for (i, r) in cfg.profile.resolved_regions().iter().enumerate() {
+        let key = if several {
+            format!("profile.regions[{i}].region_px")
+        } else {
+            "profile.region_px".into()
+        };
+        PixelRect::from_array(r.region_px)
+            .check(camera_width, camera_height)
+            .map_err(|e| invalid(&key, e.to_string()))?;
+    }
+    Ok(())
 }
 
 /// Frames the measurement stage captured.
@@ -258,8 +304,8 @@ pub struct MeasurementFrames {
     pub reference_exposure_us: f64,
     /// Relative paths of the reference frames (white, black, dark).
     pub reference_files: Vec<String>,
-    /// The profile's line on the white target, and its file.
-    pub reference_line: Option<(String, Image)>,
+    /// Each captured line on the white target, and its file.
+    pub reference_lines: Vec<Option<(String, Image)>>,
 }
 
 /// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
@@ -368,13 +414,30 @@ pub fn capture_measurement(
                 frames_out.push(entry);
                 *order += 1;
                 let image = cap.frame.image;
+                let slot = |v: &mut Vec<Option<Image>>, j: usize| -> usize {
+                    if v.len() <= j {
+                        v.resize_with(j + 1, || None);
+                    }
+                    j
+                };
+                let j = line_of_extra(extra).unwrap_or(0);
                 match role {
-                    RecordedRole::ProfileBlack => out.bracket.push((exposure, Some(image), None)),
+                    RecordedRole::ProfileBlack => {
+                        out.bracket.push((exposure, Some(image), Vec::new()))
+                    }
                     RecordedRole::ProfileLine => match out.bracket.last_mut() {
-                        Some(last) if last.0 == exposure && last.2.is_none() => {
-                            last.2 = Some(image)
+                        Some(last)
+                            if last.0 == exposure && last.2.get(j).is_none_or(|l| l.is_none()) =>
+                        {
+                            let k = slot(&mut last.2, j);
+                            last.2[k] = Some(image);
                         }
-                        _ => out.bracket.push((exposure, None, Some(image))),
+                        _ => {
+                            let mut lines = Vec::new();
+                            let k = slot(&mut lines, j);
+                            lines[k] = Some(image);
+                            out.bracket.push((exposure, None, lines));
+                        }
                     },
                     RecordedRole::ReferenceWhite => {
                         out.reference_exposure_us = exposure;
@@ -385,7 +448,12 @@ pub fn capture_measurement(
                         out.reference_files.push(file);
                         out.reference_black = Some(image);
                     }
-                    RecordedRole::ReferenceLine => out.reference_line = Some((file, image)),
+                    RecordedRole::ReferenceLine => {
+                        if out.reference_lines.len() <= j {
+                            out.reference_lines.resize_with(j + 1, || None);
+                        }
+                        out.reference_lines[j] = Some((file, image));
+                    }
                     _ => {}
                 }
                 progress.inc(1);
@@ -395,24 +463,43 @@ pub fn capture_measurement(
     Ok(out)
 }
 
-/// What the fit step takes from a session: the line profiles, the calibrated images and the
-/// totals over the profile region.
+/// What the fit step takes from a session: the calibrated images and, per profile region,
+/// the line profiles and the totals.
 #[derive(Debug, Clone)]
 pub struct Measurement {
-    /// One per camera channel, in channel order.
-    pub profiles: Vec<MeasuredProfile>,
+    /// The profile regions in config order (without a profile: the whole frame, no profiles).
+    pub regions: Vec<RegionMeasurement>,
     /// The channel written as `profile.csv`.
     pub primary_channel: usize,
     /// Direct reflectance per pixel and channel (R_direct).
     pub r_direct: Image,
     /// Indirect (global) reflectance per pixel and channel (R_indirect).
     pub r_indirect: Image,
+}
+
+/// One profile region's measurement.
+#[derive(Debug, Clone)]
+pub struct RegionMeasurement {
+    /// The region's name.
+    pub name: String,
     /// The region the profile was averaged over (camera px).
     pub region: PixelRect,
-    /// Mean R_direct and R_indirect per channel over the region, background skipped.
-    pub region_mean_direct: Vec<f64>,
+    /// One per camera channel, in channel order.
+    pub profiles: Vec<MeasuredProfile>,
+    /// Mean R_direct per channel over the region, background skipped.
+    pub mean_direct: Vec<f64>,
     /// Mean R_indirect per channel over the region.
-    pub region_mean_indirect: Vec<f64>,
+    pub mean_indirect: Vec<f64>,
+}
+
+/// The file of a region's per-channel output: `<prefix>-<C>.<ext>` in a one-region session
+/// (the names of sessions before regions), `<prefix>-<region>-<C>.<ext>` with several.
+pub fn region_file(prefix: &str, region: &str, several: bool, channel: &str, ext: &str) -> String {
+    if several {
+        format!("{prefix}-{region}-{channel}.{ext}")
+    } else {
+        format!("{prefix}-{channel}.{ext}")
+    }
 }
 
 /// Geometry the profile needs that the session knows (from the simulated rig or the config).
@@ -430,24 +517,23 @@ pub struct ProfileGeometry {
     pub full_scale_dn: f64,
 }
 
-/// What became of the line spread function: its record, or why there is none.
-pub type LineSpreadOutcome = Result<LineSpreadRecord, String>;
-
-/// Calibrates the separation, extracts the profile, writes `r_direct.exr`, `r_indirect.exr`,
-/// `profile.csv` and `profile-<channel>.csv`, and the line spread function `lsf-<channel>.csv`,
-/// and returns the record, the measurement and the line spread function's outcome (a failed
-/// LSF is recorded, not an error: the face's measurement stands without it).
+/// Calibrates the separation, writes `r_direct.exr` and `r_indirect.exr`, and per profile
+/// region extracts the profile (`profile-<C>.csv`, the first region's primary channel also as
+/// `profile.csv`) and the line spread function of its line on the white target
+/// (`lsf-<C>.csv`); with several regions the files carry the region's name
+/// ([`region_file`]). A failed LSF is recorded in its region, not an error: the face's
+/// measurement stands without it.
 #[allow(clippy::too_many_arguments)]
 pub fn process_measurement(
     cfg: &SessionConfig,
     dir: &Path,
     frames: MeasurementFrames,
-    line: Option<&ProfileLine>,
+    lines: &[ProfileLine],
     sep: &Separation,
     separation_exposure_us: f64,
     geo: &ProfileGeometry,
     compression: ExrCompression,
-) -> Result<(MeasurementRecord, Measurement, LineSpreadOutcome), SessionError> {
+) -> Result<(MeasurementRecord, Measurement), SessionError> {
     let no_ref = || {
         SessionError::Fit(crate::fit::FitError::NoWhiteReference {
             what: "the albedo calibration",
@@ -475,17 +561,10 @@ pub fn process_measurement(
     let r_indirect = reference.reflectance_image(&sep.global, None, separation_exposure_us)?;
     io::write_exr(&dir.join(R_DIRECT_FILE), &r_direct, compression)?;
     io::write_exr(&dir.join(R_INDIRECT_FILE), &r_indirect, compression)?;
-    // The totals are taken over the profile's region; without a profile, over the whole frame.
     let (w, h, _) = white.shape();
-    let region = if cfg.profile.enabled {
-        PixelRect::from_array(cfg.profile.region_px)
-    } else {
-        PixelRect::from_array([0, 0, w, h])
-    };
     let bg = Some(&sep.qa.background);
-    let region_mean_direct = region_mean(&r_direct, &region, bg)?;
-    let region_mean_indirect = region_mean(&r_indirect, &region, bg)?;
-
+    let channels = white.channel_names();
+    let primary = cfg.profile.primary_channel;
     let mut record = MeasurementRecord {
         white_reference: WhiteReferenceRecord {
             reflectance: reference.reflectance(),
@@ -494,17 +573,37 @@ pub fn process_measurement(
             frames: frames.reference_files.clone(),
         },
         reflectance_files: vec![R_DIRECT_FILE.into(), R_INDIRECT_FILE.into()],
-        region_px: [region.x0, region.y0, region.x1, region.y1],
-        region_mean_direct: region_mean_direct.clone(),
-        region_mean_indirect: region_mean_indirect.clone(),
-        profile: None,
+        regions: Vec::new(),
     };
-    let mut profiles = Vec::new();
-    let mut lsf: LineSpreadOutcome = Err("the profile is off (profile.enabled = false): no line \
-                                          to measure on the white target"
-        .into());
-    let primary = cfg.profile.primary_channel;
-    if let Some(line) = line {
+    let mut regions = Vec::new();
+    if lines.is_empty() {
+        // Without a profile the totals are the whole frame's.
+        let region = PixelRect::from_array([0, 0, w, h]);
+        let (mean_direct, mean_indirect) = (
+            region_mean(&r_direct, &region, bg)?,
+            region_mean(&r_indirect, &region, bg)?,
+        );
+        record.regions.push(RegionRecord {
+            name: "frame".into(),
+            region_px: [0, 0, w, h],
+            mean_direct: mean_direct.clone(),
+            mean_indirect: mean_indirect.clone(),
+            profile: None,
+            line_spread: None,
+            line_spread_missing: Some(
+                "the profile is off (profile.enabled = false): no line to measure on the white \
+                 target"
+                    .into(),
+            ),
+        });
+        regions.push(RegionMeasurement {
+            name: "frame".into(),
+            region,
+            profiles: Vec::new(),
+            mean_direct,
+            mean_indirect,
+        });
+    } else {
         let pr = &cfg.profile;
         let pitch = geo.pitch_mm_per_px.ok_or_else(|| {
             invalid(
@@ -522,7 +621,6 @@ pub fn process_measurement(
                 ))
             }
         };
-        let channels = white.channel_names();
         if primary >= channels.len() {
             return Err(invalid(
                 "profile.primary_channel",
@@ -532,107 +630,178 @@ pub fn process_measurement(
                 ),
             ));
         }
-        let bracket: Vec<BracketFrame> = frames
-            .bracket
-            .iter()
-            .filter_map(|(e, b, l)| {
-                Some(BracketFrame {
-                    exposure_us: *e,
-                    line: l.as_ref()?,
-                    black: b.as_ref()?,
-                })
-            })
-            .collect();
-        let bin_mm = pr.bin_mm.unwrap_or(mm_per_camera_px);
-        let settings = LineProfileSettings {
-            region,
-            axis: pr.axis,
-            mm_per_camera_px,
-            line_width_mm: line.width_px * pitch,
-            half_width_mm: pr.half_width_mm,
-            bin_mm,
-            noise_floor_dn: pr.noise_floor_dn,
-            full_scale_dn: geo.full_scale_dn,
-        };
-        profiles = measure_line_profile(&bracket, Some(&reference), &settings)?;
-        let mut ch_records = Vec::new();
-        for m in &profiles {
-            let name = channels.get(m.channel).cloned().unwrap_or_default();
-            let file = format!("profile-{name}.csv");
-            let header = format!(
-                "# skinrig session line profile, channel {name}: L in 1/mm for unit incident \
-                 power per mm of line; line {:.4} mm wide, {:.5} mm per camera px, bracket {:?} µs\n",
-                settings.line_width_mm, mm_per_camera_px, pr.exposures_us
+        let specs = pr.resolved_regions();
+        let several = specs.len() > 1;
+        for (i, spec) in specs.iter().enumerate() {
+            let index = spec.line_index.unwrap_or(pr.line_index);
+            let j = lines
+                .iter()
+                .position(|l| l.line_index == index)
+                .ok_or_else(|| {
+                    invalid(
+                        "profile.line_index",
+                        format!("line {index} of region '{}' was not captured", spec.name),
+                    )
+                })?;
+            let line = &lines[j];
+            let region = PixelRect::from_array(spec.region_px);
+            let (mean_direct, mean_indirect) = (
+                region_mean(&r_direct, &region, bg)?,
+                region_mean(&r_indirect, &region, bg)?,
             );
-            let text = format!("{header}{}", m.profile.to_csv());
-            io::write_text(&dir.join(&file), &text)?;
-            if m.channel == primary {
-                io::write_text(&dir.join(PROFILE_FILE), &text)?;
-            }
-            ch_records.push(ProfileChannelRecord {
-                channel: name,
-                file,
-                samples: m.profile.samples().len(),
-                total_reflectance: m.total_reflectance,
-                dynamic_range_decades: m.dynamic_range_decades,
-                dropped_below_floor: m.dropped_below_floor,
-                exposures: m.exposures.clone(),
-            });
-        }
-        let line_fit = profiles.first().map(|m| m.line).ok_or_else(|| {
-            SessionError::Fit(crate::fit::FitError::LineNotFound {
-                why: "no channel".into(),
-            })
-        })?;
-        record.profile = Some(ProfileRecord {
-            geometry: "line".into(),
-            file: PROFILE_FILE.into(),
-            pattern: line.pattern.name.clone(),
-            line_width_px: line.width_px,
-            line_width_mm: settings.line_width_mm,
-            mm_per_camera_px,
-            mm_per_camera_px_source: source.into(),
-            bin_mm,
-            half_width_mm: pr.half_width_mm,
-            region_px: pr.region_px,
-            exposures_us: bracket.iter().map(|b| b.exposure_us).collect(),
-            noise_floor_dn: pr.noise_floor_dn,
-            projector_blur_sigma_px: geo.projector_blur_sigma_px,
-            camera_blur_sigma_px: geo.camera_blur_sigma_px,
-            line_fit,
-            channels: ch_records,
-        });
-        lsf = match (&frames.reference_line, frames.reference_black.as_ref()) {
-            (Some((file, image)), Some(black)) => {
-                let bracket = [BracketFrame {
-                    exposure_us: frames.reference_exposure_us,
-                    line: image,
-                    black,
-                }];
-                measure_line_profile(&bracket, Some(&reference), &settings)
-                    .map_err(|e| format!("the line on the white target: {e}"))
-                    .and_then(|m| {
-                        write_line_spread(dir, &m, &channels, file, &settings, &reference)
-                            .map_err(|e| e.to_string())
+            let bracket: Vec<BracketFrame> = frames
+                .bracket
+                .iter()
+                .filter_map(|(e, b, l)| {
+                    Some(BracketFrame {
+                        exposure_us: *e,
+                        line: l.get(j)?.as_ref()?,
+                        black: b.as_ref()?,
                     })
+                })
+                .collect();
+            let bin_mm = pr.bin_mm.unwrap_or(mm_per_camera_px);
+            let settings = LineProfileSettings {
+                region,
+                axis: pr.axis,
+                mm_per_camera_px,
+                line_width_mm: line.width_px * pitch,
+                half_width_mm: pr.half_width_mm,
+                bin_mm,
+                noise_floor_dn: pr.noise_floor_dn,
+                full_scale_dn: geo.full_scale_dn,
+            };
+            let profiles = measure_line_profile(&bracket, Some(&reference), &settings)
+                .map_err(|e| in_region(several, &spec.name, e))?;
+            let mut ch_records = Vec::new();
+            let mut primary_file = None;
+            for m in &profiles {
+                let name = channels.get(m.channel).cloned().unwrap_or_default();
+                let file = region_file("profile", &spec.name, several, &name, "csv");
+                let header = format!(
+                    "# skinrig session line profile, region {}, channel {name}: L in 1/mm for unit \
+                     incident power per mm of line; line {:.4} mm wide, {:.5} mm per camera px, \
+                     bracket {:?} µs\n",
+                    spec.name, settings.line_width_mm, mm_per_camera_px, pr.exposures_us
+                );
+                let text = format!("{header}{}", m.profile.to_csv());
+                io::write_text(&dir.join(&file), &text)?;
+                if m.channel == primary {
+                    if i == 0 {
+                        io::write_text(&dir.join(PROFILE_FILE), &text)?;
+                        primary_file = Some(PROFILE_FILE.to_string());
+                    } else {
+                        primary_file = Some(file.clone());
+                    }
+                }
+                ch_records.push(ProfileChannelRecord {
+                    channel: name,
+                    file,
+                    samples: m.profile.samples().len(),
+                    total_reflectance: m.total_reflectance,
+                    dynamic_range_decades: m.dynamic_range_decades,
+                    dropped_below_floor: m.dropped_below_floor,
+                    exposures: m.exposures.clone(),
+                });
             }
-            (None, _) => Err("no frame of the line on the white target was captured".into()),
-            (_, None) => Err("no black frame of the white target was captured".into()),
-        };
-        if let Err(why) = &lsf {
-            warn!("no line spread function: {why}");
+            let line_fit = profiles.first().map(|m| m.line).ok_or_else(|| {
+                SessionError::Fit(crate::fit::FitError::LineNotFound {
+                    why: format!("no channel in region '{}'", spec.name),
+                })
+            })?;
+            let profile = ProfileRecord {
+                geometry: "line".into(),
+                file: primary_file.unwrap_or_else(|| PROFILE_FILE.into()),
+                pattern: line.pattern.name.clone(),
+                line_index: line.line_index,
+                line_width_px: line.width_px,
+                line_width_mm: settings.line_width_mm,
+                mm_per_camera_px,
+                mm_per_camera_px_source: source.into(),
+                bin_mm,
+                half_width_mm: pr.half_width_mm,
+                region_px: spec.region_px,
+                exposures_us: bracket.iter().map(|b| b.exposure_us).collect(),
+                noise_floor_dn: pr.noise_floor_dn,
+                projector_blur_sigma_px: geo.projector_blur_sigma_px,
+                camera_blur_sigma_px: geo.camera_blur_sigma_px,
+                line_fit,
+                channels: ch_records,
+            };
+            let reference_line = frames.reference_lines.get(j).and_then(|l| l.as_ref());
+            let lsf = match (reference_line, frames.reference_black.as_ref()) {
+                (Some((file, image)), Some(black)) => {
+                    let bracket = [BracketFrame {
+                        exposure_us: frames.reference_exposure_us,
+                        line: image,
+                        black,
+                    }];
+                    measure_line_profile(&bracket, Some(&reference), &settings)
+                        .map_err(|e| format!("the line on the white target: {e}"))
+                        .and_then(|m| {
+                            let names = LsfNames {
+                                region: &spec.name,
+                                several,
+                                channels: &channels,
+                            };
+                            write_line_spread(dir, &m, &names, file, &settings, &reference)
+                                .map_err(|e| e.to_string())
+                        })
+                }
+                (None, _) => Err("no frame of the line on the white target was captured".into()),
+                (_, None) => Err("no black frame of the white target was captured".into()),
+            };
+            if let Err(why) = &lsf {
+                warn!(region = %spec.name, "no line spread function: {why}");
+            }
+            let (line_spread, line_spread_missing) = match lsf {
+                Ok(l) => (Some(l), None),
+                Err(why) => (None, Some(why)),
+            };
+            record.regions.push(RegionRecord {
+                name: spec.name.clone(),
+                region_px: spec.region_px,
+                mean_direct: mean_direct.clone(),
+                mean_indirect: mean_indirect.clone(),
+                profile: Some(profile),
+                line_spread,
+                line_spread_missing,
+            });
+            regions.push(RegionMeasurement {
+                name: spec.name.clone(),
+                region,
+                profiles,
+                mean_direct,
+                mean_indirect,
+            });
         }
     }
     let measurement = Measurement {
-        profiles,
+        regions,
         primary_channel: primary,
         r_direct,
         r_indirect,
-        region,
-        region_mean_direct,
-        region_mean_indirect,
     };
-    Ok((record, measurement, lsf))
+    Ok((record, measurement))
+}
+
+/// A profile error, with the region named where the session has several.
+fn in_region(several: bool, name: &str, e: crate::fit::FitError) -> SessionError {
+    if several {
+        SessionError::Region {
+            region: name.to_string(),
+            source: Box::new(SessionError::Fit(e)),
+        }
+    } else {
+        SessionError::Fit(e)
+    }
+}
+
+/// How a region's LSF files are named.
+struct LsfNames<'a> {
+    region: &'a str,
+    several: bool,
+    channels: &'a [String],
 }
 
 /// Writes `lsf-<C>.csv` per channel (the profile CSV format, unnormalised) and returns the
@@ -640,15 +809,15 @@ pub fn process_measurement(
 fn write_line_spread(
     dir: &Path,
     measured: &[MeasuredProfile],
-    channels: &[String],
+    names: &LsfNames,
     frame: &str,
     settings: &LineProfileSettings,
     reference: &WhiteReference,
 ) -> Result<LineSpreadRecord, SessionError> {
     let mut recs = Vec::with_capacity(measured.len());
     for m in measured {
-        let name = channels.get(m.channel).cloned().unwrap_or_default();
-        let file = format!("{LSF_FILE_PREFIX}{name}.csv");
+        let name = names.channels.get(m.channel).cloned().unwrap_or_default();
+        let file = region_file(LSF_PREFIX, names.region, names.several, &name, "csv");
         let header = format!(
             "# skinrig session line spread function, channel {name}: the profile's line on the \
              white reference target (reflectance {}), L in 1/mm for unit incident power per mm of \
@@ -702,4 +871,72 @@ fn write_line_spread(
         line_fit,
         channels: recs,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_plan_captures_each_regions_line_over_the_bracket_and_on_the_target() {
+        let text = format!(
+            "{}\n[[profile.regions]]\nname = \"a\"\nregion_px = [0, 0, 9, 9]\nline_index = 1\n\
+             [[profile.regions]]\nname = \"b\"\nregion_px = [0, 0, 9, 9]\nline_index = 2\n\
+             [[profile.regions]]\nname = \"c\"\nregion_px = [0, 0, 9, 9]\nline_index = 1\n",
+            crate::session::config::DEFAULT_CONFIG_TOML
+        );
+        let cfg = SessionConfig::from_toml_str(&text, "t").unwrap();
+        let plan = measurement_plan(&cfg);
+        let captures = |role: RecordedRole| -> Vec<usize> {
+            plan.iter()
+                .filter_map(|s| match s {
+                    MeasurementStep::Capture { extra, role: r } if *r == role => Some(*extra),
+                    _ => None,
+                })
+                .collect()
+        };
+        // Two distinct lines (regions a and c share one): per exposure both, then both on the
+        // white target; the first keeps the one-line session's raster.
+        let n = cfg.profile.exposures_us.len();
+        let lines = captures(RecordedRole::ProfileLine);
+        assert_eq!(lines.len(), 2 * n);
+        assert_eq!(&lines[..2], &[EXTRA_LINE, extra_of_line(1)]);
+        assert_eq!(
+            captures(RecordedRole::ReferenceLine),
+            [EXTRA_LINE, extra_of_line(1)]
+        );
+        assert_eq!(captures(RecordedRole::ProfileBlack).len(), n);
+        for j in 0..4 {
+            assert_eq!(line_of_extra(extra_of_line(j)), Some(j));
+        }
+        assert_eq!(line_of_extra(EXTRA_WHITE), None);
+        assert_eq!(line_of_extra(EXTRA_BLACK), None);
+        // The rasters follow: profile-line's lines 1 and 2 (x = 256 and 384).
+        let lines = resolve_lines(&SessionConfig {
+            profile: crate::session::config::ProfileConfig {
+                pattern_set: "profile-line".into(),
+                ..cfg.profile.clone()
+            },
+            ..cfg.clone()
+        })
+        .unwrap();
+        assert_eq!(
+            lines.iter().map(|l| l.line_index).collect::<Vec<_>>(),
+            [1, 2]
+        );
+        let extras = extra_rasters(&lines, 640, 480);
+        assert_eq!(extras.len(), 4);
+        let lit_column = |r: &PatternRaster| r.data[..640].iter().position(|&v| v > 0);
+        assert_eq!(lit_column(&extras[extra_of_line(0)]), Some(255));
+        assert_eq!(lit_column(&extras[extra_of_line(1)]), Some(383));
+        // One region: the plan of sessions before regions.
+        let one = SessionConfig::embedded_default().unwrap();
+        let plan = measurement_plan(&one);
+        assert_eq!(
+            plan.iter()
+                .filter(|s| matches!(s, MeasurementStep::Capture { .. }))
+                .count(),
+            2 * one.profile.exposures_us.len() + 3
+        );
+    }
 }

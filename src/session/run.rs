@@ -50,6 +50,13 @@ pub enum SessionError {
     /// Albedo calibration or profile measurement failed on the captured frames.
     #[error("measurement: {0}")]
     Fit(#[from] crate::fit::FitError),
+    /// A step failed in one of several profile regions.
+    #[error("profile region '{region}': {source}")]
+    Region {
+        region: String,
+        #[source]
+        source: Box<SessionError>,
+    },
 }
 
 /// What a finished session reports.
@@ -212,11 +219,11 @@ pub fn run_session(
         None => cfg.session.pitch_mm_per_px,
     };
 
-    let profile_line = super::measure::resolve_line(cfg)?;
+    let profile_lines = super::measure::resolve_lines(cfg)?;
     let mut rasters = crate::rig::projector::rasterise(&set, pinfo.width, pinfo.height);
     // The measurement stage's line, white and black go after the set's patterns.
     let extras_base = rasters.len();
-    let extras = super::measure::extra_rasters(profile_line.as_ref(), pinfo.width, pinfo.height);
+    let extras = super::measure::extra_rasters(&profile_lines, pinfo.width, pinfo.height);
     super::measure::check_fits(cfg, &extras, cinfo.width, cinfo.height)?;
     let extra_names: Vec<String> = extras.iter().map(|r| r.name.clone()).collect();
     rasters.extend(extras);
@@ -268,7 +275,6 @@ pub fn run_session(
         sim: None,
         capture_wall_s: 0.0,
         measurement: None,
-        line_spread: None,
         line_spread_missing: None,
     };
 
@@ -415,19 +421,15 @@ pub fn run_session(
             cfg,
             dir,
             measurement_frames,
-            profile_line.as_ref(),
+            &profile_lines,
             &sep,
             accepted.exposure_us,
             &geo,
             cfg.export.exr_compression,
         ) {
-            Ok((record, m, lsf)) => {
+            Ok((record, m)) => {
                 manifest.measurement = Some(record);
                 measurement = Some(m);
-                match lsf {
-                    Ok(l) => manifest.line_spread = Some(l),
-                    Err(why) => manifest.line_spread_missing = Some(why),
-                }
             }
             Err(e) => {
                 manifest.status = format!("incomplete: measurement failed: {e}");
@@ -448,27 +450,38 @@ pub fn run_session(
         let settings = cfg
             .fit
             .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
-        let profiles: Vec<(usize, &crate::fit::Profile)> =
-            m.profiles.iter().map(|p| (p.channel, &p.profile)).collect();
-        let inputs = super::fit_step::refine_inputs(
+        let records = manifest.measurement.as_ref().map(|r| r.regions.as_slice());
+        let mut regions = Vec::new();
+        for (i, reg) in m.regions.iter().enumerate() {
+            if reg.profiles.is_empty() {
+                continue;
+            }
+            let rec = records.and_then(|r| r.get(i));
+            regions.push(super::fit_step::RegionInput {
+                name: reg.name.clone(),
+                region_px: [reg.region.x0, reg.region.y0, reg.region.x1, reg.region.y1],
+                profiles: reg
+                    .profiles
+                    .iter()
+                    .map(|p| (p.channel, &p.profile))
+                    .collect(),
+                r_direct: reg.mean_direct.clone(),
+                r_indirect: reg.mean_indirect.clone(),
+                inputs: super::fit_step::refine_inputs(
+                    dir,
+                    &cfg.fit,
+                    &manifest.patterns,
+                    rec.and_then(|r| r.line_spread.as_ref()),
+                    rec.and_then(|r| r.profile.as_ref())
+                        .map(|p| p.line_width_mm),
+                )?,
+            });
+        }
+        fit = Some(super::fit_step::fit_regions(
             dir,
-            &cfg.fit,
-            &manifest.patterns,
-            manifest.line_spread.as_ref(),
-            manifest
-                .measurement
-                .as_ref()
-                .and_then(|r| r.profile.as_ref())
-                .map(|p| p.line_width_mm),
-        )?;
-        fit = Some(super::fit_step::fit_channels(
-            dir,
-            &profiles,
-            &m.region_mean_direct,
-            &m.region_mean_indirect,
+            &regions,
             &settings,
             cfg.fit.refine,
-            &inputs,
             truth.as_deref(),
             Some((&m.r_direct, &m.r_indirect)),
             super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
