@@ -64,6 +64,11 @@ pub struct BenchFitArgs {
     /// --far-regions entry).
     #[arg(long)]
     pub mc: bool,
+    /// With --mc: fit the Monte Carlo medium as the session measures it: its line profile
+    /// through a Gaussian LSF of 0.1 mm RMS, and the totals a max/min separation makes with a
+    /// 1.6 mm checker over 5 × 5 shifts (blurred by that LSF); the refinement models both.
+    #[arg(long, requires = "mc")]
+    pub mc_measured: bool,
     /// Monte Carlo photons per run (--mc).
     #[arg(long, default_value_t = 200_000)]
     pub photons: u64,
@@ -233,6 +238,7 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
             seed: a.mc_seed,
             far_region: cfg.far_regions.first().copied().unwrap_or_default(),
             max_fixed_point_iterations: cfg.max_fixed_point_iterations,
+            measured: a.mc_measured.then(skinrig::fit::bench::McMeasured::default),
             ..McBenchConfig::default()
         };
         let t1 = std::time::Instant::now();
@@ -240,22 +246,36 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
         writeln!(o)?;
         writeln!(
             o,
-            "# Monte Carlo epi/Skin1 (0.5 mm top σa = 0.3, σ's = 4.0 /mm over Skin1 per channel), n = {} both layers, HG g = {}, {} photons per run, seed {}, line profile in 0.1 mm bins to 10 mm; {:.1} s",
+            "# Monte Carlo epi/Skin1 (0.5 mm top σa = 0.3, σ's = 4.0 /mm over Skin1 per channel), n = {} both layers, HG g = {}, {} photons per run, seed {}, {}; {:.1} s",
             mcfg.eta,
             mcfg.g,
             mcfg.photons,
             mcfg.seed,
+            if mcfg.measured.is_some() {
+                "profiles in log bins from 5 µm to 10 mm"
+            } else {
+                "line profile in 0.1 mm bins to 10 mm"
+            },
             t1.elapsed().as_secs_f64()
         )?;
-        writeln!(
-            o,
-            "# R_direct: MC of the top layer alone over an index-matched, non-returning half-space; R_indirect = MC two-layer total − R_direct. Cells: (recovered − MC)/MC"
-        )?;
+        match &mcfg.measured {
+            None => writeln!(
+                o,
+                "# R_direct: MC of the top layer alone over an index-matched, non-returning half-space; R_indirect = MC two-layer total − R_direct. Cells: (recovered − MC)/MC"
+            )?,
+            Some(m) => writeln!(
+                o,
+                "# measured: line profile = MC line profile (log bins 5 µm to 10 mm) ∗ Gaussian LSF of {} mm RMS, 100 samples on [0.05, 9.95] mm; R_direct/R_indirect = the max/min split of a {} at P = {} mm over {} × {} shifts of the MC's own transfer function, blurred by the LSF; the refinement models the same split and LSF. R1 = the top layer alone (MC); model R_direct = the refinement's split of the true parameters (this boundary). Cells: (recovered − MC)/MC",
+                m.lsf_rms_mm, m.pattern.name(), m.period_mm, m.shifts, m.shifts
+            )?,
+        }
         let mut table = vec![vec![
             "ch".to_string(),
             "boundary".into(),
             "R_direct".into(),
             "R_indirect".into(),
+            "R1".into(),
+            "model R_direct".into(),
             "fit".into(),
             "σa1".into(),
             "σ's1".into(),
@@ -269,6 +289,9 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
                     boundary_name(r.boundary).to_string(),
                     format!("{:.4}", r.r_direct),
                     format!("{:.4}", r.r_indirect),
+                    format!("{:.4}", r.top_alone_reflectance),
+                    r.model_r_direct
+                        .map_or("-".to_string(), |d| format!("{d:.4}")),
                     label.to_string(),
                 ];
                 match e {

@@ -633,6 +633,43 @@ pub struct McBenchConfig {
     pub far_region: FarRegion,
     /// Extra fixed-point passes of the seed.
     pub max_fixed_point_iterations: usize,
+    /// Fit what a rig would measure ([`McMeasured`]) instead of the MC's own profile with the
+    /// top layer alone as R_direct.
+    pub measured: Option<McMeasured>,
+}
+
+/// The MC medium as a rig measures it: the line profile convolved with a Gaussian line spread
+/// function, and the totals a max/min separation makes over a pattern's shifts (the sampled
+/// split of the MC's own point-source transfer function, blurred by the same LSF). The
+/// refinement is given the same LSF and split model, as a session's is.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct McMeasured {
+    /// RMS width of the Gaussian LSF, mm (as [`gaussian_lsf`] builds it).
+    pub lsf_rms_mm: f64,
+    /// The separation pattern.
+    #[serde(serialize_with = "serialize_pattern")]
+    pub pattern: PatternKind,
+    /// The pattern's period, mm.
+    pub period_mm: f64,
+    /// Equal shifts per axis ([`SeparationResponse::equal_offsets`]).
+    pub shifts: usize,
+}
+
+fn serialize_pattern<S: serde::Serializer>(k: &PatternKind, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(k.name())
+}
+
+impl Default for McMeasured {
+    /// The shipped session's: a 1.6 mm checker with 5 × 5 shifts, and an LSF of 0.1 mm RMS
+    /// (the simulated rig's white-target LSF is 0.098 mm RMS).
+    fn default() -> Self {
+        Self {
+            lsf_rms_mm: 0.1,
+            pattern: PatternKind::Checker,
+            period_mm: 1.6,
+            shifts: 5,
+        }
+    }
 }
 
 impl Default for McBenchConfig {
@@ -644,6 +681,7 @@ impl Default for McBenchConfig {
             eta: 1.3,
             far_region: FarRegion::default(),
             max_fixed_point_iterations: SeedSettings::default().max_fixed_point_iterations,
+            measured: None,
         }
     }
 }
@@ -663,6 +701,13 @@ pub struct McBenchRow {
     pub r_direct: f64,
     /// R_indirect = the two-layer Monte Carlo total − R_direct.
     pub r_indirect: f64,
+    /// The top layer alone's MC reflectance (R1), for comparison with R_direct when the
+    /// totals are a pattern's split.
+    pub top_alone_reflectance: f64,
+    /// With a pattern's split: what the refinement's model (this boundary) says the split of
+    /// the true parameters is, against the MC's `r_direct` — the part of the parameter error
+    /// the totals alone explain.
+    pub model_r_direct: Option<f64>,
     /// Seed relative errors (σa1, σ's1, σa2, σ's2); `None` if the seed was invalid.
     pub seed: Option<[f64; 4]>,
     /// Refined relative errors; `None` if the refinement did not converge.
@@ -682,9 +727,37 @@ pub const EPI_SKIN1: [(&str, f64, f64); 3] =
 /// reports how far the recovered parameters are from the Monte Carlo's.
 pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
     let mut rows = Vec::new();
-    let grid = Grid::Linear {
-        max_mm: 10.0,
-        bins: 100,
+    // The measured variant evaluates the transfer function at the pattern's harmonics and
+    // convolves with an LSF of 0.1 mm: it needs bins much finer than that near the source.
+    let grid = match cfg.measured {
+        None => Grid::Linear {
+            max_mm: 10.0,
+            bins: 100,
+        },
+        Some(_) => MC_MEASURED_GRID,
+    };
+    let measured = match &cfg.measured {
+        Some(m) => {
+            let lsf = gaussian_lsf(m.lsf_rms_mm)?;
+            let offsets = SeparationResponse::equal_offsets(m.pattern, m.shifts);
+            let response = SeparationResponse::sampled_through(
+                m.pattern,
+                m.period_mm,
+                &offsets,
+                Some(&lsf),
+                0.0,
+            )?;
+            Some((
+                RefineInputs {
+                    lsf: Some(lsf.clone()),
+                    response: Some(response.clone()),
+                    exclude_mean_free_paths: None,
+                },
+                lsf,
+                response,
+            ))
+        }
+        None => None,
     };
     for (channel, sp, sa) in EPI_SKIN1 {
         let truth = Truth {
@@ -714,21 +787,32 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
         let res_top = mc::run(&alone)?;
         let mc_s = t0.elapsed().as_secs_f64();
         let line = &res.reflectance_line;
-        let samples: Vec<ProfileSample> = line
-            .mid_mm
-            .iter()
-            .zip(&line.value)
-            .zip(&line.stderr)
-            .filter(|(_, &e)| e > 0.0)
-            .map(|((&x, &v), &e)| ProfileSample {
-                pos_mm: x,
-                value: v,
-                stderr: Some(e),
-            })
-            .collect();
-        let profile = Profile::new(Geometry::Line, samples, "monte-carlo")?;
-        let r_direct = res_top.diffuse_reflectance.mean;
-        let r_indirect = res.diffuse_reflectance.mean - r_direct;
+        let top_alone = res_top.diffuse_reflectance.mean;
+        let (profile, r_direct, r_indirect) = match &measured {
+            None => {
+                let samples: Vec<ProfileSample> = line
+                    .mid_mm
+                    .iter()
+                    .zip(&line.value)
+                    .zip(&line.stderr)
+                    .filter(|(_, &e)| e > 0.0)
+                    .map(|((&x, &v), &e)| ProfileSample {
+                        pos_mm: x,
+                        value: v,
+                        stderr: Some(e),
+                    })
+                    .collect();
+                let p = Profile::new(Geometry::Line, samples, "monte-carlo")?;
+                (p, top_alone, res.diffuse_reflectance.mean - top_alone)
+            }
+            Some((_, lsf, response)) => {
+                let positions: Vec<f64> = (0..100).map(|i| 0.05 + 0.1 * i as f64).collect();
+                let p = mc_line_through(line, lsf, &positions)?;
+                let total = res.reflectance_profile.integral();
+                let split = response.split(|k| mc_hankel(&res.reflectance_profile, k, total));
+                (p, split.direct, split.global)
+            }
+        };
         let totals = Totals::new(r_direct, r_indirect)?;
         for boundary in [Boundary::Classical, Boundary::PartialCurrent] {
             let settings = SeedSettings {
@@ -743,7 +827,12 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
             let (seed_e, refined_e) = match seed(&profile, totals, &settings) {
                 Ok(sd) => {
                     problems.extend(sd.problems.iter().cloned());
-                    let rf = refine(&profile, totals, &sd, &settings)?;
+                    let rf = match &measured {
+                        Some((inputs, ..)) => {
+                            refine_with(&profile, totals, &sd, &settings, inputs)?
+                        }
+                        None => refine(&profile, totals, &sd, &settings)?,
+                    };
                     problems.extend(rf.problems.iter().cloned());
                     (
                         sd.estimate.as_ref().map(|e| truth.errors(e)),
@@ -758,12 +847,21 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                     (None, None)
                 }
             };
+            let model_r_direct = match &measured {
+                Some((_, _, response)) => {
+                    let m = truth.model(boundary)?;
+                    Some(response.split(|k| m.hankel(k)).direct)
+                }
+                None => None,
+            };
             rows.push(McBenchRow {
                 channel,
                 boundary,
                 truth,
                 r_direct,
                 r_indirect,
+                top_alone_reflectance: top_alone,
+                model_r_direct,
                 seed: seed_e,
                 refined: refined_e,
                 problems,
@@ -774,9 +872,197 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
     Ok(rows)
 }
 
+/// The MC bins of the measured variant: log-spaced from 5 µm to 10 mm, 240 bins (3 % wide).
+pub const MC_MEASURED_GRID: Grid = Grid::Log {
+    first_edge_mm: 0.005,
+    max_mm: 10.0,
+    bins: 240,
+};
+
+/// The Hankel transform of a binned MC radial profile, taking each bin's value as constant
+/// over its annulus: Σ R_b·2π[r·J1(kr)/k] between its edges (exact for the step function);
+/// `total` at k = 0 (the bins plus what left beyond the last edge).
+pub fn mc_hankel(radial: &mc::Profile, k_per_mm: f64, total: f64) -> f64 {
+    use crate::model::special::bessel_j1;
+    if k_per_mm <= 0.0 {
+        return total;
+    }
+    let prim = |r: f64| r * bessel_j1(k_per_mm * r) / k_per_mm;
+    radial
+        .lo_mm
+        .iter()
+        .zip(&radial.hi_mm)
+        .zip(&radial.value)
+        .map(|((&lo, &hi), &v)| v * 2.0 * std::f64::consts::PI * (prim(hi) - prim(lo)))
+        .sum()
+}
+
+/// A binned MC line profile L(|x|) convolved with `lsf` at `positions`, with the bins'
+/// standard errors propagated. L is taken constant over each bin and the LSF's interpolant
+/// (linear between its samples, unit area) integrated over each bin exactly: sampling the step
+/// function at the LSF's nodes instead aliases bins about as wide as the node spacing (0.6 %
+/// off on a 0.3 mm Gaussian at 0.7 mm).
+pub fn mc_line_through(
+    line: &mc::Profile,
+    lsf: &LineSpread,
+    positions: &[f64],
+) -> Result<Profile, FitError> {
+    let (xs, hs) = lsf.samples();
+    // Cumulative integral of the interpolant at its nodes.
+    let mut cum = vec![0.0; xs.len()];
+    for j in 1..xs.len() {
+        cum[j] = cum[j - 1] + 0.5 * (hs[j - 1] + hs[j]) * (xs[j] - xs[j - 1]);
+    }
+    let area = cum.last().copied().unwrap_or(0.0);
+    let cdf = |t: f64| -> f64 {
+        match xs.iter().position(|&x| x > t) {
+            _ if area <= 0.0 => 0.0,
+            Some(0) => 0.0,
+            None => 1.0,
+            Some(j) => {
+                let (x0, dx) = (xs[j - 1], xs[j] - xs[j - 1]);
+                let tau = t - x0;
+                let slope = (hs[j] - hs[j - 1]) / dx;
+                (cum[j - 1] + hs[j - 1] * tau + 0.5 * slope * tau * tau) / area
+            }
+        }
+    };
+    let half = lsf.half_support_mm();
+    let mut samples = Vec::with_capacity(positions.len());
+    for &x in positions {
+        let (mut v, mut var) = (0.0, 0.0);
+        for b in 0..line.value.len() {
+            let (lo, hi) = (line.lo_mm[b], line.hi_mm[b]);
+            // Both sides of the line: u in [lo, hi] and in [−hi, −lo].
+            if lo > x.abs() + half {
+                break;
+            }
+            let w = (cdf(x - lo) - cdf(x - hi)) + (cdf(x + hi) - cdf(x + lo));
+            if w > 0.0 {
+                v += w * line.value[b];
+                var += (w * line.stderr[b]).powi(2);
+            }
+        }
+        if v > 0.0 && var > 0.0 {
+            samples.push(ProfileSample {
+                pos_mm: x,
+                value: v,
+                stderr: Some(var.sqrt()),
+            });
+        }
+    }
+    Profile::new(Geometry::Line, samples, "monte-carlo through the LSF")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A binned profile on [`MC_MEASURED_GRID`] with each bin the annulus (radial) or interval
+    /// (line) average of `f`, by a midpoint sum over 64 sub-intervals.
+    fn binned(f: impl Fn(f64) -> f64, radial: bool) -> mc::Profile {
+        let e = MC_MEASURED_GRID.edges_mm();
+        let (mut lo, mut hi, mut mid, mut measure, mut value) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        for w in e.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let n = 64;
+            let (mut num, mut den) = (0.0, 0.0);
+            for i in 0..n {
+                let r = a + (b - a) * (i as f64 + 0.5) / n as f64;
+                let wt = if radial { r } else { 1.0 };
+                num += f(r) * wt;
+                den += wt;
+            }
+            lo.push(a);
+            hi.push(b);
+            mid.push(0.5 * (a + b));
+            measure.push(if radial {
+                std::f64::consts::PI * (b * b - a * a)
+            } else {
+                2.0 * (b - a)
+            });
+            value.push(num / den);
+        }
+        let stderr = value.iter().map(|v| 0.01 * v).collect();
+        mc::Profile {
+            lo_mm: lo,
+            hi_mm: hi,
+            mid_mm: mid,
+            measure,
+            value,
+            stderr,
+            beyond: mc::Estimate {
+                mean: 0.0,
+                stderr: 0.0,
+            },
+        }
+    }
+
+    /// A radial profile with a closed-form Hankel transform: the step-function
+    /// transform of its 3 %-wide bins is within 1e-4 of it (against R̂(0) = 1) up to the k a
+    /// 1.6 mm checker's harmonics reach through a 0.1 mm LSF.
+    #[test]
+    fn binned_radial_profiles_transform_like_their_function() {
+        // e^{−3r}·9/(2π) transforms to 27/(9 + k²)^{3/2}; beyond 10 mm it has lost e^{−30}.
+        let p = binned(
+            |r| 9.0 * (-3.0 * r).exp() / (2.0 * std::f64::consts::PI),
+            true,
+        );
+        let total = p.integral();
+        assert!((total - 1.0).abs() < 1e-3, "{total}");
+        assert_eq!(mc_hankel(&p, 0.0, total), total);
+        for k in [0.5f64, 3.9, 11.8, 40.0, 100.0] {
+            let want = 27.0 * (9.0 + k * k).powf(-1.5);
+            let got = mc_hankel(&p, k, total);
+            // Absolute against R̂(0) = 1: what the split's weighted sum of harmonics sees.
+            assert!((got - want).abs() < 1e-4, "k {k}: {got} vs {want}");
+        }
+    }
+
+    /// A profile that is constant to 5 mm comes back constant through a unit-area LSF, with
+    /// at most the bins' stderr; a Gaussian profile comes back as the convolution of the
+    /// function, to the binning.
+    #[test]
+    fn line_profiles_through_the_lsf() {
+        let lsf = gaussian_lsf(0.1).unwrap();
+        let flat = binned(|x| if x < 5.0 { 2.0 } else { 0.0 }, false);
+        let xs = [0.05, 0.3, 0.7, 1.0, 2.0, 3.0, 4.0, 4.5];
+        let p = mc_line_through(&flat, &lsf, &xs).unwrap();
+        for s in p.samples() {
+            assert!((s.value - 2.0).abs() < 1e-9, "{s:?}");
+            assert!(s.stderr.unwrap() <= 0.02 + 1e-12, "{s:?}");
+        }
+        let sigma = 0.3;
+        let g = |x: f64| (-0.5 * (x / sigma).powi(2)).exp();
+        let xs = [0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.55, 0.7];
+        let p = mc_line_through(&binned(g, false), &lsf, &xs).unwrap();
+        // Against a fine quadrature of the function through the LSF's interpolant: what is
+        // left is the step function's error over 3 %-wide bins.
+        let (ls, lh) = lsf.samples();
+        let h_at = |u: f64| -> f64 {
+            match ls.iter().position(|&x| x > u) {
+                Some(j) if j > 0 => {
+                    let t = (u - ls[j - 1]) / (ls[j] - ls[j - 1]);
+                    lh[j - 1] * (1.0 - t) + lh[j] * t
+                }
+                _ => 0.0,
+            }
+        };
+        let half = lsf.half_support_mm();
+        let n = 4000;
+        let du = 2.0 * half / n as f64;
+        for s in p.samples() {
+            let (mut num, mut den) = (0.0, 0.0);
+            for i in 0..n {
+                let u = -half + (i as f64 + 0.5) * du;
+                num += h_at(u) * g((s.pos_mm - u).abs());
+                den += h_at(u);
+            }
+            let want = num / den;
+            assert!((s.value / want - 1.0).abs() < 1e-3, "{s:?} vs {want}");
+        }
+    }
 
     /// The RMS of a box of width w ∗ a Gaussian of σ is √(w²/12 + σ²) (less the 1e-3 tails the
     /// window drops); the Gaussian LSF's windowed RMS is the asked width to rounding.
