@@ -209,18 +209,11 @@ pub fn box_gaussian_lsf(width_mm: f64, sigma_mm: f64, spacing_mm: f64) -> (Vec<f
     (x, v.iter().map(|a| a / peak).collect())
 }
 
-/// The RMS width (mm) of a line spread function: √(∫x²h dx) of its interpolant about its
-/// centroid (0 after [`LineSpread::from_samples`] centres it); exact per linear segment
-/// (Simpson's rule on the cubic x²·h).
+/// The RMS width (mm) of a line spread function: √(Σ w_j x_j²) of its comb about its centroid
+/// (0 after [`LineSpread::from_samples`] centres it).
 pub fn line_spread_rms_mm(lsf: &LineSpread) -> f64 {
-    let (x, h) = lsf.samples();
-    let mut m2 = 0.0;
-    for i in 1..x.len() {
-        let (xa, xb) = (x[i - 1], x[i]);
-        let xm = 0.5 * (xa + xb);
-        let hm = 0.5 * (h[i - 1] + h[i]);
-        m2 += (xb - xa) / 6.0 * (xa * xa * h[i - 1] + 4.0 * xm * xm * hm + xb * xb * h[i]);
-    }
+    let (x, w) = lsf.samples();
+    let m2: f64 = x.iter().zip(w).map(|(x, w)| w * x * x).sum();
     m2.max(0.0).sqrt()
 }
 

@@ -21,12 +21,22 @@
 //! The evaluator stores the weights w_j·Re[Ĥ(k_j)e^{ik_jx_i}] for every sample x_i, so one
 //! evaluation is N kernel evaluations and an N × (samples) product, independent of the LSF.
 //!
-//! The LSF: [`LineSpread`] is the piecewise-linear interpolant of its samples, negative values
-//! clipped to 0, windowed (the support runs from the peak out to the first sample on each side
-//! at or below `tail_fraction` × peak, which is set to 0, and nothing beyond), area-normalised and
-//! shifted so that its centroid is at 0. Its transform is exact for that interpolant (per segment,
-//! with the sinc and spherical-Bessel j1 forms), so Ĥ decays like 1/k² and the integrand like
-//! K̂(k)/k².
+//! The LSF: [`LineSpread`] holds its samples as what a measured LSF's samples are, *bin means*:
+//! sample j stands for the cell of width c_j around it (half-way to each neighbour; at the ends
+//! the spacing to the one neighbour), and the LSF is the comb Σ_j w_j·δ(x − x_j), w_j ∝ h_j·c_j.
+//! A profile measured with the same bins (`fit::measure`: the LSF is the white target's profile)
+//! is sampled the same way: its sample at x is the bin mean (L ∗ h_pix ∗ box_c)(x), h_pix the
+//! per-pixel LSF, and h_j = (h_pix ∗ box_c)(x_j), so Σ_j w_j·L(x − x_j) is that bin mean up to
+//! the rectangle rule's error — which for a smooth integrand is the aliased spectrum at 2π/c,
+//! where box_c's sinc vanishes. The piecewise-linear interpolant of the samples, the previous
+//! representation, is that comb convolved with a triangle of variance c²/6: a blur of the model
+//! that neither the profile nor the pattern gets (on the simulated rig, c = 0.09 mm against an
+//! LSF of σ ≈ 0.1 mm, it added 14 % to the LSF's variance). Negative values are clipped to 0, the
+//! window runs from the peak out to the first sample on each side at or below `tail_fraction` ×
+//! peak (or to the last sample: a measured LSF ends where its bins sink into the noise floor, and
+//! the sample there still carries its light), the weights are normalised to sum 1 and the comb is
+//! shifted so that its centroid is at 0. Its transform Σ_j w_j e^{−ikx_j} is exact; it does not
+//! decay in k, so the integrand's decay is K̂(k)'s alone, which the grid's k_N already covers.
 
 use super::error::{check_above, InputError, ModelError};
 use super::TwoLayer;
@@ -35,12 +45,16 @@ use std::f64::consts::PI;
 /// Largest grid the evaluator builds.
 pub const MAX_NODES: usize = 1 << 15;
 
-/// An area-normalised line spread function (see the module notes).
+/// An area-normalised line spread function: a comb of bin means (see the module notes).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LineSpread {
     x_mm: Vec<f64>,
-    h_per_mm: Vec<f64>,
-    /// Fraction of the clipped samples' area outside the window.
+    /// The comb's weights, summing to 1.
+    weights: Vec<f64>,
+    /// Mean cell width of the windowed samples (mm): the bins' width, divided out of the pattern's
+    /// blur by [`LineSpread::blur_transform`].
+    bin_mm: f64,
+    /// Fraction of the clipped samples' light outside the window.
     discarded_fraction: f64,
 }
 
@@ -52,28 +66,17 @@ fn sinc(u: f64) -> f64 {
     }
 }
 
-/// Spherical Bessel j1(u) = (sin u − u cos u)/u².
-fn sph_j1(u: f64) -> f64 {
-    if u.abs() < 2e-2 {
-        let u2 = u * u;
-        u * (1.0 / 3.0 - u2 / 30.0 + u2 * u2 / 840.0)
-    } else {
-        (u.sin() - u * u.cos()) / (u * u)
-    }
-}
-
-/// ∫ over the interpolant and ∫x over it: (area, first moment).
-fn moments(x: &[f64], h: &[f64]) -> (f64, f64) {
-    let mut area = 0.0;
-    let mut first = 0.0;
-    for i in 1..x.len() {
-        let d = x[i] - x[i - 1];
-        let (a, b) = (h[i - 1], h[i]);
-        let xm = 0.5 * (x[i] + x[i - 1]);
-        area += 0.5 * (a + b) * d;
-        first += d * (0.5 * (a + b) * xm + (b - a) * d / 12.0);
-    }
-    (area, first)
+/// Each sample's cell: half-way to each neighbour; at an end, the spacing to its one neighbour
+/// (the bin it is the mean of is as wide as the others).
+fn cells(x: &[f64]) -> Vec<f64> {
+    let n = x.len();
+    (0..n)
+        .map(|i| match (i, n) {
+            (0, _) => x[1] - x[0],
+            (i, n) if i == n - 1 => x[n - 1] - x[n - 2],
+            (i, _) => 0.5 * (x[i + 1] - x[i - 1]),
+        })
+        .collect()
 }
 
 impl LineSpread {
@@ -152,14 +155,12 @@ impl LineSpread {
         let hi = (peak_i + 1..clipped.len())
             .find(|&i| clipped[i] <= cut)
             .unwrap_or(clipped.len() - 1);
-        let (total, _) = moments(x_mm, &clipped);
+        let cell = cells(x_mm);
+        let mass: Vec<f64> = clipped.iter().zip(&cell).map(|(v, c)| v * c).collect();
+        let total: f64 = mass.iter().sum();
         let x: Vec<f64> = x_mm[lo..=hi].to_vec();
-        let mut h: Vec<f64> = clipped[lo..=hi].to_vec();
-        // The window's edges go to zero so the interpolant is continuous.
-        h[0] = 0.0;
-        let last = h.len() - 1;
-        h[last] = 0.0;
-        let (area, first) = moments(&x, &h);
+        let w: Vec<f64> = mass[lo..=hi].to_vec();
+        let area: f64 = w.iter().sum();
         if area.is_nan() || area <= 0.0 {
             return Err(InputError::OutOfRange {
                 name: "lsf.area",
@@ -169,20 +170,33 @@ impl LineSpread {
             }
             .into());
         }
-        let centroid = first / area;
+        let centroid = x.iter().zip(&w).map(|(x, w)| x * w).sum::<f64>() / area;
+        let bin_mm = if hi > lo {
+            (x_mm[hi] - x_mm[lo]) / (hi - lo) as f64
+        } else {
+            cell[lo]
+        };
         Ok(Self {
             x_mm: x.iter().map(|v| v - centroid).collect(),
-            h_per_mm: h.iter().map(|v| v / area).collect(),
+            weights: w.iter().map(|v| v / area).collect(),
+            bin_mm,
             discarded_fraction: ((total - area) / total).max(0.0),
         })
     }
 
-    /// The windowed, normalised, centred samples (x_mm, h per mm).
+    /// The windowed, centred samples and their comb weights (x_mm, weight; the weights sum
+    /// to 1).
     pub fn samples(&self) -> (&[f64], &[f64]) {
-        (&self.x_mm, &self.h_per_mm)
+        (&self.x_mm, &self.weights)
     }
 
-    /// Fraction of the clipped LSF's area the window dropped (noise tail and the edge samples).
+    /// The samples' bin width (mm): their mean spacing in the window.
+    pub fn bin_mm(&self) -> f64 {
+        self.bin_mm
+    }
+
+    /// Fraction of the clipped LSF's light the window dropped (the samples beyond the first at
+    /// or below the tail fraction).
     pub fn discarded_fraction(&self) -> f64 {
         self.discarded_fraction
     }
@@ -194,23 +208,14 @@ impl LineSpread {
         a.max(b)
     }
 
-    /// Ĥ(k) = ∫h(x)e^{−ikx}dx of the interpolant: (real, imaginary); Ĥ(0) = 1.
+    /// Ĥ(k) = Σ_j w_j e^{−ikx_j} of the comb: (real, imaginary); Ĥ(0) = 1.
     pub fn transform(&self, k_per_mm: f64) -> (f64, f64) {
-        let (x, h) = (&self.x_mm, &self.h_per_mm);
         let mut re = 0.0;
         let mut im = 0.0;
-        for i in 1..x.len() {
-            let d = x[i] - x[i - 1];
-            let (a, b) = (h[i - 1], h[i]);
-            if a == 0.0 && b == 0.0 {
-                continue;
-            }
-            let u = 0.5 * k_per_mm * d;
-            let big_a = (a + b) * sinc(u);
-            let big_b = (b - a) * sph_j1(u);
-            let (s, c) = (k_per_mm * 0.5 * (x[i] + x[i - 1])).sin_cos();
-            re += 0.5 * d * (big_a * c - big_b * s);
-            im -= 0.5 * d * (big_a * s + big_b * c);
+        for (&x, &w) in self.x_mm.iter().zip(&self.weights) {
+            let (s, c) = (k_per_mm * x).sin_cos();
+            re += w * c;
+            im -= w * s;
         }
         (re, im)
     }
@@ -220,14 +225,17 @@ impl LineSpread {
     /// The 2-D blur this LSF implies for a pattern shown by the same projector and seen by the
     /// same camera (for [`crate::model::SeparationResponse::sampled`]): |Ĥ(k)| (an isotropic
     /// PSF's transform equals its LSF's; the modulus, as a pattern's phase does not matter to
-    /// max/min) with the projected line's own width `line_width_mm` divided out,
-    /// sinc(k·w/2), where that is above ½, clamped to [0, 1]. Beyond sinc = ½ (k > 3.8/w) the
-    /// division is capped: there the optics have already taken the pattern's harmonics down to
-    /// well under a percent of D for millimetre periods.
+    /// max/min) with what the LSF has and the pattern does not divided out: the projected line's
+    /// own width `line_width_mm`, sinc(k·w/2), and the bins its samples are means of,
+    /// sinc(k·c/2) with c = [`LineSpread::bin_mm`] (the pattern's images are per camera pixel,
+    /// not binned by distance from a line). The divisor is capped at ½ (k beyond ≈ 3.8/(w + c)),
+    /// and the result clamped to [0, 1]: there the optics have already taken the pattern's
+    /// harmonics down to well under a percent of D for millimetre periods.
     pub fn blur_transform(&self, k_per_mm: f64, line_width_mm: f64) -> f64 {
         let (re, im) = self.transform(k_per_mm);
-        let line = sinc(0.5 * k_per_mm * line_width_mm.max(0.0)).max(0.5);
-        (re.hypot(im) / line).clamp(0.0, 1.0)
+        let line = sinc(0.5 * k_per_mm * line_width_mm.max(0.0));
+        let bin = sinc(0.5 * k_per_mm * self.bin_mm);
+        (re.hypot(im) / (line * bin).max(0.5)).clamp(0.0, 1.0)
     }
 }
 
@@ -392,8 +400,8 @@ mod tests {
         TwoLayer::index_matched(top, 0.5, bottom, b).unwrap()
     }
 
-    /// Box of `width` ∗ Gaussian of `sigma`, sampled at `dx` on ±`half`, with optional noise.
-    fn box_gauss(width: f64, sigma: f64, dx: f64, half: f64) -> (Vec<f64>, Vec<f64>) {
+    /// Box of `width` ∗ Gaussian of `sigma` (unit area) at `x`.
+    fn box_gauss_at(width: f64, sigma: f64, x: f64) -> f64 {
         // Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): enough for a test LSF.
         let erf = |x: f64| {
             let t = 1.0 / (1.0 + 0.3275911 * x.abs());
@@ -403,13 +411,15 @@ mod tests {
                         + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
             (1.0 - p * (-x * x).exp()).copysign(x)
         };
+        let s2 = sigma * std::f64::consts::SQRT_2;
+        0.5 * (erf((x + 0.5 * width) / s2) - erf((x - 0.5 * width) / s2)) / width
+    }
+
+    /// [`box_gauss_at`] sampled at `dx` on ±`half`.
+    fn box_gauss(width: f64, sigma: f64, dx: f64, half: f64) -> (Vec<f64>, Vec<f64>) {
         let n = (2.0 * half / dx).round() as usize;
         let x: Vec<f64> = (0..=n).map(|i| -half + i as f64 * dx).collect();
-        let s2 = sigma * std::f64::consts::SQRT_2;
-        let v = x
-            .iter()
-            .map(|&x| 0.5 * (erf((x + 0.5 * width) / s2) - erf((x - 0.5 * width) / s2)) / width)
-            .collect();
+        let v = x.iter().map(|&x| box_gauss_at(width, sigma, x)).collect();
         (x, v)
     }
 
@@ -473,25 +483,95 @@ mod tests {
         let ev = ConvolvedLine::new(&xs, Some(&l), LineGrid::for_model(&m, 7.0, 0.6));
         let mut out = vec![0.0; xs.len()];
         ev.two_layer(&m, &mut out);
-        // Reference: the windowed interpolant (fine trapezoid on its own samples, refined ×4)
-        // convolved with the per-sample line profile.
-        let (lx, lh) = l.samples();
+        // Reference: the comb of the windowed samples convolved with the per-sample line
+        // profile.
+        let (lx, lw) = l.samples();
         for (x, got) in xs.iter().zip(&out) {
-            let mut sum = 0.0;
-            for i in 1..lx.len() {
-                for q in 0..4 {
-                    let t = (q as f64 + 0.5) / 4.0;
-                    let d = lx[i] - lx[i - 1];
-                    let y = lx[i - 1] + t * d;
-                    let hy = lh[i - 1] + t * (lh[i] - lh[i - 1]);
-                    sum += hy * m.line_profile(x - y) * d / 4.0;
-                }
-            }
+            let sum: f64 = lx
+                .iter()
+                .zip(lw)
+                .map(|(y, w)| w * m.line_profile(x - y))
+                .sum();
             let rel = (got - sum) / sum;
-            assert!(rel.abs() < 2e-3, "x {x}: {got} vs {sum} ({rel:e})");
+            assert!(rel.abs() < 1e-6, "x {x}: {got} vs {sum} ({rel:e})");
         }
         // The convolution blunts the peak and keeps the total.
         assert!(out[0] < m.line_profile(0.0));
+    }
+
+    /// Bin means of `f` over cells of `width` centred at `x` (midpoint rule, 200 points).
+    fn bin_means(f: &dyn Fn(f64) -> f64, x: &[f64], width: f64) -> Vec<f64> {
+        x.iter()
+            .map(|&c| {
+                (0..200)
+                    .map(|q| f(c + width * ((q as f64 + 0.5) / 200.0 - 0.5)))
+                    .sum::<f64>()
+                    / 200.0
+            })
+            .collect()
+    }
+
+    /// The rig's case: the LSF and the profile are both bin means of one camera pixel (0.09 mm)
+    /// against a per-pixel LSF (a 0.2 mm line ∗ a Gaussian of σ = 0.06 mm) about as wide.
+    /// Regression: the LSF was the piecewise-linear interpolant of its samples, which adds a
+    /// triangle's c²/6 to its variance (here +18 %): the convolved model missed the binned
+    /// profile by 1 % at the peak. As a comb the bin means give the binned profile back.
+    #[test]
+    fn bin_means_of_the_lsf_give_the_binned_profile_back() {
+        let (w, sigma, c) = (0.2, 0.06, 0.0909);
+        let h_pix = |x: f64| box_gauss_at(w, sigma, x);
+        let xs: Vec<f64> = (-6..=6).map(|i| i as f64 * c).collect();
+        let lsf_bins = bin_means(&h_pix, &xs, c);
+        let coarse = LineSpread::from_samples(&xs, &lsf_bins, 1e-9).unwrap();
+        // The comb's variance is the per-pixel LSF's plus the bin's c²/12 (σ² + w²/12 + c²/12).
+        let (lx, lw) = coarse.samples();
+        let var: f64 = lx.iter().zip(lw).map(|(x, w)| w * x * x).sum();
+        let want = sigma * sigma + (w * w + c * c) / 12.0;
+        assert!((var / want - 1.0).abs() < 2e-3, "variance {var} vs {want}");
+        assert!((coarse.bin_mm() - c).abs() < 1e-12);
+        // The binned profile: bin means of (L ∗ h_pix), from a fine comb of h_pix ∗ box_c.
+        let fine_x: Vec<f64> = (-400..=400).map(|i| i as f64 * 1e-3).collect();
+        let fine_v = bin_means(&h_pix, &fine_x, c);
+        let fine = LineSpread::from_samples(&fine_x, &fine_v, 1e-12).unwrap();
+        let m = skin(Boundary::Classical, 0.03, 1.5);
+        let at: Vec<f64> = (0..=22).map(|i| i as f64 * c).collect();
+        let run = |l: &LineSpread| {
+            let ev = ConvolvedLine::new(&at, Some(l), LineGrid::for_model(&m, 2.0, 0.6));
+            let mut out = vec![0.0; at.len()];
+            ev.two_layer(&m, &mut out);
+            out
+        };
+        let (want, got) = (run(&fine), run(&coarse));
+        for ((x, g), t) in at.iter().zip(&got).zip(&want) {
+            assert!((g / t - 1.0).abs() < 1e-3, "x {x}: {g} vs binned {t}");
+        }
+        // The pattern's blur: the line and the bin divided out leave the Gaussian's transform.
+        for k in [2.0, 3.93, 5.55, 8.0] {
+            let b = coarse.blur_transform(k, w);
+            let g = (-0.5 * (k * sigma).powi(2)).exp();
+            assert!((b / g - 1.0).abs() < 2e-3, "k {k}: blur {b} vs {g}");
+        }
+    }
+
+    /// Regression: an LSF whose samples end above the tail fraction (a measured one ends where
+    /// its bins sink into the noise floor) had its end samples set to zero, 1 % of the light
+    /// and 15 % of the variance of the rig's red LSF; they are kept.
+    #[test]
+    fn an_lsf_ending_above_the_tail_fraction_keeps_its_end_samples() {
+        let x = [-0.27, -0.18, -0.09, 0.0, 0.09, 0.18, 0.27];
+        let v = [0.112, 0.814, 2.671, 3.804, 2.609, 0.778, 0.105];
+        let l = LineSpread::from_samples(&x, &v, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        assert_eq!(l.samples().0.len(), 7);
+        assert!(l.discarded_fraction() < 1e-15, "{}", l.discarded_fraction());
+        let (_, w) = l.samples();
+        let want = 0.112 / v.iter().sum::<f64>();
+        assert!((w[0] / want - 1.0).abs() < 1e-12, "{} vs {want}", w[0]);
+        // Samples beyond the first one at or below the tail fraction are dropped.
+        let x2 = [-0.36, -0.27, -0.18, -0.09, 0.0, 0.09, 0.18, 0.27];
+        let v2 = [0.5, 1e-4, 0.814, 2.671, 3.804, 2.609, 0.778, 0.105];
+        let l2 = LineSpread::from_samples(&x2, &v2, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        assert_eq!(l2.samples().0.len(), 7);
+        assert!(l2.discarded_fraction() > 0.04);
     }
 
     #[test]
