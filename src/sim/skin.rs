@@ -15,8 +15,9 @@
 //!
 //! With `direct_spread` (the default) the direct light gets a kernel of its own,
 //! `Kd(r) = R1(r)/R1`: the top slab's reflectance profile (the model's slab, with its
-//! index-matched bottom face), averaged over each projector pixel's area (it is only a few pixels
-//! wide), truncated like the indirect kernel and renormalised to sum 1. A line profile on the
+//! index-matched bottom face), point-sampled at the projector pixels' centres like the indirect
+//! kernel (not averaged over their area: see [`direct_kernel`]), truncated like it and
+//! renormalised to sum 1. A line profile on the
 //! simulated subject is then the model's `TwoLayer::line_profile` (blurred by the optics). With
 //! `direct_spread = false` the direct light is local (ρd·E), as before: `R1·line + I_line(x)`.
 
@@ -25,7 +26,6 @@ use serde::{Deserialize, Serialize};
 use super::settings::{SceneChannel, SceneSettings, SkinParams};
 use super::SimError;
 use crate::model::hankel::HankelQuadrature;
-use crate::model::special::gauss_legendre;
 use crate::model::{Boundary, Medium, Slab, TwoLayer};
 
 fn bad(
@@ -228,7 +228,7 @@ pub struct TwoLayerTruth {
     /// local).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub direct_kernel_radius_mm: Option<f64>,
-    /// Share of R1 inside the direct kernel's radius, as pixel-area integrals of R1(r) (the
+    /// Share of R1 inside the direct kernel's radius, as the point-sampled sum of R1(r) (the
     /// sampled kernel is renormalised to 1, so the direct total is R1 exactly).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub direct_kernel_energy_in_radius: Option<f64>,
@@ -273,27 +273,25 @@ pub struct DirectKernel {
     pub taps: Vec<f64>,
     /// Truncation radius, mm (`radius_px·pitch`).
     pub radius_mm: f64,
-    /// `Σ pixel integrals of R1(r)` over the disc, divided by R1.
+    /// `Σ p²·R1(r)` over the pixels of the disc, divided by R1.
     pub energy_in_radius: f64,
 }
 
-/// Gauss–Legendre order per axis for a pixel whose larger offset from the centre is `ring`
-/// pixels. R1(r) is smooth (analytic: its nearest complex singularity lies about one transport
-/// length, ≈ 2 px, off the real axis) but curved on the pixel scale near r = 0; further out it
-/// varies on the scale 1/σ_tr ≫ 1 px, so fewer nodes do.
-fn direct_nodes_per_axis(ring: usize) -> usize {
-    match ring {
-        0..=2 => 16,
-        3..=6 => 8,
-        7..=20 => 4,
-        _ => 2,
-    }
-}
-
 /// Samples the slab's reflectance profile as a kernel: the truncation radius from a radial
-/// table of R(r) (trapezoid at pitch/20, out to `max_radius_mm`),
-/// then each pixel's integral of R(r)·[r ≤ r_max] by Gauss–Legendre, computed on one octant and
-/// mirrored (the profile is radial and the pixel grid has the square's eight symmetries).
+/// table of R(r) (trapezoid at pitch/20, out to `max_radius_mm`), then `p²·R(r)` at each pixel's
+/// centre within it, computed on one octant and mirrored (the profile is radial and the pixel
+/// grid has the square's eight symmetries).
+///
+/// Point samples, as the rest of the simulator takes the subject: the white target's radiance is
+/// the illumination's samples themselves and the indirect kernel is point-sampled, so a tap set
+/// whose sums are the continuous kernel's moments makes the face's response the continuous
+/// R1(r) convolved with whatever the white target sees. R1(r) is analytic, with its nearest
+/// complex singularity one transport length (≈ 2.3 px at 0.1 mm) off the real axis, so the
+/// rectangle rule's error — the kernel's transform at the grid's first alias, 2π/p — is about
+/// e^{−2π·2.3} ≈ 10⁻⁶ of the total and of ⟨r²⟩. Regression: averaging over each pixel's area
+/// (what this did before) convolved the direct light with the pixel box, adding p²/12 per axis
+/// that the white target's LSF does not have; the face's line profile was then wider than the
+/// model ∗ LSF by 9 % of the LSF's variance, and the checkerboard's direct part smaller.
 pub fn direct_kernel(
     slab: &Slab,
     pitch_mm: f64,
@@ -343,30 +341,16 @@ pub fn direct_kernel(
     let rmax = radius_px as f64 * pitch_mm;
     let side = 2 * radius_px + 1;
     let mut taps = vec![0.0f64; side * side];
-    let rules: Vec<(usize, Vec<(f64, f64)>)> = [2usize, 4, 8, 16]
-        .iter()
-        .map(|&n| (n, gauss_legendre(n)))
-        .collect();
     let c = radius_px as isize;
     for i in 0..=radius_px {
         for j in 0..=i {
-            let n = direct_nodes_per_axis(i);
-            let Some((_, rule)) = rules.iter().find(|(m, _)| *m == n) else {
-                continue;
+            let (x, y) = (i as f64 * pitch_mm, j as f64 * pitch_mm);
+            let r = (x * x + y * y).sqrt();
+            let v = if r <= rmax {
+                slab.reflectance_r(r).max(0.0) * pitch_mm * pitch_mm
+            } else {
+                0.0
             };
-            let mut v = 0.0;
-            for &(u, wu) in rule {
-                let x = (i as f64 + 0.5 * u) * pitch_mm;
-                for &(t, wt) in rule {
-                    let y = (j as f64 + 0.5 * t) * pitch_mm;
-                    let r = (x * x + y * y).sqrt();
-                    if r <= rmax {
-                        v += wu * wt * slab.reflectance_r(r).max(0.0);
-                    }
-                }
-            }
-            // Each axis' rule spans [−1, 1] for one pixel: a quarter of the weights' product.
-            v *= 0.25 * pitch_mm * pitch_mm;
             let (i, j) = (i as isize, j as isize);
             for (a, b) in [(i, j), (j, i)] {
                 for (sa, sb) in [(1, 1), (1, -1), (-1, 1), (-1, -1)] {
@@ -678,9 +662,9 @@ mod tests {
 
     /// The direct kernel of two tops (the default epidermis and a thin, absorbing one whose
     /// kernel is only a few pixels wide): unit sum, radial, and the second moment of the
-    /// continuous R1(r) plus the pixel box's p²/6 (p²/12 per axis: area averaging is a
-    /// convolution with the pixel, whose variance adds). Measured: the rest is ≤ 5·10⁻⁵
-    /// relative (O(p⁴) Euler–Maclaurin terms and the disc's edge); allowed 10⁻³.
+    /// continuous R1(r) (point samples: the rectangle rule on an analytic kernel). Allowed
+    /// 10⁻⁴ relative. Regression: the pixel-area average had p²/6 more (a convolution with the
+    /// pixel box, which the white target's light does not get).
     #[test]
     fn direct_kernel_sums_to_one_is_radial_and_has_the_profiles_second_moment() {
         let pitch = 0.1;
@@ -696,14 +680,13 @@ mod tests {
             let at = |i: isize, j: isize| {
                 k.taps[((r as isize + j) as usize) * side + (r as isize + i) as usize]
             };
-            // Mirror images are equal; pixels at the same radius off the mirror lines agree to
-            // the pixel box's anisotropy (measured ≤ 5·10⁻⁴).
+            // Mirror images are equal, and so are pixels at the same radius off the mirror lines.
             assert_eq!(at(3, 1), at(-1, 3));
             assert_eq!(at(3, 1), at(-3, -1));
             for ((a, b), (c, e)) in [((5, 0), (4, 3)), ((5, 0), (3, -4)), ((10, 0), (6, 8))] {
                 if a.max(c) as usize <= r {
                     let q = at(a, b) / at(c, e);
-                    assert!((q - 1.0).abs() < 2e-3, "({a},{b})/({c},{e}) = {q}");
+                    assert!((q - 1.0).abs() < 1e-12, "({a},{b})/({c},{e}) = {q}");
                 }
             }
             // Decreasing outwards along an axis.
@@ -715,13 +698,12 @@ mod tests {
                 })
                 .sum();
             let (total, m2c) = continuous_moments(m.top(), k.radius_mm);
-            let want = m2c + pitch * pitch / 6.0;
             assert!(
-                (m2s / want - 1.0).abs() < 1e-3,
-                "top ({sa}, {sp}, {d}): ⟨r²⟩ sampled {m2s}, continuous {m2c} + p²/6 = {want}"
+                (m2s / m2c - 1.0).abs() < 1e-4,
+                "top ({sa}, {sp}, {d}): ⟨r²⟩ sampled {m2s}, continuous {m2c}"
             );
-            // Without the pixel box the moments would be off by more than the tolerance.
-            assert!(m2s / m2c - 1.0 > 5e-3);
+            // With the pixel box (the area average) they would be off by 50× the tolerance.
+            assert!((m2s / (m2c + pitch * pitch / 6.0) - 1.0).abs() > 5e-3);
             // The kernel holds what the continuous profile has inside its radius.
             let r1 = m.direct_reflectance();
             assert!((k.energy_in_radius - total / r1).abs() < 1e-4, "{k:?}");
