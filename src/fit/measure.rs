@@ -613,8 +613,16 @@ pub fn measure_line_profile(
                 }
                 let n = a.n as f64;
                 let mean = a.sum / n;
-                let var = ((a.sum_sq - n * mean * mean) / (n - 1.0)).max(a.sum_q / n);
-                cands.push((e, mean, var / n, a.sum_k / n));
+                let spread = ((a.sum_sq - n * mean * mean) / (n - 1.0)).max(0.0);
+                let q = a.sum_q / n;
+                // The rounding averages out over the bin's pixels only where noise dithers it,
+                // and then the spread shows it. The part of the two frames' quantisation the
+                // spread does not show (q − spread) is common to the pixels — near-identical
+                // values round alike (a noise-free camera, a flat black level) — and stays in
+                // the mean. Regression: flooring at q/n made a noise-free profile's far tail,
+                // a few DN, claim ≈ √n times its real accuracy (z up to 9 against the truth).
+                let var_mean = spread.max(q) / n + (q - spread).max(0.0) * (1.0 - 1.0 / n);
+                cands.push((e, mean, var_mean, a.sum_k / n));
             }
             if cands.is_empty() {
                 return Err(FitError::SaturatedBracket {
