@@ -530,11 +530,11 @@ fn two_layer_session_writes_the_white_targets_line_spread_function() {
 /// (measured: ≤ 1.97 % to 0.6 mm, ≤ 2.16 % beyond, green at 3.6 mm the worst).
 /// The measurement chain itself agrees with the simulator's sampled kernel to ≈ 2 % where its
 /// stderr is small (fit::measure's `simulated_two_layer_profile_matches_the_model`); on top of
-/// that come the simulator's discretisation, not the model: the direct kernel is averaged over
-/// 0.1 mm projector pixels (a box the target's local reflectance does not get: +p²/12 of
-/// variance, under 10 % of the LSF's), the indirect one is point-sampled and truncated, both
-/// profiles are 0.09 mm bins of pixels, and the convolution here is a trapezoid over the LSF's
-/// bins. The local-direct model (R1 as a spike at the line) misses by more than 10× that near
+/// that come the simulator's discretisation, not the model: both kernels are point-sampled and
+/// truncated, both profiles are 0.09 mm bins of pixels, and the convolution here is a trapezoid
+/// over the LSF's bins (the refinement takes them as a comb of bin means:
+/// `model::convolved`; against that the profile agrees to ≈ 0.1 % within 1 mm, see
+/// docs/fit.md). The local-direct model (R1 as a spike at the line) misses by more than 10× that near
 /// the peak (≥ 1463 %), which the test also checks, so it tells spread from no spread.
 #[test]
 fn two_layer_face_profile_is_the_model_convolved_with_the_white_target_lsf() {
@@ -633,8 +633,11 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
 /// the set's 5 × 5 shifts, the optics' blur from the white target's LSF) and convolves the
 /// profile model with that LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 =
 /// R_direct (the `total` constraint) is off by half. Measured: every layer parameter within
-/// 1.6 % (R), 3.5 % (G), 4.3 % (B). Regression: the ideal split (continuous shifts, no blur)
-/// overstates the direct part by 12 % and biased layer 1's σ's by −10 % (docs/fit.md).
+/// 2.4 % (R), 2.0 % (G), and in blue 1.9 % but layer 2's σ's −8.0 % (blue's layer 2 carries 6 %
+/// of the light; its far tail, a few DN at the longest exposure, is off by the camera's
+/// undithered rounding: docs/fit.md, "The phantom's error budget"); the split model at the true
+/// layers within 0.2 % of the measured R_direct. Regression: the ideal split (continuous
+/// shifts, no blur) overstates the direct part by 12 % and biased layer 1's σ's by −10 %.
 #[test]
 fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     let (_tmp, r) = two_layer_session();
@@ -683,8 +686,10 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         // the ideal split would not (12 % more direct light).
         let ts = ch.truth_split.expect("truth split");
         assert!(ts.sampled);
+        // Regression (measured 0.02–0.17 %): the LSF as an interpolant of its bins, its end
+        // samples zeroed and the simulator's pixel-averaged direct kernel put it 0.3–1.2 % off.
         assert!(
-            (ts.r_direct / report.r_direct - 1.0).abs() < 0.02,
+            (ts.r_direct / report.r_direct - 1.0).abs() < 0.005,
             "{}: split model {} vs measured {}",
             ch.channel,
             ts.r_direct,
@@ -692,12 +697,16 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         );
         assert!(ts.ideal_r_direct > 1.08 * ts.r_direct, "{ts:?}");
         let e = ch.relative_error.expect("relative error");
-        let tol = if ch.channel == "B" { 0.08 } else { 0.05 };
-        for (name, v) in [
-            ("layer 1 σa", e.top_sigma_a),
-            ("layer 1 σ's", e.top_sigma_s_prime),
-            ("layer 2 σa", e.bottom_sigma_a),
-            ("layer 2 σ's", e.bottom_sigma_s_prime),
+        let blue = ch.channel == "B";
+        for (name, v, tol) in [
+            ("layer 1 σa", e.top_sigma_a, 0.03),
+            ("layer 1 σ's", e.top_sigma_s_prime, 0.005),
+            ("layer 2 σa", e.bottom_sigma_a, 0.03),
+            (
+                "layer 2 σ's",
+                e.bottom_sigma_s_prime,
+                if blue { 0.09 } else { 0.03 },
+            ),
         ] {
             assert!(
                 v.abs() < tol,
