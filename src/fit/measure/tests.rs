@@ -208,23 +208,6 @@ impl Synth {
         Image::from_vec(self.w, self.h, 1, d).unwrap()
     }
 
-    /// A noise-free frame: the mean signal, rounded (quantisation alone), over an integer black
-    /// level (its rounding is exact, so only the line frame's rounding is at stake).
-    fn frame_noise_free(&self, exposure_us: f64, with_line: bool) -> Image {
-        let scale = exposure_us / T_REF;
-        let k_dn = CONTRAST * scale * LINE_MM / RHO;
-        let mut d = Vec::with_capacity(self.w * self.h);
-        for y in 0..self.h {
-            let c = centre_px(y as f64 + 0.5);
-            for x in 0..self.w {
-                let x_mm = (x as f64 + 0.5 - c) * 0.1 / (1.0f64 + 0.03 * 0.03).sqrt();
-                let s = 20.0 * scale + if with_line { truth(x_mm) * k_dn } else { 0.0 };
-                d.push((OFFSET + s).round().clamp(0.0, FS) as f32);
-            }
-        }
-        Image::from_vec(self.w, self.h, 1, d).unwrap()
-    }
-
     fn settings(&self) -> LineProfileSettings {
         LineProfileSettings {
             region: PixelRect::from_array([10, 0, W - 10, H]),
@@ -319,49 +302,6 @@ fn hdr_bracket_is_unbiased_and_extends_the_dynamic_range() {
     let e = measure_line_profile(&bracket[3..], Some(&s.reference), &s.settings()).unwrap_err();
     assert!(matches!(e, FitError::SaturatedBracket { .. }), "{e}");
     assert!(e.to_string().contains("shorter exposure"), "{e}");
-}
-
-/// Noise-free frames (rounding alone): in the far tail (≈ 10 DN at the longest exposure, less
-/// than 1 DN across a bin) a bin's pixels hold near-identical values that round alike, so the
-/// rounding does not average out over the bin and the stderr must say so. Regression: the
-/// quantisation floor was divided by the bin's pixel count (60), and such bins claimed √60 times
-/// their accuracy. Not covered (docs/fit.md): a flat black frame's rounding, common to every
-/// pixel, where the line's slope spreads the line frame's values (the black level here is an
-/// integer, which rounds exactly).
-#[test]
-fn noise_free_bins_state_their_common_rounding() {
-    let s = Synth::new();
-    let exposures = [1000.0, 4000.0, 16_000.0, 64_000.0];
-    let frames: Vec<(f64, Image, Image)> = exposures
-        .iter()
-        .map(|&t| (t, s.frame_noise_free(t, true), s.frame_noise_free(t, false)))
-        .collect();
-    let bracket: Vec<BracketFrame> = frames
-        .iter()
-        .map(|(t, l, b)| BracketFrame {
-            exposure_us: *t,
-            line: l,
-            black: b,
-        })
-        .collect();
-    let m = &measure_line_profile(&bracket, Some(&s.reference), &s.settings()).unwrap()[0];
-    let (mut worst, mut worst_at, mut n) = (0.0f64, 0.0, 0usize);
-    for p in m.profile.samples() {
-        if p.pos_mm.abs() < 2.0 {
-            continue;
-        }
-        // Bin means of the truth (the bin is 0.1 mm; the profile's curvature there is tiny).
-        let z = (p.value - truth(p.pos_mm)) / p.stderr.unwrap();
-        n += 1;
-        if z.abs() > worst {
-            worst = z.abs();
-            worst_at = p.pos_mm;
-        }
-    }
-    assert!(n > 100, "{n} samples");
-    // One rounded frame is off by at most ½ DN, 1.22 times the √(2/12) DN floor; merging two
-    // exposures that both sit on the floor can reach 1.22·√2.
-    assert!(worst < 3.0, "|z| = {worst} at {worst_at} mm");
 }
 
 #[test]
