@@ -9,7 +9,7 @@ use skinrig::fit::refine::{refine_with, RefineInputs};
 use skinrig::fit::report::{svg_with, FitReport};
 use skinrig::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use skinrig::fit::{Geometry, Profile};
-use skinrig::model::{PatternKind, SeparationResponse};
+use skinrig::model::{PatternKind, SampledGeometry, SeparationResponse};
 
 use super::model::{emit, BoundaryArg};
 
@@ -255,7 +255,8 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
             if !(width.is_finite() && width >= 0.0) {
                 bail!("--line-width-mm must be finite and ≥ 0, got {width}");
             }
-            let r = SeparationResponse::sampled_through(k, p, &offsets, lsf.as_ref(), width);
+            let r = SampledGeometry::new(k, p, &offsets)
+                .and_then(|g| g.blurred_through(lsf.as_ref(), width));
             Some(r.context("--period-mm / --shifts")?)
         }
         (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),

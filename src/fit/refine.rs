@@ -240,6 +240,26 @@ pub fn two_layer_model(
     )?)
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Tests: evaluate the split by the reference sums ([`SeparationResponse::direct`]).
+    static REFERENCE_SPLIT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether the split is evaluated by [`SeparationResponse::direct`] (tests' reference) rather
+/// than [`SeparationResponse::direct_fast`].
+#[inline]
+fn reference_split() -> bool {
+    #[cfg(test)]
+    {
+        REFERENCE_SPLIT.with(|c| c.get())
+    }
+    #[cfg(not(test))]
+    {
+        false
+    }
+}
+
 /// Most fixed-point passes of the split constraint.
 const SPLIT_ITERATIONS: usize = 40;
 
@@ -287,8 +307,17 @@ fn split_layers(
         let t = Totals::new(r, total - r)?;
         let e = layers_at_impl(sigma_t1, sigma_t2, t, settings, true)?;
         let model = two_layer_model(&e, settings)?;
-        let (d1, _) = resp.direct(|k| model.top().hankel_reflectance(k));
-        let (di, _) = resp.direct(|k| model.indirect_hankel(k));
+        let (d1, di) = if reference_split() {
+            (
+                resp.direct(|k| model.top().hankel_reflectance(k)).0,
+                resp.direct(|k| model.indirect_hankel(k)).0,
+            )
+        } else {
+            (
+                resp.direct_fast(|k| model.top().hankel_reflectance(k)),
+                resp.direct_fast(|k| model.indirect_hankel(k)),
+            )
+        };
         let c1 = d1 / model.direct_reflectance();
         let c2 = di / model.indirect_reflectance();
         if !(c1 > c2 && c1.is_finite() && c2.is_finite()) {
@@ -1036,6 +1065,112 @@ mod tests {
                 assert!(v.abs() < 0.15, "seed {seed_n}: {err:?}");
             }
         }
+    }
+
+    /// The refinement with the fast split (`direct_fast`) against the reference sums, side by
+    /// side on the same noisy profiles: every fitted parameter within 1e-6 relative (sampled
+    /// checker and stripes, sparse and dense shifts, blurred by the LSF or not, and the ideal
+    /// checker). Prints the time ratio (the split's share only; the rest is shared).
+    #[test]
+    fn fast_split_refines_like_the_reference_sums() {
+        let lsf = measured_lsf();
+        let (truth, b) = cases()[0];
+        let settings = SeedSettings {
+            eta: truth.eta,
+            boundary: b,
+            ..SeedSettings::default()
+        };
+        let pos = uniform_positions(8.0, 48);
+        let nayar: Vec<[f64; 2]> = [0.0, 3.0, 6.0, 10.0, 13.0]
+            .iter()
+            .flat_map(|&y| [0.0, 3.0, 6.0, 10.0, 13.0].map(|x: f64| [x / 16.0, y / 16.0]))
+            .collect();
+        let checker =
+            crate::model::SampledGeometry::new(PatternKind::Checker, 2.0, &nayar).unwrap();
+        let dense = crate::model::SampledGeometry::new(
+            PatternKind::Checker,
+            1.6,
+            &SeparationResponse::equal_offsets(PatternKind::Checker, 16),
+        )
+        .unwrap();
+        let stripes = crate::model::SampledGeometry::new(
+            PatternKind::Stripes,
+            1.0,
+            &[[0.0, 0.0], [0.3, 0.0], [0.6, 0.0]],
+        )
+        .unwrap();
+        let responses = [
+            checker.blurred_through(Some(&lsf), 0.1).unwrap(),
+            checker.blurred_through(None, 0.0).unwrap(),
+            dense.blurred_through(Some(&lsf), 0.1).unwrap(),
+            stripes.blurred_through(None, 0.0).unwrap(),
+            SeparationResponse::new(PatternKind::Checker, 2.0).unwrap(),
+        ];
+        let (mut t_fast, mut t_ref, mut worst) = (0.0, 0.0, 0.0f64);
+        for (ri, resp) in responses.iter().enumerate() {
+            let with_lsf = ri != 1 && ri != 3;
+            let l = with_lsf.then(|| lsf.clone());
+            let nz = Noise {
+                relative: 0.01,
+                floor_relative_to_peak: 1e-4,
+                seed: 7 + ri as u64,
+            };
+            let (p, totals) =
+                synthetic_measured_line(&truth, b, &pos, l.as_ref(), Some(resp), Some(nz)).unwrap();
+            let inputs = RefineInputs {
+                lsf: l,
+                response: Some(resp.clone()),
+                exclude_mean_free_paths: None,
+            };
+            let sd = seed(&p, totals, &settings).unwrap();
+            let run = |reference: bool| {
+                REFERENCE_SPLIT.with(|c| c.set(reference));
+                let t = std::time::Instant::now();
+                let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
+                REFERENCE_SPLIT.with(|c| c.set(false));
+                (rf, t.elapsed().as_secs_f64())
+            };
+            let (fast, tf) = run(false);
+            let (slow, ts) = run(true);
+            t_fast += tf;
+            t_ref += ts;
+            let tag = format!(
+                "response {ri} ({:?}, {:?} shifts)",
+                resp.kind(),
+                resp.sampled_shifts()
+            );
+            assert_eq!(fast.valid, slow.valid, "{tag}");
+            let (ef, es) = (fast.estimate.unwrap(), slow.estimate.unwrap());
+            let params = |e: &TwoLayerEstimate| {
+                [
+                    e.top.sigma_a_per_mm,
+                    e.top.sigma_s_prime_per_mm,
+                    e.top.albedo,
+                    e.bottom.sigma_a_per_mm,
+                    e.bottom.sigma_s_prime_per_mm,
+                    e.bottom.albedo,
+                    e.bottom.reflectance,
+                ]
+            };
+            for (a, r) in params(&ef).iter().zip(params(&es)) {
+                let d = ((a - r) / r).abs();
+                worst = worst.max(d);
+                assert!(d <= 1e-6, "{tag}: {a} vs {r} ({d:e})");
+            }
+            let (mf, ms) = (fast.inputs.model_r1.unwrap(), slow.inputs.model_r1.unwrap());
+            assert!(((mf - ms) / ms).abs() <= 1e-6, "{tag}: R1 {mf} vs {ms}");
+            println!(
+                "{tag}: {:.1} ms fast vs {:.1} ms reference, {} / {} evaluations",
+                1e3 * tf,
+                1e3 * ts,
+                fast.inputs.model_evaluations,
+                slow.inputs.model_evaluations
+            );
+        }
+        println!(
+            "fast split: {:.2}× less refinement time; worst parameter difference {worst:e}",
+            t_ref / t_fast
+        );
     }
 
     #[test]

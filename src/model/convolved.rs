@@ -214,6 +214,94 @@ impl LineSpread {
         }
         (re, im)
     }
+
+    /// [`LineSpread::transform`] at the nodes k_j = j·Δk of a uniform grid (`k_per_mm[j]` must
+    /// be `j as f64 * Δk`): the same sums, with the sines and cosines of each segment's phase
+    /// and half-width stepped by rotation from an exact value every [`ROTATION_RESEED`] nodes
+    /// instead of computed at every node (the evaluator's rebuilds spent most of their time in
+    /// them). Agrees with the per-node transform to ~1e-13 of Ĥ(0) (tested).
+    pub fn transform_on(&self, k_per_mm: &[f64]) -> Vec<(f64, f64)> {
+        let n = k_per_mm.len();
+        let mut re = vec![0.0; n];
+        let mut im = vec![0.0; n];
+        let dk = if n > 1 { k_per_mm[1] } else { 0.0 };
+        let (x, h) = (&self.x_mm, &self.h_per_mm);
+        for i in 1..x.len() {
+            let d = x[i] - x[i - 1];
+            let (a, b) = (h[i - 1], h[i]);
+            if a == 0.0 && b == 0.0 {
+                continue;
+            }
+            let xc = 0.5 * (x[i] + x[i - 1]);
+            let mut phase = Rotation::new(dk * xc);
+            let mut half = Rotation::new(0.5 * dk * d);
+            for (j, &k) in k_per_mm.iter().enumerate() {
+                let u = 0.5 * k * d;
+                let (su, cu) = half.at(j, u);
+                let big_a = (a + b) * sinc_from(u, su);
+                let big_b = (b - a) * sph_j1_from(u, su, cu);
+                let (s, c) = phase.at(j, k * 0.5 * (x[i] + x[i - 1]));
+                re[j] += 0.5 * d * (big_a * c - big_b * s);
+                im[j] -= 0.5 * d * (big_a * s + big_b * c);
+            }
+        }
+        re.into_iter().zip(im).collect()
+    }
+}
+
+/// Nodes between exact sines and cosines in [`Rotation`]: the rotation's rounding grows by
+/// about 2 ulp a step, so the values stay within ~1e-14 of the exact ones.
+pub const ROTATION_RESEED: usize = 16;
+
+/// (sin jθ, cos jθ) for j = 0, 1, 2, … in turn: exact (`sin_cos` of the caller's own argument)
+/// every [`ROTATION_RESEED`] steps, one complex multiplication by e^{iθ} in between.
+struct Rotation {
+    step: (f64, f64),
+    now: (f64, f64),
+}
+
+impl Rotation {
+    fn new(theta: f64) -> Self {
+        Self {
+            step: theta.sin_cos(),
+            now: (0.0, 1.0),
+        }
+    }
+
+    /// The values at node `j` (called for j = 0, 1, 2, … in order); `exact_arg` = jθ as the
+    /// caller would compute it.
+    #[inline]
+    fn at(&mut self, j: usize, exact_arg: f64) -> (f64, f64) {
+        if j.is_multiple_of(ROTATION_RESEED) {
+            self.now = exact_arg.sin_cos();
+        } else {
+            let (s, c) = self.now;
+            let (ss, cs) = self.step;
+            self.now = (s * cs + c * ss, c * cs - s * ss);
+        }
+        self.now
+    }
+}
+
+/// [`sinc`] given sin u.
+#[inline]
+fn sinc_from(u: f64, sin_u: f64) -> f64 {
+    if u.abs() < 1e-4 {
+        1.0 - u * u / 6.0
+    } else {
+        sin_u / u
+    }
+}
+
+/// [`sph_j1`] given sin u and cos u.
+#[inline]
+fn sph_j1_from(u: f64, sin_u: f64, cos_u: f64) -> f64 {
+    if u.abs() < 2e-2 {
+        let u2 = u * u;
+        u * (1.0 / 3.0 - u2 / 30.0 + u2 * u2 / 840.0)
+    } else {
+        (sin_u - u * cos_u) / (u * u)
+    }
 }
 
 impl LineSpread {
@@ -323,17 +411,19 @@ impl ConvolvedLine {
     /// convolved profile asymmetric) on `grid`, with `lsf` or none (Ĥ ≡ 1).
     pub fn new(positions_mm: &[f64], lsf: Option<&LineSpread>, grid: LineGrid) -> Self {
         let n = grid.nodes();
-        let k: Vec<f64> = (0..n).map(|j| j as f64 * grid.step_per_mm).collect();
+        let dk = grid.step_per_mm;
+        let k: Vec<f64> = (0..n).map(|j| j as f64 * dk).collect();
         let h: Vec<(f64, f64)> = match lsf {
-            Some(l) => k.iter().map(|&kj| l.transform(kj)).collect(),
+            Some(l) => l.transform_on(&k),
             None => vec![(1.0, 0.0); n],
         };
-        let dk = grid.step_per_mm;
         let mut weights = Vec::with_capacity(n * positions_mm.len());
         for &x in positions_mm {
+            // e^{ik_jx} by rotation from the last exact node (see `Rotation`).
+            let mut rot = Rotation::new(dk * x);
             for (j, (&kj, &(hr, hi))) in k.iter().zip(&h).enumerate() {
                 let w = if j == 0 { dk / (2.0 * PI) } else { dk / PI };
-                let (s, c) = (kj * x).sin_cos();
+                let (s, c) = rot.at(j, kj * x);
                 weights.push(w * (hr * c - hi * s));
             }
         }
@@ -385,6 +475,91 @@ impl ConvolvedLine {
 mod tests {
     use super::*;
     use crate::model::{Boundary, Medium};
+
+    /// The evaluator's weights as first written: every sine and cosine computed.
+    fn reference_weights(
+        positions_mm: &[f64],
+        lsf: Option<&LineSpread>,
+        grid: LineGrid,
+    ) -> Vec<f64> {
+        let n = grid.nodes();
+        let k: Vec<f64> = (0..n).map(|j| j as f64 * grid.step_per_mm).collect();
+        let h: Vec<(f64, f64)> = match lsf {
+            Some(l) => k.iter().map(|&kj| l.transform(kj)).collect(),
+            None => vec![(1.0, 0.0); n],
+        };
+        let dk = grid.step_per_mm;
+        let mut weights = Vec::with_capacity(n * positions_mm.len());
+        for &x in positions_mm {
+            for (j, (&kj, &(hr, hi))) in k.iter().zip(&h).enumerate() {
+                let w = if j == 0 { dk / (2.0 * PI) } else { dk / PI };
+                let (s, c) = (kj * x).sin_cos();
+                weights.push(w * (hr * c - hi * s));
+            }
+        }
+        weights
+    }
+
+    /// The rotated sines and cosines (LSF transform and weights) agree with the per-node ones
+    /// to ~1e-13 (the per-node phases' own rounding), and so do the profiles, on the fit's grids (with and without an LSF, wide and
+    /// narrow, long grids near the node cap).
+    #[test]
+    fn rotated_weights_match_the_per_node_ones() {
+        let (xl, vl) = box_gauss(0.1, 0.04, 0.01, 0.6);
+        let lsf = LineSpread::from_samples(&xl, &vl, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let (xw, vw) = box_gauss(0.3, 0.15, 0.013, 1.5);
+        let wide = LineSpread::from_samples(&xw, &vw, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let xs: Vec<f64> = (0..=64).map(|i| -8.0 + 0.25 * i as f64 + 0.01).collect();
+        for (a2, s2) in [(0.03, 1.5), (0.005, 0.8)] {
+            let m = skin(Boundary::Classical, a2, s2);
+            for l in [None, Some(&lsf), Some(&wide)] {
+                let g = LineGrid::for_model(&m, 8.0, l.map_or(0.0, |l| l.half_support_mm()));
+                for grid in [
+                    g,
+                    g.grown_to(&g),
+                    LineGrid {
+                        step_per_mm: g.step_per_mm / 7.0,
+                        ..g
+                    },
+                ] {
+                    let ev = ConvolvedLine::new(&xs, l, grid);
+                    let want = reference_weights(&xs, l, grid);
+                    let scale = grid.step_per_mm / PI;
+                    let worst = ev
+                        .weights
+                        .iter()
+                        .zip(&want)
+                        .fold(0.0f64, |a, (g, w)| a.max((g - w).abs()));
+                    // The reference's own phases k_j·x carry the rounding of arguments up to
+                    // ~10³ rad (~2e-13): the bound is that, not the rotation's.
+                    assert!(worst < 2e-12 * scale, "{a2} {}: {worst:e}", grid.nodes());
+                    if let Some(l) = l {
+                        for (&k, &(r, i)) in ev.k_nodes().iter().zip(&l.transform_on(ev.k_nodes()))
+                        {
+                            let (wr, wi) = l.transform(k);
+                            assert!((r - wr).abs() < 1e-12 && (i - wi).abs() < 1e-12, "k {k}");
+                        }
+                    }
+                    let mut got = vec![0.0; xs.len()];
+                    ev.two_layer(&m, &mut got);
+                    let peak = got.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+                    let mut plain = vec![0.0; xs.len()];
+                    let n = grid.nodes();
+                    let f: Vec<f64> = ev.k_nodes().iter().map(|&k| m.hankel(k)).collect();
+                    for (i, o) in plain.iter_mut().enumerate() {
+                        *o = want[i * n..(i + 1) * n]
+                            .iter()
+                            .zip(&f)
+                            .map(|(w, f)| w * f)
+                            .sum();
+                    }
+                    for (g, w) in got.iter().zip(&plain) {
+                        assert!((g - w).abs() < 1e-11 * peak, "{g} vs {w}");
+                    }
+                }
+            }
+        }
+    }
 
     fn skin(b: Boundary, a2: f64, s2: f64) -> TwoLayer {
         let top = Medium::new(0.3, 4.0, 1.4).unwrap();

@@ -55,7 +55,7 @@ pub use fresnel::BoundaryTerms;
 pub use layer::TwoLayer;
 pub use layered::TwoLayerDiffusion;
 pub use multipole::Slab;
-pub use separation::{PatternKind, SeparationResponse};
+pub use separation::{PatternKind, SampledGeometry, SeparationResponse};
 
 use error::{check_at_least, InputError as IE};
 

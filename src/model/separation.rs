@@ -86,6 +86,89 @@ pub struct SeparationResponse {
     period_mm: f64,
     /// `None`: the ideal series; else the sampled separation's harmonic weights.
     sampled: Option<Arc<Sampled>>,
+    /// The same D as one linear form in K̂ over distinct k, for [`SeparationResponse::direct_fast`].
+    form: Arc<DirectForm>,
+}
+
+/// D = Σ weight_i·K̂(k_i) over distinct k_i in increasing order (harmonics of equal |k| merged),
+/// with `tail_abs[i]` = Σ_{j ≥ i} |weight_j| for the early stop of
+/// [`SeparationResponse::direct_fast`].
+#[derive(Debug, Clone, PartialEq)]
+struct DirectForm {
+    k_per_mm: Vec<f64>,
+    weight: Vec<f64>,
+    tail_abs: Vec<f64>,
+}
+
+impl DirectForm {
+    /// From (k, weight) terms in any order; terms of bitwise-equal k are merged.
+    fn new(mut terms: Vec<(f64, f64)>) -> Self {
+        terms.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut k_per_mm, mut weight) = (Vec::with_capacity(terms.len()), Vec::new());
+        for (k, w) in terms {
+            if k_per_mm.last() == Some(&k) {
+                if let Some(last) = weight.last_mut() {
+                    *last += w;
+                }
+            } else {
+                k_per_mm.push(k);
+                weight.push(w);
+            }
+        }
+        let mut tail_abs = vec![0.0; weight.len() + 1];
+        for i in (0..weight.len()).rev() {
+            tail_abs[i] = tail_abs[i + 1] + weight[i].abs();
+        }
+        Self {
+            k_per_mm,
+            weight,
+            tail_abs,
+        }
+    }
+
+    /// The ideal series as a linear form: the CVZ sums' weights applied to the terms
+    /// unconditionally (the accelerated sum without the early stop to the plain partial sum;
+    /// the two differ by the weights' departure from ±1 times terms that are already tiny).
+    fn ideal(kind: PatternKind, w: f64) -> Self {
+        let c = weights(CVZ_TERMS);
+        let odd = |j: usize| (2 * j + 1) as f64;
+        let terms = match kind {
+            PatternKind::Sinusoid => vec![(w, 1.0)],
+            PatternKind::Stripes => (0..CVZ_TERMS)
+                .map(|j| (w * odd(j), 4.0 / PI * c[j] / odd(j)))
+                .collect(),
+            PatternKind::Checker => {
+                let mut t = Vec::with_capacity(CVZ_TERMS * CVZ_TERMS);
+                for (jn, cn) in c.iter().enumerate() {
+                    for (jm, cm) in c.iter().enumerate() {
+                        let r2 = (2 * jm + 1) * (2 * jm + 1) + (2 * jn + 1) * (2 * jn + 1);
+                        let a = 16.0 / (PI * PI) * cm / odd(jm) * cn / odd(jn);
+                        t.push((w * (r2 as f64).sqrt(), a));
+                    }
+                }
+                t
+            }
+        };
+        Self::new(terms)
+    }
+}
+
+/// Relative tolerance of the early stop of [`SeparationResponse::direct_fast`]: the terms not
+/// evaluated are bounded by this fraction of |D|.
+pub const DIRECT_TAIL_TOLERANCE: f64 = 1e-14;
+
+/// The geometric part of a sampled separation (module notes, "Sampled"): the harmonics' weights
+/// from the pattern, its period and the set's shifts, without the optics' blur. Building it is
+/// the expensive step (a grid of positions × the shifts × the harmonics); a session builds it
+/// once and blurs it per channel ([`SampledGeometry::blurred`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampledGeometry {
+    kind: PatternKind,
+    period_mm: f64,
+    shifts: usize,
+    /// Unblurred weights.
+    harmonics: Arc<[Harmonic]>,
+    tail_from_per_mm: f64,
 }
 
 /// One harmonic (or the merged harmonics of one spatial frequency) of a sampled separation:
@@ -195,6 +278,7 @@ impl SeparationResponse {
             kind,
             period_mm,
             sampled: None,
+            form: Arc::new(DirectForm::ideal(kind, 2.0 * PI / period_mm)),
         })
     }
 
@@ -210,76 +294,7 @@ impl SeparationResponse {
         offsets: &[[f64; 2]],
         blur_hat: impl Fn(f64) -> f64,
     ) -> Result<Self, ModelError> {
-        let period_mm = check_above("period_mm", period_mm, 0.0, false)?;
-        if offsets.is_empty() {
-            return Err(InputError::Rejected {
-                name: "offsets",
-                value: 0.0,
-                why: "a sampled separation needs at least one shift",
-            }
-            .into());
-        }
-        if let Some(o) = offsets.iter().flatten().find(|o| !o.is_finite()) {
-            return Err(InputError::Rejected {
-                name: "offsets",
-                value: *o,
-                why: "shift offsets must be finite fractions of the period",
-            }
-            .into());
-        }
-        if kind == PatternKind::Sinusoid && offsets.len() < 3 {
-            return Err(InputError::Rejected {
-                name: "offsets",
-                value: offsets.len() as f64,
-                why: "an N-phase sinusoid separation needs at least 3 phases",
-            }
-            .into());
-        }
-        let b0 = blur_hat(0.0);
-        if !(b0.is_finite() && (b0 - 1.0).abs() < 1e-6) {
-            return Err(InputError::Rejected {
-                name: "blur_hat(0)",
-                value: b0,
-                why: "the blur must conserve light (its transform is 1 at k = 0)",
-            }
-            .into());
-        }
-        let w = 2.0 * PI / period_mm;
-        let max_harmonic =
-            ((SAMPLED_MAX_K_PER_MM / w).floor() as usize).clamp(1, SAMPLED_MAX_HARMONIC);
-        let raw = match kind {
-            PatternKind::Sinusoid => vec![Harmonic {
-                k_per_mm: w,
-                direct_weight: 1.0,
-            }],
-            PatternKind::Stripes => stripes_harmonics(offsets, w, max_harmonic),
-            PatternKind::Checker => checker_harmonics(offsets, w, max_harmonic),
-        };
-        let mut harmonics = Vec::with_capacity(raw.len());
-        for h in raw {
-            let b = blur_hat(h.k_per_mm);
-            if !b.is_finite() {
-                return Err(InputError::Rejected {
-                    name: "blur_hat",
-                    value: h.k_per_mm,
-                    why: "the blur's transform is not finite at this k (1/mm)",
-                }
-                .into());
-            }
-            harmonics.push(Harmonic {
-                direct_weight: h.direct_weight * b,
-                ..h
-            });
-        }
-        Ok(Self {
-            kind,
-            period_mm,
-            sampled: Some(Arc::new(Sampled {
-                harmonics,
-                shifts: offsets.len(),
-                tail_from_per_mm: 0.75 * w * max_harmonic as f64,
-            })),
-        })
+        SampledGeometry::new(kind, period_mm, offsets)?.blurred(blur_hat)
     }
 
     /// [`SeparationResponse::sampled`] blurred by the optics a measured line spread function
@@ -292,12 +307,7 @@ impl SeparationResponse {
         lsf: Option<&LineSpread>,
         line_width_mm: f64,
     ) -> Result<Self, ModelError> {
-        match lsf {
-            Some(l) => Self::sampled(kind, period_mm, offsets, |k| {
-                l.blur_transform(k, line_width_mm)
-            }),
-            None => Self::sampled(kind, period_mm, offsets, |_| 1.0),
-        }
+        SampledGeometry::new(kind, period_mm, offsets)?.blurred_through(lsf, line_width_mm)
     }
 
     /// `n` equal steps of the period as shift offsets: an n × n grid for the checker, n steps
@@ -372,6 +382,27 @@ impl SeparationResponse {
         }
     }
 
+    /// D as [`SeparationResponse::direct`] gives it, for the refinement's many evaluations:
+    /// harmonics of equal |k| evaluated once (K̂ is radial), in increasing k, and stopped once
+    /// |K̂(k)| at the last k evaluated times the summed |weights| still to come is at most
+    /// [`DIRECT_TAIL_TOLERANCE`]·|D|. The stop assumes |K̂| does not grow beyond that k, as
+    /// for the diffusion kernels (their transforms fall like e^{−z k}; a kernel that does not
+    /// fall, e.g. a delta, simply runs to the last harmonic). The ideal series are taken as one
+    /// linear form (the CVZ weights always applied), which departs from [`Self::direct`]'s
+    /// early switch to the plain partial sum by far less than the tolerance. No error estimate.
+    pub fn direct_fast(&self, mut kernel_hat: impl FnMut(f64) -> f64) -> f64 {
+        let f = &self.form;
+        let mut d = 0.0;
+        for (i, (&k, &w)) in f.k_per_mm.iter().zip(&f.weight).enumerate() {
+            let v = kernel_hat(k);
+            d += w * v;
+            if v.abs() * f.tail_abs[i + 1] <= DIRECT_TAIL_TOLERANCE * d.abs() {
+                break;
+            }
+        }
+        d
+    }
+
     /// Direct and global parts of a kernel: D and K̂(0) − D.
     pub fn split(&self, kernel_hat: impl Fn(f64) -> f64) -> Split {
         let (direct, error_estimate) = self.direct(&kernel_hat);
@@ -379,6 +410,137 @@ impl SeparationResponse {
             direct,
             global: kernel_hat(0.0) - direct,
             error_estimate,
+        }
+    }
+}
+
+impl SampledGeometry {
+    /// The weights of [`SeparationResponse::sampled`] for `kind` at `period_mm` (> 0, finite)
+    /// shown at `offsets` (fractions of the period, `[x, y]`; at least one, finite; at least 3
+    /// phases for the sinusoid), before any blur.
+    pub fn new(
+        kind: PatternKind,
+        period_mm: f64,
+        offsets: &[[f64; 2]],
+    ) -> Result<Self, ModelError> {
+        let period_mm = check_above("period_mm", period_mm, 0.0, false)?;
+        if offsets.is_empty() {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: 0.0,
+                why: "a sampled separation needs at least one shift",
+            }
+            .into());
+        }
+        if let Some(o) = offsets.iter().flatten().find(|o| !o.is_finite()) {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: *o,
+                why: "shift offsets must be finite fractions of the period",
+            }
+            .into());
+        }
+        if kind == PatternKind::Sinusoid && offsets.len() < 3 {
+            return Err(InputError::Rejected {
+                name: "offsets",
+                value: offsets.len() as f64,
+                why: "an N-phase sinusoid separation needs at least 3 phases",
+            }
+            .into());
+        }
+        let w = 2.0 * PI / period_mm;
+        let max_harmonic =
+            ((SAMPLED_MAX_K_PER_MM / w).floor() as usize).clamp(1, SAMPLED_MAX_HARMONIC);
+        let harmonics = match kind {
+            PatternKind::Sinusoid => vec![Harmonic {
+                k_per_mm: w,
+                direct_weight: 1.0,
+            }],
+            PatternKind::Stripes => stripes_harmonics(offsets, w, max_harmonic),
+            PatternKind::Checker => checker_harmonics(offsets, w, max_harmonic),
+        };
+        Ok(Self {
+            kind,
+            period_mm,
+            shifts: offsets.len(),
+            harmonics: harmonics.into(),
+            tail_from_per_mm: 0.75 * w * max_harmonic as f64,
+        })
+    }
+
+    /// The pattern.
+    pub fn kind(&self) -> PatternKind {
+        self.kind
+    }
+
+    /// The period on the subject, mm.
+    pub fn period_mm(&self) -> f64 {
+        self.period_mm
+    }
+
+    /// The number of shifts.
+    pub fn shifts(&self) -> usize {
+        self.shifts
+    }
+
+    /// The separation with the image blurred by an isotropic PSF with transform `blur_hat`
+    /// (1 at k = 0, finite at every harmonic): [`SeparationResponse::sampled`]. Cheap: one
+    /// `blur_hat` evaluation and one product per harmonic.
+    pub fn blurred(&self, blur_hat: impl Fn(f64) -> f64) -> Result<SeparationResponse, ModelError> {
+        let b0 = blur_hat(0.0);
+        if !(b0.is_finite() && (b0 - 1.0).abs() < 1e-6) {
+            return Err(InputError::Rejected {
+                name: "blur_hat(0)",
+                value: b0,
+                why: "the blur must conserve light (its transform is 1 at k = 0)",
+            }
+            .into());
+        }
+        let mut harmonics = Vec::with_capacity(self.harmonics.len());
+        for h in self.harmonics.iter() {
+            let b = blur_hat(h.k_per_mm);
+            if !b.is_finite() {
+                return Err(InputError::Rejected {
+                    name: "blur_hat",
+                    value: h.k_per_mm,
+                    why: "the blur's transform is not finite at this k (1/mm)",
+                }
+                .into());
+            }
+            harmonics.push(Harmonic {
+                direct_weight: h.direct_weight * b,
+                ..*h
+            });
+        }
+        let form = DirectForm::new(
+            harmonics
+                .iter()
+                .map(|h| (h.k_per_mm, h.direct_weight))
+                .collect(),
+        );
+        Ok(SeparationResponse {
+            kind: self.kind,
+            period_mm: self.period_mm,
+            sampled: Some(Arc::new(Sampled {
+                harmonics,
+                shifts: self.shifts,
+                tail_from_per_mm: self.tail_from_per_mm,
+            })),
+            form: Arc::new(form),
+        })
+    }
+
+    /// [`SampledGeometry::blurred`] by the optics a measured line spread function implies
+    /// ([`LineSpread::blur_transform`], the projected line's `line_width_mm` divided out), or
+    /// unblurred without one: [`SeparationResponse::sampled_through`].
+    pub fn blurred_through(
+        &self,
+        lsf: Option<&LineSpread>,
+        line_width_mm: f64,
+    ) -> Result<SeparationResponse, ModelError> {
+        match lsf {
+            Some(l) => self.blurred(|k| l.blur_transform(k, line_width_mm)),
+            None => self.blurred(|_| 1.0),
         }
     }
 }
@@ -817,6 +979,122 @@ mod tests {
             .unwrap();
         let d = r.direct(|_| 1.0).0;
         assert!(d <= 1.0 + 1e-3 && d > 0.99, "{d}");
+    }
+
+    /// Kernels of the refinement: a two-layer model's R̂1(k) and Î(k) (the top-layer source
+    /// depth sets the decay), and a slowly decaying one.
+    fn test_kernels() -> Vec<Box<dyn Fn(f64) -> f64>> {
+        use crate::model::{Boundary, Medium, TwoLayer};
+        let mut out: Vec<Box<dyn Fn(f64) -> f64>> = Vec::new();
+        for (a1, s1, a2, s2, b) in [
+            (0.3, 4.0, 0.03, 1.5, Boundary::Classical),
+            (0.05, 2.5, 0.005, 0.8, Boundary::PartialCurrent),
+            (0.5, 6.0, 0.1, 3.0, Boundary::Classical),
+        ] {
+            let top = Medium::new(a1, s1, 1.4).unwrap();
+            let bottom = Medium::new(a2, s2, 1.4).unwrap();
+            let m = std::sync::Arc::new(TwoLayer::index_matched(top, 0.5, bottom, b).unwrap());
+            let m2 = m.clone();
+            out.push(Box::new(move |k| m.top().hankel_reflectance(k)));
+            out.push(Box::new(move |k| m2.indirect_hankel(k)));
+        }
+        out.push(Box::new(|k| (-0.02 * (k.hypot(0.3) - 0.3)).exp()));
+        out
+    }
+
+    /// The refinement's path (harmonics merged by |k|, stopped early, the ideal series as one
+    /// linear form) equals the reference sums within 1e-12 relative: checker and stripes,
+    /// sparse and dense shifts, with and without blur, and the ideal series.
+    #[test]
+    fn direct_fast_matches_the_reference_sums() {
+        let three = vec![[0.0, 0.0], [0.5, 0.0], [0.2, 0.7]];
+        let dense = SeparationResponse::equal_offsets(PatternKind::Checker, 32);
+        let stripes_sparse = vec![[0.0, 0.0], [0.3, 0.0], [0.55, 0.0]];
+        let stripes_dense = SeparationResponse::equal_offsets(PatternKind::Stripes, 32);
+        let mut responses = Vec::new();
+        for p in [0.8, 2.0, 6.0] {
+            for (kind, offs) in [
+                (PatternKind::Checker, &three),
+                (PatternKind::Checker, &dense),
+                (PatternKind::Stripes, &stripes_sparse),
+                (PatternKind::Stripes, &stripes_dense),
+            ] {
+                let g = SampledGeometry::new(kind, p, offs).unwrap();
+                responses.push(g.blurred(|_| 1.0).unwrap());
+                responses.push(g.blurred(gaussian_hat(0.05)).unwrap());
+            }
+            responses.push(
+                SeparationResponse::sampled(
+                    PatternKind::Checker,
+                    p,
+                    &nayar_offsets(),
+                    gaussian_hat(0.03),
+                )
+                .unwrap(),
+            );
+            for kind in [
+                PatternKind::Checker,
+                PatternKind::Stripes,
+                PatternKind::Sinusoid,
+            ] {
+                responses.push(SeparationResponse::new(kind, p).unwrap());
+            }
+        }
+        let mut worst = 0.0f64;
+        for r in &responses {
+            for (i, f) in test_kernels().iter().enumerate() {
+                let want = r.direct(f).0;
+                let evals = std::cell::Cell::new(0usize);
+                let got = r.direct_fast(|k| {
+                    evals.set(evals.get() + 1);
+                    f(k)
+                });
+                let e = ((got - want) / want).abs();
+                worst = worst.max(e);
+                assert!(
+                    e < 1e-12,
+                    "{:?} P {} shifts {:?} kernel {i}: {got} vs {want} ({e:e})",
+                    r.kind(),
+                    r.period_mm(),
+                    r.sampled_shifts()
+                );
+                assert!(evals.get() <= r.form.k_per_mm.len());
+            }
+        }
+        println!("direct_fast vs direct: worst relative difference {worst:e}");
+    }
+
+    /// The geometry built once and blurred per channel is the separation `sampled` builds; the
+    /// merged form has fewer distinct k than harmonics for the checker.
+    #[test]
+    fn geometry_once_then_blur_is_sampled() {
+        let off = nayar_offsets();
+        let g = SampledGeometry::new(PatternKind::Checker, 1.6, &off).unwrap();
+        for sigma in [0.0, 0.03, 0.1] {
+            let a = g.blurred(gaussian_hat(sigma)).unwrap();
+            let b =
+                SeparationResponse::sampled(PatternKind::Checker, 1.6, &off, gaussian_hat(sigma))
+                    .unwrap();
+            assert_eq!(a, b);
+            assert_eq!(a.sampled_shifts(), Some(off.len()));
+            let harmonics = a.sampled.as_ref().unwrap().harmonics.len();
+            assert!(
+                a.form.k_per_mm.len() < harmonics,
+                "{} of {harmonics}",
+                a.form.k_per_mm.len()
+            );
+            assert!(a.form.k_per_mm.windows(2).all(|w| w[0] < w[1]));
+        }
+        assert_eq!(
+            (g.kind(), g.period_mm(), g.shifts()),
+            (PatternKind::Checker, 1.6, off.len())
+        );
+        let e = g.blurred(|_| 0.5).unwrap_err();
+        assert!(e.to_string().contains("blur_hat(0)"), "{e}");
+        let e = g
+            .blurred(|k| if k > 10.0 { f64::NAN } else { 1.0 })
+            .unwrap_err();
+        assert!(e.to_string().contains("blur_hat"), "{e}");
     }
 
     #[test]

@@ -23,7 +23,7 @@ use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::io::IoLayerError;
-use crate::model::{Boundary, PatternKind, SeparationResponse};
+use crate::model::{Boundary, PatternKind, SampledGeometry, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
 
 /// `fit.json` of a session.
@@ -204,17 +204,11 @@ pub fn refine_inputs(
         if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
             warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
         }
-        out.par_iter_mut().try_for_each(|inp| {
-            let resp = SeparationResponse::sampled_through(
-                r.kind(),
-                r.period_mm(),
-                &offsets,
-                inp.lsf.as_ref(),
-                width,
-            )?;
-            inp.response = Some(resp);
-            Ok::<(), FitError>(())
-        })?;
+        // The weights depend on the pattern and the shifts only: built once, blurred per channel.
+        let geometry = SampledGeometry::new(r.kind(), r.period_mm(), &offsets)?;
+        for inp in out.iter_mut() {
+            inp.response = Some(geometry.blurred_through(inp.lsf.as_ref(), width)?);
+        }
     }
     Ok(out)
 }
