@@ -249,8 +249,8 @@ impl LineSpread {
     }
 }
 
-/// Nodes between exact sines and cosines in [`Rotation`]: the rotation's rounding grows by
-/// about 2 ulp a step, so the values stay within ~1e-14 of the exact ones.
+/// Nodes between exact sines and cosines when they are stepped by rotation: the rotation's
+/// rounding grows by about 2 ulp a step, so it adds ~1e-14 to the exact values.
 pub const ROTATION_RESEED: usize = 16;
 
 /// (sin jθ, cos jθ) for j = 0, 1, 2, … in turn: exact (`sin_cos` of the caller's own argument)
