@@ -755,8 +755,8 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
 /// noise-free phantom: each region is captured on its own line, with its own line spread
 /// function, and fitted on its own; the maps give each pixel its nearest region's length
 /// scales. The phantom is uniform, so both regions must recover the same skin. Measured (6 mm
-/// half-width, which cuts red's tail at 2.7 decades): layer 1 within 5.6 %, layer 2 within
-/// 9.5 % in every channel and region.
+/// half-width, which cuts red's tail at 2.7 decades): layer 1 within 4.5 %, layer 2 within
+/// 11.0 % (blue σ's2 of the right region) in every channel and region (docs/fit.md).
 #[test]
 fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
     let file = std::fs::read_to_string(concat!(

@@ -221,33 +221,24 @@ impl LineSpread {
     }
 
     /// [`LineSpread::transform`] at the nodes k_j = j·Δk of a uniform grid (`k_per_mm[j]` must
-    /// be `j as f64 * Δk`): the same sums, with the sines and cosines of each segment's phase
-    /// and half-width stepped by rotation from an exact value every [`ROTATION_RESEED`] nodes
-    /// instead of computed at every node (the evaluator's rebuilds spent most of their time in
-    /// them). Agrees with the per-node transform to ~1e-13 of Ĥ(0) (tested).
+    /// be `j as f64 * Δk`): the same sums, with each tooth's e^{−ik_j x} stepped by rotation from
+    /// an exact value every [`ROTATION_RESEED`] nodes instead of computed at every node (the
+    /// evaluator's rebuilds spent most of their time in them). Agrees with the per-node
+    /// transform to ~1e-13 of Ĥ(0) (tested).
     pub fn transform_on(&self, k_per_mm: &[f64]) -> Vec<(f64, f64)> {
         let n = k_per_mm.len();
         let mut re = vec![0.0; n];
         let mut im = vec![0.0; n];
         let dk = if n > 1 { k_per_mm[1] } else { 0.0 };
-        let (x, h) = (&self.x_mm, &self.h_per_mm);
-        for i in 1..x.len() {
-            let d = x[i] - x[i - 1];
-            let (a, b) = (h[i - 1], h[i]);
-            if a == 0.0 && b == 0.0 {
+        for (&x, &w) in self.x_mm.iter().zip(&self.weights) {
+            if w == 0.0 {
                 continue;
             }
-            let xc = 0.5 * (x[i] + x[i - 1]);
-            let mut phase = Rotation::new(dk * xc);
-            let mut half = Rotation::new(0.5 * dk * d);
+            let mut phase = Rotation::new(dk * x);
             for (j, &k) in k_per_mm.iter().enumerate() {
-                let u = 0.5 * k * d;
-                let (su, cu) = half.at(j, u);
-                let big_a = (a + b) * sinc_from(u, su);
-                let big_b = (b - a) * sph_j1_from(u, su, cu);
-                let (s, c) = phase.at(j, k * 0.5 * (x[i] + x[i - 1]));
-                re[j] += 0.5 * d * (big_a * c - big_b * s);
-                im[j] -= 0.5 * d * (big_a * s + big_b * c);
+                let (sn, c) = phase.at(j, k * x);
+                re[j] += w * c;
+                im[j] -= w * sn;
             }
         }
         re.into_iter().zip(im).collect()
@@ -285,27 +276,6 @@ impl Rotation {
             self.now = (s * cs + c * ss, c * cs - s * ss);
         }
         self.now
-    }
-}
-
-/// [`sinc`] given sin u.
-#[inline]
-fn sinc_from(u: f64, sin_u: f64) -> f64 {
-    if u.abs() < 1e-4 {
-        1.0 - u * u / 6.0
-    } else {
-        sin_u / u
-    }
-}
-
-/// [`sph_j1`] given sin u and cos u.
-#[inline]
-fn sph_j1_from(u: f64, sin_u: f64, cos_u: f64) -> f64 {
-    if u.abs() < 2e-2 {
-        let u2 = u * u;
-        u * (1.0 / 3.0 - u2 / 30.0 + u2 * u2 / 840.0)
-    } else {
-        (sin_u - u * cos_u) / (u * u)
     }
 }
 
