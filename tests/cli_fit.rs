@@ -321,6 +321,14 @@ fn bench_fit_with_an_lsf_and_a_pattern_says_what_it_used() {
         rows[1].contains("1/1"),
         "the refinement did not converge:\n{out}"
     );
+    // The seed, which takes R1 = R_direct, has no valid estimate under the split: the row says
+    // so instead of printing zero bias (regression: it printed +0.00% ±0.00).
+    assert!(
+        rows[0].contains(" 0/1 ")
+            && rows[0].contains("no valid fit")
+            && !rows[0].contains("+0.00% ±0.00"),
+        "{out}"
+    );
 
     // LSF only: the totals line says `total`.
     let o = run(&[

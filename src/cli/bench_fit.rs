@@ -213,7 +213,15 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
             r.samples.to_string(),
             "seed".into(),
         ];
-        seed_row.extend(r.seed.iter().map(pct));
+        // No valid fit leaves the statistics empty: say so rather than print zeros.
+        let cells = |stats: &[ErrorStats; 4], valid: usize| -> Vec<String> {
+            if valid == 0 {
+                vec!["no valid fit".to_string(); 4]
+            } else {
+                stats.iter().map(pct).collect()
+            }
+        };
+        seed_row.extend(cells(&r.seed, r.seed_valid));
         seed_row.push(format!("{}/{}", r.seed_valid, r.fits));
         seed_row.push(format!("{:.1} / {:.1}", r.seed_ms_median, r.seed_ms_max));
         table.push(seed_row);
@@ -223,7 +231,7 @@ pub fn run(a: BenchFitArgs) -> Result<()> {
                 r.samples.to_string(),
                 "refined".into(),
             ];
-            ref_row.extend(r.refined.iter().map(pct));
+            ref_row.extend(cells(&r.refined, r.refined_valid));
             ref_row.push(format!("{}/{}", r.refined_valid, r.fits));
             ref_row.push(format!("+{:.1} (median)", r.refine_ms_median));
             table.push(ref_row);
