@@ -244,9 +244,8 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
     if a.line_width_mm.is_some() && a.lsf.is_none() {
         bail!("--line-width-mm is divided out of --lsf: give --lsf too");
     }
-    let response = match (kind, a.period_mm) {
-        (Some(k), Some(p)) if a.shifts.is_some() => {
-            let n = a.shifts.unwrap_or(1);
+    let response = match (kind, a.period_mm, a.shifts) {
+        (Some(k), Some(p), Some(n)) => {
             if !(1..=MAX_SHIFTS).contains(&n) {
                 bail!("--shifts must be in 1..={MAX_SHIFTS} (per axis), got {n}");
             }
@@ -259,9 +258,9 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
                 .and_then(|g| g.blurred_through(lsf.as_ref(), width));
             Some(r.context("--period-mm / --shifts")?)
         }
-        (Some(k), Some(p)) => Some(SeparationResponse::new(k, p).context("--period-mm")?),
-        (Some(_), None) => bail!("--pattern needs --period-mm"),
-        (None, _) => None,
+        (Some(k), Some(p), None) => Some(SeparationResponse::new(k, p).context("--period-mm")?),
+        (Some(_), None, _) => bail!("--pattern needs --period-mm"),
+        (None, ..) => None,
     };
     Ok(RefineInputs {
         lsf,

@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::error::FitError;
 use super::profile::{Geometry, Profile, ProfileSample};
-use super::refine::{refine, refine_with, RefineInputs};
+use super::refine::{refine_with, RefineInputs};
 use super::seed::{seed, two_layer_value, FarRegion, SeedSettings, Totals, TwoLayerEstimate};
 use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::mc::{self, Grid, Layer, McConfig};
@@ -729,7 +729,9 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
         },
         Some(_) => MC_MEASURED_GRID,
     };
-    let measured = match &cfg.measured {
+    // The measured variant's LSF and split, which the refinement is given as they are (the
+    // plain variant: no LSF, R1 = R_direct).
+    let inputs = match &cfg.measured {
         Some(m) => {
             let lsf = gaussian_lsf(m.lsf_rms_mm)?;
             let offsets = SeparationResponse::equal_offsets(m.pattern, m.shifts);
@@ -740,17 +742,13 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                 Some(&lsf),
                 0.0,
             )?;
-            Some((
-                RefineInputs {
-                    lsf: Some(lsf.clone()),
-                    response: Some(response.clone()),
-                    exclude_mean_free_paths: None,
-                },
-                lsf,
-                response,
-            ))
+            RefineInputs {
+                lsf: Some(lsf),
+                response: Some(response),
+                exclude_mean_free_paths: None,
+            }
         }
-        None => None,
+        None => RefineInputs::default(),
     };
     for (channel, sp, sa) in EPI_SKIN1 {
         let truth = Truth {
@@ -781,8 +779,15 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
         let mc_s = t0.elapsed().as_secs_f64();
         let line = &res.reflectance_line;
         let top_alone = res_top.diffuse_reflectance.mean;
-        let (profile, r_direct, r_indirect) = match &measured {
-            None => {
+        let (profile, r_direct, r_indirect) = match (&inputs.lsf, &inputs.response) {
+            (Some(lsf), Some(response)) => {
+                let positions: Vec<f64> = (0..100).map(|i| 0.05 + 0.1 * i as f64).collect();
+                let p = mc_line_through(line, lsf, &positions)?;
+                let total = res.reflectance_profile.integral();
+                let split = response.split(|k| mc_hankel(&res.reflectance_profile, k, total));
+                (p, split.direct, split.global)
+            }
+            _ => {
                 let samples: Vec<ProfileSample> = line
                     .mid_mm
                     .iter()
@@ -797,13 +802,6 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                     .collect();
                 let p = Profile::new(Geometry::Line, samples, "monte-carlo")?;
                 (p, top_alone, res.diffuse_reflectance.mean - top_alone)
-            }
-            Some((_, lsf, response)) => {
-                let positions: Vec<f64> = (0..100).map(|i| 0.05 + 0.1 * i as f64).collect();
-                let p = mc_line_through(line, lsf, &positions)?;
-                let total = res.reflectance_profile.integral();
-                let split = response.split(|k| mc_hankel(&res.reflectance_profile, k, total));
-                (p, split.direct, split.global)
             }
         };
         let totals = Totals::new(r_direct, r_indirect)?;
@@ -820,12 +818,7 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
             let (seed_e, refined_e) = match seed(&profile, totals, &settings) {
                 Ok(sd) => {
                     problems.extend(sd.problems.iter().cloned());
-                    let rf = match &measured {
-                        Some((inputs, ..)) => {
-                            refine_with(&profile, totals, &sd, &settings, inputs)?
-                        }
-                        None => refine(&profile, totals, &sd, &settings)?,
-                    };
+                    let rf = refine_with(&profile, totals, &sd, &settings, &inputs)?;
                     problems.extend(rf.problems.iter().cloned());
                     (
                         sd.estimate.as_ref().map(|e| truth.errors(e)),
@@ -840,8 +833,8 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                     (None, None)
                 }
             };
-            let model_r_direct = match &measured {
-                Some((_, _, response)) => {
+            let model_r_direct = match &inputs.response {
+                Some(response) => {
                     let m = truth.model(boundary)?;
                     Some(response.split(|k| m.hankel(k)).direct)
                 }

@@ -216,6 +216,16 @@ impl ProfileConfig {
             .collect()
     }
 
+    /// The config key of region `i`'s `key`: `profile.<key>` for the one region of
+    /// `region_px`, `profile.regions[i].<key>` for a listed one.
+    pub fn region_key(&self, i: usize, key: &str) -> String {
+        if self.regions.is_empty() {
+            format!("profile.{key}")
+        } else {
+            format!("profile.regions[{i}].{key}")
+        }
+    }
+
     /// The distinct line indices the regions use, in order of first use: the lines the
     /// session captures.
     pub fn line_indices(&self) -> Vec<usize> {
@@ -375,34 +385,28 @@ impl SessionConfig {
                     "is not used with [[profile.regions]]: give each region its region_px".into(),
                 ));
             }
-            let keyed = |i: usize, k: &str| {
-                if pr.regions.is_empty() {
-                    format!("profile.{k}")
-                } else {
-                    format!("profile.regions[{i}].{k}")
-                }
-            };
-            for (i, r) in pr.resolved_regions().iter().enumerate() {
+            let regions = pr.resolved_regions();
+            for (i, r) in regions.iter().enumerate() {
                 let [x0, y0, x1, y1] = r.region_px;
                 if x0 >= x1 || y0 >= y1 {
                     return Err(invalid(
-                        &keyed(i, "region_px"),
+                        &pr.region_key(i, "region_px"),
                         format!("[{x0}, {y0}, {x1}, {y1}] is empty: needs x0 < x1 and y0 < y1"),
                     ));
                 }
                 let ok = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
                 if r.name.is_empty() || !r.name.chars().all(ok) {
                     return Err(invalid(
-                        &keyed(i, "name"),
+                        &pr.region_key(i, "name"),
                         format!(
                             "{:?}: a region name is part of file names: letters, digits, - and _",
                             r.name
                         ),
                     ));
                 }
-                if pr.resolved_regions()[..i].iter().any(|o| o.name == r.name) {
+                if regions[..i].iter().any(|o| o.name == r.name) {
                     return Err(invalid(
-                        &keyed(i, "name"),
+                        &pr.region_key(i, "name"),
                         format!("{:?} names two regions", r.name),
                     ));
                 }

@@ -146,72 +146,102 @@ pub fn separation_response(
     SeparationResponse::new(kind, period).ok()
 }
 
-/// The refinement's inputs per channel (indexed by channel): the separation's split per
-/// `cfg.split`, and the white-target line spread function read from `dir` per `cfg.lsf`.
-/// A missing or unreadable LSF file leaves that channel without one and says why in the log.
-pub fn refine_inputs(
-    dir: &Path,
-    cfg: &FitConfig,
-    patterns: &[super::manifest::PatternEntry],
-    line_spread: Option<&super::manifest::LineSpreadRecord>,
-    line_width_mm: Option<f64>,
-) -> Result<Vec<RefineInputs>, FitError> {
-    let (ideal, sampled) = match cfg.split.as_str() {
-        "pattern" | "pattern-ideal" => {
-            let r = separation_response(patterns);
-            if r.is_none() {
-                warn!("the separation pattern has no modelled split: the refinement takes R1 = R_direct");
+/// The separation's split as `cfg.split` asks the refinement to model it, resolved once per
+/// session: the sampled split's weights depend on the pattern and its shifts only, so every
+/// region and channel shares them and only adds its own blur ([`SplitPlan::inputs`]).
+#[derive(Debug, Clone)]
+pub struct SplitPlan {
+    /// The ideal split (`pattern-ideal`), or the pattern's kind and period (`pattern`).
+    ideal: Option<SeparationResponse>,
+    /// The sampled split's geometry (`pattern` only).
+    sampled: Option<SampledGeometry>,
+}
+
+impl SplitPlan {
+    /// Reads `cfg.split` against the session's `patterns`; says once in the log where the
+    /// pattern has no modelled split.
+    pub fn new(
+        cfg: &FitConfig,
+        patterns: &[super::manifest::PatternEntry],
+    ) -> Result<Self, FitError> {
+        let (ideal, sampled) = match cfg.split.as_str() {
+            "pattern" | "pattern-ideal" => {
+                let r = separation_response(patterns);
+                if r.is_none() {
+                    warn!("the separation pattern has no modelled split: the refinement takes R1 = R_direct");
+                }
+                (r, cfg.split == "pattern")
             }
-            (r, cfg.split == "pattern")
-        }
-        "total" => (None, false),
-        other => {
-            return Err(FitError::BadSetting {
-                name: "fit.split",
-                text: other.to_string(),
-                why: SPLIT_CHOICES.into(),
-            })
-        }
-    };
-    let mut out = vec![
-        RefineInputs {
-            response: ideal.clone(),
-            ..RefineInputs::default()
-        };
-        CHANNEL_NAMES.len()
-    ];
-    if let (true, Some(rec)) = (cfg.lsf, line_spread) {
-        for ch in &rec.channels {
-            let Some(c) = CHANNEL_NAMES.iter().position(|n| *n == ch.channel) else {
-                continue;
-            };
-            let path = dir.join(&ch.file);
-            let lsf = std::fs::read_to_string(&path)
-                .map_err(|e| e.to_string())
-                .and_then(|text| {
-                    Profile::parse_csv(&text, &path.display().to_string())
-                        .map_err(|e| e.to_string())
+            "total" => (None, false),
+            other => {
+                return Err(FitError::BadSetting {
+                    name: "fit.split",
+                    text: other.to_string(),
+                    why: SPLIT_CHOICES.into(),
                 })
-                .and_then(|p| RefineInputs::lsf_from_profile(&p).map_err(|e| e.to_string()));
-            match lsf {
-                Ok(l) => out[c].lsf = Some(l),
-                Err(why) => warn!(channel = %ch.channel, "line spread function not used: {why}"),
+            }
+        };
+        let sampled = match (&ideal, sampled) {
+            (Some(r), true) => Some(SampledGeometry::new(
+                r.kind(),
+                r.period_mm(),
+                &pattern_offsets(patterns, r.kind()),
+            )?),
+            _ => None,
+        };
+        Ok(Self { ideal, sampled })
+    }
+
+    /// The refinement's inputs per channel (indexed by channel) of one profile region: this
+    /// split, and the region's white-target line spread function read from `dir` per
+    /// `cfg.lsf` (the sampled split blurred by it, the line's `line_width_mm` divided out). A
+    /// missing or unreadable LSF file leaves that channel without one and says why in the log.
+    pub fn inputs(
+        &self,
+        dir: &Path,
+        cfg: &FitConfig,
+        line_spread: Option<&super::manifest::LineSpreadRecord>,
+        line_width_mm: Option<f64>,
+    ) -> Result<Vec<RefineInputs>, FitError> {
+        let mut out = vec![
+            RefineInputs {
+                response: self.ideal.clone(),
+                ..RefineInputs::default()
+            };
+            CHANNEL_NAMES.len()
+        ];
+        if let (true, Some(rec)) = (cfg.lsf, line_spread) {
+            for ch in &rec.channels {
+                let Some(c) = CHANNEL_NAMES.iter().position(|n| *n == ch.channel) else {
+                    continue;
+                };
+                let path = dir.join(&ch.file);
+                let lsf = std::fs::read_to_string(&path)
+                    .map_err(|e| e.to_string())
+                    .and_then(|text| {
+                        Profile::parse_csv(&text, &path.display().to_string())
+                            .map_err(|e| e.to_string())
+                    })
+                    .and_then(|p| RefineInputs::lsf_from_profile(&p).map_err(|e| e.to_string()));
+                match lsf {
+                    Ok(l) => out[c].lsf = Some(l),
+                    Err(why) => {
+                        warn!(channel = %ch.channel, "line spread function not used: {why}")
+                    }
+                }
             }
         }
-    }
-    if let (Some(r), true) = (&ideal, sampled) {
-        let offsets = pattern_offsets(patterns, r.kind());
-        let width = line_width_mm.unwrap_or(0.0);
-        if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
-            warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
+        if let Some(geometry) = &self.sampled {
+            let width = line_width_mm.unwrap_or(0.0);
+            if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
+                warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
+            }
+            for inp in out.iter_mut() {
+                inp.response = Some(geometry.blurred_through(inp.lsf.as_ref(), width)?);
+            }
         }
-        // The weights depend on the pattern and the shifts only: built once, blurred per channel.
-        let geometry = SampledGeometry::new(r.kind(), r.period_mm(), &offsets)?;
-        for inp in out.iter_mut() {
-            inp.response = Some(geometry.blurred_through(inp.lsf.as_ref(), width)?);
-        }
+        Ok(out)
     }
-    Ok(out)
 }
 
 /// What `fit.split` accepts.
@@ -447,6 +477,13 @@ fn write_maps(
             continue;
         }
         let n = cm.params.len().min(MAX_MAP_REGIONS);
+        if n < cm.params.len() {
+            warn!(
+                channel = ch,
+                "maps use the first {MAX_MAP_REGIONS} of {} fitted regions",
+                cm.params.len()
+            );
+        }
         let (rd, ri) = (r_direct.channel_plane(ch), r_indirect.channel_plane(ch));
         let skip: Vec<bool> = rd
             .iter()
@@ -454,17 +491,16 @@ fn write_maps(
             .map(|(a, b)| *a == 0.0 && *b == 0.0)
             .collect();
         let tables = MapTables::new(&cm.params[..n], DEFAULT_TABLE_TOLERANCE)?;
-        let ids = nearest_region(w, h, &cm.rects[..n]);
+        let ids = (n > 1).then(|| nearest_region(w, h, &cm.rects[..n]));
         let input = MapInput {
             width: w,
             height: h,
             r_direct: &rd,
             r_indirect: &ri,
             skip: Some(&skip),
-            regions: if n > 1 {
-                RegionIds::U8(&ids)
-            } else {
-                RegionIds::Single
+            regions: match &ids {
+                Some(ids) => RegionIds::U8(ids),
+                None => RegionIds::Single,
             },
         };
         let set = compute_maps(&input, &tables)?;
@@ -503,7 +539,7 @@ pub struct RegionInput<'a> {
     pub r_direct: Vec<f64>,
     /// Measured R_indirect per channel.
     pub r_indirect: Vec<f64>,
-    /// The refinement's inputs per channel ([`refine_inputs`]).
+    /// The refinement's inputs per channel ([`SplitPlan::inputs`]).
     pub inputs: Vec<RefineInputs>,
 }
 
@@ -711,6 +747,7 @@ pub fn refit_session(
         action: "create the output folder",
         source,
     })?;
+    let plan = SplitPlan::new(&cfg, &manifest.patterns)?;
     let mut regions = Vec::new();
     for (reg, profiles) in m.regions.iter().zip(&read) {
         let Some(prof) = &reg.profile else {
@@ -722,10 +759,9 @@ pub fn refit_session(
             profiles: profiles.iter().map(|(c, p)| (*c, p)).collect(),
             r_direct: reg.mean_direct.clone(),
             r_indirect: reg.mean_indirect.clone(),
-            inputs: refine_inputs(
+            inputs: plan.inputs(
                 dir,
                 &cfg,
-                &manifest.patterns,
                 reg.line_spread.as_ref(),
                 Some(prof.line_width_mm),
             )?,
@@ -832,13 +868,16 @@ mod tests {
             split: "both".into(),
             ..FitConfig::default()
         };
-        let e = refine_inputs(Path::new("."), &cfg, &[], None, None).unwrap_err();
+        let e = SplitPlan::new(&cfg, &[]).unwrap_err();
         assert!(e.to_string().contains("fit.split"), "{e}");
         let none = FitConfig {
             split: "total".into(),
             ..FitConfig::default()
         };
-        let inputs = refine_inputs(Path::new("."), &none, &[], None, None).unwrap();
+        let inputs = SplitPlan::new(&none, &[])
+            .unwrap()
+            .inputs(Path::new("."), &none, None, None)
+            .unwrap();
         assert!(inputs
             .iter()
             .all(|i| i.response.is_none() && i.lsf.is_none()));

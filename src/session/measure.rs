@@ -275,16 +275,10 @@ pub fn check_fits(
             ));
         }
     }
-    let several = !cfg.profile.regions.is_empty();
     for (i, r) in cfg.profile.resolved_regions().iter().enumerate() {
-        let key = if several {
-            format!("profile.regions[{i}].region_px")
-        } else {
-            "profile.region_px".into()
-        };
         PixelRect::from_array(r.region_px)
             .check(camera_width, camera_height)
-            .map_err(|e| invalid(&key, e.to_string()))?;
+            .map_err(|e| invalid(&cfg.profile.region_key(i, "region_px"), e.to_string()))?;
     }
     Ok(())
 }
@@ -414,12 +408,6 @@ pub fn capture_measurement(
                 frames_out.push(entry);
                 *order += 1;
                 let image = cap.frame.image;
-                let slot = |v: &mut Vec<Option<Image>>, j: usize| -> usize {
-                    if v.len() <= j {
-                        v.resize_with(j + 1, || None);
-                    }
-                    j
-                };
                 let j = line_of_extra(extra).unwrap_or(0);
                 match role {
                     RecordedRole::ProfileBlack => {
@@ -429,13 +417,11 @@ pub fn capture_measurement(
                         Some(last)
                             if last.0 == exposure && last.2.get(j).is_none_or(|l| l.is_none()) =>
                         {
-                            let k = slot(&mut last.2, j);
-                            last.2[k] = Some(image);
+                            put_line(&mut last.2, j, image)
                         }
                         _ => {
                             let mut lines = Vec::new();
-                            let k = slot(&mut lines, j);
-                            lines[k] = Some(image);
+                            put_line(&mut lines, j, image);
                             out.bracket.push((exposure, None, lines));
                         }
                     },
@@ -449,10 +435,7 @@ pub fn capture_measurement(
                         out.reference_black = Some(image);
                     }
                     RecordedRole::ReferenceLine => {
-                        if out.reference_lines.len() <= j {
-                            out.reference_lines.resize_with(j + 1, || None);
-                        }
-                        out.reference_lines[j] = Some((file, image));
+                        put_line(&mut out.reference_lines, j, (file, image))
                     }
                     _ => {}
                 }
@@ -461,6 +444,14 @@ pub fn capture_measurement(
         }
     }
     Ok(out)
+}
+
+/// Stores captured line `j`'s frame in its slot, growing the list as lines arrive.
+fn put_line<T>(slots: &mut Vec<Option<T>>, j: usize, frame: T) {
+    if slots.len() <= j {
+        slots.resize_with(j + 1, || None);
+    }
+    slots[j] = Some(frame);
 }
 
 /// What the fit step takes from a session: the calibrated images and, per profile region,

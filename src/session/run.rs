@@ -451,6 +451,7 @@ pub fn run_session(
             .fit
             .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
         let records = manifest.measurement.as_ref().map(|r| r.regions.as_slice());
+        let plan = super::fit_step::SplitPlan::new(&cfg.fit, &manifest.patterns)?;
         let mut regions = Vec::new();
         for (i, reg) in m.regions.iter().enumerate() {
             if reg.profiles.is_empty() {
@@ -467,10 +468,9 @@ pub fn run_session(
                     .collect(),
                 r_direct: reg.mean_direct.clone(),
                 r_indirect: reg.mean_indirect.clone(),
-                inputs: super::fit_step::refine_inputs(
+                inputs: plan.inputs(
                     dir,
                     &cfg.fit,
-                    &manifest.patterns,
                     rec.and_then(|r| r.line_spread.as_ref()),
                     rec.and_then(|r| r.profile.as_ref())
                         .map(|p| p.line_width_mm),
