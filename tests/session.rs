@@ -117,8 +117,9 @@ fn max_abs_diff(a: &Path, b: &Path) -> f32 {
 fn default_session_writes_every_file_and_matches_ground_truth() {
     let (_tmp, r) = default_session();
     // dark + white + black + 25 checkerboards, then the profile bracket (4 exposures × black +
-    // line) and the white reference (white, black, dark, the profile's line)
-    assert_eq!(r.frames, 40);
+    // line) and the white reference (white, black, dark, the profile's line; then the line's
+    // longer exposure and its black)
+    assert_eq!(r.frames, 42);
     for f in [
         "direct.exr",
         "global.exr",
@@ -199,7 +200,17 @@ fn default_session_measures_a_calibrated_line_profile() {
     assert_eq!(m.regions[0].profiles.len(), 3);
     let rec = r.manifest.measurement.as_ref().unwrap();
     let prof = rec.regions[0].profile.as_ref().unwrap();
-    assert_eq!(prof.mm_per_camera_px_source, "simulated geometry");
+    assert_eq!(
+        prof.mm_per_camera_px_source,
+        "simulated geometry at the region's centre"
+    );
+    // The region's centre (256.5, 167) is 25 px above the camera's: the keystone makes its
+    // pixel 0.03 % larger than the centre's 0.090909 mm.
+    assert!(
+        (prof.mm_per_camera_px / 0.0909381 - 1.0).abs() < 1e-5,
+        "{}",
+        prof.mm_per_camera_px
+    );
     assert!((prof.line_width_mm - 0.2).abs() < 1e-12);
     assert_eq!(prof.exposures_us.len(), 4);
     // The HDR bracket reaches well beyond what one exposure could.
@@ -367,7 +378,7 @@ fn dropped_and_stale_frames_are_noticed_and_retried() {
     );
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
-    assert_eq!(r.frames, 40);
+    assert_eq!(r.frames, 42);
     assert!(r.dropped_frames > 0, "no drop seen: {r:?}");
     assert!(r.stale_frames > 0, "no stale frame seen: {r:?}");
     assert!(r.retries > 0);
@@ -421,7 +432,7 @@ fn settle_shorter_than_projector_lag_is_caught_and_the_frames_are_kept() {
     assert!(matches!(err, SessionError::Separate(_)), "{msg}");
     assert!(msg.contains("settle latency"), "{msg}");
     let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
-    assert_eq!(journal.len(), 40);
+    assert_eq!(journal.len(), 42);
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     assert!(
         manifest.contains("incomplete: separation failed"),
@@ -447,9 +458,10 @@ fn a_folder_holding_a_session_is_never_overwritten() {
     assert_eq!(std::fs::read(r.dir.join("manifest.json")).unwrap(), before);
 }
 
-/// config/sim-phantom.toml (two-layer skin filling a uniform face, max/min separation),
-/// noise-free and with no fit step: the face's line profile is then the two-layer model's,
-/// blurred by the rig's optics.
+/// config/sim-phantom.toml (a two-layer slab filling the projector's frame, max/min
+/// separation), noise-free with the sensor's mean output (no rounding: what averaging many
+/// dithered frames gives) and with no fit step: the line profile is then the two-layer
+/// model's, blurred by the rig's optics.
 fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
     static S: OnceLock<(tempfile::TempDir, SessionReport)> = OnceLock::new();
     S.get_or_init(|| {
@@ -458,7 +470,7 @@ fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
             "/config/sim-phantom.toml"
         ))
         .unwrap();
-        let uniform = "[sim.camera]\nnoise_free = true\n[fit]\nenabled = false\n";
+        let uniform = "[sim.camera]\nnoise_free = true\nquantise = false\n[fit]\nenabled = false\n";
         let base: toml::Table =
             toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
         let mut merged = base;
@@ -482,7 +494,7 @@ fn read_profile(dir: &Path, file: &str) -> skinrig::fit::Profile {
 #[test]
 fn two_layer_session_writes_the_white_targets_line_spread_function() {
     let (_tmp, r) = two_layer_session();
-    assert_eq!(r.frames, 40);
+    assert_eq!(r.frames, 42);
     let region = &r.manifest.measurement.as_ref().unwrap().regions[0];
     let lsf = region
         .line_spread
@@ -502,16 +514,30 @@ fn two_layer_session_writes_the_white_targets_line_spread_function() {
         skinrig::session::manifest::RecordedRole::ReferenceLine
     );
     assert_eq!(lsf.exposure_us, r.manifest.config.calibration.exposure_us);
+    // The HDR bracket: the reference's exposure, then the longer one with its own black.
+    assert_eq!(lsf.exposures_us, [2500.0, 40_000.0]);
+    assert_eq!(lsf.frames.len(), 3);
+    assert_eq!(lsf.frames[0], lsf.frame);
+    for (f, role) in lsf.frames.iter().zip([
+        skinrig::session::manifest::RecordedRole::ReferenceLine,
+        skinrig::session::manifest::RecordedRole::ReferenceLine,
+        skinrig::session::manifest::RecordedRole::ReferenceLineBlack,
+    ]) {
+        let entry = r.manifest.frames.iter().find(|e| &e.file == f).unwrap();
+        assert_eq!(entry.role, role, "{f}");
+        assert!(r.dir.join(f).is_file(), "{f}");
+    }
     let names: Vec<&str> = lsf.channels.iter().map(|c| c.file.as_str()).collect();
     assert_eq!(names, ["lsf-R.csv", "lsf-G.csv", "lsf-B.csv"]);
     for c in &lsf.channels {
         let p = read_profile(&r.dir, &c.file);
         assert_eq!(p.samples().len(), c.samples);
         assert!(p.has_stderr());
-        // Not normalised: its area is the target's reflectance (0.99), less what the tails below
-        // the 2 DN noise floor take (measured: 0.979 in red, 1.1 % short).
+        // Not normalised: its area is the target's reflectance (0.99). Measured: 0.9890 in every
+        // channel, the trapezoid's −0.1 % over 0.09 mm bins. Regression: from the 2500 µs frame
+        // alone the tails below the 2 DN floor were cut, 0.979 in red (−1.1 %).
         assert!(
-            (c.area / lsf.reflectance - 1.0).abs() < 0.02,
+            (c.area / lsf.reflectance - 1.0).abs() < 0.005,
             "{}: area {}",
             c.channel,
             c.area
@@ -526,8 +552,9 @@ fn two_layer_session_writes_the_white_targets_line_spread_function() {
 /// line profile is the model's `TwoLayer::line_profile` (R1's line profile + the indirect one)
 /// convolved with the white target's measured LSF (area-normalised).
 ///
-/// Tolerance: 3 % from the peak out to 4 mm, where the profile is above 10⁻³ of its peak
-/// (measured: ≤ 1.97 % to 0.6 mm, ≤ 2.16 % beyond, green at 3.6 mm the worst).
+/// Tolerance: 1 % from the peak out to 4 mm, where the profile is above 10⁻³ of its peak
+/// (measured on the slab with the sensor's mean output: ≤ 0.08 % to 0.6 mm, ≤ 0.50 % beyond,
+/// green at 3.6 mm the worst; on the face, rounded, it was 1.97 % and 2.16 %).
 /// The measurement chain itself agrees with the simulator's sampled kernel to ≈ 2 % where its
 /// stderr is small (fit::measure's `simulated_two_layer_profile_matches_the_model`); on top of
 /// that come the simulator's discretisation, not the model: both kernels are point-sampled and
@@ -612,8 +639,8 @@ fn two_layer_face_profile_is_the_model_convolved_with_the_white_target_lsf() {
         worst.push((name.clone(), worst_near, worst_far, worst_local));
     }
     for (name, near, far, local) in worst {
-        assert!(near < 0.03, "{name}: near the peak {near}");
-        assert!(far < 0.03, "{name}: 0.6..4 mm {far}");
+        assert!(near < 0.01, "{name}: near the peak {near}");
+        assert!(far < 0.01, "{name}: 0.6..4 mm {far}");
         assert!(local > 0.3, "{name}: local direct only {local} off");
     }
 }
@@ -631,16 +658,17 @@ fn a_session_without_white_reference_says_it_has_no_lsf() {
     assert!(!r.dir.join("lsf-R.csv").exists());
 }
 
-/// The session's fit step on the two-layer phantom (noise-free) with the top layer's spread:
-/// the refinement models the checkerboard's split as the session made it (the 1.6 mm period,
-/// the set's 5 × 5 shifts, the optics' blur from the white target's LSF) and convolves the
-/// profile model with that LSF. The separation gives R_direct ≈ 0.52·R1 there, so taking R1 =
-/// R_direct (the `total` constraint) is off by half. Measured: every layer parameter within
-/// 2.4 % (R), 2.0 % (G), and in blue 1.9 % but layer 2's σ's −8.0 % (blue's layer 2 carries 6 %
-/// of the light; its far tail, a few DN at the longest exposure, is off by the camera's
-/// undithered rounding: docs/fit.md, "The phantom's error budget"); the split model at the true
-/// layers within 0.2 % of the measured R_direct. Regression: the ideal split (continuous
-/// shifts, no blur) overstates the direct part by 12 % and biased layer 1's σ's by −10 %.
+/// The session's fit step on the two-layer phantom (noise-free, the sensor's mean output) with
+/// the top layer's spread: the refinement models the checkerboard's split as the session made
+/// it (the 1.6 mm period, the set's 5 × 5 shifts, the optics' blur from the white target's
+/// LSF) and convolves the profile model with that LSF. The separation gives R_direct ≈ 0.52·R1
+/// there, so taking R1 = R_direct (the `total` constraint) is off by half. The issue's target:
+/// every layer parameter within 1 % (measured: within 0.3 %, blue's σ's2 the worst; with the
+/// camera's rounding on, undithered, blue's σ's2 is −8 % off: docs/fit.md, "The phantom's error
+/// budget"). Regressions: the ideal split (continuous shifts, no blur) overstates the direct
+/// part by 12 % and biased layer 1's σ's by −10 %; the LSF from one exposure (its tails below
+/// the noise floor, 0.1 % of its light) and the face's outline put red's σa2 1.9 % and 1.5 %
+/// off.
 #[test]
 fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     let (_tmp, r) = two_layer_session();
@@ -700,19 +728,15 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         );
         assert!(ts.ideal_r_direct > 1.08 * ts.r_direct, "{ts:?}");
         let e = ch.relative_error.expect("relative error");
-        let blue = ch.channel == "B";
-        for (name, v, tol) in [
-            ("layer 1 σa", e.top_sigma_a, 0.03),
-            ("layer 1 σ's", e.top_sigma_s_prime, 0.005),
-            ("layer 2 σa", e.bottom_sigma_a, 0.03),
-            (
-                "layer 2 σ's",
-                e.bottom_sigma_s_prime,
-                if blue { 0.09 } else { 0.03 },
-            ),
+        for (name, v) in [
+            ("layer 1 σa", e.top_sigma_a),
+            ("layer 1 σ's", e.top_sigma_s_prime),
+            ("layer 2 σa", e.bottom_sigma_a),
+            ("layer 2 σ's", e.bottom_sigma_s_prime),
         ] {
+            eprintln!("{}: {name} {:+.2} %", ch.channel, 100.0 * v);
             assert!(
-                v.abs() < tol,
+                v.abs() < 0.01,
                 "{}: {name} {:+.1} % ({e:?})",
                 ch.channel,
                 100.0 * v
@@ -752,11 +776,14 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
 }
 
 /// Two profile regions on two lines of `profile-line` (x = 256 and 384 projector px) over the
-/// noise-free phantom: each region is captured on its own line, with its own line spread
-/// function, and fitted on its own; the maps give each pixel its nearest region's length
-/// scales. The phantom is uniform, so both regions must recover the same skin. Measured (6 mm
-/// half-width, which cuts red's tail at 2.7 decades): layer 1 within 4.5 %, layer 2 within
-/// 11.0 % (blue σ's2 of the right region) in every channel and region (docs/fit.md).
+/// noise-free phantom (the sensor's mean output): each region is captured on its own line,
+/// with its own line spread function and its own camera pixel size (the keystone makes it
+/// 0.27 % smaller on the left than on the right), and fitted on its own; the maps give each
+/// pixel its nearest region's length scales. The phantom is uniform, so both regions must
+/// recover the same skin. Measured (6 mm half-width): layer 1 within 0.34 %, layer 2 within
+/// 1.03 % (blue σ's2 of the right region) in every channel and region (docs/fit.md).
+/// Regression: with the camera centre's pixel size for both, layer 2 was 3–5 % off, with
+/// opposite signs left and right.
 #[test]
 fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
     let file = std::fs::read_to_string(concat!(
@@ -764,7 +791,7 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
         "/config/sim-phantom.toml"
     ))
     .unwrap();
-    let regions = "[sim.camera]\nnoise_free = true\n\
+    let regions = "[sim.camera]\nnoise_free = true\nquantise = false\n\
         [profile]\npattern_set = \"profile-line\"\nhalf_width_mm = 6.0\n\
         [[profile.regions]]\nname = \"left\"\nregion_px = [121, 173, 253, 211]\nline_index = 1\n\
         [[profile.regions]]\nname = \"right\"\nregion_px = [262, 173, 394, 211]\nline_index = 2\n";
@@ -775,8 +802,9 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
     let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test").unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
-    // The default 40 frames, plus the second line over the 4-exposure bracket and on the target.
-    assert_eq!(r.frames, 45);
+    // The default 42 frames, plus the second line over the 4-exposure bracket and on the target
+    // at both of its exposures.
+    assert_eq!(r.frames, 48);
     let m = r.manifest.measurement.as_ref().unwrap();
     assert_eq!(m.regions.len(), 2);
     for (reg, (name, line)) in m.regions.iter().zip([("left", 1), ("right", 2)]) {
@@ -815,10 +843,10 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
                 Some(format!("fit-{}-{}.svg", reg.name, ch.channel).as_str())
             );
             for (what, v, tol) in [
-                ("σa1", e.top_sigma_a, 0.07),
-                ("σ's1", e.top_sigma_s_prime, 0.07),
-                ("σa2", e.bottom_sigma_a, 0.12),
-                ("σ's2", e.bottom_sigma_s_prime, 0.12),
+                ("σa1", e.top_sigma_a, 0.01),
+                ("σ's1", e.top_sigma_s_prime, 0.01),
+                ("σa2", e.bottom_sigma_a, 0.015),
+                ("σ's2", e.bottom_sigma_s_prime, 0.015),
             ] {
                 assert!(v.abs() < tol, "{} {}: {what} {v:+.3}", reg.name, ch.channel);
             }

@@ -111,6 +111,13 @@ pub struct CalibrationSettings {
     /// Exposure of the target frames, µs: shorter than the subject's, as the target is about
     /// twice as bright as skin. Must not saturate.
     pub exposure_us: f64,
+    /// Longer exposures at which the profile's line on the target is captured as well (each
+    /// with its own black frame), merged with the one at `exposure_us` into one HDR line
+    /// spread function like the profile's bracket. At `exposure_us` alone the LSF ends where
+    /// its samples fall below `profile.noise_floor_dn` (±0.27 mm on the simulated rig, 0.1 %
+    /// of its light cut), and the fit's split model, which meets the totals exactly, turns
+    /// that into ≈ 1 % of σa. Saturated samples of a longer exposure are not used.
+    pub line_exposures_us: Vec<f64>,
 }
 
 impl Default for CalibrationSettings {
@@ -119,6 +126,7 @@ impl Default for CalibrationSettings {
             white_reference: true,
             reflectance: 0.99,
             exposure_us: 2500.0,
+            line_exposures_us: vec![40_000.0],
         }
     }
 }
@@ -194,6 +202,12 @@ pub struct ProfileRegion {
     /// Which of the set's line frames runs through it; default `profile.line_index`.
     #[serde(default)]
     pub line_index: Option<usize>,
+    /// Size of a camera pixel on the subject across the line here, mm; default
+    /// `profile.mm_per_camera_px`. A face is not flat and a rig's keystone is not nil: the
+    /// scale differs between regions, and the layer-2 fit is that sensitive to it (0.27 % of
+    /// scale moved layer 2's σ's by 3–5 % on the simulated rig).
+    #[serde(default)]
+    pub mm_per_camera_px: Option<f64>,
 }
 
 impl ProfileConfig {
@@ -205,6 +219,7 @@ impl ProfileConfig {
                 name: DEFAULT_REGION_NAME.into(),
                 region_px: self.region_px,
                 line_index: Some(self.line_index),
+                mm_per_camera_px: None,
             }];
         }
         self.regions
@@ -350,6 +365,19 @@ impl SessionConfig {
                 format!("must be > 0 µs, got {}", cal.exposure_us),
             ));
         }
+        if let Some(e) = cal
+            .line_exposures_us
+            .iter()
+            .find(|e| !(e.is_finite() && **e > cal.exposure_us))
+        {
+            return Err(invalid(
+                "calibration.line_exposures_us",
+                format!(
+                    "every exposure must be longer than calibration.exposure_us ({} µs), got {e}",
+                    cal.exposure_us
+                ),
+            ));
+        }
         let pr = &self.profile;
         if pr.enabled {
             if !cal.white_reference {
@@ -402,6 +430,12 @@ impl SessionConfig {
                             "{:?}: a region name is part of file names: letters, digits, - and _",
                             r.name
                         ),
+                    ));
+                }
+                if let Some(v) = r.mm_per_camera_px.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                    return Err(invalid(
+                        &pr.region_key(i, "mm_per_camera_px"),
+                        format!("must be > 0 mm, got {v}"),
                     ));
                 }
                 if regions[..i].iter().any(|o| o.name == r.name) {
@@ -473,6 +507,33 @@ mod tests {
         // The second region takes profile.line_index; the lines are captured in first use.
         assert_eq!(r[1].line_index, Some(0));
         assert_eq!(two.profile.line_indices(), [2, 0]);
+    }
+
+    #[test]
+    fn the_lsf_bracket_must_lengthen_the_reference_exposure() {
+        assert_eq!(
+            SessionConfig::embedded_default()
+                .unwrap()
+                .calibration
+                .line_exposures_us,
+            [40_000.0]
+        );
+        for bad in ["[2500]", "[1000, 40000]", "[nan]"] {
+            let text = DEFAULT_CONFIG_TOML.replace(
+                "line_exposures_us = [40000]",
+                &format!("line_exposures_us = {bad}"),
+            );
+            let e = SessionConfig::from_toml_str(&text, "t")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("calibration.line_exposures_us") && e.contains("2500 µs"),
+                "{bad}: {e}"
+            );
+        }
+        let none =
+            DEFAULT_CONFIG_TOML.replace("line_exposures_us = [40000]", "line_exposures_us = []");
+        assert!(SessionConfig::from_toml_str(&none, "t").is_ok());
     }
 
     #[test]

@@ -46,8 +46,12 @@ pub enum RecordedRole {
     /// Camera dark frame at the white reference's exposure.
     ReferenceDark,
     /// The profile's line on the white reference target at the reference's exposure: the line
-    /// spread function (line width, projector and camera blur; no subsurface transport).
+    /// spread function (line width, projector and camera blur; no subsurface transport). Also
+    /// at each of `calibration.line_exposures_us`.
     ReferenceLine,
+    /// The white reference target under the projector's black frame at one of
+    /// `calibration.line_exposures_us`: the black of the longer reference line frames.
+    ReferenceLineBlack,
 }
 
 /// One pattern of the set, with its period in projector pixels and on the subject.
@@ -231,9 +235,17 @@ pub struct LineSpreadChannelRecord {
 /// reference target, extracted like the face's profile (same region, bins, line fit).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LineSpreadRecord {
-    /// The line frame on the target (relative path); its black is the reference's black frame.
+    /// The line frame on the target at the reference's exposure (relative path); its black is
+    /// the reference's black frame.
     pub frame: String,
     pub exposure_us: f64,
+    /// Every exposure merged into the LSF, µs, shortest first (`exposure_us`, then
+    /// `calibration.line_exposures_us`); absent in sessions from before the bracket.
+    #[serde(default)]
+    pub exposures_us: Vec<f64>,
+    /// The line frames at those exposures, and their own black frames beyond the first.
+    #[serde(default)]
+    pub frames: Vec<String>,
     /// The target's stated reflectance (the LSF's expected area).
     pub reflectance: f64,
     /// Where the line was found on the target.

@@ -140,6 +140,25 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
                 role: RecordedRole::ReferenceLine,
             });
         }
+        // The LSF's bracket: the longer exposures, each with its own black.
+        for &e in cfg
+            .calibration
+            .line_exposures_us
+            .iter()
+            .filter(|_| lines > 0)
+        {
+            plan.push(MeasurementStep::Exposure { exposure_us: e });
+            plan.push(MeasurementStep::Capture {
+                extra: EXTRA_BLACK,
+                role: RecordedRole::ReferenceLineBlack,
+            });
+            for j in 0..lines {
+                plan.push(MeasurementStep::Capture {
+                    extra: extra_of_line(j),
+                    role: RecordedRole::ReferenceLine,
+                });
+            }
+        }
         plan.push(MeasurementStep::Operator {
             action: OperatorAction::RemoveWhiteReference,
             message: "remove the white reference target".into(),
@@ -298,8 +317,20 @@ pub struct MeasurementFrames {
     pub reference_exposure_us: f64,
     /// Relative paths of the reference frames (white, black, dark).
     pub reference_files: Vec<String>,
-    /// Each captured line on the white target, and its file.
-    pub reference_lines: Vec<Option<(String, Image)>>,
+    /// The lines on the white target, per exposure: at the reference's exposure first (its
+    /// black is `reference_black`), then at each of `calibration.line_exposures_us`.
+    pub reference_lines: Vec<ReferenceLineStep>,
+}
+
+/// The lines on the white target at one exposure.
+#[derive(Debug, Default)]
+pub struct ReferenceLineStep {
+    pub exposure_us: f64,
+    /// The target under the projector's black frame at this exposure, and its file; `None` at
+    /// the reference's exposure, whose black is [`MeasurementFrames::reference_black`].
+    pub black: Option<(String, Image)>,
+    /// Each captured line, and its file.
+    pub lines: Vec<Option<(String, Image)>>,
 }
 
 /// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
@@ -380,7 +411,13 @@ pub fn capture_measurement(
                 let name = match role {
                     RecordedRole::ProfileLine => format!("{base_name}-{}us", exposure.round()),
                     RecordedRole::ProfileBlack => format!("profile-black-{}us", exposure.round()),
+                    RecordedRole::ReferenceLine if exposure != out.reference_exposure_us => {
+                        format!("reference-{base_name}-{}us", exposure.round())
+                    }
                     RecordedRole::ReferenceLine => format!("reference-{base_name}"),
+                    RecordedRole::ReferenceLineBlack => {
+                        format!("reference-black-{}us", exposure.round())
+                    }
                     _ => base_name,
                 };
                 progress.set_message(name.clone());
@@ -434,8 +471,30 @@ pub fn capture_measurement(
                         out.reference_files.push(file);
                         out.reference_black = Some(image);
                     }
+                    RecordedRole::ReferenceLineBlack => {
+                        out.reference_lines.push(ReferenceLineStep {
+                            exposure_us: exposure,
+                            black: Some((file, image)),
+                            lines: Vec::new(),
+                        })
+                    }
                     RecordedRole::ReferenceLine => {
-                        put_line(&mut out.reference_lines, j, (file, image))
+                        let fresh = match out.reference_lines.last() {
+                            Some(last) => {
+                                last.exposure_us != exposure
+                                    || last.lines.get(j).is_some_and(|l| l.is_some())
+                            }
+                            None => true,
+                        };
+                        if fresh {
+                            out.reference_lines.push(ReferenceLineStep {
+                                exposure_us: exposure,
+                                ..Default::default()
+                            });
+                        }
+                        if let Some(last) = out.reference_lines.last_mut() {
+                            put_line(&mut last.lines, j, (file, image))
+                        }
                     }
                     _ => {}
                 }
@@ -495,11 +554,12 @@ pub fn region_file(prefix: &str, region: &str, several: bool, channel: &str, ext
 
 /// Geometry the profile needs that the session knows (from the simulated rig or the config).
 #[derive(Debug, Clone, Copy)]
-pub struct ProfileGeometry {
+pub struct ProfileGeometry<'a> {
     /// Projector pixel pitch on the subject, mm.
     pub pitch_mm_per_px: Option<f64>,
-    /// Camera pixel size on the subject from the simulated geometry, mm.
-    pub sim_mm_per_camera_px: Option<f64>,
+    /// The simulated rig's truth: its geometry gives the camera pixel size on the subject at
+    /// each region ([`SimTruth::mm_per_camera_px_at`]).
+    pub sim: Option<&'a crate::sim::SimTruth>,
     /// Projector blur σ, projector px, where known.
     pub projector_blur_sigma_px: Option<f64>,
     /// Camera blur σ, camera px, where known.
@@ -602,16 +662,6 @@ pub fn process_measurement(
                 "the line's width in mm needs the projector pitch on the subject".into(),
             )
         })?;
-        let (mm_per_camera_px, source) = match (pr.mm_per_camera_px, geo.sim_mm_per_camera_px) {
-            (Some(v), _) => (v, "config"),
-            (None, Some(v)) => (v, "simulated geometry"),
-            (None, None) => {
-                return Err(invalid(
-                    "profile.mm_per_camera_px",
-                    "a real rig must state its camera pixel size on the subject".into(),
-                ))
-            }
-        };
         if primary >= channels.len() {
             return Err(invalid(
                 "profile.primary_channel",
@@ -636,6 +686,14 @@ pub fn process_measurement(
                 })?;
             let line = &lines[j];
             let region = PixelRect::from_array(spec.region_px);
+            let (mm_per_camera_px, source) = region_scale(pr, spec, geo).ok_or_else(|| {
+                invalid(
+                    &pr.region_key(i, "mm_per_camera_px"),
+                    "a real rig must state its camera pixel size on the subject \
+                         (profile.mm_per_camera_px, or per region)"
+                        .into(),
+                )
+            })?;
             let (mean_direct, mean_indirect) = (
                 region_mean(&r_direct, &region, bg)?,
                 region_mean(&r_indirect, &region, bg)?,
@@ -719,29 +777,30 @@ pub fn process_measurement(
                 line_fit,
                 channels: ch_records,
             };
-            let reference_line = frames.reference_lines.get(j).and_then(|l| l.as_ref());
-            let lsf = match (reference_line, frames.reference_black.as_ref()) {
-                (Some((file, image)), Some(black)) => {
-                    let bracket = [BracketFrame {
-                        exposure_us: frames.reference_exposure_us,
-                        line: image,
+            let lsf = reference_bracket(&frames, j).and_then(|(steps, files)| {
+                let bracket: Vec<BracketFrame> = steps
+                    .iter()
+                    .map(|&(exposure_us, line, black)| BracketFrame {
+                        exposure_us,
+                        line,
                         black,
-                    }];
-                    measure_line_profile(&bracket, Some(&reference), &settings)
-                        .map_err(|e| format!("the line on the white target: {e}"))
-                        .and_then(|m| {
-                            let names = LsfNames {
-                                region: &spec.name,
-                                several,
-                                channels: &channels,
-                            };
-                            write_line_spread(dir, &m, &names, file, &settings, &reference)
-                                .map_err(|e| e.to_string())
-                        })
-                }
-                (None, _) => Err("no frame of the line on the white target was captured".into()),
-                (_, None) => Err("no black frame of the white target was captured".into()),
-            };
+                    })
+                    .collect();
+                measure_line_profile(&bracket, Some(&reference), &settings)
+                    .map_err(|e| format!("the line on the white target: {e}"))
+                    .and_then(|m| {
+                        let names = LsfNames {
+                            region: &spec.name,
+                            several,
+                            channels: &channels,
+                        };
+                        let exposures: Vec<f64> = steps.iter().map(|s| s.0).collect();
+                        write_line_spread(
+                            dir, &m, &names, &files, &exposures, &settings, &reference,
+                        )
+                        .map_err(|e| e.to_string())
+                    })
+            });
             if let Err(why) = &lsf {
                 warn!(region = %spec.name, "no line spread function: {why}");
             }
@@ -776,6 +835,77 @@ pub fn process_measurement(
     Ok((record, measurement))
 }
 
+/// The camera pixel size on the subject across a region's line, mm, and where it came from:
+/// the region's own, the profile's, else the simulated geometry at the region's centre.
+fn region_scale(
+    pr: &crate::session::config::ProfileConfig,
+    spec: &crate::session::config::ProfileRegion,
+    geo: &ProfileGeometry,
+) -> Option<(f64, &'static str)> {
+    if let Some(v) = spec.mm_per_camera_px {
+        return Some((v, "config (region)"));
+    }
+    if let Some(v) = pr.mm_per_camera_px {
+        return Some((v, "config"));
+    }
+    let [x0, y0, x1, y1] = spec.region_px;
+    let across = match pr.axis {
+        crate::fit::measure::LineAxis::Vertical => (1.0, 0.0),
+        crate::fit::measure::LineAxis::Horizontal => (0.0, 1.0),
+    };
+    let (cx, cy) = (0.5 * (x0 + x1) as f64, 0.5 * (y0 + y1) as f64);
+    geo.sim?
+        .mm_per_camera_px_at(cx, cy, across)
+        .map(|v| (v, "simulated geometry at the region's centre"))
+}
+
+/// Line `j`'s frames on the white target, shortest exposure first: `(exposure_us, line,
+/// black)` per exposure, and the files (the lines, then the longer exposures' blacks). The
+/// reference's exposure must be there; a longer one missing its line or black is skipped.
+#[allow(clippy::type_complexity)]
+fn reference_bracket(
+    frames: &MeasurementFrames,
+    j: usize,
+) -> Result<(Vec<(f64, &Image, &Image)>, Vec<String>), String> {
+    let black0 = frames
+        .reference_black
+        .as_ref()
+        .ok_or("no black frame of the white target was captured")?;
+    let mut steps = Vec::new();
+    let mut lines = Vec::new();
+    let mut blacks = Vec::new();
+    for step in &frames.reference_lines {
+        let Some((file, line)) = step.lines.get(j).and_then(|l| l.as_ref()) else {
+            continue;
+        };
+        let black = match &step.black {
+            Some((bfile, b)) => {
+                blacks.push(bfile.clone());
+                b
+            }
+            None => black0,
+        };
+        steps.push((step.exposure_us, line, black));
+        lines.push(file.clone());
+    }
+    if !frames
+        .reference_lines
+        .iter()
+        .any(|s| s.black.is_none() && s.lines.get(j).is_some_and(|l| l.is_some()))
+    {
+        return Err("no frame of the line on the white target was captured".into());
+    }
+    let mut order: Vec<usize> = (0..steps.len()).collect();
+    order.sort_by(|&a, &b| steps[a].0.total_cmp(&steps[b].0));
+    let steps = order.iter().map(|&i| steps[i]).collect();
+    let files = order
+        .iter()
+        .map(|&i| lines[i].clone())
+        .chain(blacks)
+        .collect();
+    Ok((steps, files))
+}
+
 /// A profile error, with the region named where the session has several.
 fn in_region(several: bool, name: &str, e: crate::fit::FitError) -> SessionError {
     if several {
@@ -801,7 +931,8 @@ fn write_line_spread(
     dir: &Path,
     measured: &[MeasuredProfile],
     names: &LsfNames,
-    frame: &str,
+    files: &[String],
+    exposures_us: &[f64],
     settings: &LineProfileSettings,
     reference: &WhiteReference,
 ) -> Result<LineSpreadRecord, SessionError> {
@@ -813,11 +944,11 @@ fn write_line_spread(
             "# skinrig session line spread function, channel {name}: the profile's line on the \
              white reference target (reflectance {}), L in 1/mm for unit incident power per mm of \
              line, not normalised (area = the target's reflectance); line {:.4} mm wide, {:.5} mm \
-             per camera px, {} µs\n",
+             per camera px, bracket {:?} µs\n",
             reference.reflectance(),
             settings.line_width_mm,
             settings.mm_per_camera_px,
-            reference.exposure_us()
+            exposures_us
         );
         io::write_text(&dir.join(&file), &format!("{header}{}", m.profile.to_csv()))?;
         let s = m.profile.samples();
@@ -856,8 +987,10 @@ fn write_line_spread(
         })
     })?;
     Ok(LineSpreadRecord {
-        frame: frame.to_string(),
+        frame: files.first().cloned().unwrap_or_default(),
         exposure_us: reference.exposure_us(),
+        exposures_us: exposures_us.to_vec(),
+        frames: files.to_vec(),
         reflectance: reference.reflectance(),
         line_fit,
         channels: recs,
@@ -892,10 +1025,14 @@ mod tests {
         let lines = captures(RecordedRole::ProfileLine);
         assert_eq!(lines.len(), 2 * n);
         assert_eq!(&lines[..2], &[EXTRA_LINE, extra_of_line(1)]);
+        // Both again at each longer exposure of the LSF's bracket, after one black.
+        let more = cfg.calibration.line_exposures_us.len();
+        assert_eq!(more, 1);
         assert_eq!(
             captures(RecordedRole::ReferenceLine),
-            [EXTRA_LINE, extra_of_line(1)]
+            [EXTRA_LINE, extra_of_line(1), EXTRA_LINE, extra_of_line(1)]
         );
+        assert_eq!(captures(RecordedRole::ReferenceLineBlack), [EXTRA_BLACK]);
         assert_eq!(captures(RecordedRole::ProfileBlack).len(), n);
         for j in 0..4 {
             assert_eq!(line_of_extra(extra_of_line(j)), Some(j));
@@ -927,7 +1064,7 @@ mod tests {
             plan.iter()
                 .filter(|s| matches!(s, MeasurementStep::Capture { .. }))
                 .count(),
-            2 * one.profile.exposures_us.len() + 3
+            2 * one.profile.exposures_us.len() + 3 + 2 * one.calibration.line_exposures_us.len()
         );
     }
 }

@@ -141,7 +141,8 @@ pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
         | RecordedRole::ReferenceWhite
         | RecordedRole::ReferenceBlack
         | RecordedRole::ReferenceDark
-        | RecordedRole::ReferenceLine => None,
+        | RecordedRole::ReferenceLine
+        | RecordedRole::ReferenceLineBlack => None,
     }
 }
 
@@ -409,10 +410,7 @@ pub fn run_session(
         progress.set_message("measuring the profile");
         let geo = super::measure::ProfileGeometry {
             pitch_mm_per_px,
-            sim_mm_per_camera_px: rig
-                .sim
-                .as_ref()
-                .map(|s| s.ground_truth().params.pitch_mm_per_camera_px),
+            sim: rig.sim.as_ref().map(|s| &s.ground_truth().params),
             projector_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().projector.blur_sigma_px),
             camera_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().camera.blur_sigma_px),
             full_scale_dn: ((1u64 << cinfo.bit_depth.min(32)) - 1) as f64,

@@ -173,6 +173,17 @@ impl SimTruth {
         period_px * self.config.scene.pitch_mm_per_px
     }
 
+    /// Subject size of one camera pixel at camera point `(x, y)` along the unit direction
+    /// `(dx, dy)`, mm: the keystone makes it vary over the image (±0.27 % at ±6.5 mm from the
+    /// centre on the default rig), which `pitch_mm_per_camera_px` (the centre's) does not
+    /// show. `None` where the homography does not map the point.
+    pub fn mm_per_camera_px_at(&self, x: f64, y: f64, (dx, dy): (f64, f64)) -> Option<f64> {
+        let h = optics::Homography::new(self.projector_from_camera);
+        let (u0, v0) = h.apply(x - 0.5 * dx, y - 0.5 * dy)?;
+        let (u1, v1) = h.apply(x + 0.5 * dx, y + 0.5 * dy)?;
+        Some((u1 - u0).hypot(v1 - v0) * self.config.scene.pitch_mm_per_px)
+    }
+
     /// Fraction of channel `channel`'s global transport a pattern of spatial frequency
     /// `freq_per_mm` (cycles/mm on the subject) leaks into "direct": K̂(f).
     ///

@@ -13,7 +13,7 @@
 //! `1 + A·(sum of three plane waves of 15–40 mm period)/3`, with seed-derived directions and phases.
 
 use super::rng::{Rng, Stream};
-use super::settings::{SceneSettings, SkinParams};
+use super::settings::{SceneSettings, SceneShape, SkinParams};
 
 /// Face semi-axis along x, as a fraction of the projector width.
 pub const FACE_AX_FRAC: f64 = 0.25;
@@ -73,6 +73,7 @@ impl SceneMaps {
             .collect();
         let s = settings;
         let n = w * h;
+        let slab = s.shape == SceneShape::Slab;
         let mut direct = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
         let mut t = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
         let mut face = vec![0f32; n];
@@ -82,27 +83,32 @@ impl SceneMaps {
                 let u = (px - cx) / ax;
                 let v = (py - cy) / ay;
                 let sf = |scale: f64| soft_face / scale;
-                let f = ellipse(u, v, 0.0, 0.0, 1.0, 1.0, soft_face);
-                let mut p = s.skin;
-                p = lerp(&p, &s.forehead, 1.0 - smoothstep(-0.49, -0.41, v));
-                for side in [-1.0, 1.0] {
+                let (f, p) = if slab {
+                    (1.0, s.skin)
+                } else {
+                    let f = ellipse(u, v, 0.0, 0.0, 1.0, 1.0, soft_face);
+                    let mut p = s.skin;
+                    p = lerp(&p, &s.forehead, 1.0 - smoothstep(-0.49, -0.41, v));
+                    for side in [-1.0, 1.0] {
+                        p = lerp(
+                            &p,
+                            &s.cheeks,
+                            ellipse(u, v, side * 0.5, 0.2, 0.26, 0.22, sf(0.22)),
+                        );
+                        p = lerp(
+                            &p,
+                            &s.eyebrows,
+                            ellipse(u, v, side * 0.42, -0.3, 0.25, 0.05, sf(0.05)),
+                        );
+                    }
+                    p = lerp(&p, &s.lips, ellipse(u, v, 0.0, 0.62, 0.3, 0.1, sf(0.1)));
                     p = lerp(
                         &p,
-                        &s.cheeks,
-                        ellipse(u, v, side * 0.5, 0.2, 0.26, 0.22, sf(0.22)),
+                        &s.mole,
+                        ellipse(u, v, 0.25, 0.42, 0.05, 0.05 * ax / ay, sf(0.05)),
                     );
-                    p = lerp(
-                        &p,
-                        &s.eyebrows,
-                        ellipse(u, v, side * 0.42, -0.3, 0.25, 0.05, sf(0.05)),
-                    );
-                }
-                p = lerp(&p, &s.lips, ellipse(u, v, 0.0, 0.62, 0.3, 0.1, sf(0.1)));
-                p = lerp(
-                    &p,
-                    &s.mole,
-                    ellipse(u, v, 0.25, 0.42, 0.05, 0.05 * ax / ay, sf(0.05)),
-                );
+                    (f, p)
+                };
                 let (xm, ym) = (px * pitch, py * pitch);
                 let wave: f64 = waves
                     .iter()
@@ -142,6 +148,24 @@ impl SceneMaps {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_slab_is_plain_skin_everywhere() {
+        let s = SceneSettings {
+            shape: crate::sim::settings::SceneShape::Slab,
+            variation_amplitude: 0.0,
+            ..SceneSettings::default()
+        };
+        let m = SceneMaps::new(&s, 64, 48, 1);
+        assert!(m.face.iter().all(|&f| f == 1.0));
+        for c in 0..3 {
+            let d = s.skin.direct_rgb[c] as f32;
+            let t = s.skin.global_albedo_rgb[c].sqrt() as f32;
+            // The corner and the brows' and lips' places of a face alike.
+            assert!(m.direct[c].iter().all(|&v| v == d), "channel {c}");
+            assert!(m.t[c].iter().all(|&v| v == t), "channel {c}");
+        }
+    }
 
     #[test]
     fn regions_differ_and_background_is_dark() {

@@ -5,7 +5,8 @@
 //! 1. mean electrons `λ = S / gain`; photo-electrons `n ~ Poisson(λ)` (or `n = λ` noise-free);
 //! 2. signal `D = gain·n`, then the optional nonlinearity `D' = D·(1 + k·D/full_scale)`;
 //! 3. `DN = D' + gain·read_noise_e·z + offset`, `z ~ N(0, 1)` (0 noise-free);
-//! 4. round to the nearest integer and clamp to `[0, 2^bits − 1]` (saturation).
+//! 4. clamp to `[0, 2^bits − 1]` (saturation) and round to the nearest integer (unless
+//!    `quantise` is off: then a noise-free camera reports the mean output).
 //!
 //! Noise of capture `k`, row `y` comes from its own stream `(seed, Sensor, k, y)`, so a frame does
 //! not depend on what was captured before nor on the thread count.
@@ -24,6 +25,7 @@ pub struct Sensor {
     full_scale_dn: f64,
     nonlinearity_k: f64,
     noise_free: bool,
+    quantise: bool,
 }
 
 impl Sensor {
@@ -36,6 +38,7 @@ impl Sensor {
             full_scale_dn: cam.full_scale_dn(),
             nonlinearity_k: cam.nonlinearity_k,
             noise_free: cam.noise_free,
+            quantise: cam.quantise,
         }
     }
 
@@ -78,6 +81,9 @@ impl Sensor {
         // Clamp to the integer range first, then round half up by truncation (cheaper than the
         // libm `round`; identical for the non-negative values left after clamping).
         let dn = dn.clamp(0.0, self.full_scale_dn);
+        if !self.quantise {
+            return dn;
+        }
         (dn + 0.5) as u32 as f64
     }
 }
@@ -100,6 +106,19 @@ mod tests {
         let mut v = vec![0.0f32, 0.4, 0.6, 100.25, 1e6, -5.0];
         s.expose(&mut v, 3, 1, 0);
         assert_eq!(v, vec![64.0, 64.0, 65.0, 164.0, 4095.0, 64.0]);
+    }
+
+    #[test]
+    fn unquantised_noise_free_is_the_mean_output_clamped_to_the_adc_range() {
+        let c = SimCameraSettings {
+            noise_free: true,
+            quantise: false,
+            ..cam()
+        };
+        let s = Sensor::new(&c);
+        let mut v = vec![0.0f32, 0.4, 0.6, 100.25, 1e6, -5.0];
+        s.expose(&mut v, 3, 1, 0);
+        assert_eq!(v, vec![64.0, 64.4, 64.6, 164.25, 4095.0, 64.0]);
     }
 
     #[test]

@@ -207,12 +207,27 @@ impl SkinParams {
     }
 }
 
+/// The subject's outline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SceneShape {
+    /// The face-like subject: an ellipse with regions, on the dark `background`.
+    #[default]
+    Face,
+    /// A phantom: `skin` fills the whole projector frame, with no regions and no background.
+    /// Light that a face's outline would cut off within a diffusion length of the middle
+    /// (red's reaches 30 mm) stays in the medium, as in a phantom larger than the view.
+    Slab,
+}
+
 /// The synthetic face-like subject (see docs/simulator.md for the layout).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SceneSettings {
     /// Size of one projector pixel on the subject plane, in mm.
     pub pitch_mm_per_px: f64,
+    /// What the projector lights: a face on a dark background, or a slab of plain skin.
+    pub shape: SceneShape,
     /// Relative amplitude of the smooth low-frequency variation over the face (0 = flat regions).
     pub variation_amplitude: f64,
     /// Everything outside the face (must stay dark: total reflectance ≤ 0.02).
@@ -236,6 +251,7 @@ impl Default for SceneSettings {
     fn default() -> Self {
         Self {
             pitch_mm_per_px: 0.1,
+            shape: SceneShape::Face,
             variation_amplitude: 0.06,
             background: SkinParams::new([0.005, 0.005, 0.005], [0.001, 0.001, 0.001]),
             skin: SkinParams::new([0.16, 0.10, 0.075], [0.46, 0.26, 0.17]),
@@ -379,6 +395,11 @@ pub struct SimCameraSettings {
     pub supersample: u32,
     /// Turns photon and read noise off (quantisation and saturation stay).
     pub noise_free: bool,
+    /// Rounds every sample to an integer DN, as an ADC does. Off, a noise-free camera reports
+    /// the sensor's mean output (still clamped to the ADC's range): what averaging many frames
+    /// converges to when their noise dithers the rounding. Without noise the rounding of a
+    /// flat region is common to its pixels and never averages out.
+    pub quantise: bool,
 }
 
 impl Default for SimCameraSettings {
@@ -399,6 +420,7 @@ impl Default for SimCameraSettings {
             blur_sigma_px: 0.6,
             supersample: 2,
             noise_free: false,
+            quantise: true,
         }
     }
 }

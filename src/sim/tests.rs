@@ -599,3 +599,24 @@ fn two_layer_direct_spread_widens_the_line_and_keeps_the_totals() {
         );
     }
 }
+
+#[test]
+fn the_camera_pixel_size_follows_the_keystone() {
+    let rig = SimRig::new(&noise_free(small_config())).unwrap();
+    let gt = rig.ground_truth();
+    let p = &gt.params;
+    let (w, h) = (
+        p.config.camera.width as f64 / 2.0,
+        p.config.camera.height as f64 / 2.0,
+    );
+    let at = |x: f64| p.mm_per_camera_px_at(x, h, (1.0, 0.0)).unwrap();
+    // At the centre the area-based scale and the directional one agree (the map is nearly
+    // conformal there); across the image the keystone changes it by a few 0.1 %.
+    assert!((at(w) / p.pitch_mm_per_camera_px - 1.0).abs() < 2e-4);
+    let (left, right) = (at(0.5 * w), at(1.5 * w));
+    assert!(left < at(w) && at(w) < right, "{left} {right}");
+    assert!((right / left - 1.0) > 1e-3, "{left} {right}");
+    // A step of two pixels spans twice the subject.
+    let two = p.mm_per_camera_px_at(w, h, (2.0, 0.0)).unwrap();
+    assert!((two / at(w) - 2.0).abs() < 1e-6);
+}
