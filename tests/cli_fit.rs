@@ -427,3 +427,60 @@ fn fit_svg_with_an_lsf_names_both_refined_curves() {
         assert!(svg.contains(needle), "fit.svg lacks {needle}");
     }
 }
+
+/// `skinrig bench session` runs phantom sessions per bracket and scores each fit against the
+/// simulated skin's truth; a bracket whose every session fails (640 ms alone saturates the
+/// line's peak) is a row of its own with the first error, not an abort.
+#[test]
+fn bench_session_scores_each_bracket_and_reports_one_that_saturates() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim-phantom.toml");
+    let o = run(&[
+        "bench",
+        "session",
+        "--config",
+        config,
+        "--seeds",
+        "1",
+        "--brackets",
+        "640000;10000,640000",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(
+        out.contains("# failed: bracket [640000.0] µs, seed 1")
+            && out.contains("saturated in every exposure"),
+        "{out}"
+    );
+    let failed = out.lines().find(|l| l.starts_with("640 ")).expect(&out);
+    assert!(
+        failed.contains("session failed") && failed.contains("0/1"),
+        "{failed}"
+    );
+    // The two-exposure bracket: one row per channel, each a valid fit whose σ's1 (the best
+    // determined parameter) is within a few percent of the truth.
+    let rows: Vec<&str> = out
+        .lines()
+        .skip_while(|l| !l.starts_with("10, 640"))
+        .take(3)
+        .collect();
+    assert_eq!(rows.len(), 3, "{out}");
+    for row in rows {
+        let cells: Vec<&str> = row.split_whitespace().collect();
+        let s1 = cells
+            .iter()
+            .filter(|c| c.ends_with('%'))
+            .nth(1)
+            .expect(row)
+            .trim_end_matches('%')
+            .parse::<f64>()
+            .expect(row);
+        assert!(s1.abs() < 5.0, "{row}");
+        assert!(row.contains("1/1"), "{row}");
+    }
+    // --out keeps the sessions, with the refit's fit.json beside each.
+    assert!(dir.path().join("b1-s1/fit.json").is_file());
+    assert!(dir.path().join("b1-s1/manifest.json").is_file());
+}

@@ -33,6 +33,9 @@ pub enum BenchCommand {
     /// Two-layer fit recovery: seed and refined bias/spread and time by far region and sample
     /// count on noisy forward-model profiles; --mc adds Monte Carlo profiles.
     Fit(super::bench_fit::BenchFitArgs),
+    /// The fit on the simulated rig as a session measures it: bias and spread over noise
+    /// seeds, dynamic range and time, by HDR bracket.
+    Session(super::bench_session::BenchSessionArgs),
     /// Per-pixel maps: Mpixel/s, table build time, max error of every plane vs root finding.
     Maps(super::bench_maps::BenchMapsArgs),
     /// The projector window: show→presented time and switches per second per graphics
@@ -63,6 +66,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Models(m) => super::bench_models::run(m),
         BenchCommand::Fit(f) => super::bench_fit::run(f),
         BenchCommand::Maps(m) => super::bench_maps::run(m),
+        BenchCommand::Session(s) => super::bench_session::run(s),
         BenchCommand::Window(w) => super::bench_window::run(w),
     }
 }

@@ -6,6 +6,7 @@ mod bench_fit;
 mod bench_maps;
 mod bench_models;
 mod bench_sep;
+mod bench_session;
 mod bench_window;
 mod calibrate;
 mod fit;

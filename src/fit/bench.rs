@@ -330,7 +330,8 @@ pub struct ErrorStats {
 }
 
 impl ErrorStats {
-    fn of(v: &[f64]) -> Self {
+    /// Bias, spread and worst of a list of relative errors (zeros when empty).
+    pub fn of(v: &[f64]) -> Self {
         if v.is_empty() {
             return Self::default();
         }
