@@ -484,3 +484,43 @@ fn simulated_two_layer_profile_matches_the_model() {
         assert!((p.line.centre_px - 256.359).abs() < 0.05, "{:?}", p.line);
     }
 }
+
+/// Regression: without noise, pixels of equal value round alike, so a bin's rounding does not
+/// average out over its pixels. Flooring the variance at the quantisation over the pixel count
+/// made a noise-free profile's far tail, a few DN over a flat 1500 DN black frame, claim √n
+/// times its accuracy (|z| up to ≈ 9 on the simulated phantom). The stated stderr must cover
+/// the two roundings (at most 1 DN, 2.45 σ of √(2/12) DN).
+#[test]
+fn noise_free_rounding_stays_in_the_stated_error() {
+    let s = Synth::new();
+    let t = 4000.0;
+    let k_dn = CONTRAST * (t / T_REF) * LINE_MM / RHO;
+    // An untilted line: every row alike, the case where no pixel dithers another.
+    let frame = |with_line: bool| {
+        img(W, H, 1, |x, _, _| {
+            let x_mm = (x as f64 + 0.5 - 120.3) * 0.1;
+            let v = OFFSET + 1500.3 + if with_line { truth(x_mm) * k_dn } else { 0.0 };
+            v.round().clamp(0.0, FS)
+        })
+    };
+    let (line, black) = (frame(true), frame(false));
+    let bracket = [BracketFrame {
+        exposure_us: t,
+        line: &line,
+        black: &black,
+    }];
+    let m = measure_line_profile(&bracket, Some(&s.reference), &s.settings()).unwrap();
+    let p = &m[0].profile;
+    let (mut worst_z, mut worst_dn, mut n) = (0.0f64, 0.0f64, 0usize);
+    for q in p.samples().iter().filter(|q| q.pos_mm.abs() > 1.0) {
+        let err = q.value - truth(q.pos_mm);
+        worst_z = worst_z.max((err / q.stderr.unwrap()).abs());
+        worst_dn = worst_dn.max((err * k_dn).abs());
+        n += 1;
+    }
+    assert!(n > 50, "{n} tail samples");
+    // The rounding is really there (so the check below can fail) ...
+    assert!(worst_dn > 0.3, "largest tail error {worst_dn} DN");
+    // ... and the stated error covers it.
+    assert!(worst_z < 2.6, "tail |z| up to {worst_z}");
+}
