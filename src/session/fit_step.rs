@@ -125,6 +125,7 @@ pub fn separation_response(
             p.role,
             RecordedRole::HighFrequency { .. }
                 | RecordedRole::Checker { .. }
+                | RecordedRole::Stripes { .. }
                 | RecordedRole::Sinusoid { .. }
         )
     })?;
@@ -135,8 +136,8 @@ pub fn separation_response(
         (RecordedRole::HighFrequency { .. }, Some(x), Some(y)) if half && (x - y).abs() < 1e-9 => {
             (PatternKind::Checker, x)
         }
-        (RecordedRole::HighFrequency { .. }, x, None)
-        | (RecordedRole::HighFrequency { .. }, None, x)
+        (RecordedRole::HighFrequency { .. } | RecordedRole::Stripes { .. }, x, None)
+        | (RecordedRole::HighFrequency { .. } | RecordedRole::Stripes { .. }, None, x)
             if half =>
         {
             (PatternKind::Stripes, x?)
@@ -252,13 +253,33 @@ pub const SPLIT_CHOICES: &str = "expected \"pattern\", \"pattern-ideal\" or \"to
 pub const DENSE_SHIFTS: usize = 32;
 
 /// The separation's shifts as fractions of the period, `[x, y]`: the recorded offsets of the
-/// checkerboards with the first one's square size; for stripes and sinusoids (whose shifts the
-/// manifest does not record) [`DENSE_SHIFTS`] equal steps.
+/// checkerboards with the first one's square size, or of the stripes (`[offset, 0]`) with the
+/// first one's period; for sinusoids, and sessions that did not record them,
+/// [`DENSE_SHIFTS`] equal steps.
 pub fn pattern_offsets(
     patterns: &[super::manifest::PatternEntry],
     kind: PatternKind,
 ) -> Vec<[f64; 2]> {
     use super::manifest::RecordedRole;
+    if kind == PatternKind::Stripes {
+        let mut period = None;
+        let offsets: Vec<[f64; 2]> = patterns
+            .iter()
+            .filter_map(|p| match p.role {
+                RecordedRole::Stripes {
+                    period_px,
+                    offset_px,
+                    ..
+                } if period_px > 0 && *period.get_or_insert(period_px) == period_px => {
+                    Some([offset_px as f64 / period_px as f64, 0.0])
+                }
+                _ => None,
+            })
+            .collect();
+        if !offsets.is_empty() {
+            return offsets;
+        }
+    }
     if kind != PatternKind::Checker {
         return SeparationResponse::equal_offsets(kind, DENSE_SHIFTS);
     }
@@ -860,6 +881,54 @@ mod tests {
             assert_eq!(got, want, "{p:?}");
         }
         assert_eq!(separation_response(&[white]), None);
+    }
+
+    /// Regression: stripe sets were recorded as plain high-frequency frames, and the split
+    /// model assumed 32 dense shifts where `stripes-vertical` makes 8.
+    #[test]
+    fn stripes_record_their_shifts_for_the_split_model() {
+        let stripes = |offset_px: u32| {
+            entry(
+                RecordedRole::Stripes {
+                    lit_fraction: 0.5,
+                    period_px: 16,
+                    offset_px,
+                },
+                0.5,
+                Some(1.6),
+                None,
+            )
+        };
+        let set: Vec<PatternEntry> = (0..8).map(|k| stripes(2 * k)).collect();
+        let r = separation_response(&set).unwrap();
+        assert_eq!((r.kind(), r.period_mm()), (PatternKind::Stripes, 1.6));
+        let offsets = pattern_offsets(&set, PatternKind::Stripes);
+        let want: Vec<[f64; 2]> = (0..8).map(|k| [k as f64 / 8.0, 0.0]).collect();
+        assert_eq!(offsets, want);
+        // A session from before (plain high-frequency entries) keeps the dense shifts.
+        let old = [entry(
+            RecordedRole::HighFrequency { lit_fraction: 0.5 },
+            0.5,
+            Some(1.6),
+            None,
+        )];
+        assert_eq!(
+            pattern_offsets(&old, PatternKind::Stripes).len(),
+            DENSE_SHIFTS
+        );
+        // The shipped set records what it projects.
+        let shipped = crate::pattern::PatternSet::shipped("stripes-vertical").unwrap();
+        let roles: Vec<RecordedRole> = shipped
+            .patterns
+            .iter()
+            .map(crate::session::run::recorded_role)
+            .filter(|r| matches!(r, RecordedRole::Stripes { .. }))
+            .collect();
+        assert_eq!(roles.len(), 8);
+        assert!(roles.iter().enumerate().all(|(k, r)| matches!(
+            r,
+            RecordedRole::Stripes { period_px: 16, offset_px, .. } if *offset_px == 2 * k as u32
+        )));
     }
 
     #[test]

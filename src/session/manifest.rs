@@ -27,6 +27,14 @@ pub enum RecordedRole {
         square_px: u32,
         offset_px: [u32; 2],
     },
+    /// Shifted stripes, with the shift the refinement's split model takes: `offset_px` along
+    /// the stripes' axis in a period of `period_px` (sessions before this record them as
+    /// `high-frequency`, and the split model then assumes dense equal shifts).
+    Stripes {
+        lit_fraction: f64,
+        period_px: u32,
+        offset_px: u32,
+    },
     Sinusoid {
         phase_rad: f64,
         phases: usize,

@@ -87,7 +87,8 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
     }
 }
 
-fn recorded_role(p: &Pattern) -> RecordedRole {
+/// How the manifest records a pattern's role (with the geometry the fit's split model needs).
+pub fn recorded_role(p: &Pattern) -> RecordedRole {
     if let PatternKind::Checker {
         square_px,
         offset_px,
@@ -95,6 +96,18 @@ fn recorded_role(p: &Pattern) -> RecordedRole {
     {
         return RecordedRole::Checker {
             square_px,
+            offset_px,
+        };
+    }
+    if let PatternKind::Stripes {
+        period_px,
+        offset_px,
+        ..
+    } = p.kind
+    {
+        return RecordedRole::Stripes {
+            lit_fraction: p.lit_fraction(),
+            period_px,
             offset_px,
         };
     }
@@ -119,7 +132,8 @@ pub fn pattern_frame_role(p: &Pattern) -> Option<FrameRole> {
 /// The separator's view of a recorded role; `None` for frames it does not take (lines, dark).
 pub fn frame_role(role: &RecordedRole) -> Option<FrameRole> {
     match *role {
-        RecordedRole::HighFrequency { lit_fraction } => {
+        RecordedRole::HighFrequency { lit_fraction }
+        | RecordedRole::Stripes { lit_fraction, .. } => {
             Some(FrameRole::HighFrequency { lit_fraction })
         }
         RecordedRole::Checker {
