@@ -100,19 +100,31 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
     } else {
         0
     };
-    for &e in cfg.profile.exposures_us.iter().filter(|_| lines > 0) {
-        plan.push(MeasurementStep::Exposure { exposure_us: e });
-        plan.push(MeasurementStep::Capture {
-            extra: EXTRA_BLACK,
-            role: RecordedRole::ProfileBlack,
-        });
-        for j in 0..lines {
+    // Per exposure: one black frame, then every line.
+    let bracket = |plan: &mut Vec<MeasurementStep>,
+                   exposures: &[f64],
+                   black: RecordedRole,
+                   line: RecordedRole| {
+        for &e in exposures.iter().filter(|_| lines > 0) {
+            plan.push(MeasurementStep::Exposure { exposure_us: e });
             plan.push(MeasurementStep::Capture {
-                extra: extra_of_line(j),
-                role: RecordedRole::ProfileLine,
+                extra: EXTRA_BLACK,
+                role: black.clone(),
             });
+            for j in 0..lines {
+                plan.push(MeasurementStep::Capture {
+                    extra: extra_of_line(j),
+                    role: line.clone(),
+                });
+            }
         }
-    }
+    };
+    bracket(
+        &mut plan,
+        &cfg.profile.exposures_us,
+        RecordedRole::ProfileBlack,
+        RecordedRole::ProfileLine,
+    );
     if cfg.calibration.white_reference {
         let rho = cfg.calibration.reflectance;
         plan.push(MeasurementStep::Operator {
@@ -141,24 +153,12 @@ pub fn measurement_plan(cfg: &SessionConfig) -> Vec<MeasurementStep> {
             });
         }
         // The LSF's bracket: the longer exposures, each with its own black.
-        for &e in cfg
-            .calibration
-            .line_exposures_us
-            .iter()
-            .filter(|_| lines > 0)
-        {
-            plan.push(MeasurementStep::Exposure { exposure_us: e });
-            plan.push(MeasurementStep::Capture {
-                extra: EXTRA_BLACK,
-                role: RecordedRole::ReferenceLineBlack,
-            });
-            for j in 0..lines {
-                plan.push(MeasurementStep::Capture {
-                    extra: extra_of_line(j),
-                    role: RecordedRole::ReferenceLine,
-                });
-            }
-        }
+        bracket(
+            &mut plan,
+            &cfg.calibration.line_exposures_us,
+            RecordedRole::ReferenceLineBlack,
+            RecordedRole::ReferenceLine,
+        );
         plan.push(MeasurementStep::Operator {
             action: OperatorAction::RemoveWhiteReference,
             message: "remove the white reference target".into(),
