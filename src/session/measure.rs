@@ -558,7 +558,7 @@ pub struct ProfileGeometry<'a> {
     /// Projector pixel pitch on the subject, mm.
     pub pitch_mm_per_px: Option<f64>,
     /// The simulated rig's truth: its geometry gives the camera pixel size on the subject at
-    /// each region ([`SimTruth::mm_per_camera_px_at`]).
+    /// each region ([`crate::sim::SimTruth::mm_per_camera_px_at`]).
     pub sim: Option<&'a crate::sim::SimTruth>,
     /// Projector blur σ, projector px, where known.
     pub projector_blur_sigma_px: Option<f64>,
