@@ -430,6 +430,18 @@ impl MapTables {
             .enumerate()
             .map(|(i, p)| RegionTables::new(*p, i, tolerance))
             .collect::<Result<Vec<_>, _>>()?;
+        for (i, r) in regions.iter().enumerate() {
+            let (slab, dipole) = r.measured_error();
+            if !(slab.met() && dipole.met()) {
+                tracing::warn!(
+                    region = i,
+                    "the map tables reach {:.1e} (slab) and {:.1e} (dipole), not the asked \
+                     {tolerance:.0e}, at their knot cap: this region's maps are good to that",
+                    slab.worst(),
+                    dipole.worst()
+                );
+            }
+        }
         Ok(MapTables { regions })
     }
 
@@ -861,6 +873,32 @@ mod tests {
         }
     }
 
+    /// Regression (proptest, CI of stop 13): a thin, weakly scattering top layer over an
+    /// index-matched bottom of η2 = 1.494 stalled the slab table at 1.5e-5 against the asked
+    /// 1e-9 at its knot cap, and the maps refused the region outright. Now the table is kept
+    /// with its measured error, which says so.
+    #[test]
+    fn a_table_that_stalls_at_its_cap_is_kept_with_its_error() {
+        let p = RegionParams {
+            sigma_t_prime1_per_mm: 0.6093741083172777,
+            thickness_mm: 1.1216657002580552,
+            sigma_t_prime2_per_mm: 0.3,
+            eta: 1.4,
+            interface: Interface::IndexMatched {
+                eta2: 1.4940650041136088,
+            },
+            boundary: Boundary::Classical,
+        };
+        let (maps, tables) = one_region(p, &[0.0, 0.1], &[0.0, 0.3], None);
+        let (slab, dipole) = tables.regions()[0].measured_error();
+        assert!(!(slab.met() && dipole.met()), "{slab:?} {dipole:?}");
+        let worst = slab.worst().max(dipole.worst());
+        assert!(worst.is_finite() && worst < 1e-3, "{worst}");
+        for plane in Plane::ALL {
+            assert!(maps.plane(plane).iter().all(|x| x.is_finite()));
+        }
+    }
+
     proptest! {
         // Every case builds its own tables (~20 ms): 64 cases keep the suite fast.
         #![proptest_config(ProptestConfig::with_cases(64))]
@@ -883,7 +921,11 @@ mod tests {
                 interface: if matched { Interface::IndexMatched { eta2 } } else { Interface::AirFaces },
                 boundary: if pc { Boundary::PartialCurrent } else { Boundary::Classical },
             };
-            let (maps, _) = one_region(p, &[rd, 0.1], &[ri, 0.3], None);
+            let (maps, tables) = one_region(p, &[rd, 0.1], &[ri, 0.3], None);
+            // A table at its knot cap is kept with its measured error (4× for the error between
+            // its check points).
+            let (slab, dipole) = tables.regions()[0].measured_error();
+            let allowed = 1e-6f64.max(4.0 * slab.worst().max(dipole.worst()));
             for plane in Plane::ALL {
                 for &x in maps.plane(plane) {
                     prop_assert!(x.is_finite() && x >= 0.0, "{:?} {}", plane, x);
@@ -902,7 +944,7 @@ mod tests {
                 if let (true, Ok(v)) = (valid, exact) {
                     for plane in Plane::ALL {
                         let e = (f64::from(maps.plane(plane)[k]) - v.get(plane)).abs();
-                        prop_assert!(e <= 1e-6 * (1.0 + v.get(plane)), "{:?} {}", plane, e);
+                        prop_assert!(e <= allowed * (1.0 + v.get(plane)), "{:?} {}", plane, e);
                     }
                 }
             }

@@ -540,6 +540,12 @@ pub struct UniformTableCheck {
 }
 
 impl UniformTableCheck {
+    /// Whether every output met the tolerance (a table that reached the knot cap first is
+    /// kept with its measured error).
+    pub fn met(&self) -> bool {
+        self.worst() <= self.tolerance
+    }
+
     /// The largest error over all outputs.
     pub fn worst(&self) -> f64 {
         self.max_abs_error
@@ -631,6 +637,12 @@ fn build_uniform<const K: usize>(
             tolerance,
         };
         if worst <= tolerance {
+            return Ok((table, branch, check));
+        }
+        // At the cap a finite error is kept and reported (`UniformTableCheck::met`), not
+        // refused: a thin, weakly scattering slab over a higher-index bottom (σ't·d ≈ 0.7,
+        // η2 ≈ 1.49) stalls at ≈ 1e-5 near R(α' = 1), and a map good to that beats no map.
+        if n >= UNIFORM_CAP && worst.is_finite() {
             return Ok((table, branch, check));
         }
         if n >= UNIFORM_CAP {
