@@ -204,6 +204,7 @@ pub fn run(a: BenchSessionArgs) -> Result<()> {
             row.extend([format!("0/{failed}"), "-".into(), "-".into(), "-".into()]);
             table.push(row);
         }
+        let (capture_med, fit_med) = (median(capture_s), median(fit_s));
         for (c, cell) in cells.iter().enumerate() {
             let stat = |k: usize| -> String {
                 if cell.errors[k].is_empty() {
@@ -237,8 +238,8 @@ pub fn run(a: BenchSessionArgs) -> Result<()> {
                     format!("{valid}/{}", valid + cell.invalid)
                 },
                 dec,
-                format!("{:.1}", median(capture_s.clone())),
-                format!("{:.2}", median(fit_s.clone())),
+                format!("{capture_med:.1}"),
+                format!("{fit_med:.2}"),
             ]);
         }
     }

@@ -247,7 +247,7 @@ pub struct LineSpreadRecord {
     /// the reference's black frame.
     pub frame: String,
     pub exposure_us: f64,
-    /// Every exposure merged into the LSF, µs, shortest first (`exposure_us`, then
+    /// Every exposure merged into the LSF, µs, in capture order (`exposure_us`, then
     /// `calibration.line_exposures_us`); absent in sessions from before the bracket.
     #[serde(default)]
     pub exposures_us: Vec<f64>,

@@ -264,8 +264,60 @@ pub fn extra_rasters(lines: &[ProfileLine], width: u32, height: u32) -> Vec<Patt
     out
 }
 
-/// One bracket step: exposure (µs), the black frame and each captured line's frame.
-pub type BracketStep = (f64, Option<Image>, Vec<Option<Image>>);
+/// The frames of one exposure of a bracket (the profile's, or the LSF's on the white target),
+/// each with its file.
+#[derive(Debug, Default)]
+pub struct BracketStep {
+    pub exposure_us: f64,
+    /// The black frame at this exposure; `None` for the LSF at the reference's exposure, whose
+    /// black is [`MeasurementFrames::reference_black`].
+    pub black: Option<(String, Image)>,
+    /// Each captured line's frame, by line.
+    pub lines: Vec<Option<(String, Image)>>,
+}
+
+/// Adds line `j`'s frame to the last step if that is at `exposure_us` and has no frame of line
+/// `j` yet, else to a new step without a black frame.
+fn add_line(steps: &mut Vec<BracketStep>, exposure_us: f64, j: usize, frame: (String, Image)) {
+    let fits = steps.last().is_some_and(|last| {
+        last.exposure_us == exposure_us && last.lines.get(j).is_none_or(|l| l.is_none())
+    });
+    if !fits {
+        steps.push(BracketStep {
+            exposure_us,
+            ..Default::default()
+        });
+    }
+    if let Some(last) = steps.last_mut() {
+        put_line(&mut last.lines, j, frame);
+    }
+}
+
+/// Line `j`'s bracket: each step that has its frame, with the step's black frame or else
+/// `fallback` (steps with neither are skipped), in capture order; and per frame its line's
+/// file and the black's own file (`None` where it is the fallback).
+fn line_bracket<'a>(
+    steps: &'a [BracketStep],
+    j: usize,
+    fallback: Option<&'a Image>,
+) -> Vec<(BracketFrame<'a>, &'a str, Option<&'a str>)> {
+    steps
+        .iter()
+        .filter_map(|s| {
+            let (file, line) = s.lines.get(j)?.as_ref()?;
+            let (black, black_file) = match &s.black {
+                Some((f, b)) => (b, Some(f.as_str())),
+                None => (fallback?, None),
+            };
+            let frame = BracketFrame {
+                exposure_us: s.exposure_us,
+                line,
+                black,
+            };
+            Some((frame, file.as_str(), black_file))
+        })
+        .collect()
+}
 
 /// Checks, before anything is captured, that every profile line lands on the projector and
 /// every region inside the camera frame (config errors, naming the key).
@@ -305,7 +357,7 @@ pub fn check_fits(
 /// Frames the measurement stage captured.
 #[derive(Debug, Default)]
 pub struct MeasurementFrames {
-    /// (exposure_us, black, line) per bracket step.
+    /// The profile's bracket, one step per exposure.
     pub bracket: Vec<BracketStep>,
     /// The white target under full white.
     pub reference_white: Option<Image>,
@@ -319,18 +371,7 @@ pub struct MeasurementFrames {
     pub reference_files: Vec<String>,
     /// The lines on the white target, per exposure: at the reference's exposure first (its
     /// black is `reference_black`), then at each of `calibration.line_exposures_us`.
-    pub reference_lines: Vec<ReferenceLineStep>,
-}
-
-/// The lines on the white target at one exposure.
-#[derive(Debug, Default)]
-pub struct ReferenceLineStep {
-    pub exposure_us: f64,
-    /// The target under the projector's black frame at this exposure, and its file; `None` at
-    /// the reference's exposure, whose black is [`MeasurementFrames::reference_black`].
-    pub black: Option<(String, Image)>,
-    /// Each captured line, and its file.
-    pub lines: Vec<Option<(String, Image)>>,
+    pub reference_lines: Vec<BracketStep>,
 }
 
 /// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
@@ -447,21 +488,14 @@ pub fn capture_measurement(
                 let image = cap.frame.image;
                 let j = line_of_extra(extra).unwrap_or(0);
                 match role {
-                    RecordedRole::ProfileBlack => {
-                        out.bracket.push((exposure, Some(image), Vec::new()))
+                    RecordedRole::ProfileBlack => out.bracket.push(BracketStep {
+                        exposure_us: exposure,
+                        black: Some((file, image)),
+                        lines: Vec::new(),
+                    }),
+                    RecordedRole::ProfileLine => {
+                        add_line(&mut out.bracket, exposure, j, (file, image))
                     }
-                    RecordedRole::ProfileLine => match out.bracket.last_mut() {
-                        Some(last)
-                            if last.0 == exposure && last.2.get(j).is_none_or(|l| l.is_none()) =>
-                        {
-                            put_line(&mut last.2, j, image)
-                        }
-                        _ => {
-                            let mut lines = Vec::new();
-                            put_line(&mut lines, j, image);
-                            out.bracket.push((exposure, None, lines));
-                        }
-                    },
                     RecordedRole::ReferenceWhite => {
                         out.reference_exposure_us = exposure;
                         out.reference_files.push(file);
@@ -471,30 +505,13 @@ pub fn capture_measurement(
                         out.reference_files.push(file);
                         out.reference_black = Some(image);
                     }
-                    RecordedRole::ReferenceLineBlack => {
-                        out.reference_lines.push(ReferenceLineStep {
-                            exposure_us: exposure,
-                            black: Some((file, image)),
-                            lines: Vec::new(),
-                        })
-                    }
+                    RecordedRole::ReferenceLineBlack => out.reference_lines.push(BracketStep {
+                        exposure_us: exposure,
+                        black: Some((file, image)),
+                        lines: Vec::new(),
+                    }),
                     RecordedRole::ReferenceLine => {
-                        let fresh = match out.reference_lines.last() {
-                            Some(last) => {
-                                last.exposure_us != exposure
-                                    || last.lines.get(j).is_some_and(|l| l.is_some())
-                            }
-                            None => true,
-                        };
-                        if fresh {
-                            out.reference_lines.push(ReferenceLineStep {
-                                exposure_us: exposure,
-                                ..Default::default()
-                            });
-                        }
-                        if let Some(last) = out.reference_lines.last_mut() {
-                            put_line(&mut last.lines, j, (file, image))
-                        }
+                        add_line(&mut out.reference_lines, exposure, j, (file, image))
                     }
                     _ => {}
                 }
@@ -698,16 +715,9 @@ pub fn process_measurement(
                 region_mean(&r_direct, &region, bg)?,
                 region_mean(&r_indirect, &region, bg)?,
             );
-            let bracket: Vec<BracketFrame> = frames
-                .bracket
-                .iter()
-                .filter_map(|(e, b, l)| {
-                    Some(BracketFrame {
-                        exposure_us: *e,
-                        line: l.get(j)?.as_ref()?,
-                        black: b.as_ref()?,
-                    })
-                })
+            let bracket: Vec<BracketFrame> = line_bracket(&frames.bracket, j, None)
+                .into_iter()
+                .map(|(b, ..)| b)
                 .collect();
             let bin_mm = pr.bin_mm.unwrap_or(mm_per_camera_px);
             let settings = LineProfileSettings {
@@ -777,15 +787,7 @@ pub fn process_measurement(
                 line_fit,
                 channels: ch_records,
             };
-            let lsf = reference_bracket(&frames, j).and_then(|(steps, files)| {
-                let bracket: Vec<BracketFrame> = steps
-                    .iter()
-                    .map(|&(exposure_us, line, black)| BracketFrame {
-                        exposure_us,
-                        line,
-                        black,
-                    })
-                    .collect();
+            let lsf = reference_bracket(&frames, j).and_then(|(bracket, files)| {
                 measure_line_profile(&bracket, Some(&reference), &settings)
                     .map_err(|e| format!("the line on the white target: {e}"))
                     .and_then(|m| {
@@ -794,7 +796,7 @@ pub fn process_measurement(
                             several,
                             channels: &channels,
                         };
-                        let exposures: Vec<f64> = steps.iter().map(|s| s.0).collect();
+                        let exposures: Vec<f64> = bracket.iter().map(|b| b.exposure_us).collect();
                         write_line_spread(
                             dir, &m, &names, &files, &exposures, &settings, &reference,
                         )
@@ -859,51 +861,27 @@ fn region_scale(
         .map(|v| (v, "simulated geometry at the region's centre"))
 }
 
-/// Line `j`'s frames on the white target, shortest exposure first: `(exposure_us, line,
-/// black)` per exposure, and the files (the lines, then the longer exposures' blacks). The
-/// reference's exposure must be there; a longer one missing its line or black is skipped.
-#[allow(clippy::type_complexity)]
+/// Line `j`'s frames on the white target, in capture order (the reference's exposure first,
+/// with the reference's black frame), and their files: the line at each exposure, then the
+/// longer exposures' own blacks.
 fn reference_bracket(
     frames: &MeasurementFrames,
     j: usize,
-) -> Result<(Vec<(f64, &Image, &Image)>, Vec<String>), String> {
+) -> Result<(Vec<BracketFrame<'_>>, Vec<String>), String> {
     let black0 = frames
         .reference_black
         .as_ref()
         .ok_or("no black frame of the white target was captured")?;
-    let mut steps = Vec::new();
-    let mut lines = Vec::new();
-    let mut blacks = Vec::new();
-    for step in &frames.reference_lines {
-        let Some((file, line)) = step.lines.get(j).and_then(|l| l.as_ref()) else {
-            continue;
-        };
-        let black = match &step.black {
-            Some((bfile, b)) => {
-                blacks.push(bfile.clone());
-                b
-            }
-            None => black0,
-        };
-        steps.push((step.exposure_us, line, black));
-        lines.push(file.clone());
-    }
-    if !frames
-        .reference_lines
-        .iter()
-        .any(|s| s.black.is_none() && s.lines.get(j).is_some_and(|l| l.is_some()))
-    {
+    let steps = line_bracket(&frames.reference_lines, j, Some(black0));
+    if !steps.iter().any(|(_, _, own_black)| own_black.is_none()) {
         return Err("no frame of the line on the white target was captured".into());
     }
-    let mut order: Vec<usize> = (0..steps.len()).collect();
-    order.sort_by(|&a, &b| steps[a].0.total_cmp(&steps[b].0));
-    let steps = order.iter().map(|&i| steps[i]).collect();
-    let files = order
+    let files = steps
         .iter()
-        .map(|&i| lines[i].clone())
-        .chain(blacks)
+        .map(|(_, line, _)| line.to_string())
+        .chain(steps.iter().filter_map(|(_, _, b)| b.map(str::to_string)))
         .collect();
-    Ok((steps, files))
+    Ok((steps.into_iter().map(|(b, ..)| b).collect(), files))
 }
 
 /// A profile error, with the region named where the session has several.
