@@ -775,6 +775,99 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
     }
 }
 
+/// config/sim-phantom.toml with the simulated camera's default noise (one frame per shift):
+/// the max/min of 25 noisy frames reads R_direct high (measured +0.87 / +0.55 / +0.40 % in
+/// R / G / B at seed 1), and the refinement's noise correction (`[fit] noise_correction`, the
+/// expected max/min bias of the sampled split at the session's DN scale and noise model)
+/// takes it back to the noise-free split (measured +0.06 / −0.01 / −0.00 %). A session folder
+/// without the DN scale (recorded since this correction) refits without it.
+#[test]
+fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
+    let file = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/sim-phantom.toml"
+    ))
+    .unwrap();
+    let base: toml::Table = toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    let mut merged = base;
+    merge(&mut merged, toml::from_str(&file).unwrap());
+    merge(
+        &mut merged,
+        toml::from_str("[fit]\nenabled = false\n").unwrap(),
+    );
+    let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test").unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    run_session(&cfg, &dir, &ProgressBar::hidden()).expect("noisy phantom session runs");
+    let out = tempfile::tempdir().unwrap();
+    let fit = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| c.enabled = true)
+        .expect("refit");
+    let mut raw_excess = Vec::new();
+    for ch in &fit.regions[0].channels {
+        let report = ch.fit.as_ref().expect("fit");
+        let rf = report.refined.as_ref().expect("refined");
+        let nc = rf
+            .inputs
+            .noise_correction
+            .unwrap_or_else(|| panic!("{}: no noise correction", ch.channel));
+        assert!(nc.settled && nc.solves == 2, "{}: {nc:?}", ch.channel);
+        assert_eq!(
+            nc.noise.gain_dn_per_electron, 0.24,
+            "the simulated camera's noise"
+        );
+        assert_eq!(nc.noise.quantisation_var_dn2, 1.0 / 12.0);
+        let ts = ch.truth_split.expect("truth split");
+        let raw = report.r_direct / ts.r_direct - 1.0;
+        let corrected = nc.r_direct / ts.r_direct - 1.0;
+        eprintln!(
+            "{}: R_direct vs the noise-free split: measured {:+.3} %, corrected {:+.3} %; R_indirect corrected {:+.3} %",
+            ch.channel,
+            100.0 * raw,
+            100.0 * corrected,
+            100.0 * (nc.r_indirect / ts.r_indirect - 1.0)
+        );
+        assert!(
+            corrected.abs() < 0.002,
+            "{}: corrected R_direct {:+.3} % off the noise-free split",
+            ch.channel,
+            100.0 * corrected
+        );
+        assert!(
+            (nc.r_indirect / ts.r_indirect - 1.0).abs() < 0.002,
+            "{nc:?} vs {ts:?}"
+        );
+        raw_excess.push(raw);
+    }
+    // The bias is there to correct: red's, the dimmest channel's, is the largest.
+    assert!(raw_excess[0] > 0.004, "{raw_excess:?}");
+    // Off: the totals are taken as measured.
+    let off = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| {
+        c.enabled = true;
+        c.noise_correction = false;
+    })
+    .expect("refit without the correction");
+    for ch in &off.regions[0].channels {
+        let rf = ch.fit.as_ref().and_then(|f| f.refined.as_ref()).unwrap();
+        assert_eq!(rf.inputs.noise_correction, None, "{}", ch.channel);
+    }
+    // A folder from before the DN scale was recorded still refits, without the correction.
+    let path = dir.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for r in m["measurement"]["regions"].as_array_mut().unwrap() {
+        r.as_object_mut().unwrap().remove("dn_per_unit_reflectance");
+    }
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let old = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| c.enabled = true)
+        .expect("refit of an older folder");
+    let rf = old.regions[0].channels[0]
+        .fit
+        .as_ref()
+        .and_then(|f| f.refined.as_ref())
+        .unwrap();
+    assert_eq!(rf.inputs.noise_correction, None);
+}
+
 /// Two profile regions on two lines of `profile-line` (x = 256 and 384 projector px) over the
 /// noise-free phantom (the sensor's mean output): each region is captured on its own line,
 /// with its own line spread function and its own camera pixel size (the keystone makes it

@@ -266,6 +266,7 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
         lsf,
         response,
         exclude_mean_free_paths: a.exclude_mean_free_paths,
+        noise: None,
     })
 }
 

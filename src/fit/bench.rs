@@ -454,6 +454,7 @@ pub fn bench_refine_inputs(cfg: &ForwardBenchConfig) -> Result<RefineInputs, Fit
         lsf,
         response,
         exclude_mean_free_paths: None,
+        noise: None,
     })
 }
 
@@ -747,6 +748,7 @@ pub fn bench_mc(cfg: &McBenchConfig) -> Result<Vec<McBenchRow>, FitError> {
                 lsf: Some(lsf),
                 response: Some(response),
                 exclude_mean_free_paths: None,
+                noise: None,
             }
         }
         None => RefineInputs::default(),

@@ -294,6 +294,21 @@ impl WhiteReference {
         })
     }
 
+    /// DN per unit reflectance at `exposure_us` per sample: what a dark-subtracted signal of
+    /// reflectance 1 reads there (the inverse of [`Self::reflectance_image`]'s scale).
+    pub fn dn_per_unit_reflectance(&self, exposure_us: f64) -> Result<Image, FitError> {
+        check_positive("exposure_us", exposure_us)?;
+        let scale = exposure_us / (self.exposure_us * self.reflectance);
+        let data: Vec<f32> = self.response.iter().map(|&r| (r * scale) as f32).collect();
+        let (w, h, c) = self.shape;
+        Image::from_vec(w, h, c, data).map_err(|e| FitError::ImageShape {
+            what: format!("DN scale image ({e})"),
+            reference: "the white reference".into(),
+            expected: self.shape,
+            got: self.shape,
+        })
+    }
+
     fn contrast_at(&self, i: usize) -> f64 {
         match &self.contrast {
             Some(c) => c[i],

@@ -36,8 +36,9 @@ use super::seed::{
     log_data, r2_from, top_totals, two_layer_value, LayerEstimate, SeedResult, SeedSettings,
     StageFit, Totals, TwoLayerEstimate,
 };
-use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
+use crate::model::convolved::{LineCache, LineGrid, LineSpread};
 use crate::model::inverse::dipole_albedo;
+use crate::model::separation::noise::{SplitBias, SplitNoise};
 use crate::model::{Medium, SeparationResponse, TwoLayer};
 
 /// What the refinement is given beyond the profile, the totals and the settings
@@ -54,6 +55,12 @@ pub struct RefineInputs {
     /// Overrides [`SeedSettings::exclude_mean_free_paths`] for the refinement; `None`: 0 with an
     /// LSF (the convolved model describes the near-peak samples), the setting without.
     pub exclude_mean_free_paths: Option<f64>,
+    /// The camera noise of the separation's frames (with a sampled `response` only): the
+    /// max/min of noisy frames reads R_direct high, so the measured totals are corrected by the
+    /// noise's expected bias at the refined estimate ([`SeparationResponse::noise_bias`]) and
+    /// the fit is solved again (`docs/fit.md`, "The noise's max/min bias"). `None`: the totals
+    /// are taken as the noise-free split.
+    pub noise: Option<SplitNoise>,
 }
 
 impl RefineInputs {
@@ -119,7 +126,33 @@ pub struct RefineSummary {
     pub model_r1: Option<f64>,
     /// See [`RefineSummary::model_r1`].
     pub model_r_indirect: Option<f64>,
+    /// The totals' correction for the separation's noise, where [`RefineInputs::noise`] was
+    /// given and the split is sampled.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_correction: Option<NoiseCorrection>,
 }
+
+/// How the refinement corrected the measured totals for the noise of the separation's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NoiseCorrection {
+    /// The noise model and DN scale used.
+    pub noise: SplitNoise,
+    /// The expected bias the last solve subtracted (at the previous solve's estimate).
+    pub bias: SplitBias,
+    /// The totals the last solve was constrained to: measured − bias.
+    pub r_direct: f64,
+    /// See [`NoiseCorrection::r_direct`].
+    pub r_indirect: f64,
+    /// Solves: the first with the measured totals, then one per correction.
+    pub solves: usize,
+    /// Whether the bias at the final estimate is within 1 % (of the bias) of the one its solve
+    /// used, i.e. the correction is self-consistent.
+    pub settled: bool,
+}
+
+/// Corrections of the totals for the noise at most (each one a solve started at the last
+/// estimate); the bias moves little with the estimate, so the second settles it.
+pub const NOISE_CORRECTIONS: usize = 2;
 
 /// Above this reduced χ² (profiles with per-sample uncertainties) the refined estimate is not
 /// valid: the residuals are about 30× the stated uncertainties, the model does not describe the
@@ -370,7 +403,7 @@ fn split_layers(
 struct Evaluator<'a> {
     geometry: Geometry,
     lsf: Option<&'a LineSpread>,
-    line: RefCell<Option<ConvolvedLine>>,
+    line: RefCell<LineCache>,
     evaluations: std::cell::Cell<usize>,
 }
 
@@ -386,29 +419,14 @@ impl Evaluator<'_> {
         let x_max = pos.iter().fold(0.0f64, |a, x| a.max(x.abs()));
         let half = self.lsf.map_or(0.0, |l| l.half_support_mm());
         let need = LineGrid::for_model(model, x_max, half);
-        let mut cache = self.line.borrow_mut();
-        // Rebuilt (with a margin) when the model needs a finer or longer grid, when the grid is
-        // over twice the size the model needs (a far trial point grew it), or for new positions.
-        let rebuild = match cache.as_ref() {
-            Some(c)
-                if c.positions_mm() == pos
-                    && c.grid().covers(&need)
-                    && c.grid().nodes() <= 2 * need.nodes() =>
-            {
-                None
-            }
-            _ => Some(need.grown_to(&need)),
-        };
-        if let Some(g) = rebuild {
-            *cache = Some(ConvolvedLine::new(pos, self.lsf, g));
-        }
-        if let Some(c) = cache.as_ref() {
-            c.two_layer(model, out);
-        }
+        self.line
+            .borrow_mut()
+            .line_for(pos, self.lsf, need)
+            .two_layer(model, out);
     }
 
     fn k_nodes(&self) -> usize {
-        self.line.borrow().as_ref().map_or(0, |c| c.k_nodes().len())
+        self.line.borrow().k_nodes()
     }
 }
 
@@ -454,8 +472,85 @@ pub fn refine_from(
     refine_from_with(profile, totals, start, settings, &RefineInputs::default())
 }
 
-/// [`refine_from`] with an LSF, a separation response and an exclusion override.
+/// [`refine_from`] with an LSF, a separation response, an exclusion override and the
+/// separation's noise.
 pub fn refine_from_with(
+    profile: &Profile,
+    totals: Totals,
+    start: (f64, f64),
+    settings: &SeedSettings,
+    inputs: &RefineInputs,
+) -> Result<Refined, FitError> {
+    let mut cur = refine_solve(profile, totals, start, settings, inputs)?;
+    let (Some(noise), Some(response)) = (&inputs.noise, &inputs.response) else {
+        return Ok(cur);
+    };
+    let mut used: Option<NoiseCorrection> = None;
+    let mut solves = 1;
+    let mut problems = Vec::new();
+    while let Some(e) = cur.estimate {
+        let bias = match two_layer_model(&e, settings).and_then(|m| {
+            let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
+            Ok(response.noise_bias(k_hat, noise)?)
+        }) {
+            Ok(Some(b)) => b,
+            Ok(None) => break,
+            Err(err) => {
+                problems.push(format!(
+                    "noise correction: the bias cannot be evaluated: {err}"
+                ));
+                break;
+            }
+        };
+        if let Some(u) = used.as_mut() {
+            u.settled = (bias.direct - u.bias.direct).abs() <= 0.01 * u.bias.direct.abs();
+            if u.settled {
+                break;
+            }
+        }
+        if solves > NOISE_CORRECTIONS {
+            break;
+        }
+        let t = match Totals::new(
+            totals.r_direct - bias.direct,
+            totals.r_indirect - bias.global,
+        ) {
+            Ok(t) => t,
+            Err(err) => {
+                problems.push(format!(
+                    "noise correction: the corrected totals are not valid: {err}"
+                ));
+                break;
+            }
+        };
+        let st = (e.top.sigma_t_prime_per_mm, e.bottom.sigma_t_prime_per_mm);
+        let evaluations = cur.inputs.model_evaluations;
+        cur = refine_solve(profile, t, st, settings, inputs)?;
+        cur.inputs.model_evaluations += evaluations;
+        solves += 1;
+        used = Some(NoiseCorrection {
+            noise: *noise,
+            bias,
+            r_direct: t.r_direct,
+            r_indirect: t.r_indirect,
+            solves,
+            settled: false,
+        });
+    }
+    if let Some(u) = used.as_ref().filter(|u| !u.settled) {
+        problems.push(format!(
+            "noise correction: the bias had not settled after {} corrections (last ΔR_direct = {:.3e})",
+            u.solves - 1,
+            u.bias.direct
+        ));
+    }
+    cur.problems.extend(problems);
+    cur.inputs.noise_correction = used;
+    Ok(cur)
+}
+
+/// One solve of the refinement at fixed totals.
+fn refine_solve(
     profile: &Profile,
     totals: Totals,
     start: (f64, f64),
@@ -491,7 +586,7 @@ pub fn refine_from_with(
     let ev = Evaluator {
         geometry: g,
         lsf: inputs.lsf.as_ref(),
-        line: RefCell::new(None),
+        line: RefCell::new(LineCache::new()),
         evaluations: std::cell::Cell::new(0),
     };
     let s = profile.samples();
@@ -500,6 +595,20 @@ pub fn refine_from_with(
     lm.absolute_weights = profile.has_stderr();
     let all: Vec<usize> = (0..s.len()).collect();
     let observed = |i: usize| s[i].value;
+    // With per-sample uncertainties the residual is (model − y)/stderr: the log residual
+    // (ln model − ln y)·y/stderr to first order, but without its noise bias. A sample at SNR 3
+    // has E[ln y] ≈ ln μ − 1/18, and its weight y²/stderr² grows when it happens to be high:
+    // both lift a noisy tail, which on the simulated phantom moved blue's σ's2 by −5 %
+    // (docs/fit.md, "The noise's max/min bias"). Without uncertainties: unit log weights.
+    let linear = lm.absolute_weights;
+    let residual = move |v: f64, ln_y: f64, sigma: f64| -> f64 {
+        if linear {
+            let y = ln_y.exp();
+            (v - y) / (sigma * y)
+        } else {
+            (v.ln() - ln_y) / sigma
+        }
+    };
     let solve = |pos: &[f64], ln_y: &[f64], sigma: &[f64], p0: (f64, f64)| -> FitOutcome {
         let spec = [
             ParamSpec::log("sigma_t1_prime_per_mm", p0.0, lo, hi),
@@ -518,7 +627,7 @@ pub fn refine_from_with(
                 if !(v[i] > 0.0 && v[i].is_finite()) {
                     return false;
                 }
-                *ri = (v[i].ln() - ln_y[i]) / sigma[i];
+                *ri = residual(v[i], ln_y[i], sigma[i]);
             }
             true
         })
@@ -551,7 +660,7 @@ pub fn refine_from_with(
             if !(vi > 0.0 && vi.is_finite()) {
                 return f64::INFINITY;
             }
-            c += ((vi.ln() - ly) / sg).powi(2);
+            c += residual(vi, ly, sg).powi(2);
         }
         0.5 * c
     };
@@ -744,6 +853,7 @@ pub fn refine_from_with(
         model_evaluations: ev.evaluations.get(),
         model_r1: split_totals.map(|t| t.0),
         model_r_indirect: split_totals.map(|t| t.1),
+        noise_correction: None,
     };
     Ok(Refined {
         inputs: summary,
@@ -980,6 +1090,7 @@ mod tests {
                     lsf: l,
                     response: resp.clone(),
                     exclude_mean_free_paths: None,
+                    noise: None,
                 };
                 let sd = seed(&p, totals, &settings).unwrap();
                 let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
@@ -1029,6 +1140,75 @@ mod tests {
         }
     }
 
+    /// Totals that carry the noise's expected max/min bias (a sampled checker split, a camera
+    /// at 1500 DN per unit reflectance): with the noise model the refinement subtracts the bias
+    /// it predicts at its estimate, settles in one correction, and recovers the layers as from
+    /// noise-free totals; without it the same totals move the layers by over 1 %.
+    #[test]
+    fn noise_correction_takes_the_max_min_bias_out_of_the_totals() {
+        use crate::model::separation::noise::SplitNoise;
+        use crate::model::SampledGeometry;
+        let (truth, b) = cases()[0];
+        let settings = SeedSettings {
+            eta: truth.eta,
+            boundary: b,
+            ..SeedSettings::default()
+        };
+        let offsets = SeparationResponse::equal_offsets(PatternKind::Checker, 5);
+        let resp = SampledGeometry::new(PatternKind::Checker, 1.6, &offsets)
+            .unwrap()
+            .blurred(|k| (-0.5 * (0.05 * k).powi(2)).exp())
+            .unwrap();
+        let pos: Vec<f64> = uniform_positions(8.0, 64);
+        let (p, clean) = synthetic_measured_line(&truth, b, &pos, None, Some(&resp), None).unwrap();
+        let noise = SplitNoise {
+            dn_per_unit_reflectance: 1500.0,
+            gain_dn_per_electron: 0.24,
+            read_noise_dn: 0.72,
+            quantisation_var_dn2: 1.0 / 12.0,
+            black_level: 0.02,
+        };
+        let m = truth.model(b).unwrap();
+        let bias = resp
+            .noise_bias(
+                |k| m.top().hankel_reflectance(k) + m.indirect_hankel(k),
+                &noise,
+            )
+            .unwrap()
+            .unwrap();
+        assert!(bias.direct > 2e-3 * clean.r_direct, "{bias:?} vs {clean:?}");
+        let noisy =
+            Totals::new(clean.r_direct + bias.direct, clean.r_indirect + bias.global).unwrap();
+        let with = RefineInputs {
+            response: Some(resp.clone()),
+            noise: Some(noise),
+            ..RefineInputs::default()
+        };
+        let sd = seed(&p, noisy, &settings).unwrap();
+        let rf = refine_with(&p, noisy, &sd, &settings, &with).unwrap();
+        assert!(rf.valid, "{:?}", rf.problems);
+        let nc = rf.inputs.noise_correction.expect("corrected");
+        assert!(nc.settled && nc.solves == 2, "{nc:?}");
+        assert!(
+            (nc.r_direct / clean.r_direct - 1.0).abs() < 2e-4,
+            "{nc:?} vs {clean:?}"
+        );
+        let err = errors(rf.estimate.as_ref().unwrap(), &truth);
+        println!("corrected: {err:?}");
+        for v in err {
+            assert!(v.abs() < 0.005, "{err:?}");
+        }
+        let without = RefineInputs {
+            noise: None,
+            ..with.clone()
+        };
+        let rf0 = refine_with(&p, noisy, &sd, &settings, &without).unwrap();
+        assert_eq!(rf0.inputs.noise_correction, None);
+        let err0 = errors(rf0.estimate.as_ref().unwrap(), &truth);
+        println!("uncorrected: {err0:?}");
+        assert!(err0.iter().any(|v| v.abs() > 0.01), "{err0:?}");
+    }
+
     /// With 1 % noise (given as stderr), an LSF and a checker split, the refinement converges
     /// and lands near the truth.
     #[test]
@@ -1055,6 +1235,7 @@ mod tests {
                 lsf: Some(lsf.clone()),
                 response: Some(resp.clone()),
                 exclude_mean_free_paths: None,
+                noise: None,
             };
             let sd = seed(&p, totals, &settings).unwrap();
             let rf = refine_with(&p, totals, &sd, &settings, &inputs).unwrap();
@@ -1121,6 +1302,7 @@ mod tests {
                 lsf: l,
                 response: Some(resp.clone()),
                 exclude_mean_free_paths: None,
+                noise: None,
             };
             let sd = seed(&p, totals, &settings).unwrap();
             let run = |reference: bool| {

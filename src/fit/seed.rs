@@ -36,6 +36,7 @@
 //! layer the stage fits, at its own fitted value: fit, drop, refit while the set changes, at
 //! most twice).
 
+use std::cell::RefCell;
 use std::fmt;
 use std::str::FromStr;
 
@@ -44,6 +45,7 @@ use serde::Serialize;
 use super::error::FitError;
 use super::lm::{minimize, FitOutcome, LmSettings, ParamSpec};
 use super::profile::{Geometry, Profile};
+use crate::model::convolved::{LineCache, LineGrid};
 use crate::model::error::{InputError, ModelError};
 use crate::model::inverse::dipole_albedo;
 use crate::model::multipole::DEFAULT_TOLERANCE;
@@ -858,6 +860,10 @@ pub fn seed(
         fit: fit1,
     };
 
+    // A line profile's slab is evaluated on one shared k grid (one set of R̂(k) values for
+    // every sample) instead of one cosine transform per sample: at the session's 90–180
+    // samples the per-sample transforms were 85 % of the seed's time.
+    let slab_line = RefCell::new(LineCache::new());
     let slab_model = |st: f64, pos: &[f64], out: &mut [f64]| -> bool {
         let Ok(a) = top_slab_albedo(totals.r_direct, st, d, eta, b) else {
             return false;
@@ -865,8 +871,20 @@ pub fn seed(
         let Ok(slab) = top_slab(a, st, d, eta, b, DEFAULT_TOLERANCE) else {
             return false;
         };
-        for (o, &x) in out.iter_mut().zip(pos) {
-            *o = slab_value(&slab, g, x);
+        match g {
+            Geometry::Line => {
+                let x_max = pos.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+                let need = LineGrid::for_slab(&slab, x_max);
+                slab_line
+                    .borrow_mut()
+                    .line_for(pos, None, need)
+                    .evaluate(|k| slab.hankel_reflectance(k), out);
+            }
+            Geometry::Point => {
+                for (o, &x) in out.iter_mut().zip(pos) {
+                    *o = slab_value(&slab, g, x);
+                }
+            }
         }
         true
     };

@@ -39,7 +39,7 @@
 //! decay in k, so the integrand's decay is K̂(k)'s alone, which the grid's k_N already covers.
 
 use super::error::{check_above, InputError, ModelError};
-use super::TwoLayer;
+use super::{Slab, TwoLayer};
 use std::f64::consts::PI;
 
 /// Largest grid the evaluator builds.
@@ -323,6 +323,15 @@ impl LineGrid {
         Self::new(34.0 / z, mu, x_max_mm.abs() + lsf_half_support_mm.abs())
     }
 
+    /// The grid for a lone slab's line reflectance at |x| ≤ `x_max_mm` (no LSF): the seed's
+    /// step 2. A slab with an index-matched bottom decays at least as fast as its σtr (the
+    /// images add a √(σtr² + (π/L)²) mode), so σtr bounds the alias as μ does for two layers.
+    pub fn for_slab(slab: &Slab, x_max_mm: f64) -> Self {
+        let mu = slab.sigma_tr_per_mm().max(1e-4);
+        let z = slab.source_depth_mm().max(1e-6);
+        Self::new(34.0 / z, mu, x_max_mm.abs())
+    }
+
     /// A grid reaching `k_max_per_mm` whose first alias is e^{−18} below a profile decaying at
     /// `decay_per_mm` at `reach_mm` (capped at [`MAX_NODES`]).
     pub fn new(k_max_per_mm: f64, decay_per_mm: f64, reach_mm: f64) -> Self {
@@ -371,6 +380,45 @@ impl LineGrid {
             g.step_per_mm = g.k_max_per_mm / MAX_NODES as f64;
         }
         g
+    }
+}
+
+/// A [`ConvolvedLine`] kept across the trial models of a fit: rebuilt (with a margin) only
+/// when a model needs a finer or longer grid, when the grid is over twice the size the model
+/// needs (a far trial point grew it), or for new positions.
+#[derive(Debug, Clone, Default)]
+pub struct LineCache {
+    line: Option<ConvolvedLine>,
+}
+
+impl LineCache {
+    /// An empty cache.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The evaluator for `positions_mm` with `lsf` on a grid covering `need`.
+    pub fn line_for(
+        &mut self,
+        positions_mm: &[f64],
+        lsf: Option<&LineSpread>,
+        need: LineGrid,
+    ) -> &ConvolvedLine {
+        let keep = self.line.as_ref().is_some_and(|c| {
+            c.positions_mm() == positions_mm
+                && c.grid().covers(&need)
+                && c.grid().nodes() <= 2 * need.nodes()
+        });
+        if !keep {
+            self.line = None;
+        }
+        self.line
+            .get_or_insert_with(|| ConvolvedLine::new(positions_mm, lsf, need.grown_to(&need)))
+    }
+
+    /// Nodes of the grid in use (0 before the first evaluation).
+    pub fn k_nodes(&self) -> usize {
+        self.line.as_ref().map_or(0, |c| c.k_nodes().len())
     }
 }
 
@@ -588,6 +636,63 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The seed's step 2 evaluates the top slab alone on [`LineGrid::for_slab`]; it must agree
+    /// with the per-sample transform it replaced, thin and thick slabs, near and far samples.
+    #[test]
+    fn slab_line_reflectance_on_its_grid_matches_the_per_sample_transform() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(albedo, st, d) in &[
+                (0.93, 4.3, 0.5),
+                (0.99, 1.2, 0.5),
+                (0.5, 20.0, 0.5),
+                (0.97, 8.0, 0.2),
+                (0.9, 3.0, 2.0),
+            ] {
+                let m = Medium::from_albedo(albedo, st, 1.4).unwrap();
+                let slab = Slab::with_bottom_eta(m, d, b, 1.0, 1e-9).unwrap();
+                let xs: Vec<f64> = (0..=48).map(|i| -3.0 + 0.125 * i as f64).collect();
+                let mut cache = LineCache::new();
+                let ev = cache.line_for(&xs, None, LineGrid::for_slab(&slab, 3.0));
+                let mut out = vec![0.0; xs.len()];
+                ev.evaluate(|k| slab.hankel_reflectance(k), &mut out);
+                // Relative 1e-7 down to where both sums are rounding (1e-13 of the peak: a
+                // strongly absorbing slab falls below that within 3 mm).
+                let peak = slab.line_reflectance(0.0);
+                for (x, got) in xs.iter().zip(&out) {
+                    let want = slab.line_reflectance(*x);
+                    assert!(
+                        (got - want).abs() < 1e-7 * want.abs() + 1e-13 * peak,
+                        "{b:?} α' {albedo} σ't {st} d {d} x {x}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_cache_keeps_its_grid_until_the_model_or_positions_need_another() {
+        let m = skin(Boundary::Classical, 0.03, 1.5);
+        let xs: Vec<f64> = (0..=16).map(|i| 0.5 * i as f64).collect();
+        let need = LineGrid::for_model(&m, 8.0, 0.0);
+        let mut cache = LineCache::new();
+        assert_eq!(cache.k_nodes(), 0);
+        let first = cache.line_for(&xs, None, need).grid().nodes();
+        assert!(first >= need.nodes());
+        // A slightly different model within the margin reuses the grid.
+        let near = LineGrid::new(need.k_max_per_mm * 1.05, need.decay_per_mm, need.reach_mm);
+        assert_eq!(cache.line_for(&xs, None, near).grid().nodes(), first);
+        // New positions rebuild.
+        let fewer = &xs[..8];
+        assert_eq!(cache.line_for(fewer, None, need).positions_mm(), fewer);
+        // A model needing twice the reach rebuilds on a finer grid.
+        let far = LineGrid::new(need.k_max_per_mm, need.decay_per_mm * 0.25, need.reach_mm);
+        let g = *cache.line_for(fewer, None, far).grid();
+        assert!(g.covers(&far), "{g:?} vs {far:?}");
+        // A far smaller need than the grid drops it rather than carry the oversize grid.
+        let small = LineGrid::new(need.k_max_per_mm * 0.2, need.decay_per_mm, need.reach_mm);
+        assert!(cache.line_for(fewer, None, small).grid().nodes() <= 2 * small.nodes());
     }
 
     #[test]

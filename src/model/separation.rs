@@ -44,6 +44,8 @@
 //! Harmonics run to [`SAMPLED_MAX_K_PER_MM`]; the error estimate is the summed magnitude of the
 //! terms in the last quarter of that range.
 
+pub mod noise;
+
 use super::convolved::LineSpread;
 use super::error::{check_above, InputError, ModelError};
 use std::f64::consts::PI;
@@ -169,6 +171,10 @@ pub struct SampledGeometry {
     /// Unblurred weights.
     harmonics: Arc<[Harmonic]>,
     tail_from_per_mm: f64,
+    /// The shifts (fractions of the period) and the highest harmonic: the noise model
+    /// ([`noise`]) needs every shift's value, not only the extremes' weights.
+    offsets: Arc<[[f64; 2]]>,
+    max_harmonic: usize,
 }
 
 /// One harmonic (or the merged harmonics of one spatial frequency) of a sampled separation:
@@ -185,6 +191,9 @@ struct Sampled {
     shifts: usize,
     /// Harmonics with k above this are the tail of the error estimate.
     tail_from_per_mm: f64,
+    offsets: Arc<[[f64; 2]]>,
+    /// The blurred pattern's cosine terms, each order (m, n) separately ([`noise`]).
+    field: Vec<noise::FieldTerm>,
 }
 
 /// Least positions per period and axis at which a sampled checker's max/min is averaged; more
@@ -465,6 +474,8 @@ impl SampledGeometry {
             shifts: offsets.len(),
             harmonics: harmonics.into(),
             tail_from_per_mm: 0.75 * w * max_harmonic as f64,
+            offsets: offsets.into(),
+            max_harmonic,
         })
     }
 
@@ -525,6 +536,13 @@ impl SampledGeometry {
                 harmonics,
                 shifts: self.shifts,
                 tail_from_per_mm: self.tail_from_per_mm,
+                offsets: self.offsets.clone(),
+                field: noise::field_terms(
+                    self.kind,
+                    2.0 * PI / self.period_mm,
+                    self.max_harmonic,
+                    &blur_hat,
+                ),
             })),
             form: Arc::new(form),
         })

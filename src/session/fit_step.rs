@@ -24,6 +24,7 @@ use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::io::IoLayerError;
+use crate::model::separation::noise::SplitNoise;
 use crate::model::{Boundary, PatternKind, SampledGeometry, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
 
@@ -60,6 +61,10 @@ pub struct FitConfig {
     /// has no modelled split); `"pattern-ideal"` the split of an ideal separation at that
     /// period (continuous shifts, no blur); `"total"` takes R1 = R_direct.
     pub split: String,
+    /// Correct the totals for the expected max/min bias of the separation's noisy frames
+    /// (`split = "pattern"` with a max/min separation and a noise model only; `docs/fit.md`,
+    /// "The noise's max/min bias").
+    pub noise_correction: bool,
 }
 
 impl Default for FitConfig {
@@ -73,6 +78,7 @@ impl Default for FitConfig {
             refine: true,
             lsf: true,
             split: "pattern".into(),
+            noise_correction: true,
         }
     }
 }
@@ -203,6 +209,7 @@ impl SplitPlan {
         cfg: &FitConfig,
         line_spread: Option<&super::manifest::LineSpreadRecord>,
         line_width_mm: Option<f64>,
+        noise: &[Option<SplitNoise>],
     ) -> Result<Vec<RefineInputs>, FitError> {
         let mut out = vec![
             RefineInputs {
@@ -237,12 +244,51 @@ impl SplitPlan {
             if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
                 warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
             }
-            for inp in out.iter_mut() {
+            for (c, inp) in out.iter_mut().enumerate() {
                 inp.response = Some(geometry.blurred_through(inp.lsf.as_ref(), width)?);
+                inp.noise = noise.get(c).copied().flatten();
             }
         }
         Ok(out)
     }
+}
+
+/// The separation's noise per channel of a region as the refinement's noise correction needs
+/// it: the session's noise model (`[separation] noise`, or the simulated camera's), the
+/// separation's black level and the region's DN scale; the ADC's rounding (1/12 DN²) unless
+/// the simulated camera reports its mean output. Empty where any is missing, where the
+/// separation was not max/min, or where `[fit] noise_correction` is off.
+pub fn split_noise(
+    manifest: &super::manifest::Manifest,
+    region: &super::manifest::RegionRecord,
+    cfg: &FitConfig,
+) -> Vec<Option<SplitNoise>> {
+    let max_min = crate::separate::EstimatorKind::MaxMin.name();
+    let (Some(sep), Some(model), true) = (
+        manifest
+            .separation
+            .as_ref()
+            .filter(|s| s.estimator == max_min),
+        manifest.config.separation.noise.as_ref(),
+        cfg.noise_correction && cfg.split == "pattern",
+    ) else {
+        return Vec::new();
+    };
+    let quantised = manifest.sim.is_none() || manifest.config.sim.camera.quantise;
+    region
+        .dn_per_unit_reflectance
+        .iter()
+        .map(|&scale| {
+            let n = SplitNoise {
+                dn_per_unit_reflectance: scale,
+                gain_dn_per_electron: model.gain_dn_per_electron,
+                read_noise_dn: model.read_noise_dn,
+                quantisation_var_dn2: if quantised { 1.0 / 12.0 } else { 0.0 },
+                black_level: sep.black_level,
+            };
+            n.validate().is_ok().then_some(n)
+        })
+        .collect()
 }
 
 /// What `fit.split` accepts.
@@ -785,6 +831,7 @@ pub fn refit_session(
                 &cfg,
                 reg.line_spread.as_ref(),
                 Some(prof.line_width_mm),
+                &split_noise(&manifest, reg, &cfg),
             )?,
         });
     }
@@ -945,7 +992,7 @@ mod tests {
         };
         let inputs = SplitPlan::new(&none, &[])
             .unwrap()
-            .inputs(Path::new("."), &none, None, None)
+            .inputs(Path::new("."), &none, None, None, &[])
             .unwrap();
         assert!(inputs
             .iter()

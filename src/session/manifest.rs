@@ -342,6 +342,11 @@ pub struct RegionRecord {
     pub mean_direct: Vec<f64>,
     /// Mean calibrated indirect reflectance per channel over the region.
     pub mean_indirect: Vec<f64>,
+    /// Mean DN per unit reflectance per channel over the region at the separation's exposure
+    /// (the white reference's response): the noise correction's scale. Empty in sessions
+    /// before it was recorded (their refits take the totals as noise-free).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dn_per_unit_reflectance: Vec<f64>,
     /// The line profile across the region's line.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub profile: Option<ProfileRecord>,

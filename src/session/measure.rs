@@ -557,6 +557,8 @@ pub struct RegionMeasurement {
     pub mean_direct: Vec<f64>,
     /// Mean R_indirect per channel over the region.
     pub mean_indirect: Vec<f64>,
+    /// Mean DN per unit reflectance per channel over the region at the separation's exposure.
+    pub dn_per_unit_reflectance: Vec<f64>,
 }
 
 /// The file of a region's per-channel output: `<prefix>-<C>.<ext>` in a one-region session
@@ -627,6 +629,7 @@ pub fn process_measurement(
     )?;
     let r_direct = reference.reflectance_image(&sep.direct, None, separation_exposure_us)?;
     let r_indirect = reference.reflectance_image(&sep.global, None, separation_exposure_us)?;
+    let dn_scale = reference.dn_per_unit_reflectance(separation_exposure_us)?;
     io::write_exr(&dir.join(R_DIRECT_FILE), &r_direct, compression)?;
     io::write_exr(&dir.join(R_INDIRECT_FILE), &r_indirect, compression)?;
     let (w, h, _) = white.shape();
@@ -651,11 +654,13 @@ pub fn process_measurement(
             region_mean(&r_direct, &region, bg)?,
             region_mean(&r_indirect, &region, bg)?,
         );
+        let dn_per_unit_reflectance = region_mean(&dn_scale, &region, bg)?;
         record.regions.push(RegionRecord {
             name: "frame".into(),
             region_px: [0, 0, w, h],
             mean_direct: mean_direct.clone(),
             mean_indirect: mean_indirect.clone(),
+            dn_per_unit_reflectance: dn_per_unit_reflectance.clone(),
             profile: None,
             line_spread: None,
             line_spread_missing: Some(
@@ -670,6 +675,7 @@ pub fn process_measurement(
             profiles: Vec::new(),
             mean_direct,
             mean_indirect,
+            dn_per_unit_reflectance,
         });
     } else {
         let pr = &cfg.profile;
@@ -715,6 +721,7 @@ pub fn process_measurement(
                 region_mean(&r_direct, &region, bg)?,
                 region_mean(&r_indirect, &region, bg)?,
             );
+            let dn_per_unit_reflectance = region_mean(&dn_scale, &region, bg)?;
             let bracket: Vec<BracketFrame> = line_bracket(&frames.bracket, j, None)
                 .into_iter()
                 .map(|(b, ..)| b)
@@ -815,6 +822,7 @@ pub fn process_measurement(
                 region_px: spec.region_px,
                 mean_direct: mean_direct.clone(),
                 mean_indirect: mean_indirect.clone(),
+                dn_per_unit_reflectance: dn_per_unit_reflectance.clone(),
                 profile: Some(profile),
                 line_spread,
                 line_spread_missing,
@@ -825,6 +833,7 @@ pub fn process_measurement(
                 profiles,
                 mean_direct,
                 mean_indirect,
+                dn_per_unit_reflectance,
             });
         }
     }

@@ -486,6 +486,8 @@ pub fn run_session(
                     rec.and_then(|r| r.line_spread.as_ref()),
                     rec.and_then(|r| r.profile.as_ref())
                         .map(|p| p.line_width_mm),
+                    &rec.map(|r| super::fit_step::split_noise(&manifest, r, &cfg.fit))
+                        .unwrap_or_default(),
                 )?,
             });
         }
