@@ -14,11 +14,11 @@
 //!   cos(2πnu_y) (the parent module's series, each order (m, n) separately), lit by a projector
 //!   whose unlit pixels emit b: v = b·K̂(0) + (1 − b)·F, in DN (× `dn_per_unit_reflectance`);
 //! - the noise of each value σ² = gain·v + read² + q (q: the ADC's rounding, 1/12 DN²);
-//! - E[max] and E[min] of the independent Gaussians by quadrature of the maximum's
-//!   distribution, E[max] = t₀ + ∫_{t₀}^{t₁}(1 − Π_i Φ((t − v_i)/σ_i))dt over
+//! - E(max) and E(min) of the independent Gaussians by quadrature of the maximum's
+//!   distribution, E(max) = t₀ + ∫_{t₀}^{t₁}(1 − Π_i Φ((t − v_i)/σ_i))dt over
 //!   [max(v_i − 8σ_i), max(v_i + 8σ_i)] (Simpson, 128 intervals: 1/8 σ steps at worst);
 //! - the separation's formulas (fill ½): ΔD = (β₊ + β₋)/(1 − b), ΔG = −2(β₋ + bβ₊)/(1 − b²)
-//!   with β₊ = E[max] − max, β₋ = min − E[min] (the noise-free extremes over the same shifts),
+//!   with β₊ = E(max) − max, β₋ = min − E(min) (the noise-free extremes over the same shifts),
 //!   averaged over the positions and divided by the DN scale.
 //!
 //! The result is what the noise adds to the *expected* split: subtracting it from the measured
@@ -148,13 +148,13 @@ impl SplitNoise {
 /// the noise-free split.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SplitBias {
-    /// E[D] − D.
+    /// E(D) − D.
     pub direct: f64,
-    /// E[G] − G.
+    /// E(G) − G.
     pub global: f64,
-    /// Mean over positions of E[max] − max, DN.
+    /// Mean over positions of E(max) − max, DN.
     pub max_dn: f64,
-    /// Mean over positions of min − E[min], DN.
+    /// Mean over positions of min − E(min), DN.
     pub min_dn: f64,
 }
 
@@ -266,7 +266,7 @@ fn normal_cdf(z: f64) -> f64 {
     0.5 * erfc
 }
 
-/// E[max_i(v_i + σ_i·Z_i)] for independent standard normal Z_i (module notes). A σ of 0 is a
+/// E(max_i(v_i + σ_i·Z_i)) for independent standard normal Z_i (module notes). A σ of 0 is a
 /// step.
 pub(crate) fn expected_max(v: &[f64], sd: &[f64]) -> f64 {
     let reach = 8.0;
