@@ -1146,7 +1146,6 @@ mod tests {
     /// noise-free totals; without it the same totals move the layers by over 1 %.
     #[test]
     fn noise_correction_takes_the_max_min_bias_out_of_the_totals() {
-        use crate::model::separation::noise::SplitNoise;
         use crate::model::SampledGeometry;
         let (truth, b) = cases()[0];
         let settings = SeedSettings {
@@ -1161,13 +1160,7 @@ mod tests {
             .unwrap();
         let pos: Vec<f64> = uniform_positions(8.0, 64);
         let (p, clean) = synthetic_measured_line(&truth, b, &pos, None, Some(&resp), None).unwrap();
-        let noise = SplitNoise {
-            dn_per_unit_reflectance: 1500.0,
-            gain_dn_per_electron: 0.24,
-            read_noise_dn: 0.72,
-            quantisation_var_dn2: 1.0 / 12.0,
-            black_level: 0.02,
-        };
+        let noise = crate::model::separation::noise::test_camera(1500.0);
         let m = truth.model(b).unwrap();
         let bias = resp
             .noise_bias(

@@ -144,6 +144,19 @@ impl SplitNoise {
     }
 }
 
+/// The simulated camera's default noise (gain 0.24 DN/e⁻, 3 e⁻ read noise, rounding) at
+/// `dn_per_unit_reflectance`, with a 2 % black level: the tests' camera.
+#[cfg(test)]
+pub(crate) fn test_camera(dn_per_unit_reflectance: f64) -> SplitNoise {
+    SplitNoise {
+        dn_per_unit_reflectance,
+        gain_dn_per_electron: 0.24,
+        read_noise_dn: 0.72,
+        quantisation_var_dn2: 1.0 / 12.0,
+        black_level: 0.02,
+    }
+}
+
 /// The noise's expected change of the split (reflectance): the measured totals minus these are
 /// the noise-free split.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -371,13 +384,7 @@ mod tests {
         let offsets = SeparationResponse::equal_offsets(PatternKind::Checker, 5);
         let geo = SampledGeometry::new(PatternKind::Checker, 1.6, &offsets).unwrap();
         let resp = geo.blurred(gaussian_blur(0.08)).unwrap();
-        let noise = SplitNoise {
-            dn_per_unit_reflectance: 1500.0,
-            gain_dn_per_electron: 0.24,
-            read_noise_dn: 0.72,
-            quantisation_var_dn2: 1.0 / 12.0,
-            black_level: 0.02,
-        };
+        let noise = test_camera(1500.0);
         let bias = resp.noise_bias(kernel, &noise).unwrap().unwrap();
         // Monte Carlo over the same positions and field: the field from the same terms.
         let s = resp.sampled.as_ref().unwrap();
