@@ -810,7 +810,7 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
             .inputs
             .noise_correction
             .unwrap_or_else(|| panic!("{}: no noise correction", ch.channel));
-        assert!(nc.settled && nc.solves == 2, "{}: {nc:?}", ch.channel);
+        assert!(nc.settled && (2..=3).contains(&nc.solves), "{}: {nc:?}", ch.channel);
         assert_eq!(
             nc.noise.gain_dn_per_electron, 0.24,
             "the simulated camera's noise"

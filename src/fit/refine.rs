@@ -33,8 +33,8 @@ use super::error::FitError;
 use super::lm::{minimize, FitOutcome, ParamSpec};
 use super::profile::{Geometry, Profile};
 use super::seed::{
-    log_data, r2_from, top_totals, two_layer_value, LayerEstimate, SeedResult, SeedSettings,
-    StageFit, Totals, TwoLayerEstimate,
+    linear_data, log_data, r2_from, top_totals, two_layer_value, LayerEstimate, LogData,
+    SeedResult, SeedSettings, StageFit, Totals, TwoLayerEstimate,
 };
 use crate::model::convolved::{LineCache, LineGrid, LineSpread};
 use crate::model::inverse::dipole_albedo;
@@ -145,8 +145,9 @@ pub struct NoiseCorrection {
     pub r_indirect: f64,
     /// Solves: the first with the measured totals, then one per correction.
     pub solves: usize,
-    /// Whether the bias at the final estimate is within 1 % (of the bias) of the one its solve
-    /// used, i.e. the correction is self-consistent.
+    /// Whether the bias at the final estimate is within 1 % of the one its solve used, in both
+    /// ΔD and ΔG (the correction is self-consistent); false also where the loop stopped for
+    /// another reason, which `problems` then names.
     pub settled: bool,
 }
 
@@ -488,6 +489,9 @@ pub fn refine_from_with(
     let mut used: Option<NoiseCorrection> = None;
     let mut solves = 1;
     let mut problems = Vec::new();
+    let mut exhausted = false;
+    // Within 1 % of the bias (or 1e-9 of reflectance): the correction is self-consistent.
+    let close = |a: f64, b: f64| (a - b).abs() <= 0.01 * b.abs().max(1e-7);
     while let Some(e) = cur.estimate {
         let bias = match two_layer_model(&e, settings).and_then(|m| {
             let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
@@ -503,12 +507,13 @@ pub fn refine_from_with(
             }
         };
         if let Some(u) = used.as_mut() {
-            u.settled = (bias.direct - u.bias.direct).abs() <= 0.01 * u.bias.direct.abs();
+            u.settled = close(bias.direct, u.bias.direct) && close(bias.global, u.bias.global);
             if u.settled {
                 break;
             }
         }
         if solves > NOISE_CORRECTIONS {
+            exhausted = true;
             break;
         }
         let t = match Totals::new(
@@ -524,8 +529,26 @@ pub fn refine_from_with(
             }
         };
         let st = (e.top.sigma_t_prime_per_mm, e.bottom.sigma_t_prime_per_mm);
+        // A solve with the corrected totals replaces the last one only if it is as valid:
+        // the correction must not turn a good fit into an error.
+        let next = match refine_solve(profile, t, st, settings, inputs) {
+            Ok(r) if r.valid || !cur.valid => r,
+            Ok(r) => {
+                problems.push(format!(
+                    "noise correction: the solve with the corrected totals is not valid ({}); the previous solve is kept",
+                    r.problems.join("; ")
+                ));
+                break;
+            }
+            Err(err) => {
+                problems.push(format!(
+                    "noise correction: the solve with the corrected totals failed ({err}); the previous solve is kept"
+                ));
+                break;
+            }
+        };
         let evaluations = cur.inputs.model_evaluations;
-        cur = refine_solve(profile, t, st, settings, inputs)?;
+        cur = next;
         cur.inputs.model_evaluations += evaluations;
         solves += 1;
         used = Some(NoiseCorrection {
@@ -537,7 +560,16 @@ pub fn refine_from_with(
             settled: false,
         });
     }
-    if let Some(u) = used.as_ref().filter(|u| !u.settled) {
+    if let Some(u) = used
+        .as_ref()
+        .filter(|u| !u.settled && !exhausted && problems.is_empty())
+    {
+        problems.push(format!(
+            "noise correction: the last solve has no estimate to check its bias at (ΔR_direct used = {:.3e})",
+            u.bias.direct
+        ));
+    }
+    if let Some(u) = used.as_ref().filter(|_| exhausted) {
         problems.push(format!(
             "noise correction: the bias had not settled after {} corrections (last ΔR_direct = {:.3e})",
             u.solves - 1,
@@ -601,15 +633,22 @@ fn refine_solve(
     // both lift a noisy tail, which on the simulated phantom moved blue's σ's2 by −5 %
     // (docs/fit.md, "The noise's max/min bias"). Without uncertainties: unit log weights.
     let linear = lm.absolute_weights;
-    let residual = move |v: f64, ln_y: f64, sigma: f64| -> f64 {
+    let residual = move |v: f64, data: &LogData, i: usize| -> f64 {
         if linear {
-            let y = ln_y.exp();
-            (v - y) / (sigma * y)
+            (v - data.y[i]) / data.stderr[i]
         } else {
-            (v.ln() - ln_y) / sigma
+            (v.ln() - data.ln_y[i]) / data.sigma[i]
         }
     };
-    let solve = |pos: &[f64], ln_y: &[f64], sigma: &[f64], p0: (f64, f64)| -> FitOutcome {
+    let samples = |exclusion_mm: f64| {
+        if linear {
+            linear_data(profile, &all, &observed, exclusion_mm)
+        } else {
+            log_data(profile, &all, &observed, exclusion_mm)
+        }
+    };
+    let solve = |data: &LogData, p0: (f64, f64)| -> FitOutcome {
+        let pos = &data.pos;
         let spec = [
             ParamSpec::log("sigma_t1_prime_per_mm", p0.0, lo, hi),
             ParamSpec::log("sigma_t2_prime_per_mm", p0.1, lo, hi),
@@ -627,14 +666,14 @@ fn refine_solve(
                 if !(v[i] > 0.0 && v[i].is_finite()) {
                     return false;
                 }
-                *ri = residual(v[i], ln_y[i], sigma[i]);
+                *ri = residual(v[i], data, i);
             }
             true
         })
     };
     let exclusion = |st: f64| k * (1.0 / st).min(settings.thickness_mm);
     let mut excl = exclusion(start.0.clamp(lo, hi));
-    let (mut data, mut nonpos, mut nexcl) = log_data(profile, &all, &observed, excl);
+    let (mut data, mut nonpos, mut nexcl) = samples(excl);
     if data.idx.len() < 3 {
         return Err(FitError::TooFewSamples {
             region: "whole",
@@ -656,11 +695,11 @@ fn refine_solve(
         let mut v = vec![0.0; data.pos.len()];
         ev.values(&model, &data.pos, &mut v);
         let mut c = 0.0;
-        for ((&vi, &ly), &sg) in v.iter().zip(&data.ln_y).zip(&data.sigma) {
+        for (i, &vi) in v.iter().enumerate() {
             if !(vi > 0.0 && vi.is_finite()) {
                 return f64::INFINITY;
             }
-            c += residual(vi, ly, sg).powi(2);
+            c += residual(vi, &data, i).powi(2);
         }
         0.5 * c
     };
@@ -725,7 +764,7 @@ fn refine_solve(
             p0 = p;
         }
     }
-    let mut out = solve(&data.pos, &data.ln_y, &data.sigma, p0);
+    let mut out = solve(&data, p0);
     // A solve that stalls or ends on the box is restarted once from the best point of a grid
     // over both σ't (the valid σ't1 window × a log grid of σ't2); the better end is kept.
     let mut restarted = false;
@@ -742,7 +781,7 @@ fn refine_solve(
     if !ok || !thick {
         if let Some(p) = grid_start(p0.1, true) {
             restarted = true;
-            let mut again = solve(&data.pos, &data.ln_y, &data.sigma, p);
+            let mut again = solve(&data, p);
             again.evaluations += out.evaluations;
             let better = rank(&again).partial_cmp(&rank(&out)) == Some(std::cmp::Ordering::Greater);
             if better {
@@ -754,7 +793,7 @@ fn refine_solve(
     }
     for _ in 0..2 {
         let e = exclusion(out.params[0]);
-        let (d2, n2, x2) = log_data(profile, &all, &observed, e);
+        let (d2, n2, x2) = samples(e);
         if d2.idx == data.idx || d2.idx.len() < 3 {
             break;
         }
@@ -763,12 +802,7 @@ fn refine_solve(
         nonpos = n2;
         nexcl = x2;
         let prev = out.evaluations;
-        out = solve(
-            &data.pos,
-            &data.ln_y,
-            &data.sigma,
-            (out.params[0], out.params[1]),
-        );
+        out = solve(&data, (out.params[0], out.params[1]));
         out.evaluations += prev;
     }
     let (st1, st2) = (out.params[0], out.params[1]);
@@ -1144,6 +1178,59 @@ mod tests {
     /// at 1500 DN per unit reflectance): with the noise model the refinement subtracts the bias
     /// it predicts at its estimate, settles in one correction, and recovers the layers as from
     /// noise-free totals; without it the same totals move the layers by over 1 %.
+    /// With uncertainties the refinement's residual is (model − y)/stderr, so a tail sample
+    /// that noise pushed to or below zero is fitted, not dropped (dropping it lifts the tail);
+    /// without uncertainties the log fit still skips it.
+    #[test]
+    fn nonpositive_samples_with_stderr_enter_the_linear_residual() {
+        use crate::fit::profile::ProfileSample;
+        let (truth, b) = cases()[0];
+        let settings = SeedSettings {
+            eta: truth.eta,
+            boundary: b,
+            ..SeedSettings::default()
+        };
+        let pos: Vec<f64> = uniform_positions(8.0, 64);
+        let (clean, totals) = synthetic_measured_line(&truth, b, &pos, None, None, None).unwrap();
+        let with_stderr = |floor: f64, last: Option<f64>| {
+            let n = clean.samples().len();
+            let samples: Vec<ProfileSample> = clean
+                .samples()
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    let e = 0.01 * s.value + floor;
+                    ProfileSample {
+                        pos_mm: s.pos_mm,
+                        value: if i + 1 == n {
+                            last.unwrap_or(s.value)
+                        } else {
+                            s.value
+                        },
+                        stderr: Some(e),
+                    }
+                })
+                .collect();
+            Profile::new(Geometry::Line, samples, "test").unwrap()
+        };
+        let floor = clean.samples().last().unwrap().value;
+        let p = with_stderr(floor, Some(-0.5 * floor));
+        let sd = seed(&p, totals, &settings).unwrap();
+        let rf = refine_with(&p, totals, &sd, &settings, &RefineInputs::default()).unwrap();
+        assert_eq!(rf.fit.samples_nonpositive, 0, "{:?}", rf.fit);
+        assert!(rf.fit.used.contains(&(pos.len() - 1)));
+        assert!(rf.valid, "{:?}", rf.problems);
+        // Without stderr the same sample cannot enter a log fit.
+        let bare: Vec<ProfileSample> = p
+            .samples()
+            .iter()
+            .map(|s| ProfileSample { stderr: None, ..*s })
+            .collect();
+        let bare = Profile::new(Geometry::Line, bare, "test").unwrap();
+        let rf0 = refine_with(&bare, totals, &sd, &settings, &RefineInputs::default()).unwrap();
+        assert_eq!(rf0.fit.samples_nonpositive, 1);
+    }
+
     #[test]
     fn noise_correction_takes_the_max_min_bias_out_of_the_totals() {
         use crate::model::SampledGeometry;
@@ -1181,7 +1268,7 @@ mod tests {
         let rf = refine_with(&p, noisy, &sd, &settings, &with).unwrap();
         assert!(rf.valid, "{:?}", rf.problems);
         let nc = rf.inputs.noise_correction.expect("corrected");
-        assert!(nc.settled && nc.solves == 2, "{nc:?}");
+        assert!(nc.settled && (2..=3).contains(&nc.solves), "{nc:?}");
         assert!(
             (nc.r_direct / clean.r_direct - 1.0).abs() < 2e-4,
             "{nc:?} vs {clean:?}"

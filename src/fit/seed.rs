@@ -647,11 +647,17 @@ pub(crate) fn r2_from(r_indirect: f64, top: &TopTotals) -> R2Stage {
     }
 }
 
-/// A sample set in log space.
+/// A sample set in log space (and, for the refinement's linear residual, as measured).
 pub(crate) struct LogData {
     pub pos: Vec<f64>,
+    /// ln y (NaN for a kept non-positive sample, see [`linear_data`]).
     pub ln_y: Vec<f64>,
+    /// stderr/y (NaN for a kept non-positive sample).
     pub sigma: Vec<f64>,
+    /// y.
+    pub y: Vec<f64>,
+    /// The absolute stderr (NaN without one).
+    pub stderr: Vec<f64>,
     pub idx: Vec<usize>,
 }
 
@@ -664,11 +670,35 @@ pub(crate) fn log_data(
     y: &dyn Fn(usize) -> f64,
     exclusion_mm: f64,
 ) -> (LogData, usize, usize) {
+    sample_data(profile, cands, y, exclusion_mm, false)
+}
+
+/// [`log_data`] that also keeps finite non-positive samples that have a stderr: the linear
+/// residual (y − model)/stderr needs no logarithm, and dropping the samples that noise pushed
+/// below zero would lift a noisy tail.
+pub(crate) fn linear_data(
+    profile: &Profile,
+    cands: &[usize],
+    y: &dyn Fn(usize) -> f64,
+    exclusion_mm: f64,
+) -> (LogData, usize, usize) {
+    sample_data(profile, cands, y, exclusion_mm, true)
+}
+
+fn sample_data(
+    profile: &Profile,
+    cands: &[usize],
+    y: &dyn Fn(usize) -> f64,
+    exclusion_mm: f64,
+    keep_nonpositive: bool,
+) -> (LogData, usize, usize) {
     let s = profile.samples();
     let mut d = LogData {
         pos: Vec::new(),
         ln_y: Vec::new(),
         sigma: Vec::new(),
+        y: Vec::new(),
+        stderr: Vec::new(),
         idx: Vec::new(),
     };
     let (mut nonpos, mut excl) = (0, 0);
@@ -678,14 +708,24 @@ pub(crate) fn log_data(
             excl += 1;
             continue;
         }
-        if !(v > 0.0 && v.is_finite()) {
+        let kept_nonpositive = keep_nonpositive
+            && v.is_finite()
+            && s[i].stderr.is_some_and(|e| e > 0.0 && e.is_finite());
+        let positive = v > 0.0 && v.is_finite();
+        if !(positive || kept_nonpositive) {
             nonpos += 1;
             continue;
         }
         d.pos.push(s[i].pos_mm);
-        d.ln_y.push(v.ln());
+        d.ln_y.push(if v > 0.0 { v.ln() } else { f64::NAN });
         // Relative uncertainty = σ of ln y to first order; unit weights without stderr.
-        d.sigma.push(s[i].stderr.map_or(1.0, |e| e / v));
+        d.sigma.push(match s[i].stderr {
+            Some(e) if v > 0.0 => e / v,
+            Some(_) => f64::NAN,
+            None => 1.0,
+        });
+        d.y.push(v);
+        d.stderr.push(s[i].stderr.unwrap_or(f64::NAN));
         d.idx.push(i);
     }
     (d, nonpos, excl)
@@ -879,6 +919,15 @@ pub fn seed(
                     .borrow_mut()
                     .line_for(pos, None, need)
                     .evaluate(|k| slab.hankel_reflectance(k), out);
+                // The grid's sum carries ~1e-15 of the peak in rounding: samples far down a
+                // strongly absorbing trial's tail take the per-sample transform instead, so
+                // they stay positive as before.
+                let peak = out.iter().fold(0.0f64, |m, &v| m.max(v));
+                for (o, &x) in out.iter_mut().zip(pos) {
+                    if *o <= 1e-12 * peak {
+                        *o = slab_value(&slab, g, x);
+                    }
+                }
             }
             Geometry::Point => {
                 for (o, &x) in out.iter_mut().zip(pos) {

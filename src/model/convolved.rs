@@ -385,7 +385,8 @@ impl LineGrid {
 
 /// A [`ConvolvedLine`] kept across the trial models of a fit: rebuilt (with a margin) only
 /// when a model needs a finer or longer grid, when the grid is over twice the size the model
-/// needs (a far trial point grew it), or for new positions.
+/// needs (a far trial point grew it), or for new positions. The LSF is not compared: one
+/// cache serves one LSF (or none) for its whole life.
 #[derive(Debug, Clone, Default)]
 pub struct LineCache {
     line: Option<ConvolvedLine>,

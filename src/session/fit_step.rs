@@ -162,6 +162,9 @@ pub struct SplitPlan {
     ideal: Option<SeparationResponse>,
     /// The sampled split's geometry (`pattern` only).
     sampled: Option<SampledGeometry>,
+    /// Whether the manifest recorded the set's shifts (else the split averages dense ones,
+    /// and the noise correction, which depends on how many frames were taken, is off).
+    shifts_recorded: bool,
 }
 
 impl SplitPlan {
@@ -188,6 +191,9 @@ impl SplitPlan {
                 })
             }
         };
+        let recorded = ideal
+            .as_ref()
+            .and_then(|r| recorded_offsets(patterns, r.kind()));
         let sampled = match (&ideal, sampled) {
             (Some(r), true) => Some(SampledGeometry::new(
                 r.kind(),
@@ -196,7 +202,11 @@ impl SplitPlan {
             )?),
             _ => None,
         };
-        Ok(Self { ideal, sampled })
+        Ok(Self {
+            ideal,
+            sampled,
+            shifts_recorded: recorded.is_some(),
+        })
     }
 
     /// The refinement's inputs per channel (indexed by channel) of one profile region: this
@@ -244,9 +254,14 @@ impl SplitPlan {
             if cfg.lsf && out.iter().any(|i| i.lsf.is_none()) {
                 warn!("a channel has no line spread function: its split models the shifts but not the optics' blur");
             }
+            if !self.shifts_recorded && noise.iter().any(Option::is_some) {
+                info!("the session did not record its shifts: no noise correction (it depends on how many frames the max/min took)");
+            }
             for (c, inp) in out.iter_mut().enumerate() {
                 inp.response = Some(geometry.blurred_through(inp.lsf.as_ref(), width)?);
-                inp.noise = noise.get(c).copied().flatten();
+                if self.shifts_recorded {
+                    inp.noise = noise.get(c).copied().flatten();
+                }
             }
         }
         Ok(out)
@@ -298,14 +313,23 @@ pub const SPLIT_CHOICES: &str = "expected \"pattern\", \"pattern-ideal\" or \"to
 /// equal steps of the period (per axis), close to continuous shifts.
 pub const DENSE_SHIFTS: usize = 32;
 
-/// The separation's shifts as fractions of the period, `[x, y]`: the recorded offsets of the
-/// checkerboards with the first one's square size, or of the stripes (`[offset, 0]`) with the
-/// first one's period; for sinusoids, and sessions that did not record them,
-/// [`DENSE_SHIFTS`] equal steps.
+/// The separation's shifts as fractions of the period, `[x, y]`: [`recorded_offsets`], or for
+/// sinusoids and sessions that did not record them [`DENSE_SHIFTS`] equal steps.
 pub fn pattern_offsets(
     patterns: &[super::manifest::PatternEntry],
     kind: PatternKind,
 ) -> Vec<[f64; 2]> {
+    recorded_offsets(patterns, kind)
+        .unwrap_or_else(|| SeparationResponse::equal_offsets(kind, DENSE_SHIFTS))
+}
+
+/// The shifts the manifest records, as fractions of the period, `[x, y]`: the offsets of the
+/// checkerboards with the first one's square size, or of the stripes (`[offset, 0]`) with the
+/// first one's period; `None` for sinusoids and for sessions that did not record them.
+pub fn recorded_offsets(
+    patterns: &[super::manifest::PatternEntry],
+    kind: PatternKind,
+) -> Option<Vec<[f64; 2]>> {
     use super::manifest::RecordedRole;
     if kind == PatternKind::Stripes {
         let mut period = None;
@@ -323,11 +347,11 @@ pub fn pattern_offsets(
             })
             .collect();
         if !offsets.is_empty() {
-            return offsets;
+            return Some(offsets);
         }
     }
     if kind != PatternKind::Checker {
-        return SeparationResponse::equal_offsets(kind, DENSE_SHIFTS);
+        return None;
     }
     let mut square = None;
     let mut offsets = Vec::new();
@@ -343,11 +367,7 @@ pub fn pattern_offsets(
             }
         }
     }
-    if offsets.is_empty() {
-        SeparationResponse::equal_offsets(kind, DENSE_SHIFTS)
-    } else {
-        offsets
-    }
+    (!offsets.is_empty()).then_some(offsets)
 }
 
 /// The separation pattern's period on the subject (the first pattern with one), recorded
@@ -869,6 +889,51 @@ mod tests {
             period_y_px: y.map(|v| v * 10.0),
             period_x_mm: x,
             period_y_mm: y,
+        }
+    }
+
+    /// The noise bias depends on how many frames the max/min took: a session that did not
+    /// record its shifts (its split averages 32 dense ones) gets no correction. Regression
+    /// (review of the correction): it was computed for 32 × 32 shifts, over-correcting.
+    #[test]
+    fn the_noise_correction_needs_the_recorded_shifts() {
+        let noise = crate::model::separation::noise::test_camera(4000.0);
+        let cfg = FitConfig {
+            lsf: false,
+            ..FitConfig::default()
+        };
+        let white = entry(RecordedRole::White, 1.0, None, None);
+        let shifts: Vec<PatternEntry> = (0..5)
+            .map(|i| {
+                entry(
+                    RecordedRole::Checker {
+                        square_px: 8,
+                        offset_px: [3 * i, 0],
+                    },
+                    0.5,
+                    Some(1.6),
+                    Some(1.6),
+                )
+            })
+            .collect();
+        let hf = entry(
+            RecordedRole::HighFrequency { lit_fraction: 0.5 },
+            0.5,
+            Some(1.6),
+            Some(1.6),
+        );
+        for (patterns, corrected) in [
+            ([vec![white.clone()], shifts].concat(), true),
+            (vec![white, hf], false),
+        ] {
+            let inputs = SplitPlan::new(&cfg, &patterns)
+                .unwrap()
+                .inputs(Path::new("."), &cfg, None, None, &[Some(noise); 3])
+                .unwrap();
+            for i in &inputs {
+                assert!(i.response.is_some());
+                assert_eq!(i.noise.is_some(), corrected, "{patterns:?}");
+            }
         }
     }
 
