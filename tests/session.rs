@@ -810,7 +810,11 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
             .inputs
             .noise_correction
             .unwrap_or_else(|| panic!("{}: no noise correction", ch.channel));
-        assert!(nc.settled && (2..=3).contains(&nc.solves), "{}: {nc:?}", ch.channel);
+        assert!(
+            nc.settled && (2..=3).contains(&nc.solves),
+            "{}: {nc:?}",
+            ch.channel
+        );
         assert_eq!(
             nc.noise.gain_dn_per_electron, 0.24,
             "the simulated camera's noise"
@@ -941,6 +945,7 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
                 ("σa2", e.bottom_sigma_a, 0.015),
                 ("σ's2", e.bottom_sigma_s_prime, 0.015),
             ] {
+                eprintln!("{} {}: {what} {:+.2} %", reg.name, ch.channel, 100.0 * v);
                 assert!(v.abs() < tol, "{} {}: {what} {v:+.3}", reg.name, ch.channel);
             }
         }
