@@ -19,11 +19,14 @@
 //! elsewhere. The uncertainties reported are those of the profile fit only; the totals are
 //! taken as exact (their own uncertainty, unknown here, would add to every parameter's).
 //!
-//! The residuals are ln(model) − ln(observed), weighted by stderr/value (unit weights and the
-//! covariance scaled by the reduced χ² without stderr); samples within
+//! With per-sample stderr the residuals are (model − observed)/stderr, non-positive samples
+//! included (the log residual to first order, without its noise bias); without stderr they are
+//! ln(model) − ln(observed) with unit weights and the covariance scaled by the reduced χ²,
+//! non-positive samples skipped. Samples within
 //! [`SeedSettings::exclude_mean_free_paths`]·min(l1, d) of the source are dropped (l1 = 1/σ't1 at
-//! the fitted value; fit, drop, refit while the set changes, at most twice), non-positive
-//! samples skipped.
+//! the fitted value; fit, drop, refit while the set changes, at most twice). With a noise model
+//! and a sampled split the totals are corrected for the max/min's noise bias and the fit solved
+//! again ([`RefineInputs::noise`]).
 
 use serde::Serialize;
 

@@ -100,7 +100,8 @@ pub struct StageReport {
     pub converged: bool,
     /// Samples used.
     pub samples_used: usize,
-    /// Samples skipped as non-positive (log space).
+    /// Samples skipped as non-positive (log residuals only: the refinement with stderr fits
+    /// them).
     pub samples_nonpositive: usize,
     /// Samples dropped within the source exclusion.
     pub samples_excluded_near_source: usize,
