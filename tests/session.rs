@@ -844,6 +844,45 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
     }
     // The bias is there to correct: red's, the dimmest channel's, is the largest.
     assert!(raw_excess[0] > 0.004, "{raw_excess:?}");
+    // The maps undo the split and the bias per pixel with the region's fractions: their R1
+    // over the region is the refined R1. Regression: they took R1 = R_direct, half of it at
+    // this period, and every pixel was `km_invalid`.
+    let maps = fit.maps.as_ref().expect("maps");
+    let [x0, y0, x1, y1] = fit.regions[0].region_px;
+    let exr = out.path().join(skinrig::io::MAPS_EXR);
+    for (k, ch) in fit.regions[0].channels.iter().enumerate() {
+        let valid = maps.status_counts[k]
+            .iter()
+            .find(|(s, _)| s == "valid")
+            .map_or(0, |(_, n)| *n);
+        assert!(
+            valid as f64 > 0.97 * (512.0 * 384.0),
+            "{}: {valid} valid",
+            ch.channel
+        );
+        let r1 = skinrig::io::read_map_plane(&exr, &format!("{}.r1", ch.channel)).unwrap();
+        let status = skinrig::io::read_map_plane(&exr, &format!("{}.status", ch.channel)).unwrap();
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for y in y0..y1 {
+            for x in x0..x1 {
+                if status[y * 512 + x] == 0.0 {
+                    sum += f64::from(r1[y * 512 + x]);
+                    n += 1;
+                }
+            }
+        }
+        let truth = ch.truth.as_ref().unwrap().direct_reflectance;
+        let mean = sum / n as f64;
+        eprintln!(
+            "{}: maps' R1 over the region {mean:.4} vs true R1 {truth:.4}",
+            ch.channel
+        );
+        assert!(
+            (mean / truth - 1.0).abs() < 0.005,
+            "{}: {mean} vs {truth}",
+            ch.channel
+        );
+    }
     // Off: the totals are taken as measured.
     let off = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| {
         c.enabled = true;

@@ -129,6 +129,11 @@ pub struct RefineSummary {
     pub model_r1: Option<f64>,
     /// See [`RefineSummary::model_r1`].
     pub model_r_indirect: Option<f64>,
+    /// At the estimate with a split constraint: the fraction of R1 the split calls direct,
+    /// D(R̂1)/R1 (the maps undo the split per pixel with it).
+    pub model_direct_fraction_r1: Option<f64>,
+    /// The fraction of Î(0) the split calls direct, D(Î)/Î(0).
+    pub model_direct_fraction_indirect: Option<f64>,
     /// The totals' correction for the separation's noise, where [`RefineInputs::noise`] was
     /// given and the split is sampled.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -872,10 +877,14 @@ fn refine_solve(
             "refinement: the model cannot be evaluated at the start {start:?}; started from the grid point {p0:?}"
         ));
     }
+    // With a split: the model's R1 and Î(0), and the fractions of each the split calls direct.
     let split_totals = match (&estimate, response) {
-        (Some(e), Some(_)) => two_layer_model(e, settings)
-            .ok()
-            .map(|m| (m.direct_reflectance(), m.indirect_reflectance())),
+        (Some(e), Some(r)) => two_layer_model(e, settings).ok().map(|m| {
+            let (r1, ind) = (m.direct_reflectance(), m.indirect_reflectance());
+            let d1 = r.direct_fast(|k| m.top().hankel_reflectance(k));
+            let d2 = r.direct_fast(|k| m.indirect_hankel(k));
+            (r1, ind, d1 / r1, d2 / ind)
+        }),
         _ => None,
     };
     let summary = RefineSummary {
@@ -890,6 +899,8 @@ fn refine_solve(
         model_evaluations: ev.evaluations.get(),
         model_r1: split_totals.map(|t| t.0),
         model_r_indirect: split_totals.map(|t| t.1),
+        model_direct_fraction_r1: split_totals.map(|t| t.2).filter(|v| v.is_finite()),
+        model_direct_fraction_indirect: split_totals.map(|t| t.3).filter(|v| v.is_finite()),
         noise_correction: None,
     };
     Ok(Refined {

@@ -31,6 +31,36 @@ struct StatusFile<'a> {
     counts: BTreeMap<&'a str, BTreeMap<&'static str, u64>>,
 }
 
+/// One plane of a maps file, `<channel>.<plane>` (e.g. `R.r1`, `G.status`), in row order: for
+/// scripts and tests that read the maps back.
+pub fn read_map_plane(path: &Path, name: &str) -> Result<Vec<f32>, IoLayerError> {
+    use exr::prelude::*;
+    if !path.is_file() {
+        return Err(IoLayerError::NotFound {
+            path: path.to_path_buf(),
+        });
+    }
+    let image = read_all_flat_layers_from_file(path)
+        .map_err(|e| IoLayerError::decode(path, "OpenEXR", e.to_string()))?;
+    let ch = image
+        .layer_data
+        .first()
+        .and_then(|l| {
+            l.channel_data
+                .list
+                .iter()
+                .find(|c| c.name.to_string() == name)
+        })
+        .ok_or_else(|| IoLayerError::invalid(path, format!("no channel {name:?}")))?;
+    match &ch.sample_data {
+        FlatSamples::F32(v) => Ok(v.clone()),
+        _ => Err(IoLayerError::invalid(
+            path,
+            format!("channel {name:?} is not 32-bit float"),
+        )),
+    }
+}
+
 /// Writes `sets` (channel name, e.g. `R`, and its maps; all the same size) as
 /// `dir/`[`MAPS_EXR`] and `dir/`[`MAPS_STATUS_JSON`].
 pub fn write_map_sets(
@@ -157,19 +187,7 @@ mod tests {
         assert!(write_map_sets(dir.path(), &[("R.x", &maps)], ExrCompression::None).is_err());
     }
 
-    /// One named channel's samples, read with the exr crate directly.
     fn exr_plane(path: &Path, name: &str) -> Option<Vec<f32>> {
-        use exr::prelude::*;
-        let image = read_all_flat_layers_from_file(path).ok()?;
-        let layer = image.layer_data.first()?;
-        let ch = layer
-            .channel_data
-            .list
-            .iter()
-            .find(|c| c.name.to_string() == name)?;
-        match &ch.sample_data {
-            FlatSamples::F32(v) => Some(v.clone()),
-            _ => None,
-        }
+        read_map_plane(path, name).ok()
     }
 }

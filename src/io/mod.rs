@@ -29,7 +29,7 @@ pub use exr_file::{
     read_exr, read_exr_layers, write_exr, write_exr_layers, write_exr_planes, ExrCompression,
 };
 pub use frame::{fits_png16, write_frame};
-pub use maps::{write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
+pub use maps::{read_map_plane, write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
 pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
 pub use raster::{
     read_image, read_image_with, write_png16, write_png8_gray, write_tiff16, write_tiff_f32,

@@ -499,6 +499,9 @@ pub struct MapsRecord {
     pub channels: Vec<String>,
     /// Per channel, the regions whose length scales the map uses.
     pub regions: Vec<Vec<String>>,
+    /// Per channel and region, how its pixels' separated reflectances were taken back to R1
+    /// and Î(0) before the inversion ([`Unsplit`]).
+    pub unsplit: Vec<Vec<Unsplit>>,
     /// How pixels are given a region ([`MAP_ASSIGNMENT`]).
     pub assignment: String,
     /// Per channel, pixels per status (`valid`, `masked`, `km_invalid`, …).
@@ -545,6 +548,75 @@ struct ChannelMapRegions {
     rects: Vec<[usize; 4]>,
     names: Vec<String>,
     params: Vec<RegionParams>,
+    unsplit: Vec<Unsplit>,
+}
+
+/// How one region's maps take the separated images back to the layering's R1 and Î(0): the
+/// noise bias its refinement subtracted, then the split undone with the fractions its estimate
+/// gives (`docs/fit.md`, "Per-pixel maps in a session"). The identity where the layers came
+/// from the seed or the refinement had no split.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Unsplit {
+    /// D(R̂1)/R1 at the region's estimate (1 without a split).
+    pub direct_fraction_r1: f64,
+    /// D(Î)/Î(0) at the region's estimate (0 without a split).
+    pub direct_fraction_indirect: f64,
+    /// The noise bias subtracted from R_direct (0 without a correction).
+    pub noise_bias_direct: f64,
+    /// The noise bias subtracted from R_indirect.
+    pub noise_bias_indirect: f64,
+}
+
+impl Unsplit {
+    /// No change: R1 = R_direct.
+    pub const IDENTITY: Unsplit = Unsplit {
+        direct_fraction_r1: 1.0,
+        direct_fraction_indirect: 0.0,
+        noise_bias_direct: 0.0,
+        noise_bias_indirect: 0.0,
+    };
+
+    /// From a report: its refinement's fractions and noise correction when the layers are the
+    /// refined ones and the split can be undone (the fractions distinct), else the identity.
+    pub fn of(report: &FitReport) -> Unsplit {
+        let Some(rf) = report
+            .refined
+            .as_ref()
+            .filter(|_| report.layers_from == "refined")
+        else {
+            return Self::IDENTITY;
+        };
+        let i = &rf.inputs;
+        let (bd, bg) = i
+            .noise_correction
+            .map_or((0.0, 0.0), |n| (n.bias.direct, n.bias.global));
+        match (i.model_direct_fraction_r1, i.model_direct_fraction_indirect) {
+            (Some(c1), Some(c2)) if c1 - c2 > 1e-6 => Unsplit {
+                direct_fraction_r1: c1,
+                direct_fraction_indirect: c2,
+                noise_bias_direct: bd,
+                noise_bias_indirect: bg,
+            },
+            _ => Unsplit {
+                noise_bias_direct: bd,
+                noise_bias_indirect: bg,
+                ..Self::IDENTITY
+            },
+        }
+    }
+
+    /// (R1, Î(0)) of a pixel from its (R_direct, R_indirect): with R_d − ΔD = c1·R1 + c2·I and
+    /// R_d + R_i − ΔD − ΔG = R1 + I. A background pixel (both 0) stays 0.
+    pub fn apply(&self, r_direct: f32, r_indirect: f32) -> (f32, f32) {
+        if r_direct == 0.0 && r_indirect == 0.0 {
+            return (0.0, 0.0);
+        }
+        let rd = f64::from(r_direct) - self.noise_bias_direct;
+        let total = rd + f64::from(r_indirect) - self.noise_bias_indirect;
+        let (c1, c2) = (self.direct_fraction_r1, self.direct_fraction_indirect);
+        let r1 = (rd - c2 * total) / (c1 - c2);
+        (r1 as f32, (total - r1) as f32)
+    }
 }
 
 /// Per-pixel maps of every channel with fitted length scales, each pixel with its region's
@@ -558,6 +630,7 @@ fn write_maps(
     let (w, h, c) = r_direct.shape();
     let mut sets = Vec::new();
     let mut used = Vec::new();
+    let mut unsplit = Vec::new();
     for cm in per_channel {
         let ch = cm.channel;
         if ch >= c || r_indirect.shape() != (w, h, c) || cm.params.is_empty() {
@@ -579,6 +652,18 @@ fn write_maps(
             .collect();
         let tables = MapTables::new(&cm.params[..n], DEFAULT_TABLE_TOLERANCE)?;
         let ids = (n > 1).then(|| nearest_region(w, h, &cm.rects[..n]));
+        // The maps invert the layering from R1 and Î(0); the images hold the separation's
+        // split of them (and its noise bias), which each region's fit undid for its totals.
+        let (rd, ri): (Vec<f32>, Vec<f32>) = rd
+            .iter()
+            .zip(&ri)
+            .enumerate()
+            .map(|(p, (&d, &i))| {
+                let k = ids.as_ref().map_or(0, |ids| usize::from(ids[p]));
+                cm.unsplit.get(k).unwrap_or(&Unsplit::IDENTITY).apply(d, i)
+            })
+            .unzip();
+        unsplit.push(cm.unsplit[..n].to_vec());
         let input = MapInput {
             width: w,
             height: h,
@@ -601,6 +686,7 @@ fn write_maps(
         file: crate::io::MAPS_EXR.to_string(),
         channels: sets.iter().map(|(n, _)| n.to_string()).collect(),
         regions: used,
+        unsplit,
         assignment: MAP_ASSIGNMENT.into(),
         status_counts: sets
             .iter()
@@ -733,6 +819,7 @@ pub fn fit_regions(
                                 rects: Vec::new(),
                                 names: Vec::new(),
                                 params: Vec::new(),
+                                unsplit: Vec::new(),
                             });
                             map_regions.len() - 1
                         }
@@ -748,6 +835,7 @@ pub fn fit_regions(
                         interface: Interface::IndexMatched { eta2: settings.eta },
                         boundary: settings.boundary,
                     });
+                    m.unsplit.push(Unsplit::of(&report));
                 }
                 info!(region = %reg.name, channel = %name, layers_from = report.layers_from, "profile fitted");
                 entry.fit = Some(report);
@@ -1113,6 +1201,7 @@ mod tests {
             rects: vec![[0, 0, w, h]],
             names: vec!["profile".into()],
             params: vec![params],
+            unsplit: vec![Unsplit::IDENTITY],
         };
         let rec = write_maps(dir.path(), &img(rd), &img(ri), &[one]).unwrap();
         assert_eq!(rec.channels, ["G"]);
@@ -1121,5 +1210,37 @@ mod tests {
         assert_eq!(counts["valid"], (w * (h - 1)) as u64);
         assert_eq!(counts["masked"], w as u64);
         assert!(dir.path().join(crate::io::MAPS_EXR).exists());
+    }
+
+    /// A pixel holding a model's split (plus a noise bias) is taken back to the model's R1 and
+    /// Î(0) by the fractions of that split; the identity leaves it as it is; background stays 0.
+    #[test]
+    fn unsplit_gives_the_layerings_totals_back() {
+        let (top, bottom) = (
+            Medium::new(0.3, 4.0, 1.4).unwrap(),
+            Medium::new(0.03, 1.2, 1.4).unwrap(),
+        );
+        let m = TwoLayer::index_matched(top, 0.5, bottom, Boundary::Classical).unwrap();
+        let offsets = SeparationResponse::equal_offsets(PatternKind::Checker, 5);
+        let resp = SampledGeometry::new(PatternKind::Checker, 1.6, &offsets)
+            .unwrap()
+            .blurred(|k| (-0.5 * (0.1 * k).powi(2)).exp())
+            .unwrap();
+        let (r1, ind) = (m.direct_reflectance(), m.indirect_reflectance());
+        let d1 = resp.direct_fast(|k| m.top().hankel_reflectance(k));
+        let d2 = resp.direct_fast(|k| m.indirect_hankel(k));
+        let u = Unsplit {
+            direct_fraction_r1: d1 / r1,
+            direct_fraction_indirect: d2 / ind,
+            noise_bias_direct: 1e-3,
+            noise_bias_indirect: -6e-4,
+        };
+        let (rd, ri) = (d1 + d2 + 1e-3, r1 + ind - d1 - d2 - 6e-4);
+        let (a, b) = u.apply(rd as f32, ri as f32);
+        assert!((f64::from(a) / r1 - 1.0).abs() < 1e-6, "{a} vs {r1}");
+        assert!((f64::from(b) / ind - 1.0).abs() < 1e-5, "{b} vs {ind}");
+        assert!(rd < 0.6 * r1, "the split calls about half of R1 direct");
+        assert_eq!(Unsplit::IDENTITY.apply(0.2, 0.1), (0.2, 0.1));
+        assert_eq!(u.apply(0.0, 0.0), (0.0, 0.0));
     }
 }
