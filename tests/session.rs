@@ -850,7 +850,8 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
     let maps = fit.maps.as_ref().expect("maps");
     let [x0, y0, x1, y1] = fit.regions[0].region_px;
     let exr = out.path().join(skinrig::io::MAPS_EXR);
-    for (k, ch) in fit.regions[0].channels.iter().enumerate() {
+    for ch in &fit.regions[0].channels {
+        let k = maps.channels.iter().position(|c| *c == ch.channel).unwrap();
         let valid = maps.status_counts[k]
             .iter()
             .find(|(s, _)| s == "valid")

@@ -597,11 +597,9 @@ impl Unsplit {
                 noise_bias_direct: bd,
                 noise_bias_indirect: bg,
             },
-            _ => Unsplit {
-                noise_bias_direct: bd,
-                noise_bias_indirect: bg,
-                ..Self::IDENTITY
-            },
+            // No split to undo (the `total` constraint) or none that can be: the totals the
+            // refinement met are the images' own.
+            _ => Self::IDENTITY,
         }
     }
 
@@ -612,10 +610,11 @@ impl Unsplit {
             return (0.0, 0.0);
         }
         let rd = f64::from(r_direct) - self.noise_bias_direct;
-        let total = rd + f64::from(r_indirect) - self.noise_bias_indirect;
+        let ri = f64::from(r_indirect) - self.noise_bias_indirect;
         let (c1, c2) = (self.direct_fraction_r1, self.direct_fraction_indirect);
-        let r1 = (rd - c2 * total) / (c1 - c2);
-        (r1 as f32, (total - r1) as f32)
+        let r1 = (rd - c2 * (rd + ri)) / (c1 - c2);
+        // I = total − R1 written so that the identity returns R_indirect bit for bit.
+        (r1 as f32, (ri + (rd - r1)) as f32)
     }
 }
 
@@ -663,7 +662,11 @@ fn write_maps(
                 cm.unsplit.get(k).unwrap_or(&Unsplit::IDENTITY).apply(d, i)
             })
             .unzip();
-        unsplit.push(cm.unsplit[..n].to_vec());
+        unsplit.push(
+            (0..n)
+                .map(|k| cm.unsplit.get(k).copied().unwrap_or(Unsplit::IDENTITY))
+                .collect::<Vec<_>>(),
+        );
         let input = MapInput {
             width: w,
             height: h,
