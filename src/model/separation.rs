@@ -167,12 +167,12 @@ pub const DIRECT_TAIL_TOLERANCE: f64 = 1e-14;
 pub struct SampledGeometry {
     kind: PatternKind,
     period_mm: f64,
-    shifts: usize,
     /// Unblurred weights.
     harmonics: Arc<[Harmonic]>,
     tail_from_per_mm: f64,
-    /// The shifts (fractions of the period) and the highest harmonic: the noise model
-    /// ([`noise`]) needs every shift's value, not only the extremes' weights.
+    /// The shifts (fractions of the period; their count is the set's) and the highest
+    /// harmonic: the noise model ([`noise`]) needs every shift's value, not only the extremes'
+    /// weights.
     offsets: Arc<[[f64; 2]]>,
     max_harmonic: usize,
 }
@@ -188,7 +188,6 @@ struct Harmonic {
 #[derive(Debug, Clone, PartialEq)]
 struct Sampled {
     harmonics: Vec<Harmonic>,
-    shifts: usize,
     /// Harmonics with k above this are the tail of the error estimate.
     tail_from_per_mm: f64,
     offsets: Arc<[[f64; 2]]>,
@@ -331,7 +330,7 @@ impl SeparationResponse {
 
     /// Whether this is a sampled separation; its number of shifts.
     pub fn sampled_shifts(&self) -> Option<usize> {
-        self.sampled.as_ref().map(|s| s.shifts)
+        self.sampled.as_ref().map(|s| s.offsets.len())
     }
 
     /// The pattern.
@@ -471,7 +470,6 @@ impl SampledGeometry {
         Ok(Self {
             kind,
             period_mm,
-            shifts: offsets.len(),
             harmonics: harmonics.into(),
             tail_from_per_mm: 0.75 * w * max_harmonic as f64,
             offsets: offsets.into(),
@@ -491,7 +489,7 @@ impl SampledGeometry {
 
     /// The number of shifts.
     pub fn shifts(&self) -> usize {
-        self.shifts
+        self.offsets.len()
     }
 
     /// The separation with the image blurred by an isotropic PSF with transform `blur_hat`
@@ -534,7 +532,6 @@ impl SampledGeometry {
             period_mm: self.period_mm,
             sampled: Some(Arc::new(Sampled {
                 harmonics,
-                shifts: self.shifts,
                 tail_from_per_mm: self.tail_from_per_mm,
                 offsets: self.offsets.clone(),
                 field: noise::field_terms(

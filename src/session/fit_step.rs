@@ -191,9 +191,9 @@ impl SplitPlan {
                 })
             }
         };
-        let recorded = ideal
+        let shifts_recorded = ideal
             .as_ref()
-            .and_then(|r| recorded_offsets(patterns, r.kind()));
+            .is_some_and(|r| recorded_offsets(patterns, r.kind()).is_some());
         let sampled = match (&ideal, sampled) {
             (Some(r), true) => Some(SampledGeometry::new(
                 r.kind(),
@@ -205,7 +205,7 @@ impl SplitPlan {
         Ok(Self {
             ideal,
             sampled,
-            shifts_recorded: recorded.is_some(),
+            shifts_recorded,
         })
     }
 
@@ -653,20 +653,19 @@ fn write_maps(
         let ids = (n > 1).then(|| nearest_region(w, h, &cm.rects[..n]));
         // The maps invert the layering from R1 and Î(0); the images hold the separation's
         // split of them (and its noise bias), which each region's fit undid for its totals.
+        let regions: Vec<Unsplit> = (0..n)
+            .map(|k| cm.unsplit.get(k).copied().unwrap_or(Unsplit::IDENTITY))
+            .collect();
         let (rd, ri): (Vec<f32>, Vec<f32>) = rd
             .iter()
             .zip(&ri)
             .enumerate()
             .map(|(p, (&d, &i))| {
                 let k = ids.as_ref().map_or(0, |ids| usize::from(ids[p]));
-                cm.unsplit.get(k).unwrap_or(&Unsplit::IDENTITY).apply(d, i)
+                regions[k].apply(d, i)
             })
             .unzip();
-        unsplit.push(
-            (0..n)
-                .map(|k| cm.unsplit.get(k).copied().unwrap_or(Unsplit::IDENTITY))
-                .collect::<Vec<_>>(),
-        );
+        unsplit.push(regions);
         let input = MapInput {
             width: w,
             height: h,

@@ -224,7 +224,8 @@ impl SeparationResponse {
                 .collect(),
         };
         let checker = self.kind == PatternKind::Checker;
-        let (mut cx, mut cy) = (vec![0.0; m_max + 1], vec![0.0; m_max + 1]);
+        // Stripes' terms have n = 0, so cy = cos(0) = 1 serves them unchanged.
+        let (mut cx, mut cy) = (vec![0.0; m_max + 1], vec![1.0; m_max + 1]);
         let n_shift = s.offsets.len();
         let (mut v, mut sd) = (vec![0.0; n_shift], vec![0.0; n_shift]);
         let (mut sum_max, mut sum_min) = (0.0, 0.0);
@@ -236,7 +237,7 @@ impl SeparationResponse {
                 }
                 let mut f = 0.5 * k0;
                 for &(m, n, c) in &terms {
-                    f += c * cx[m] * if checker { cy[n] } else { 1.0 };
+                    f += c * cx[m] * cy[n];
                 }
                 v[i] = scale * (b * k0 + (1.0 - b) * f);
                 sd[i] = noise.sigma_dn(v[i]);
