@@ -380,7 +380,9 @@ fn dropped_and_stale_frames_are_noticed_and_retried() {
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
     assert_eq!(r.frames, 42);
     assert!(r.dropped_frames > 0, "no drop seen: {r:?}");
-    assert!(r.stale_frames > 0, "no stale frame seen: {r:?}");
+    // A lost frame leaves a gap in the camera's counter; a stale buffer repeats it.
+    assert!(r.lost_frames > 0, "no counter gap seen: {r:?}");
+    assert!(r.duplicate_frames > 0, "no repeated buffer seen: {r:?}");
     assert!(r.retries > 0);
     // Every accepted frame was exposed for its own pattern: separation is as good as without
     // faults (a stale frame accepted would show the previous pattern).

@@ -29,7 +29,7 @@ fn grab_equals(clock: &Arc<dyn Clock>, want: &PatternRaster) -> usize {
         height: want.height,
     };
     let mut cam = ScreenCamera::open(None, rect, 1, clock.clone()).unwrap();
-    cam.trigger().unwrap();
+    cam.software_trigger().unwrap();
     let f = cam.receive(1_000_000_000).unwrap();
     f.image
         .data()

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use skinrig::rig::{self, measure_latency, LatencyReport, Rig};
+use skinrig::rig::{measure_latency, LatencyReport, Rig};
 use skinrig::session::SessionConfig;
 
 #[derive(Debug, Args)]
@@ -57,7 +57,7 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
 /// The one place that opens the rig for calibration (backends that need more than the config,
 /// such as a window, are opened here).
 fn open_rig(cfg: &SessionConfig) -> Result<Rig> {
-    rig::open(&cfg.rig, &cfg.sim).context("cannot open the rig")
+    skinrig::session::open_rig(cfg).context("cannot open the rig")
 }
 
 fn latency(a: LatencyArgs) -> Result<()> {
@@ -90,16 +90,10 @@ fn latency(a: LatencyArgs) -> Result<()> {
             pb.set_message("trials");
             pb
         };
-        let report = measure_latency(
-            rig.projector.as_mut(),
-            rig.camera.as_mut(),
-            rig.clock.as_ref(),
-            &s,
-            &mut |t| {
-                pb.set_message(format!("trial {} delay {:.2} ms", t.index, t.delay_ms));
-                pb.inc(1);
-            },
-        )
+        let report = measure_latency(&mut rig, &s, &mut |t| {
+            pb.set_message(format!("trial {} delay {:.2} ms", t.index, t.delay_ms));
+            pb.inc(1);
+        })
         .context("latency calibration failed")?;
         pb.finish_and_clear();
         Ok(report)

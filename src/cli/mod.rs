@@ -9,6 +9,7 @@ mod bench_sep;
 mod bench_session;
 mod bench_window;
 mod calibrate;
+mod camera;
 mod fit;
 mod model;
 mod patterns;
@@ -55,6 +56,12 @@ pub enum Command {
     /// Rig calibrations: `calibrate latency` measures the display-to-capture delay and prints
     /// the `[capture] settle_ms` to use.
     Calibrate(calibrate::CalibrateArgs),
+    /// List every camera this build can open: V4L2 nodes (driver, formats, controls) and
+    /// GenICam devices (vendor, model, address).
+    Cameras(camera::CamerasArgs),
+    /// Try a camera on its own: `camera test CAMERA` opens, configures and captures N frames,
+    /// and reports what the device accepted and every dropped, stale or repeated frame.
+    Camera(camera::CameraArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -100,5 +107,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Monitors(a) => window::monitors(a),
         Command::Project(a) => window::project(a),
         Command::Calibrate(a) => calibrate::run(a),
+        Command::Cameras(a) => camera::cameras(a),
+        Command::Camera(a) => camera::run(a),
     }
 }

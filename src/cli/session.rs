@@ -3,7 +3,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use skinrig::session::{run_session, SessionConfig};
+use skinrig::rig::{DeviceError, Operator, OperatorAction};
+use skinrig::session::{run_session_with, SessionConfig};
 
 #[derive(Debug, Args)]
 pub struct SessionArgs {
@@ -45,6 +46,39 @@ pub fn config(a: ConfigArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The person at a real rig, asked on the terminal: the step is printed on stderr and done
+/// when they press Enter.
+struct TerminalOperator {
+    progress: ProgressBar,
+}
+
+impl Operator for TerminalOperator {
+    fn perform(&mut self, action: OperatorAction, message: &str) -> Result<(), DeviceError> {
+        let what = match action {
+            OperatorAction::PlaceWhiteReference { reflectance } => format!(
+                "place the white reference target (reflectance {reflectance}) where the subject was"
+            ),
+            OperatorAction::RemoveWhiteReference => "take the white reference target away".into(),
+        };
+        let mut line = String::new();
+        let read = self.progress.suspend(|| {
+            eprintln!("\n>>> {what}\n    ({message})\n    press Enter when done, Ctrl-C to stop");
+            std::io::stdin().read_line(&mut line)
+        });
+        match read {
+            Ok(n) if n > 0 => Ok(()),
+            Ok(_) => Err(DeviceError::Failed {
+                device: "operator".into(),
+                reason: "the terminal closed before the step was confirmed".into(),
+            }),
+            Err(e) => Err(DeviceError::Failed {
+                device: "operator".into(),
+                reason: format!("cannot read the terminal: {e}"),
+            }),
+        }
+    }
+}
+
 pub fn run(a: SessionArgs) -> anyhow::Result<()> {
     let cfg = load(a.config.as_ref())?;
     let dir = a.out.clone().unwrap_or_else(|| {
@@ -69,7 +103,13 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
     let report = {
         let (dir, pb) = (dir.clone(), pb.clone());
         super::window::with_host(needs_window, move || {
-            run_session(&cfg, &dir, &pb)
+            let operator: Option<Box<dyn Operator>> =
+                std::io::IsTerminal::is_terminal(&std::io::stdin()).then(|| {
+                    Box::new(TerminalOperator {
+                        progress: pb.clone(),
+                    }) as Box<dyn Operator>
+                });
+            run_session_with(&cfg, &dir, &pb, operator)
                 .with_context(|| format!("session into {} failed", dir.display()))
         })?
     };
@@ -79,6 +119,12 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         "frames      {} captured ({} retries, {} stale, {} dropped)",
         report.frames, report.retries, report.stale_frames, report.dropped_frames
     );
+    if report.duplicate_frames + report.lost_frames > 0 {
+        println!(
+            "            {} repeated buffers drained, {} frames lost in the camera",
+            report.duplicate_frames, report.lost_frames
+        );
+    }
     println!("time        {:.2} s", report.wall_s);
     println!(
         "separation  {} (black level b = {:.4})",

@@ -337,12 +337,12 @@ fn verify(
     for (k, r) in rs.iter().enumerate() {
         let p = window.show(k)?;
         clock.sleep_until_ns(p.presented_ns + settle_ns);
-        camera.trigger()?;
+        camera.software_trigger()?;
         let frame = camera.receive(1_000_000_000)?;
         let mm = compare(frame.image.data(), &composite(r), info.width as usize);
         let mut outside = 0usize;
         if let Some(root) = root.as_mut() {
-            root.trigger()?;
+            root.software_trigger()?;
             let full = root.receive(1_000_000_000)?;
             let w = full.image.width();
             for (i, v) in full.image.data().iter().enumerate() {

@@ -8,9 +8,24 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+/// A host timestamp as a driver or library reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HostTime {
+    /// Nanoseconds of `CLOCK_MONOTONIC` (V4L2 buffer stamps with the monotonic flag).
+    Monotonic(u64),
+    /// Nanoseconds of `CLOCK_REALTIME` since the Unix epoch (Aravis' system timestamp).
+    Realtime(u64),
+}
+
 /// Monotonic nanoseconds since the clock's origin, and a way to wait.
 pub trait Clock: Send + Sync {
     fn now_ns(&self) -> u64;
+    /// `t` on this clock, where this clock runs on the host's time (`None` for a virtual
+    /// clock, or for a stamp before this clock's origin).
+    fn from_host_ns(&self, t: HostTime) -> Option<u64> {
+        let _ = t;
+        None
+    }
     /// Waits `ns` nanoseconds (real or virtual).
     fn sleep_ns(&self, ns: u64);
     /// Waits until `deadline_ns`; returns at once if it has passed.
@@ -26,12 +41,35 @@ pub trait Clock: Send + Sync {
 #[derive(Debug)]
 pub struct SystemClock {
     origin: Instant,
+    /// The origin on `CLOCK_MONOTONIC` and `CLOCK_REALTIME`, ns, read together with `origin`
+    /// (`Instant` is `CLOCK_MONOTONIC` on Linux), so device stamps map onto this clock.
+    origin_monotonic_ns: Option<u64>,
+    origin_realtime_ns: Option<u64>,
+}
+
+fn read_clock_ns(id: libc::clockid_t) -> Option<u64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    let rc = unsafe { libc::clock_gettime(id, &mut ts) };
+    if rc != 0 {
+        return None;
+    }
+    let s = u64::try_from(ts.tv_sec).ok()?;
+    let ns = u64::try_from(ts.tv_nsec).ok()?;
+    s.checked_mul(1_000_000_000)?.checked_add(ns)
 }
 
 impl SystemClock {
     pub fn new() -> Self {
+        let origin_realtime_ns = read_clock_ns(libc::CLOCK_REALTIME);
+        let origin_monotonic_ns = read_clock_ns(libc::CLOCK_MONOTONIC);
         Self {
             origin: Instant::now(),
+            origin_monotonic_ns,
+            origin_realtime_ns,
         }
     }
 }
@@ -48,6 +86,12 @@ impl Clock for SystemClock {
     }
     fn sleep_ns(&self, ns: u64) {
         std::thread::sleep(Duration::from_nanos(ns));
+    }
+    fn from_host_ns(&self, t: HostTime) -> Option<u64> {
+        match t {
+            HostTime::Monotonic(ns) => ns.checked_sub(self.origin_monotonic_ns?),
+            HostTime::Realtime(ns) => ns.checked_sub(self.origin_realtime_ns?),
+        }
     }
 }
 

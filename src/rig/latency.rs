@@ -54,9 +54,10 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use tracing::{debug, warn};
 
-use super::clock::{ms_to_ns, Clock};
+use super::capture::{shoot, FrameFaults, Shot};
+use super::clock::ms_to_ns;
 use super::projector::PatternRaster;
-use super::{Camera, CameraSettings, DeviceError, Frame, Projector};
+use super::{CameraSettings, DeviceError, Frame, Rig};
 
 /// Index of the black raster in the uploaded list.
 const BLACK: usize = 0;
@@ -358,16 +359,8 @@ fn ns_diff_ms(a: u64, b: u64) -> f64 {
     (a as i128 - b as i128) as f64 / 1e6
 }
 
-/// The outcome of one trigger: its frame, or why it has none (a retry may fix it).
-enum Shot {
-    Frame { frame: Frame, triggered_ns: u64 },
-    Missed(String),
-}
-
 struct Run<'a> {
-    projector: &'a mut dyn Projector,
-    camera: &'a mut dyn Camera,
-    clock: &'a dyn Clock,
+    rig: &'a mut Rig,
     s: &'a LatencySettings,
     timeout_ns: u64,
     /// Mean of black and white, once measured.
@@ -384,46 +377,35 @@ impl Run<'_> {
 
     fn show(&mut self, index: usize, what: &str) -> Result<u64, LatencyError> {
         Ok(self
+            .rig
             .projector
             .show(index)
             .map_err(Self::device(what))?
             .presented_ns)
     }
 
-    /// Triggers once and receives that trigger's frame, draining stale buffers.
+    /// Fires once and receives that exposure's frame, draining stale and repeated ones.
     fn shoot(&mut self, what: &str) -> Result<Shot, LatencyError> {
-        let triggered_ns = self.clock.now_ns();
-        let id = self.camera.trigger().map_err(Self::device(what))?;
-        loop {
-            match self.camera.receive(self.timeout_ns) {
-                Ok(frame) if frame.trigger_id < id => {
-                    debug!(
-                        what,
-                        got = frame.trigger_id,
-                        expected = id,
-                        "draining stale frame"
-                    );
-                }
-                Ok(frame) if frame.trigger_id > id => {
-                    return Ok(Shot::Missed(format!(
-                        "frame of trigger {} arrived for trigger {id}",
-                        frame.trigger_id
-                    )))
-                }
-                Ok(frame) => {
-                    return Ok(Shot::Frame {
-                        frame,
-                        triggered_ns,
-                    })
-                }
-                Err(DeviceError::Timeout { waited_ms, .. }) => {
-                    return Ok(Shot::Missed(format!(
-                        "dropped (no frame in {waited_ms:.0} ms)"
-                    )))
-                }
-                Err(e) => return Err(Self::device(what)(e)),
-            }
+        let rig = &mut *self.rig;
+        let now = rig.clock.now_ns();
+        let mut faults = FrameFaults::default();
+        let mut history = Vec::new();
+        let shot = shoot(
+            rig.camera.as_mut(),
+            rig.trigger.as_mut(),
+            rig.clock.as_ref(),
+            &mut rig.frames,
+            now,
+            self.timeout_ns,
+            0,
+            &mut faults,
+            &mut history,
+        )
+        .map_err(Self::device(what))?;
+        if !history.is_empty() {
+            debug!(what, history = history.join("; "), "frames drained");
         }
+        Ok(shot)
     }
 
     fn region_mean(&self, frame: &Frame) -> Result<f64, LatencyError> {
@@ -457,7 +439,8 @@ impl Run<'_> {
     /// frames. Returns (mean, standard deviation of the frame means).
     fn level(&mut self, index: usize, what: &str) -> Result<(f64, f64), LatencyError> {
         let p = self.show(index, what)?;
-        self.clock
+        self.rig
+            .clock
             .sleep_until_ns(p.saturating_add(2 * ms_to_ns(self.s.max_lag_ms)));
         let mut means = Vec::new();
         // Misses since the last good frame: `max_retries` applies to each frame.
@@ -506,14 +489,16 @@ impl Run<'_> {
         let mut history = Vec::new();
         for _ in 0..=self.s.max_retries {
             let pb = self.show(BLACK, &what)?;
-            self.clock.sleep_until_ns(pb.saturating_add(max_lag_ns));
+            self.rig.clock.sleep_until_ns(pb.saturating_add(max_lag_ns));
             let p = self.show(WHITE, &what)?;
-            self.clock
+            self.rig
+                .clock
                 .sleep_until_ns(p.saturating_add(target_ns.saturating_sub(*trigger_latency_ns)));
             match self.shoot(&what)? {
                 Shot::Frame {
                     frame,
                     triggered_ns,
+                    ..
                 } => {
                     let latency_ns = frame.exposure_start_ns.saturating_sub(triggered_ns);
                     *trigger_latency_ns = latency_ns;
@@ -547,7 +532,7 @@ impl Run<'_> {
         exposure_ms: f64,
     ) -> Result<LatencyTrial, LatencyError> {
         let s = self.s;
-        self.clock.sleep_ns(ms_to_ns(phase_ms));
+        self.rig.clock.sleep_ns(ms_to_ns(phase_ms));
         let mut probes = Vec::new();
         let mut retries = 0;
         let mut trigger_latency_ns = 0;
@@ -615,15 +600,13 @@ impl Run<'_> {
 /// Measures the display-to-capture delay (see the module documentation for the method).
 /// `on_trial` is called after each trial (for a progress display).
 pub fn measure_latency(
-    projector: &mut dyn Projector,
-    camera: &mut dyn Camera,
-    clock: &dyn Clock,
+    rig: &mut Rig,
     settings: &LatencySettings,
     on_trial: &mut dyn FnMut(&LatencyTrial),
 ) -> Result<LatencyReport, LatencyError> {
     settings.validate()?;
-    let pinfo = projector.info();
-    let cinfo = camera.info();
+    let pinfo = rig.projector.info();
+    let cinfo = rig.camera.info();
     let size = pinfo.width as usize * pinfo.height as usize;
     let raster = |name: &str, v: u8| PatternRaster {
         name: name.into(),
@@ -631,19 +614,18 @@ pub fn measure_latency(
         height: pinfo.height,
         data: vec![v; size],
     };
-    projector
+    rig.projector
         .upload(&[raster("black", 0), raster("white", 255)])
         .map_err(Run::device("uploading black and white"))?;
-    let accepted = camera
+    let accepted = rig
+        .camera
         .configure(&CameraSettings {
             exposure_us: settings.exposure_us,
             ..CameraSettings::default()
         })
         .map_err(Run::device("configuring the camera"))?;
     let mut run = Run {
-        projector,
-        camera,
-        clock,
+        rig,
         s: settings,
         timeout_ns: ms_to_ns(settings.receive_timeout_ms)
             .saturating_add(ms_to_ns(accepted.exposure_us / 1e3)),
@@ -714,11 +696,11 @@ mod tests {
 
     use super::*;
     use crate::image::Image;
-    use crate::rig::camera::sim::{SimCamera, SimWorld};
+    use crate::rig::camera::sim::SimWorld;
     use crate::rig::camera::{AcceptedCameraSettings, CameraInfo};
     use crate::rig::clock::VirtualClock;
-    use crate::rig::projector::sim::SimProjector;
     use crate::rig::projector::{Presented, ProjectorInfo};
+    use crate::rig::{Camera, Clock, Projector};
     use crate::sim::SimRig;
 
     // The sim's own small rig (160x120 projector, 128x96 camera): cheap frames.
@@ -738,10 +720,8 @@ mod tests {
         s: &LatencySettings,
     ) -> Result<LatencyReport, LatencyError> {
         let world = SimWorld::from_rig(rig.clone(), lag_ms);
-        let mut projector = SimProjector::new(world.clone());
-        let mut camera = SimCamera::new(world.clone());
-        let clock = world.clock();
-        measure_latency(&mut projector, &mut camera, clock.as_ref(), s, &mut |_| {})
+        let mut rig = crate::rig::camera::sim::open_rig_in(world, &Default::default()).unwrap();
+        measure_latency(&mut rig, s, &mut |_| {})
     }
 
     #[test]
@@ -819,14 +799,9 @@ mod tests {
         let rig = Arc::new(SimRig::new(&small_sim()).unwrap());
         let s = quick(4);
         let world = SimWorld::from_rig(rig, 37.3);
-        let mut projector = SimProjector::new(world.clone());
-        let mut camera = SimCamera::new(world.clone());
-        let clock = world.clock();
+        let mut rig = crate::rig::camera::sim::open_rig_in(world, &Default::default()).unwrap();
         let mut seen = Vec::new();
-        let r = measure_latency(&mut projector, &mut camera, clock.as_ref(), &s, &mut |t| {
-            seen.push(t.index)
-        })
-        .unwrap();
+        let r = measure_latency(&mut rig, &s, &mut |t| seen.push(t.index)).unwrap();
         assert_eq!(seen, vec![0, 1, 2, 3]);
         let phases: Vec<f64> = r.trials.iter().map(|t| t.phase_ms).collect();
         assert!(
@@ -959,31 +934,31 @@ mod tests {
         }
         fn configure(&mut self, s: &CameraSettings) -> Result<AcceptedCameraSettings, DeviceError> {
             self.exposure_us = s.exposure_us;
-            Ok(AcceptedCameraSettings {
-                exposure_us: s.exposure_us,
-                gain_db: 0.0,
-            })
+            Ok(AcceptedCameraSettings::new(s.exposure_us, 0.0))
         }
-        fn trigger(&mut self) -> Result<u64, DeviceError> {
+        fn set_trigger_mode(&mut self, _: &crate::rig::TriggerMode) -> Result<(), DeviceError> {
+            Ok(())
+        }
+        fn software_trigger(&mut self) -> Result<(), DeviceError> {
             let id = self.next_id;
             self.next_id += 1;
             let start = self.clock.now_ns() + self.trigger_latency_ns;
             let e = (self.exposure_us * 1e3).round() as u64;
             let v = self.value(start, e) as f32;
             if matches!(self.sampling, Sampling::Dead) {
-                return Ok(id);
+                return Ok(());
             }
             self.queue.push((
                 start + e + 1_000_000,
                 Frame {
                     sequence: id,
-                    trigger_id: id,
                     exposure_start_ns: start,
                     exposure_us: self.exposure_us,
+                    timestamp: crate::rig::TimestampKind::StartOfExposure,
                     image: Image::filled(2, 2, 1, v).unwrap(),
                 },
             ));
-            Ok(id)
+            Ok(())
         }
         fn receive(&mut self, timeout_ns: u64) -> Result<Frame, DeviceError> {
             if self.queue.is_empty() {
@@ -1009,14 +984,14 @@ mod tests {
     ) -> Result<LatencyReport, LatencyError> {
         let clock = Arc::new(VirtualClock::new());
         let timeline = Timeline::default();
-        let mut display = FakeDisplay {
+        let display = FakeDisplay {
             clock: clock.clone(),
             refresh_hz,
             lag_ns: ms_to_ns(lag_ms),
             levels: Vec::new(),
             timeline: timeline.clone(),
         };
-        let mut camera = FakeCamera {
+        let camera = FakeCamera {
             clock: clock.clone(),
             timeline,
             sampling,
@@ -1025,7 +1000,14 @@ mod tests {
             next_id: 1,
             queue: Vec::new(),
         };
-        measure_latency(&mut display, &mut camera, clock.as_ref(), s, &mut |_| {})
+        let mut rig = Rig::new(
+            Box::new(display),
+            Box::new(camera),
+            Box::new(crate::rig::trigger::SoftwareTrigger::default()),
+            clock,
+        )
+        .unwrap();
+        measure_latency(&mut rig, s, &mut |_| {})
     }
 
     /// The measured delay is the truth within half the resolution, or (at the floor) an upper

@@ -88,8 +88,14 @@ pub struct FrameEntry {
     pub pattern_index: Option<usize>,
     pub pattern: String,
     pub role: RecordedRole,
+    /// The camera's frame counter.
     pub sequence: u64,
+    /// The trigger's count of the exposure (the serial box's pulse counter, the software
+    /// trigger's count); 0 where nothing was fired (a dark frame, a free-running camera).
     pub trigger_id: u64,
+    /// What the device's timestamp marks (`exposure_start_ns` is estimated from it).
+    #[serde(default)]
+    pub timestamp: crate::rig::TimestampKind,
     pub presented_ns: Option<u64>,
     pub triggered_ns: Option<u64>,
     pub exposure_start_ns: u64,
@@ -97,6 +103,12 @@ pub struct FrameEntry {
     pub attempt: u32,
     pub stale_frames: u32,
     pub dropped_frames: u32,
+    /// Re-delivered buffers drained before this frame.
+    #[serde(default)]
+    pub duplicate_frames: u32,
+    /// Frames the camera counted and never delivered (counter gaps) before this frame.
+    #[serde(default)]
+    pub lost_frames: u32,
 }
 
 impl FrameEntry {
@@ -117,7 +129,8 @@ impl FrameEntry {
             pattern: pattern.to_string(),
             role,
             sequence: frame.sequence,
-            trigger_id: frame.trigger_id,
+            trigger_id: 0,
+            timestamp: frame.timestamp,
             presented_ns: None,
             triggered_ns: None,
             exposure_start_ns: frame.exposure_start_ns,
@@ -125,6 +138,8 @@ impl FrameEntry {
             attempt: 0,
             stale_frames: 0,
             dropped_frames: 0,
+            duplicate_frames: 0,
+            lost_frames: 0,
         }
     }
 
@@ -133,9 +148,12 @@ impl FrameEntry {
         Self {
             presented_ns: Some(cap.presented.presented_ns),
             triggered_ns: Some(cap.triggered_ns),
+            trigger_id: cap.trigger_count.unwrap_or(0),
             attempt: cap.attempt,
-            stale_frames: cap.stale_frames,
-            dropped_frames: cap.dropped_frames,
+            stale_frames: cap.faults.stale,
+            dropped_frames: cap.faults.dropped,
+            duplicate_frames: cap.faults.duplicate,
+            lost_frames: cap.faults.lost,
             ..self
         }
     }
@@ -206,6 +224,10 @@ pub struct Manifest {
     pub projector: ProjectorInfo,
     pub camera: CameraInfo,
     pub camera_accepted: AcceptedCameraSettings,
+    /// Who fired the exposures, and how frames were matched to patterns (a free-running
+    /// camera's by timestamp only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trigger: Option<crate::rig::TriggerInfo>,
     pub pattern_set: String,
     pub pitch_mm_per_px: Option<f64>,
     pub patterns: Vec<PatternEntry>,

@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use tracing::{info, warn};
+use tracing::warn;
 
 use super::config::{ConfigError, SessionConfig};
 use super::manifest::{
@@ -26,7 +26,6 @@ use crate::io::{self, ExrCompression};
 use crate::pattern::{Pattern, PatternKind, PatternRole, PatternSet};
 use crate::rig::{self, CameraSettings, PatternRaster, Rig};
 use crate::separate::Separation;
-use crate::sim::Subject;
 
 /// Calibrated reflectance images, written beside `direct.exr` / `global.exr`.
 pub const R_DIRECT_FILE: &str = "r_direct.exr";
@@ -64,14 +63,7 @@ pub fn line_of_extra(extra: usize) -> Option<usize> {
     }
 }
 
-/// What the operator does between captures.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum OperatorAction {
-    /// Replace the subject by the white reference target.
-    PlaceWhiteReference { reflectance: f64 },
-    /// Take the target away (the subject may leave).
-    RemoveWhiteReference,
-}
+pub use crate::rig::OperatorAction;
 
 /// One step of the measurement stage.
 #[derive(Debug, Clone, PartialEq)]
@@ -407,22 +399,15 @@ pub fn capture_measurement(
                 })?;
                 exposure = accepted.exposure_us;
             }
-            MeasurementStep::Operator { action, message } => match &rig.sim_world {
-                Some(world) => {
-                    world.set_subject(match action {
-                        OperatorAction::PlaceWhiteReference { reflectance } => {
-                            Subject::WhiteTarget { reflectance }
-                        }
-                        OperatorAction::RemoveWhiteReference => Subject::Scene,
-                    });
-                    info!("simulated rig does the operator's step: {message}");
-                }
-                None => return Err(SessionError::Operator { message }),
-            },
+            MeasurementStep::Operator { action, message } => {
+                rig.operator
+                    .perform(action, &message)
+                    .map_err(|e| SessionError::Operator {
+                        message: format!("{message}: {e}"),
+                    })?;
+            }
             MeasurementStep::Dark => {
-                if let Some(frame) =
-                    rig::capture_dark(rig.camera.as_mut()).map_err(|e| capture_err(*order, e))?
-                {
+                if let Some(frame) = rig::capture_dark(rig).map_err(|e| capture_err(*order, e))? {
                     let file = store(dir, *order, "reference-dark", &frame.image)?;
                     let entry = FrameEntry::new(
                         *order,
@@ -462,16 +447,8 @@ pub fn capture_measurement(
                     _ => base_name,
                 };
                 progress.set_message(name.clone());
-                let cap = rig::capture_pattern(
-                    rig.projector.as_mut(),
-                    rig.camera.as_mut(),
-                    rig.clock.as_ref(),
-                    index,
-                    &name,
-                    exposure,
-                    &cfg.capture,
-                )
-                .map_err(|e| capture_err(*order, e))?;
+                let cap = rig::capture_pattern(rig, index, &name, exposure, &cfg.capture)
+                    .map_err(|e| capture_err(*order, e))?;
                 let file = store(dir, *order, &name, &cap.frame.image)?;
                 let entry =
                     FrameEntry::new(*order, file.clone(), None, &name, role.clone(), &cap.frame)

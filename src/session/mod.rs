@@ -15,4 +15,4 @@ pub mod run;
 pub use config::{ConfigError, SessionConfig};
 pub use manifest::{FrameEntry, Manifest, RecordedRole};
 pub use measure::Measurement;
-pub use run::{reseparate, run_session, SessionError, SessionReport};
+pub use run::{open_rig, reseparate, run_session, run_session_with, SessionError, SessionReport};

@@ -44,8 +44,8 @@ pub enum SessionError {
     FolderInUse(PathBuf),
     #[error("session {dir}: {message}")]
     Manifest { dir: PathBuf, message: String },
-    /// A plan step needs a person at the rig, and this build cannot prompt for it.
-    #[error("this step needs the operator: {message} (interactive prompts for hardware rigs are not implemented in this build)")]
+    /// A plan step needs a person at the rig, and nobody did it.
+    #[error("operator step: {message}")]
     Operator { message: String },
     /// Albedo calibration or profile measurement failed on the captured frames.
     #[error("measurement: {0}")]
@@ -67,6 +67,10 @@ pub struct SessionReport {
     pub retries: u32,
     pub stale_frames: u32,
     pub dropped_frames: u32,
+    /// Re-delivered buffers drained.
+    pub duplicate_frames: u32,
+    /// Frames the camera counted and never delivered.
+    pub lost_frames: u32,
     pub wall_s: f64,
     pub estimator: String,
     pub black_level: f64,
@@ -214,11 +218,34 @@ fn prepare_dir(dir: &Path) -> Result<(), SessionError> {
     Ok(())
 }
 
+/// Opens the rig a session config names: the simulated rig from its `[sim]` table, any other
+/// from `[rig]`.
+pub fn open_rig(cfg: &SessionConfig) -> Result<rig::Rig, DeviceError> {
+    if cfg.rig.camera.kind == rig::CameraBackend::Sim
+        && cfg.rig.projector == rig::ProjectorBackend::Sim
+    {
+        rig::camera::sim::open_rig(&cfg.sim, &cfg.rig.trigger)
+    } else {
+        rig::open(&cfg.rig)
+    }
+}
+
 /// Runs a whole session into `dir` and returns its report.
 pub fn run_session(
     cfg: &SessionConfig,
     dir: &Path,
     progress: &ProgressBar,
+) -> Result<SessionReport, SessionError> {
+    run_session_with(cfg, dir, progress, None)
+}
+
+/// [`run_session`] with the person at a real rig: `operator` does the steps (placing the white
+/// target) on a rig that has no operator of its own (the simulated rig does them itself).
+pub fn run_session_with(
+    cfg: &SessionConfig,
+    dir: &Path,
+    progress: &ProgressBar,
+    operator: Option<Box<dyn rig::Operator>>,
 ) -> Result<SessionReport, SessionError> {
     let started = Instant::now();
     cfg.validate("session config")?;
@@ -226,10 +253,14 @@ pub fn run_session(
     set.check_coverage(cfg.session.blur_half_width_px)?;
     check_estimator_fits_set(cfg, &set)?;
 
-    let mut rig = rig::open(&cfg.rig, &cfg.sim)?;
+    let mut rig = open_rig(cfg)?;
+    if let (Some(op), None) = (operator, &rig.truth) {
+        rig.operator = op;
+    }
+    let sim = rig.truth.as_ref().map(|t| t.simulator());
     let pinfo = rig.projector.info();
     let cinfo = rig.camera.info();
-    let pitch_mm_per_px = match &rig.sim {
+    let pitch_mm_per_px = match &sim {
         Some(sim) => Some(sim.config().scene.pitch_mm_per_px),
         None => cfg.session.pitch_mm_per_px,
     };
@@ -282,6 +313,7 @@ pub fn run_session(
         projector: pinfo.clone(),
         camera: cinfo.clone(),
         camera_accepted: accepted.clone(),
+        trigger: Some(rig.trigger.info()),
         pattern_set: set.name.clone(),
         pitch_mm_per_px,
         patterns,
@@ -296,7 +328,7 @@ pub fn run_session(
     // The separator's noise model: the config's, else what the simulated camera knows.
     let mut separation = cfg.separation.clone();
     if separation.noise.is_none() {
-        if let Some(sim) = &rig.sim {
+        if let Some(sim) = &sim {
             let cam = &sim.config().camera;
             if !cam.noise_free {
                 separation.noise = Some(NoiseModel {
@@ -325,7 +357,7 @@ pub fn run_session(
     let mut order = 0usize;
     let capture_result = (|| -> Result<(), SessionError> {
         if cfg.session.dark_frame {
-            match rig::capture_dark(rig.camera.as_mut()) {
+            match rig::capture_dark(&mut rig) {
                 Ok(Some(frame)) => {
                     let file = store_frame(dir, order, "dark", &frame.image)?;
                     separator.set_dark(&frame.image)?;
@@ -349,20 +381,13 @@ pub fn run_session(
         for &pi in &plan {
             let p = &set.patterns[pi];
             progress.set_message(p.name.clone());
-            let cap = rig::capture_pattern(
-                rig.projector.as_mut(),
-                rig.camera.as_mut(),
-                rig.clock.as_ref(),
-                pi,
-                &p.name,
-                accepted.exposure_us,
-                &cfg.capture,
-            )
-            .map_err(|source| SessionError::Capture {
-                captured: order,
-                dir: dir.to_path_buf(),
-                source,
-            })?;
+            let cap =
+                rig::capture_pattern(&mut rig, pi, &p.name, accepted.exposure_us, &cfg.capture)
+                    .map_err(|source| SessionError::Capture {
+                        captured: order,
+                        dir: dir.to_path_buf(),
+                        source,
+                    })?;
             let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
             let role = recorded_role(p);
             let entry = FrameEntry::new(order, file, Some(pi), &p.name, role.clone(), &cap.frame)
@@ -424,9 +449,9 @@ pub fn run_session(
         progress.set_message("measuring the profile");
         let geo = super::measure::ProfileGeometry {
             pitch_mm_per_px,
-            sim: rig.sim.as_ref().map(|s| &s.ground_truth().params),
-            projector_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().projector.blur_sigma_px),
-            camera_blur_sigma_px: rig.sim.as_ref().map(|s| s.config().camera.blur_sigma_px),
+            sim: sim.as_ref().map(|s| &s.ground_truth().params),
+            projector_blur_sigma_px: sim.as_ref().map(|s| s.config().projector.blur_sigma_px),
+            camera_blur_sigma_px: sim.as_ref().map(|s| s.config().camera.blur_sigma_px),
             full_scale_dn: ((1u64 << cinfo.bit_depth.min(32)) - 1) as f64,
         };
         match super::measure::process_measurement(
@@ -454,8 +479,7 @@ pub fn run_session(
     let mut fit = None;
     if let (Some(m), true) = (&measurement, cfg.fit.enabled) {
         progress.set_message("fitting");
-        let truth = rig
-            .sim
+        let truth = sim
             .as_ref()
             .and_then(|s| s.ground_truth().params.two_layer.clone());
         let period_mm = super::fit_step::pattern_period_mm(&manifest.patterns);
@@ -503,7 +527,7 @@ pub fn run_session(
     }
 
     let mut truth_error = None;
-    if let Some(sim) = &rig.sim {
+    if let Some(sim) = &sim {
         let gt = sim.ground_truth();
         let tdir = dir.join("truth");
         std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
@@ -560,16 +584,21 @@ pub fn run_session(
     manifest.status = "complete".into();
     write_manifest(dir, &manifest)?;
     let frames = manifest.frames.len();
-    let (retries, stale_frames, dropped_frames) =
-        manifest.frames.iter().fold((0, 0, 0), |(r, s, d), f| {
-            (r + f.attempt, s + f.stale_frames, d + f.dropped_frames)
-        });
+    let sum = |f: fn(&FrameEntry) -> u32| manifest.frames.iter().map(f).sum::<u32>();
+    let (retries, stale_frames, dropped_frames) = (
+        sum(|f| f.attempt),
+        sum(|f| f.stale_frames),
+        sum(|f| f.dropped_frames),
+    );
+    let (duplicate_frames, lost_frames) = (sum(|f| f.duplicate_frames), sum(|f| f.lost_frames));
     Ok(SessionReport {
         dir: dir.to_path_buf(),
         frames,
         retries,
         stale_frames,
         dropped_frames,
+        duplicate_frames,
+        lost_frames,
         wall_s: started.elapsed().as_secs_f64(),
         estimator: sep.estimator.to_string(),
         black_level: sep.black_level,

@@ -137,10 +137,13 @@ impl SimConfig {
 pub enum Fault {
     /// A normal frame.
     None,
-    /// No frame is delivered (timeout).
+    /// The frame is lost (the camera counts it, nothing is delivered: a counter gap).
     Drop,
-    /// The previous buffer is delivered again.
+    /// The previous buffer is delivered again (a repeated counter).
     Stale,
+    /// The frame is delivered `faults.late_ms` late, after the capture loop's timeout: it
+    /// arrives while the loop waits for the retry's frame.
+    Late,
 }
 
 /// The true rig parameters, for the manifest and for judging estimators.
@@ -626,10 +629,11 @@ impl SimRig {
 
     /// The injected fault of capture `capture_index`: one uniform `u` from stream
     /// `(seed, Fault, capture_index)`; `u < p_drop` → Drop, `u < p_drop + p_stale` → Stale
-    /// (except capture 0, which has no previous buffer), else None.
+    /// (except capture 0, which has no previous buffer), `u < p_drop + p_stale + p_late` →
+    /// Late, else None.
     pub fn fault_for(&self, capture_index: u64) -> Fault {
         let f = &self.cfg.faults;
-        if f.drop_probability <= 0.0 && f.stale_probability <= 0.0 {
+        if f.drop_probability <= 0.0 && f.stale_probability <= 0.0 && f.late_probability <= 0.0 {
             return Fault::None;
         }
         let u = Rng::for_stream(self.cfg.seed, Stream::Fault, capture_index, 0).next_f64();
@@ -637,6 +641,8 @@ impl SimRig {
             Fault::Drop
         } else if u < f.drop_probability + f.stale_probability && capture_index > 0 {
             Fault::Stale
+        } else if u < f.drop_probability + f.stale_probability + f.late_probability {
+            Fault::Late
         } else {
             Fault::None
         }

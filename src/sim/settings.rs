@@ -637,6 +637,13 @@ pub struct FaultSettings {
     pub drop_probability: f64,
     /// Probability that a capture re-delivers the previous buffer.
     pub stale_probability: f64,
+    /// Probability that a capture's frame arrives `late_ms` late.
+    pub late_probability: f64,
+    /// How late a late frame arrives, ms: longer than the capture loop's receive timeout.
+    pub late_ms: f64,
+    /// The camera goes away (unplugged) after this many exposures, the last one's frame still
+    /// unread: every later call fails.
+    pub disconnect_after: Option<u64>,
 }
 
 impl Default for FaultSettings {
@@ -644,6 +651,9 @@ impl Default for FaultSettings {
         Self {
             drop_probability: 0.0,
             stale_probability: 0.0,
+            late_probability: 0.0,
+            late_ms: 1000.0,
+            disconnect_after: None,
         }
     }
 }
@@ -653,13 +663,15 @@ impl FaultSettings {
     pub fn validate(&self) -> Result<(), SimError> {
         check_range("faults.drop_probability", self.drop_probability, 0.0, 1.0)?;
         check_range("faults.stale_probability", self.stale_probability, 0.0, 1.0)?;
-        let sum = self.drop_probability + self.stale_probability;
+        check_range("faults.late_probability", self.late_probability, 0.0, 1.0)?;
+        check_range("faults.late_ms", self.late_ms, 0.0, 600_000.0)?;
+        let sum = self.drop_probability + self.stale_probability + self.late_probability;
         if sum > 1.0 {
             return Err(bad(
                 "faults",
                 format!(
-                    "drop {} + stale {}",
-                    self.drop_probability, self.stale_probability
+                    "drop {} + stale {} + late {}",
+                    self.drop_probability, self.stale_probability, self.late_probability
                 ),
                 "probabilities must sum to at most 1",
             ));

@@ -5,7 +5,7 @@
 //! area from the X server, so a frame holds exactly the drive values the window put on screen.
 //! The window projector opens it with its window's rectangle ([`ScreenCamera::open`]).
 //!
-//! How a grab works: [`Camera::trigger`] sends one core `GetImage` request (`ZPixmap`, all
+//! How a grab works: [`Camera::software_trigger`] sends one core `GetImage` request (`ZPixmap`, all
 //! planes) for the rectangle on the root window, decodes the reply and queues the frame;
 //! [`Camera::receive`] pops it. The X server handles one request at a time, so one `GetImage`
 //! never shows half of another client's drawing. The reply's layout comes from the server's
@@ -36,7 +36,9 @@ use x11rb::connection::Connection;
 use x11rb::protocol::xproto::{ConnectionExt, ImageFormat, ImageOrder, VisualClass, Window};
 use x11rb::rust_connection::RustConnection;
 
-use super::{AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, Frame};
+use super::{
+    AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, Frame, TimestampKind, TriggerMode,
+};
 use crate::image::Image;
 use crate::rig::clock::Clock;
 use crate::rig::DeviceError;
@@ -209,7 +211,6 @@ pub struct ScreenCamera {
     layout: PixelLayout,
     clock: Arc<dyn Clock>,
     exposure_us: f64,
-    next_trigger_id: u64,
     delivered: u64,
     queue: VecDeque<Frame>,
     max_reply_bytes: usize,
@@ -274,7 +275,6 @@ impl ScreenCamera {
             layout,
             clock,
             exposure_us: CameraSettings::default().exposure_us,
-            next_trigger_id: 1,
             delivered: 0,
             queue: VecDeque::new(),
             max_reply_bytes: MAX_REPLY_BYTES,
@@ -371,26 +371,32 @@ impl Camera for ScreenCamera {
         }
         // Nominal: a grab is instantaneous, the value is only recorded in each frame.
         self.exposure_us = settings.exposure_us;
-        Ok(AcceptedCameraSettings {
-            exposure_us: self.exposure_us,
-            gain_db: 0.0,
-        })
+        Ok(AcceptedCameraSettings::new(self.exposure_us, 0.0))
     }
 
-    fn trigger(&mut self) -> Result<u64, DeviceError> {
-        let trigger_id = self.next_trigger_id;
-        self.next_trigger_id += 1;
+    fn set_trigger_mode(&mut self, mode: &TriggerMode) -> Result<(), DeviceError> {
+        match mode {
+            TriggerMode::Software => Ok(()),
+            _ => Err(super::unsupported_mode(
+                "the screen camera",
+                mode,
+                "a grab is taken when triggered; use kind = \"software\"",
+            )),
+        }
+    }
+
+    fn software_trigger(&mut self) -> Result<(), DeviceError> {
         let exposure_start_ns = self.clock.now_ns();
         let image = self.grab()?;
         self.delivered += 1;
         self.queue.push_back(Frame {
             sequence: self.delivered,
-            trigger_id,
             exposure_start_ns,
             exposure_us: self.exposure_us,
+            timestamp: TimestampKind::StartOfExposure,
             image,
         });
-        Ok(trigger_id)
+        Ok(())
     }
 
     fn receive(&mut self, _timeout_ns: u64) -> Result<Frame, DeviceError> {
@@ -614,13 +620,13 @@ mod tests {
             assert_eq!(cam.info().height, 700);
             assert_eq!(cam.info().bit_depth, 8);
             vclock.advance_to(5_000);
-            cam.trigger().unwrap();
+            cam.software_trigger().unwrap();
             let f = cam.receive(0).unwrap();
             assert_eq!(f.exposure_start_ns, 5_000);
             assert_is_pattern(&f.image, channels);
             // Strips of 3 rows (and a short last one): the same pixels.
             cam.max_reply_bytes = 3 * cam.layout.stride(1000) + 1;
-            cam.trigger().unwrap();
+            cam.software_trigger().unwrap();
             let g = cam.receive(0).unwrap();
             assert_eq!(g.image, f.image);
         }
@@ -633,7 +639,7 @@ mod tests {
         };
         let mut cam = ScreenCamera::open(Some(x.display()), full, 1, clock).unwrap();
         assert!(cam.layout.stride(1920) * 1080 <= cam.max_reply_bytes);
-        cam.trigger().unwrap();
+        cam.software_trigger().unwrap();
         let f = cam.receive(0).unwrap();
         assert_eq!(f.image.get(37, 21, 0), Some(f32::from(level_at(0, 0))));
         assert_eq!(
@@ -663,16 +669,13 @@ mod tests {
             })
             .unwrap();
         assert_eq!(accepted.exposure_us, 1234.5);
-        let ids: Vec<u64> = (0..3)
-            .map(|k| {
-                vclock.advance_to(100 * (k + 1));
-                cam.trigger().unwrap()
-            })
-            .collect();
-        assert_eq!(ids, [1, 2, 3]);
+        for k in 0..3 {
+            vclock.advance_to(100 * (k + 1));
+            cam.software_trigger().unwrap();
+        }
         for k in 0..3u64 {
             let f = cam.receive(1_000_000).unwrap();
-            assert_eq!((f.sequence, f.trigger_id), (k + 1, k + 1));
+            assert_eq!(f.sequence, k + 1);
             assert_eq!(f.exposure_start_ns, 100 * (k + 1));
             assert_eq!(f.exposure_us, 1234.5);
             assert_eq!(f.image.shape(), (16, 8, 1));
@@ -681,7 +684,7 @@ mod tests {
             cam.receive(1_000_000),
             Err(DeviceError::Timeout { .. })
         ));
-        assert_eq!(cam.trigger().unwrap(), 4);
+        cam.software_trigger().unwrap();
         assert_eq!(cam.receive(0).unwrap().sequence, 4);
         let err = cam
             .configure(&CameraSettings {
@@ -815,7 +818,7 @@ mod tests {
         let _win = show_pattern(&conn, screen, rect);
         let clock: Arc<dyn Clock> = Arc::new(VirtualClock::new());
         let mut cam = ScreenCamera::open(Some(x.display()), rect, 1, clock).unwrap();
-        cam.trigger().unwrap();
+        cam.software_trigger().unwrap();
         assert_is_pattern(&cam.receive(0).unwrap().image, 1);
     }
 }

@@ -1,0 +1,124 @@
+//! Sessions through the capture loop's frame matching, on the simulated devices with the
+//! faults real drivers produce: late frames, counter gaps, repeated buffers, a free-running
+//! camera, and a camera unplugged mid-session.
+
+use indicatif::ProgressBar;
+use skinrig::rig::{FrameMatching, TriggerKind};
+use skinrig::session::{run_session, SessionConfig, SessionError};
+
+/// The default config without the measurement stage and the fit (what these tests check is
+/// the capture of the separation set).
+fn config(tables: &str) -> SessionConfig {
+    let text = format!(
+        "{}\n{tables}",
+        skinrig::session::config::DEFAULT_CONFIG_TOML
+            .replace("white_reference = true", "white_reference = false")
+            .replace("[profile]\nenabled = true", "[profile]\nenabled = false")
+    );
+    SessionConfig::from_toml_str(&text, "test").expect("test config parses")
+}
+
+#[test]
+fn late_frames_are_drained_as_stale_when_they_arrive_during_the_retry() {
+    // A late frame lands 0.8 s after its trigger: past the 0.5 s timeout, during the retry.
+    let cfg = config(
+        "[fit]\nenabled = false\n[sim.faults]\nlate_probability = 0.15\nlate_ms = 800\n\
+         [separation]\nestimator = \"max-min\"\n",
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
+    assert!(r.dropped_frames > 0, "{r:?}");
+    assert!(r.stale_frames > 0, "no late frame was drained: {r:?}");
+    // Had a late frame been accepted for the next pattern, separation would be wrong.
+    let e = r.truth_error.unwrap();
+    assert!(e.direct_rel_rmse < 0.08, "{e:?}");
+    let m = &r.manifest;
+    for f in m.frames.iter().filter(|f| f.pattern_index.is_some()) {
+        let (p, t) = (f.presented_ns.unwrap(), f.triggered_ns.unwrap());
+        assert!(f.exposure_start_ns >= t && t >= p + 150_000_000, "{f:?}");
+    }
+    let mut seq: Vec<u64> = m.frames.iter().map(|f| f.sequence).collect();
+    let n = seq.len();
+    seq.dedup();
+    assert_eq!(seq.len(), n, "a frame counter accepted twice");
+}
+
+#[test]
+fn a_free_running_camera_is_matched_by_timestamp_after_the_settle() {
+    let cfg = config(
+        "[fit]\nenabled = false\n[rig.trigger]\nkind = \"free-run\"\n\
+         [separation]\nestimator = \"max-min\"\n",
+    );
+    assert_eq!(cfg.rig.trigger.kind, TriggerKind::FreeRun);
+    let tmp = tempfile::tempdir().unwrap();
+    let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
+    let m = &r.manifest;
+    let trig = m.trigger.as_ref().unwrap();
+    assert_eq!(trig.matching, FrameMatching::TimestampOnly);
+    // Four driver buffers filled while the pattern settled are drained; the frames after them
+    // were lost for lack of a buffer.
+    assert!(r.stale_frames >= 4 * 20, "{r:?}");
+    assert!(r.lost_frames > 0, "{r:?}");
+    for f in m.frames.iter().filter(|f| f.pattern_index.is_some()) {
+        assert_eq!(f.trigger_id, 0, "nothing was fired: {f:?}");
+        assert!(
+            f.exposure_start_ns >= f.presented_ns.unwrap() + 150_000_000,
+            "exposed before the pattern settled: {f:?}"
+        );
+    }
+    // As good as the same session triggered: every accepted frame saw its own pattern.
+    let triggered = config("[fit]\nenabled = false\n[separation]\nestimator = \"max-min\"\n");
+    let t = run_session(&triggered, &tmp.path().join("t"), &ProgressBar::hidden()).unwrap();
+    let (e, et) = (r.truth_error.unwrap(), t.truth_error.unwrap());
+    assert!(
+        (e.direct_rel_rmse - et.direct_rel_rmse).abs() < 0.002
+            && (e.global_rel_rmse - et.global_rel_rmse).abs() < 0.002,
+        "free-run {e:?} vs triggered {et:?}"
+    );
+    let text = std::fs::read_to_string(r.dir.join("manifest.json")).unwrap();
+    assert!(text.contains("\"matching\": \"timestamp-only\""), "{text}");
+}
+
+#[test]
+fn a_camera_unplugged_mid_session_fails_clearly_and_keeps_every_frame() {
+    // The camera goes away after its 9th exposure, before that frame is read: 8 are kept.
+    let cfg = config("[fit]\nenabled = false\n[sim.faults]\ndisconnect_after = 9\n");
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let err = run_session(&cfg, &dir, &ProgressBar::hidden()).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        matches!(err, SessionError::Capture { captured: 8, .. }),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("disconnected") && msg.contains("unplugged"),
+        "{msg}"
+    );
+    let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
+    assert_eq!(journal.len(), 8);
+    for f in &journal {
+        assert!(dir.join(&f.file).is_file(), "{f:?}");
+    }
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    assert!(
+        manifest.contains("\"status\": \"incomplete: "),
+        "{manifest}"
+    );
+}
+
+#[test]
+fn a_trigger_the_camera_cannot_take_is_refused_before_any_capture() {
+    let cfg = config("[rig.trigger]\nkind = \"serial\"\nport = \"/dev/null\"\n");
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let err = run_session(&cfg, &dir, &ProgressBar::hidden()).unwrap_err();
+    let msg = err.to_string();
+    if cfg!(feature = "serial") {
+        // The box is opened first: /dev/null never answers.
+        assert!(msg.contains("/dev/null"), "{msg}");
+    } else {
+        assert!(msg.contains("cargo feature `serial`"), "{msg}");
+    }
+    assert!(!dir.join("journal.jsonl").exists());
+}
