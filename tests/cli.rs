@@ -430,7 +430,12 @@ fn session_unknown_pattern_set_lists_shipped_sets() {
 fn session_unbuilt_backend_names_the_feature() {
     let t = tempfile::tempdir().unwrap();
     let (out, dir) = session_with(t.path(), "[rig]\ncamera = \"v4l2\"\n");
-    assert_clean_failure(&out, &["not supported", "v4l2"]);
+    if cfg!(feature = "v4l2") {
+        // Built: the simulated projector cannot light what a real camera sees.
+        assert_clean_failure(&out, &["rig.camera = \"v4l2\"", "simulated projector"]);
+    } else {
+        assert_clean_failure(&out, &["not supported", "cargo feature `v4l2`"]);
+    }
     assert!(!dir.exists());
 }
 

@@ -108,7 +108,7 @@ fn a_camera_unplugged_mid_session_fails_clearly_and_keeps_every_frame() {
 }
 
 #[test]
-fn a_trigger_the_camera_cannot_take_is_refused_before_any_capture() {
+fn a_trigger_box_that_cannot_be_opened_stops_the_session_before_any_capture() {
     let cfg = config("[rig.trigger]\nkind = \"serial\"\nport = \"/dev/null\"\n");
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("s");
@@ -121,4 +121,92 @@ fn a_trigger_the_camera_cannot_take_is_refused_before_any_capture() {
         assert!(msg.contains("cargo feature `serial`"), "{msg}");
     }
     assert!(!dir.join("journal.jsonl").exists());
+}
+
+/// A whole session with every exposure fired by the serial trigger box: the box simulator on a
+/// pseudo-terminal speaks the protocol of docs/trigger.md, and its output is wired to the
+/// simulated camera's trigger input.
+#[cfg(feature = "serial")]
+mod serial_box {
+    use super::*;
+    use skinrig::rig::camera::sim::{open_rig_in, SimWorld};
+    use skinrig::rig::trigger::boxsim::{BoxSim, BoxSimConfig};
+    use skinrig::session::run_session_on;
+
+    fn wired(
+        tables: &str,
+        box_cfg: BoxSimConfig,
+    ) -> (SessionConfig, SimWorld, BoxSim, tempfile::TempDir) {
+        let mut cfg = config(tables);
+        let world = SimWorld::new(&cfg.sim).unwrap();
+        let input = world.trigger_input();
+        let sim = BoxSim::start(BoxSimConfig {
+            on_pulse: Some(Box::new(move |_| input.pulse())),
+            ..box_cfg
+        })
+        .unwrap();
+        cfg.rig.trigger.kind = TriggerKind::Serial;
+        cfg.rig.trigger.port = Some(sim.path().to_string());
+        (cfg, world, sim, tempfile::tempdir().unwrap())
+    }
+
+    #[test]
+    fn every_frame_is_the_boxs_pulse_and_the_separation_is_the_triggered_ones() {
+        let tables = "[fit]\nenabled = false\n[separation]\nestimator = \"max-min\"\n";
+        let (cfg, world, sim, tmp) = wired(tables, BoxSimConfig::default());
+        let rig = open_rig_in(world, &cfg.rig.trigger).unwrap();
+        let r = run_session_on(&cfg, rig, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
+        let m = &r.manifest;
+        let trig = m.trigger.as_ref().unwrap();
+        assert_eq!(trig.kind, TriggerKind::Serial);
+        assert!(
+            trig.identity
+                .as_deref()
+                .unwrap_or("")
+                .contains("skinrig-trigger"),
+            "{trig:?}"
+        );
+        // The dark frame needs no pulse; every pattern frame is one, counted by the box.
+        let counts: Vec<u64> = m
+            .frames
+            .iter()
+            .filter(|f| f.pattern_index.is_some())
+            .map(|f| f.trigger_id)
+            .collect();
+        assert_eq!(counts, (1..=counts.len() as u64).collect::<Vec<_>>());
+        assert_eq!(sim.pulses(), counts.len() as u64);
+        let triggered = config(tables);
+        let t = run_session(&triggered, &tmp.path().join("t"), &ProgressBar::hidden()).unwrap();
+        assert_eq!(
+            r.truth_error, t.truth_error,
+            "the same frames, fired by the box"
+        );
+    }
+
+    #[test]
+    fn a_box_that_resets_mid_session_stops_it_and_keeps_every_frame() {
+        let (cfg, world, _sim, tmp) = wired(
+            "[fit]\nenabled = false\n",
+            BoxSimConfig {
+                reset_after: Some(6),
+                ..BoxSimConfig::default()
+            },
+        );
+        let dir = tmp.path().join("s");
+        let rig = open_rig_in(world, &cfg.rig.trigger).unwrap();
+        let err = run_session_on(&cfg, rig, &dir, &ProgressBar::hidden()).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("reset"), "{msg}");
+        // The dark frame and the 6 pulses before the reset.
+        let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
+        assert_eq!(journal.len(), 7, "{msg}");
+        for f in &journal {
+            assert!(dir.join(&f.file).is_file(), "{f:?}");
+        }
+        let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+        assert!(
+            manifest.contains("\"status\": \"incomplete: "),
+            "{manifest}"
+        );
+    }
 }

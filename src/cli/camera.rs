@@ -243,6 +243,8 @@ fn capture(a: &CameraTestArgs, d: &mut Devices, report: &mut TestReport) -> anyh
     let exposure_us = accepted.exposure_us;
     report.accepted = Some(accepted);
     report.info = Some(d.camera.info());
+    // No pattern to wait for: any frame exposed after the test began will do.
+    let start_ns = d.clock.now_ns();
     d.camera
         .set_trigger_mode(&d.trigger.camera_mode())
         .context("cannot start the camera in the trigger's mode")?;
@@ -261,13 +263,12 @@ fn capture(a: &CameraTestArgs, d: &mut Devices, report: &mut TestReport) -> anyh
         let mut history = Vec::new();
         let mut got = None;
         for attempt in 0..=a.retries {
-            let now = d.clock.now_ns();
             match shoot(
                 d.camera.as_mut(),
                 d.trigger.as_mut(),
                 d.clock.as_ref(),
                 &mut tracker,
-                now,
+                start_ns,
                 timeout_ns,
                 ms_to_ns(5.0),
                 &mut faults,

@@ -15,6 +15,7 @@ mod model;
 mod patterns;
 mod separate;
 mod session;
+mod trigger;
 mod window;
 
 use clap::{Parser, Subcommand};
@@ -62,6 +63,10 @@ pub enum Command {
     /// Try a camera on its own: `camera test CAMERA` opens, configures and captures N frames,
     /// and reports what the device accepted and every dropped, stale or repeated frame.
     Camera(camera::CameraArgs),
+    /// The serial trigger box: `trigger test serial:PORT` identifies a box and sends it
+    /// pulses; `trigger simulate` runs a simulated box on a new pseudo-terminal.
+    #[command(subcommand)]
+    Trigger(trigger::TriggerCommand),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -109,5 +114,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(a) => calibrate::run(a),
         Command::Cameras(a) => camera::cameras(a),
         Command::Camera(a) => camera::run(a),
+        Command::Trigger(c) => trigger::run(c),
     }
 }

@@ -139,10 +139,15 @@ pub fn shoot(
     let free_run = trigger.info().matching == FrameMatching::TimestampOnly;
     let fired = trigger.fire(camera, clock)?;
     let triggered_ns = fired.map_or_else(|| clock.now_ns(), |f| f.fired_ns);
-    // A triggered exposure starts after its trigger; a free-running one must start after the
-    // pattern settled, and its stamp is the earliest the exposure can have started.
+    // A triggered exposure starts after its trigger (its stamp may lie up to the camera's
+    // uncertainty earlier); a free-running one must start after the pattern settled, and its
+    // stamp is the earliest the exposure can have started.
     let not_before_ns = match fired {
-        Some(f) if !free_run => f.fired_ns.max(earliest_ns).saturating_sub(tolerance_ns),
+        Some(f) if !free_run => f
+            .fired_ns
+            .max(earliest_ns)
+            .saturating_sub(tolerance_ns)
+            .saturating_sub(camera.timestamp_uncertainty_ns()),
         _ => earliest_ns,
     };
     let deadline_ns = clock.now_ns().saturating_add(timeout_ns);
@@ -361,6 +366,7 @@ mod tests {
         sequence: u64,
         last_trigger_ns: Option<u64>,
         triggers: u32,
+        uncertainty_ns: u64,
     }
 
     impl Camera for Scripted {
@@ -378,6 +384,9 @@ mod tests {
         }
         fn set_trigger_mode(&mut self, _: &TriggerMode) -> Result<(), DeviceError> {
             Ok(())
+        }
+        fn timestamp_uncertainty_ns(&self) -> u64 {
+            self.uncertainty_ns
         }
         fn software_trigger(&mut self) -> Result<(), DeviceError> {
             self.triggers += 1;
@@ -445,6 +454,14 @@ mod tests {
     }
 
     fn rig(replies: &[Reply], free_run: bool) -> (Rig, Arc<VirtualClock>) {
+        rig_with(replies, free_run, 0)
+    }
+
+    fn rig_with(
+        replies: &[Reply],
+        free_run: bool,
+        uncertainty_ns: u64,
+    ) -> (Rig, Arc<VirtualClock>) {
         let clock = Arc::new(VirtualClock::new());
         let cam = Scripted {
             clock: clock.clone(),
@@ -452,6 +469,7 @@ mod tests {
             sequence: 40,
             last_trigger_ns: None,
             triggers: 0,
+            uncertainty_ns,
         };
         let trigger: Box<dyn Trigger> = if free_run {
             Box::new(FreeRun)
@@ -544,6 +562,21 @@ mod tests {
         };
         let c = run(&[jitter]).unwrap();
         assert_eq!(c.faults, FrameFaults::default());
+    }
+
+    #[test]
+    fn a_stamp_estimated_from_the_arrival_is_widened_by_the_cameras_uncertainty() {
+        // Arrival less exposure and transfer margin: 30 ms early, within 40 ms uncertainty.
+        let estimated = Reply::Frame {
+            seq_step: 1,
+            start_ns: -30_000_000,
+        };
+        let (mut rig, _) = rig_with(&[estimated], false, 40_000_000);
+        let c = capture_pattern(&mut rig, 3, "p3", 100.0, &settings()).unwrap();
+        assert_eq!(c.faults, FrameFaults::default());
+        // Without it the same frame is stale.
+        let (r, _) = run_on(&[estimated, GOOD], false);
+        assert_eq!(r.unwrap().faults.stale, 1);
     }
 
     #[test]

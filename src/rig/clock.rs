@@ -22,6 +22,8 @@ pub trait Clock: Send + Sync {
     fn now_ns(&self) -> u64;
     /// `t` on this clock, where this clock runs on the host's time (`None` for a virtual
     /// clock, or for a stamp before this clock's origin).
+    // A conversion from the host's clocks onto this one: it needs this clock's origin.
+    #[allow(clippy::wrong_self_convention)]
     fn from_host_ns(&self, t: HostTime) -> Option<u64> {
         let _ = t;
         None
@@ -87,6 +89,7 @@ impl Clock for SystemClock {
     fn sleep_ns(&self, ns: u64) {
         std::thread::sleep(Duration::from_nanos(ns));
     }
+    #[allow(clippy::wrong_self_convention)]
     fn from_host_ns(&self, t: HostTime) -> Option<u64> {
         match t {
             HostTime::Monotonic(ns) => ns.checked_sub(self.origin_monotonic_ns?),
@@ -137,6 +140,31 @@ pub fn ms_to_ns(ms: f64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn host_stamps_land_on_the_system_clock() {
+        let c = SystemClock::new();
+        std::thread::sleep(Duration::from_millis(2));
+        for id in [libc::CLOCK_MONOTONIC, libc::CLOCK_REALTIME] {
+            let host = read_clock_ns(id).unwrap();
+            let now = c.now_ns();
+            let t = if id == libc::CLOCK_MONOTONIC {
+                HostTime::Monotonic(host)
+            } else {
+                HostTime::Realtime(host)
+            };
+            let mapped = c.from_host_ns(t).unwrap();
+            // Read within microseconds of each other; the realtime clock may be slewed a little.
+            assert!(mapped.abs_diff(now) < 1_000_000, "{mapped} vs {now}");
+            assert!(mapped >= 2_000_000);
+        }
+        // Before the origin there is nothing on this clock; a virtual clock has no host time.
+        assert_eq!(c.from_host_ns(HostTime::Monotonic(0)), None);
+        assert_eq!(
+            VirtualClock::new().from_host_ns(HostTime::Monotonic(5)),
+            None
+        );
+    }
 
     #[test]
     fn virtual_clock_moves_only_forward() {

@@ -366,6 +366,28 @@ pub fn needs_window_host(settings: &RigSettings) -> bool {
     settings.projector == ProjectorBackend::Window
 }
 
+/// [`DeviceError::Unsupported`] where `kind`'s backend is not in this build.
+pub fn camera_built(kind: CameraBackend) -> Result<(), DeviceError> {
+    let (built, backend, feature) = match kind {
+        CameraBackend::V4l2 => (cfg!(feature = "v4l2"), "V4L2 camera", "v4l2"),
+        CameraBackend::Aravis => (
+            cfg!(feature = "aravis"),
+            "Aravis (GenICam) camera",
+            "aravis",
+        ),
+        CameraBackend::Screen => (cfg!(feature = "screen"), "X11 screen-grab camera", "screen"),
+        CameraBackend::Sim => (true, "", ""),
+    };
+    if built {
+        Ok(())
+    } else {
+        Err(DeviceError::Unsupported {
+            backend: backend.into(),
+            feature: feature.into(),
+        })
+    }
+}
+
 /// Opens the real camera `settings` names (not `sim` or `screen`, which belong to their
 /// projectors). A backend that is not compiled in gives [`DeviceError::Unsupported`].
 pub fn open_camera(
@@ -376,24 +398,26 @@ pub fn open_camera(
         setting: "rig.camera".into(),
         reason,
     })?;
+    camera_built(settings.kind)?;
     let _ = &clock;
     let backend = settings.kind;
     match backend {
         #[cfg(feature = "v4l2")]
         CameraBackend::V4l2 => Ok(Box::new(camera::v4l2::V4l2Camera::open(settings, clock)?)),
-        #[cfg(not(feature = "v4l2"))]
-        CameraBackend::V4l2 => Err(DeviceError::Unsupported {
-            backend: "V4L2 camera".into(),
-            feature: "v4l2".into(),
-        }),
         #[cfg(feature = "aravis")]
         CameraBackend::Aravis => Ok(Box::new(camera::aravis::AravisCamera::open(
             settings, clock,
         )?)),
+        // Not built: refused by `camera_built` above.
+        #[cfg(not(feature = "v4l2"))]
+        CameraBackend::V4l2 => Err(DeviceError::Unsupported {
+            backend: backend.to_string(),
+            feature: backend.to_string(),
+        }),
         #[cfg(not(feature = "aravis"))]
         CameraBackend::Aravis => Err(DeviceError::Unsupported {
-            backend: "Aravis (GenICam) camera".into(),
-            feature: "aravis".into(),
+            backend: backend.to_string(),
+            feature: backend.to_string(),
         }),
         CameraBackend::Sim | CameraBackend::Screen => Err(DeviceError::Config {
             setting: format!("rig.camera = \"{backend}\""),
@@ -406,6 +430,8 @@ pub fn open_camera(
 /// config by [`camera::sim::open_rig`]; here `sim` is refused. A backend that is not compiled
 /// in gives [`DeviceError::Unsupported`].
 pub fn open(settings: &RigSettings) -> Result<Rig, DeviceError> {
+    // A backend missing from the build is the first thing to say: no other setting helps.
+    camera_built(settings.camera.kind)?;
     settings
         .trigger
         .validate()
@@ -496,15 +522,12 @@ mod tests {
 
     #[test]
     fn a_backend_not_built_says_which_feature_builds_it() {
-        for (kind, feature) in [
-            (CameraBackend::V4l2, "v4l2"),
-            (CameraBackend::Aravis, "aravis"),
+        for (kind, feature, built) in [
+            (CameraBackend::V4l2, "v4l2", cfg!(feature = "v4l2")),
+            (CameraBackend::Aravis, "aravis", cfg!(feature = "aravis")),
         ] {
-            let built = match kind {
-                CameraBackend::V4l2 => cfg!(feature = "v4l2"),
-                _ => cfg!(feature = "aravis"),
-            };
             if built {
+                assert!(camera_built(kind).is_ok());
                 continue;
             }
             let cfg = CameraConfig::from(kind);

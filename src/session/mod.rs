@@ -15,4 +15,7 @@ pub mod run;
 pub use config::{ConfigError, SessionConfig};
 pub use manifest::{FrameEntry, Manifest, RecordedRole};
 pub use measure::Measurement;
-pub use run::{open_rig, reseparate, run_session, run_session_with, SessionError, SessionReport};
+pub use run::{
+    open_rig, reseparate, run_session, run_session_on, run_session_with, SessionError,
+    SessionReport,
+};

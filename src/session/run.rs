@@ -248,15 +248,44 @@ pub fn run_session_with(
     operator: Option<Box<dyn rig::Operator>>,
 ) -> Result<SessionReport, SessionError> {
     let started = Instant::now();
-    cfg.validate("session config")?;
-    let set = PatternSet::resolve(&cfg.session.pattern_set)?;
-    set.check_coverage(cfg.session.blur_half_width_px)?;
-    check_estimator_fits_set(cfg, &set)?;
-
+    let set = check_config(cfg)?;
     let mut rig = open_rig(cfg)?;
     if let (Some(op), None) = (operator, &rig.truth) {
         rig.operator = op;
     }
+    run_prepared(cfg, &set, rig, dir, progress, started)
+}
+
+/// [`run_session`] on a rig opened by the caller (devices wired together by hand, as a test
+/// wires a trigger box simulator to the simulated camera's trigger input).
+pub fn run_session_on(
+    cfg: &SessionConfig,
+    rig: rig::Rig,
+    dir: &Path,
+    progress: &ProgressBar,
+) -> Result<SessionReport, SessionError> {
+    let started = Instant::now();
+    let set = check_config(cfg)?;
+    run_prepared(cfg, &set, rig, dir, progress, started)
+}
+
+/// The config validated and its pattern set resolved and checked, before any device opens.
+fn check_config(cfg: &SessionConfig) -> Result<PatternSet, SessionError> {
+    cfg.validate("session config")?;
+    let set = PatternSet::resolve(&cfg.session.pattern_set)?;
+    set.check_coverage(cfg.session.blur_half_width_px)?;
+    check_estimator_fits_set(cfg, &set)?;
+    Ok(set)
+}
+
+fn run_prepared(
+    cfg: &SessionConfig,
+    set: &PatternSet,
+    mut rig: rig::Rig,
+    dir: &Path,
+    progress: &ProgressBar,
+    started: Instant,
+) -> Result<SessionReport, SessionError> {
     let sim = rig.truth.as_ref().map(|t| t.simulator());
     let pinfo = rig.projector.info();
     let cinfo = rig.camera.info();
@@ -266,7 +295,7 @@ pub fn run_session_with(
     };
 
     let profile_lines = super::measure::resolve_lines(cfg)?;
-    let mut rasters = crate::rig::projector::rasterise(&set, pinfo.width, pinfo.height);
+    let mut rasters = crate::rig::projector::rasterise(set, pinfo.width, pinfo.height);
     // The measurement stage's line, white and black go after the set's patterns.
     let extras_base = rasters.len();
     let extras = super::measure::extra_rasters(&profile_lines, pinfo.width, pinfo.height);
@@ -341,7 +370,7 @@ pub fn run_session_with(
     manifest.config.separation = separation.clone();
     let mut separator = Separator::new(cinfo.width, cinfo.height, cinfo.channels, separation)?;
 
-    let plan = capture_plan(&set, cfg.session.capture_order, cfg.session.shuffle_seed);
+    let plan = capture_plan(set, cfg.session.capture_order, cfg.session.shuffle_seed);
     let measurement_steps = super::measure::measurement_plan(cfg)
         .iter()
         .filter(|s| {

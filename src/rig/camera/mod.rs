@@ -174,6 +174,14 @@ pub trait Camera: Send {
     fn dark_frame(&mut self) -> Result<Option<Frame>, DeviceError> {
         Ok(None)
     }
+    /// How much earlier than the true start a frame's `exposure_start_ns` may lie: 0 for a
+    /// start-of-exposure stamp; for a stamp estimated from the frame's arrival (less the
+    /// exposure and a transfer margin), the exposure plus that margin. The capture loop
+    /// widens the "exposed after the trigger" check by it, so such a frame is checked only
+    /// for having *arrived* after its trigger.
+    fn timestamp_uncertainty_ns(&self) -> u64 {
+        0
+    }
     /// The stream's counters where the camera keeps any (GenICam: completed, failed and
     /// underrun buffers, missing and resent packets), by the device's names.
     fn stream_stats(&self) -> std::collections::BTreeMap<String, u64> {

@@ -7,6 +7,7 @@
 //! stale re-delivered buffers come from the simulator's deterministic fault plan.
 
 use std::collections::VecDeque;
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::{
@@ -36,6 +37,20 @@ struct WorldInner {
     input_lag_ns: u64,
     refresh_period_ns: u64,
     state: Mutex<WorldState>,
+    /// Pulses on the camera's trigger input not yet turned into exposures.
+    pulses: Arc<AtomicU64>,
+}
+
+/// The simulated camera's trigger input: wire a trigger box's output to it (the box
+/// simulator's `on_pulse`). Each pulse starts one exposure in
+/// [`TriggerMode::External`], at the rig clock's time when the camera next looks.
+#[derive(Clone)]
+pub struct SimTriggerInput(Arc<AtomicU64>);
+
+impl SimTriggerInput {
+    pub fn pulse(&self) {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    }
 }
 
 /// Shared state of the simulated projector and camera.
@@ -66,6 +81,7 @@ impl SimWorld {
                     timeline: Vec::new(),
                     subject: Subject::Scene,
                 }),
+                pulses: Arc::new(AtomicU64::new(0)),
             }),
         }
     }
@@ -86,6 +102,10 @@ impl SimWorld {
     }
     pub fn rig(&self) -> Arc<SimRig> {
         self.inner.rig.clone()
+    }
+    /// The camera's trigger input, for a trigger box.
+    pub fn trigger_input(&self) -> SimTriggerInput {
+        SimTriggerInput(self.inner.pulses.clone())
     }
     pub fn refresh_period_ns(&self) -> u64 {
         self.inner.refresh_period_ns.max(1)
@@ -146,6 +166,8 @@ impl SimWorld {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SimMode {
     Software,
+    /// Pulses on the trigger input ([`SimTriggerInput`]) start exposures.
+    External,
     /// Exposures back to back from `origin_ns`, one every `period_ns`, into `buffers` driver
     /// buffers: while every buffer is full the sensor's frames are lost (counter gaps), and
     /// the oldest filled buffer is delivered first, as a V4L2 driver does.
@@ -256,6 +278,16 @@ impl SimCamera {
             what: "a frame".into(),
             waited_ms: timeout_ns as f64 / 1e6,
         }
+    }
+
+    /// One exposure from now into the delivery queue (software trigger, a trigger pulse).
+    fn expose_now(&mut self) -> Result<(), DeviceError> {
+        let start_ns = self.world.clock().now_ns();
+        let ready_ns = start_ns + self.exposure_ns() + READOUT_NS;
+        if let Some((f, late_ns)) = self.expose(start_ns, self.exposures + 1, self.capture_index)? {
+            self.queue.push_back((ready_ns + late_ns, f));
+        }
+        Ok(())
     }
 
     /// The fault plan's unplugged camera: an error once `disconnect_after` exposures are taken.
@@ -378,11 +410,12 @@ impl Camera for SimCamera {
                 }
             }
             TriggerMode::External { .. } => {
-                return Err(super::unsupported_mode(
-                    "the simulated camera",
-                    mode,
-                    "it has no trigger input; use kind = \"software\" or \"free-run\"",
-                ))
+                // Pulses from before the camera was armed start nothing.
+                self.world
+                    .inner
+                    .pulses
+                    .store(0, std::sync::atomic::Ordering::SeqCst);
+                SimMode::External
             }
         };
         Ok(())
@@ -395,16 +428,21 @@ impl Camera for SimCamera {
                 "software trigger while not in software trigger mode",
             ));
         }
-        let start_ns = self.world.clock().now_ns();
-        let ready_ns = start_ns + self.exposure_ns() + READOUT_NS;
-        if let Some((f, late_ns)) = self.expose(start_ns, self.exposures + 1, self.capture_index)? {
-            self.queue.push_back((ready_ns + late_ns, f));
-        }
-        Ok(())
+        self.expose_now()
     }
 
     fn receive(&mut self, timeout_ns: u64) -> Result<Frame, DeviceError> {
         self.check_connected()?;
+        if self.mode == SimMode::External {
+            let pulses = self
+                .world
+                .inner
+                .pulses
+                .swap(0, std::sync::atomic::Ordering::SeqCst);
+            for _ in 0..pulses {
+                self.expose_now()?;
+            }
+        }
         if let SimMode::FreeRun {
             origin_ns,
             period_ns,

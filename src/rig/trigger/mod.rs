@@ -6,6 +6,8 @@
 //! ([`crate::rig::capture`]). [`open`] builds one from the `[rig.trigger]` table.
 
 #[cfg(feature = "serial")]
+pub mod boxsim;
+#[cfg(feature = "serial")]
 pub mod serial;
 
 use serde::{Deserialize, Serialize};
