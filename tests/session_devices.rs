@@ -210,3 +210,50 @@ mod serial_box {
         );
     }
 }
+
+#[test]
+fn every_shipped_config_parses_and_validates() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let cfg = SessionConfig::from_file(&path)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            names.push((path.file_name().unwrap().to_owned(), cfg));
+        }
+    }
+    let kinds: Vec<_> = names
+        .iter()
+        .map(|(_, c)| (c.rig.camera.kind, c.rig.trigger.kind))
+        .collect();
+    use skinrig::rig::CameraBackend;
+    assert!(
+        kinds.contains(&(CameraBackend::V4l2, TriggerKind::Serial)),
+        "{kinds:?}"
+    );
+    assert!(
+        kinds.contains(&(CameraBackend::Aravis, TriggerKind::Software)),
+        "{kinds:?}"
+    );
+}
+
+#[test]
+fn a_bad_device_setting_is_a_config_error_naming_the_key() {
+    for (tables, key) in [
+        (
+            "[rig.camera]\nkind = \"v4l2\"\nbuffers = 1000\n",
+            "rig.camera",
+        ),
+        ("[rig.trigger]\nkind = \"serial\"\n", "rig.trigger"),
+        ("[rig.trigger]\npulse_width_us = 0\n", "rig.trigger"),
+    ] {
+        // The default's `camera = "sim"` makes way for a [rig.camera] table.
+        let base = skinrig::session::config::DEFAULT_CONFIG_TOML.replace("camera = \"sim\"\n", "");
+        let text = format!("{base}\n{tables}");
+        let e = SessionConfig::from_toml_str(&text, "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bad.toml") && e.contains(key), "{tables}: {e}");
+    }
+}

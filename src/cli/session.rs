@@ -119,7 +119,7 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         "frames      {} captured ({} retries, {} stale, {} dropped)",
         report.frames, report.retries, report.stale_frames, report.dropped_frames
     );
-    if report.duplicate_frames + report.lost_frames > 0 {
+    if report.duplicate_frames > 0 || report.lost_frames > 0 {
         println!(
             "            {} repeated buffers drained, {} frames lost in the camera",
             report.duplicate_frames, report.lost_frames

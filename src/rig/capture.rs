@@ -111,6 +111,13 @@ pub struct FrameFaults {
     pub lost: u32,
 }
 
+/// Frames one attempt may drain (repeated or stale) before it gives up: a driver that hands
+/// back old buffers without end must not hold the loop, whatever its clock does.
+pub const MAX_DRAINED_PER_SHOT: u32 = 10_000;
+
+/// Drained frames one attempt lists in the error history; the rest are only counted.
+const HISTORY_PER_SHOT: u32 = 16;
+
 /// The outcome of one attempt: its frame, or why it has none (a retry may fix it).
 pub enum Shot {
     Frame {
@@ -137,7 +144,53 @@ pub fn shoot(
     history: &mut Vec<String>,
 ) -> Result<Shot, DeviceError> {
     let free_run = trigger.info().matching == FrameMatching::TimestampOnly;
-    let fired = trigger.fire(camera, clock)?;
+    let mut drained = 0u32;
+    if !free_run {
+        // Whatever the camera delivered before this trigger fires was exposed before it: take
+        // it out now, so that a frame still queued from an earlier trigger (a late one, an
+        // extra exposure) cannot pass for this trigger's when its stamp is only the arrival.
+        loop {
+            if drained >= MAX_DRAINED_PER_SHOT {
+                return Ok(Shot::Missed(format!(
+                    "{drained} frames queued before the trigger and still coming"
+                )));
+            }
+            match camera.receive(0) {
+                Ok(frame) => {
+                    drained += 1;
+                    match tracker.last_sequence {
+                        Some(last) if frame.sequence <= last => faults.duplicate += 1,
+                        _ => {
+                            faults.stale += 1;
+                            tracker.last_sequence = Some(frame.sequence);
+                        }
+                    }
+                    if drained <= HISTORY_PER_SHOT {
+                        history.push(format!(
+                            "frame #{} queued before the trigger",
+                            frame.sequence
+                        ));
+                    }
+                }
+                Err(DeviceError::Timeout { .. }) => break,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+    let fired = match trigger.fire(camera, clock) {
+        Ok(f) => f,
+        // The box did not acknowledge in time: the pulse may or may not have gone out. The
+        // trigger resynchronises its counter before its next command; this attempt is a miss.
+        Err(DeviceError::Timeout {
+            device, waited_ms, ..
+        }) => {
+            faults.dropped += 1;
+            return Ok(Shot::Missed(format!(
+                "{device} did not acknowledge the trigger in {waited_ms:.0} ms"
+            )));
+        }
+        Err(e) => return Err(e),
+    };
     let triggered_ns = fired.map_or_else(|| clock.now_ns(), |f| f.fired_ns);
     // A triggered exposure starts after its trigger (its stamp may lie up to the camera's
     // uncertainty earlier); a free-running one must start after the pattern settled, and its
@@ -153,6 +206,18 @@ pub fn shoot(
     let deadline_ns = clock.now_ns().saturating_add(timeout_ns);
     loop {
         let now = clock.now_ns();
+        if drained >= MAX_DRAINED_PER_SHOT {
+            return Ok(Shot::Missed(format!(
+                "{drained} frames drained without one exposed after the {} (the first \
+                 {HISTORY_PER_SHOT} listed)",
+                if free_run {
+                    "pattern settled"
+                } else {
+                    "trigger"
+                }
+            )));
+        }
+        drained += 1;
         if now >= deadline_ns {
             faults.dropped += 1;
             return Ok(Shot::Missed(format!(
@@ -174,7 +239,9 @@ pub fn shoot(
                             got = frame.sequence,
                             last, "discarding a re-delivered frame"
                         );
-                        history.push(format!("repeated frame #{}", frame.sequence));
+                        if drained <= HISTORY_PER_SHOT {
+                            history.push(format!("repeated frame #{}", frame.sequence));
+                        }
                         continue;
                     }
                     let gap = frame.sequence - last - 1;
@@ -196,10 +263,12 @@ pub fn shoot(
                         sequence = frame.sequence,
                         early_ms, "discarding a stale frame"
                     );
-                    history.push(format!(
-                        "stale frame #{} (exposed {early_ms:.3} ms too early)",
-                        frame.sequence
-                    ));
+                    if drained <= HISTORY_PER_SHOT {
+                        history.push(format!(
+                            "stale frame #{} (exposed {early_ms:.3} ms too early)",
+                            frame.sequence
+                        ));
+                    }
                     continue;
                 }
                 return Ok(Shot::Frame {
@@ -269,7 +338,8 @@ pub fn capture_pattern(
         source,
     };
     let settle_ns = ms_to_ns(settings.settle_ms);
-    let timeout_ns = ms_to_ns(settings.receive_timeout_ms) + ms_to_ns(exposure_us / 1e3);
+    let timeout_ns =
+        ms_to_ns(settings.receive_timeout_ms).saturating_add(ms_to_ns(exposure_us / 1e3));
     let tolerance_ns = ms_to_ns(settings.timestamp_tolerance_ms);
     let presented = rig.projector.show(pattern_index).map_err(device_err)?;
     let earliest_exposure_ns = presented.presented_ns.saturating_add(settle_ns);
@@ -323,7 +393,11 @@ pub fn capture_pattern(
 pub fn capture_dark(rig: &mut Rig) -> Result<Option<Frame>, CaptureError> {
     let frame = rig.camera.dark_frame().map_err(CaptureError::Dark)?;
     if let Some(f) = &frame {
-        rig.frames.last_sequence = Some(f.sequence);
+        let last = rig
+            .frames
+            .last_sequence
+            .map_or(f.sequence, |s| s.max(f.sequence));
+        rig.frames.last_sequence = Some(last);
     }
     Ok(frame)
 }
@@ -367,6 +441,8 @@ mod tests {
         last_trigger_ns: Option<u64>,
         triggers: u32,
         uncertainty_ns: u64,
+        /// Frames already delivered when the loop looks before firing.
+        queued: VecDeque<Reply>,
     }
 
     impl Camera for Scripted {
@@ -394,7 +470,13 @@ mod tests {
             Ok(())
         }
         fn receive(&mut self, timeout_ns: u64) -> Result<Frame, DeviceError> {
-            match self.replies.pop_front().unwrap_or(Reply::Timeout) {
+            // A look without waiting (before a trigger) sees what was queued before it.
+            let next = if timeout_ns == 0 {
+                self.queued.pop_front()
+            } else {
+                self.replies.pop_front()
+            };
+            match next.unwrap_or(Reply::Timeout) {
                 Reply::Timeout => {
                     self.clock.sleep_ns(timeout_ns);
                     Err(DeviceError::Timeout {
@@ -470,6 +552,7 @@ mod tests {
             last_trigger_ns: None,
             triggers: 0,
             uncertainty_ns,
+            queued: VecDeque::new(),
         };
         let trigger: Box<dyn Trigger> = if free_run {
             Box::new(FreeRun)
@@ -579,6 +662,85 @@ mod tests {
         assert_eq!(r.unwrap().faults.stale, 1);
     }
 
+    /// A camera whose stamps only say when a frame arrived: a frame queued from an earlier
+    /// trigger looks as fresh as this trigger's, so it must be gone before the trigger fires.
+    #[test]
+    fn frames_queued_before_the_trigger_are_drained_before_it_fires() {
+        let old = Reply::Frame {
+            seq_step: 1,
+            start_ns: 0,
+        };
+        let (mut rig, _) = rig_with(&[GOOD], false, 40_000_000);
+        let cam = Scripted {
+            clock: Arc::new(VirtualClock::new()),
+            replies: [GOOD].into_iter().collect(),
+            sequence: 40,
+            last_trigger_ns: None,
+            triggers: 0,
+            uncertainty_ns: 40_000_000,
+            queued: [old, old].into_iter().collect(),
+        };
+        let clock = cam.clock.clone();
+        rig.camera = Box::new(cam);
+        rig.clock = clock;
+        let c = capture_pattern(&mut rig, 3, "p3", 100.0, &settings()).unwrap();
+        assert_eq!((c.faults.stale, c.frame.sequence), (2, 43));
+    }
+
+    /// A trigger box that did not acknowledge one pulse in time.
+    struct SlowBox {
+        silent_once: bool,
+        count: u64,
+    }
+
+    impl Trigger for SlowBox {
+        fn info(&self) -> crate::rig::TriggerInfo {
+            crate::rig::TriggerInfo {
+                kind: crate::rig::TriggerKind::Serial,
+                name: "slow box".into(),
+                identity: None,
+                matching: FrameMatching::SequenceAndTimestamp,
+            }
+        }
+        fn camera_mode(&self) -> TriggerMode {
+            TriggerMode::Software
+        }
+        fn fire(
+            &mut self,
+            camera: &mut dyn Camera,
+            clock: &dyn Clock,
+        ) -> Result<Option<Fired>, DeviceError> {
+            if std::mem::take(&mut self.silent_once) {
+                return Err(DeviceError::Timeout {
+                    device: "trigger box on /dev/pts/9".into(),
+                    what: "OK to PULSE 100".into(),
+                    waited_ms: 1000.0,
+                });
+            }
+            let fired_ns = clock.now_ns();
+            camera.software_trigger()?;
+            self.count += 1;
+            Ok(Some(Fired {
+                count: self.count,
+                fired_ns,
+            }))
+        }
+    }
+
+    #[test]
+    fn a_trigger_not_acknowledged_in_time_is_a_missed_attempt_not_the_end() {
+        let (mut rig, _) = rig(&[GOOD], false);
+        rig.trigger = Box::new(SlowBox {
+            silent_once: true,
+            count: 0,
+        });
+        let c = capture_pattern(&mut rig, 3, "p3", 100.0, &settings()).unwrap();
+        assert_eq!(
+            (c.attempt, c.faults.dropped, c.trigger_count),
+            (1, 1, Some(1))
+        );
+    }
+
     #[test]
     fn a_counter_gap_is_counted_as_lost_frames() {
         let c = run(&[Reply::Frame {
@@ -587,6 +749,21 @@ mod tests {
         }])
         .unwrap();
         assert_eq!((c.faults.lost, c.frame.sequence), (2, 43));
+    }
+
+    #[test]
+    fn a_camera_repeating_one_buffer_without_end_cannot_hold_the_loop() {
+        // The scripted camera's clock never moves: only the drain bound ends each attempt.
+        let repeat = Reply::Frame {
+            seq_step: 0,
+            start_ns: 0,
+        };
+        let replies = vec![repeat; 3 * MAX_DRAINED_PER_SHOT as usize + 10];
+        let e = run(&replies).unwrap_err().to_string();
+        assert!(e.contains("3 attempts"), "{e}");
+        assert_eq!(e.matches("frames drained without one").count(), 3, "{e}");
+        // Each attempt lists its first drained frames only: the message stays readable.
+        assert_eq!(e.matches("repeated frame").count(), 3 * 16, "{e}");
     }
 
     #[test]

@@ -307,6 +307,14 @@ impl SessionConfig {
             .window
             .validate()
             .map_err(|m| invalid("rig.window", m))?;
+        self.rig
+            .camera
+            .validate()
+            .map_err(|m| invalid("rig.camera", m))?;
+        self.rig
+            .trigger
+            .validate()
+            .map_err(|m| invalid("rig.trigger", m))?;
         let s = &self.session;
         if s.pattern_set.trim().is_empty() {
             return Err(invalid("session.pattern_set", "must name a set".into()));

@@ -613,7 +613,13 @@ fn run_prepared(
     manifest.status = "complete".into();
     write_manifest(dir, &manifest)?;
     let frames = manifest.frames.len();
-    let sum = |f: fn(&FrameEntry) -> u32| manifest.frames.iter().map(f).sum::<u32>();
+    let sum = |f: fn(&FrameEntry) -> u32| {
+        manifest
+            .frames
+            .iter()
+            .map(f)
+            .fold(0u32, |a, b| a.saturating_add(b))
+    };
     let (retries, stale_frames, dropped_frames) = (
         sum(|f| f.attempt),
         sum(|f| f.stale_frames),

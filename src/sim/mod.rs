@@ -637,11 +637,17 @@ impl SimRig {
             return Fault::None;
         }
         let u = Rng::for_stream(self.cfg.seed, Stream::Fault, capture_index, 0).next_f64();
+        let stale_to = f.drop_probability + f.stale_probability;
         if u < f.drop_probability {
             Fault::Drop
-        } else if u < f.drop_probability + f.stale_probability && capture_index > 0 {
-            Fault::Stale
-        } else if u < f.drop_probability + f.stale_probability + f.late_probability {
+        } else if u < stale_to {
+            // Capture 0 has no previous buffer to deliver again.
+            if capture_index > 0 {
+                Fault::Stale
+            } else {
+                Fault::None
+            }
+        } else if u < stale_to + f.late_probability {
             Fault::Late
         } else {
             Fault::None

@@ -480,6 +480,17 @@ impl Camera for SimCamera {
         let capture_index = self.capture_index;
         self.capture_index += 1;
         self.exposures += 1;
+        if let SimMode::FreeRun {
+            base_sequence,
+            base_index,
+            ..
+        } = &mut self.mode
+        {
+            // The free-running slots not yet read come after the dark frame: their counter
+            // and noise index move past it.
+            *base_sequence += 1;
+            *base_index += 1;
+        }
         let start_ns = clock.now_ns();
         let rig = self.world.rig();
         let image = rig

@@ -780,7 +780,15 @@ impl SerialTrigger {
         } else {
             self.check_unsolicited()?;
         }
-        let expected = self.count + pulses;
+        let expected = self.count.checked_add(pulses).ok_or_else(|| {
+            DeviceError::failed(
+                self.device.clone(),
+                format!(
+                    "the box's pulse counter {} cannot count further",
+                    self.count
+                ),
+            )
+        })?;
         let fired_ns = clock.now_ns();
         self.send(cmd, cmd)?;
         // The box answers after the last pulse's trailing edge: allow for the delay, the sync

@@ -766,6 +766,12 @@ fn missing(id: u32, what: &str) -> DeviceSetting {
 }
 
 impl Camera for V4l2Camera {
+    /// Most drivers stamp the end of the frame (or there is only the dequeue time), and the
+    /// start is taken a whole frame interval before it: it may lie up to that much early.
+    fn timestamp_uncertainty_ns(&self) -> u64 {
+        self.frame_interval_ns
+    }
+
     fn info(&self) -> CameraInfo {
         CameraInfo {
             name: format!("{} ({}, {})", self.card, self.path, self.driver),
