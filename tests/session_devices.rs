@@ -236,6 +236,10 @@ fn every_shipped_config_parses_and_validates() {
         kinds.contains(&(CameraBackend::Aravis, TriggerKind::Software)),
         "{kinds:?}"
     );
+    assert!(
+        kinds.contains(&(CameraBackend::Nokhwa, TriggerKind::FreeRun)),
+        "{kinds:?}"
+    );
 }
 
 #[test]

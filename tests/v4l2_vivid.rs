@@ -391,37 +391,43 @@ fn check_odd_size(r: &Reports, f: &mut Failures) -> Result<(), String> {
     Ok(())
 }
 
+/// A clean free-running capture at 10 Hz: `n` frames with consecutive counts, nothing lost,
+/// repeated or dropped, stamps increasing ~100 ms apart.
+fn check_clean_stream(c: &str, rep: &Value, n: usize, f: &mut Failures) {
+    let seq = sequences(rep);
+    f.check(c, seq.len() == n, || format!("{} frames", seq.len()));
+    f.check(c, seq.windows(2).all(|w| w[1] == w[0] + 1), || {
+        format!("not consecutive: {seq:?}")
+    });
+    for key in ["lost", "duplicates", "dropped"] {
+        f.check(c, num(rep, key) == 0, || format!("{key} = {}", rep[key]));
+    }
+    // The capture loop may count the very first frame stale: it began exposing while the
+    // stream started, before the test asked for a frame. Nothing after it may be.
+    f.check(c, num(rep, "stale") <= 1, || {
+        format!("stale = {}", rep["stale"])
+    });
+    let t = starts(rep);
+    f.check(c, strictly_increasing(&t), || {
+        format!("timestamps not increasing: {t:?}")
+    });
+    if t.len() == n && n > 1 {
+        // n - 1 intervals of 100 ms at 10 Hz; the emulated guest's timer jitters per frame,
+        // not in sum.
+        let mean_ms = (t[n - 1] - t[0]) as f64 / (n - 1) as f64 / 1e6;
+        f.check(c, (90.0..110.0).contains(&mean_ms), || {
+            format!("mean frame spacing {mean_ms:.2} ms")
+        });
+    }
+}
+
 fn check_freerun(r: &Reports, f: &mut Failures) -> Result<(), String> {
     let rep = r.json("freerun")?;
     let c = "freerun";
     f.check(c, rep["error"].is_null(), || {
         format!("error: {}", rep["error"])
     });
-    let seq = sequences(&rep);
-    f.check(c, seq.len() == 20, || format!("{} frames", seq.len()));
-    f.check(c, seq.windows(2).all(|w| w[1] == w[0] + 1), || {
-        format!("not consecutive: {seq:?}")
-    });
-    for key in ["lost", "duplicates", "dropped"] {
-        f.check(c, num(&rep, key) == 0, || format!("{key} = {}", rep[key]));
-    }
-    // The capture loop may count the very first frame stale: it began exposing while the
-    // stream started, before the test asked for a frame. Nothing after it may be.
-    f.check(c, num(&rep, "stale") <= 1, || {
-        format!("stale = {}", rep["stale"])
-    });
-    let t = starts(&rep);
-    f.check(c, strictly_increasing(&t), || {
-        format!("timestamps not increasing: {t:?}")
-    });
-    if t.len() == 20 {
-        // 19 intervals of 100 ms at 10 Hz; the emulated guest's timer jitters per frame, not
-        // in sum.
-        let mean_ms = (t[19] - t[0]) as f64 / 19.0 / 1e6;
-        f.check(c, (90.0..110.0).contains(&mean_ms), || {
-            format!("mean frame spacing {mean_ms:.2} ms")
-        });
-    }
+    check_clean_stream(c, &rep, 20, f);
     f.check(
         c,
         accepted_of(&rep, "pixel_format").as_deref() == Some("GREY"),
@@ -604,6 +610,159 @@ fn check_disconnect(r: &Reports, f: &mut Failures) -> Result<(), String> {
     Ok(())
 }
 
+/// nokhwa's listing and cases (`--features nokhwa`): the same driver through nokhwa, which
+/// has no trigger and passes on no driver sequence number (docs/nokhwa.md).
+#[cfg(feature = "nokhwa")]
+mod nokhwa_cases {
+    use super::*;
+
+    pub const CASES: [&str; 5] = [
+        "nokhwa_grey",
+        "nokhwa_freerun",
+        "nokhwa_software",
+        "nokhwa_drops",
+        "nokhwa_disconnect",
+    ];
+
+    pub fn check(case: &str, r: &Reports, f: &mut Failures) -> Result<(), String> {
+        match case {
+            "nokhwa_grey" => grey(r, f),
+            "nokhwa_freerun" => freerun(r, f),
+            "nokhwa_software" => software(r, f),
+            "nokhwa_drops" => drops(r, f),
+            _ => disconnect(r, f),
+        }
+    }
+
+    pub fn listing(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let list = r.json("cameras")?;
+        let nk = list
+            .as_array()
+            .and_then(|a| a.iter().find(|b| b["backend"] == "nokhwa"))
+            .ok_or("no nokhwa entry in the listing")?;
+        f.check("cameras", nk["built"] == true, || format!("nokhwa: {nk}"));
+        let devices = nk["devices"].as_array().cloned().unwrap_or_default();
+        f.check(
+            "cameras",
+            devices.iter().any(|d| {
+                d["id"] == "0"
+                    && d["description"]
+                        .as_str()
+                        .unwrap_or("")
+                        .contains("/dev/video0")
+            }),
+            || format!("nokhwa devices: {devices:?}"),
+        );
+        Ok(())
+    }
+
+    fn error_of(rep: &Value) -> String {
+        rep["error"].as_str().unwrap_or("").to_string()
+    }
+
+    fn grey(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let c = "nokhwa_grey";
+        f.check(c, r.rc(c) == Some(1), || format!("exit {:?}", r.rc(c)));
+        let e = error_of(&r.json(c)?);
+        f.check(
+            c,
+            e.contains("nokhwa cannot open camera 0") && e.contains("a format nokhwa knows"),
+            || format!("error: {e}"),
+        );
+        Ok(())
+    }
+
+    fn freerun(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let c = "nokhwa_freerun";
+        let rep = r.json(c)?;
+        f.check(c, rep["error"].is_null(), || {
+            format!("error: {}", rep["error"])
+        });
+        f.check(c, rep["trigger"]["matching"] == "timestamp-only", || {
+            format!("trigger {}", rep["trigger"])
+        });
+        check_clean_stream(c, &rep, 10, f);
+        for (name, want) in [
+            ("pixel_format", "YUYV"),
+            ("size", "320x180"),
+            ("gain", "77"),
+        ] {
+            let got = accepted_of(&rep, name);
+            f.check(c, got.as_deref() == Some(want), || {
+                format!("{name}: {got:?}")
+            });
+        }
+        f.check(c, accepted_of(&rep, "frame_counter").is_some(), || {
+            "the frame counter's source is not recorded".into()
+        });
+        f.check(
+            c,
+            accepted_of(&rep, "conversion").is_some_and(|v| v.contains("YUYV → RGB"))
+                && rep["info"]["channels"] == 3,
+            || format!("conversion {:?}", accepted_of(&rep, "conversion")),
+        );
+        // No exposure control through nokhwa: the frame interval is reported as the exposure.
+        f.check(c, rep["accepted"]["exposure_us"] == 100000.0, || {
+            format!("exposure_us {}", rep["accepted"]["exposure_us"])
+        });
+        let ctl = r.text(&format!("{c}.v4l2ctl.txt"));
+        f.check(c, ctl.contains("gain: 77"), || {
+            format!("v4l2-ctl after: {ctl}")
+        });
+        Ok(())
+    }
+
+    fn software(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let c = "nokhwa_software";
+        f.check(c, r.rc(c) == Some(1), || format!("exit {:?}", r.rc(c)));
+        let e = error_of(&r.json(c)?);
+        f.check(c, e.contains("nokhwa has no trigger"), || {
+            format!("error: {e}")
+        });
+        Ok(())
+    }
+
+    fn drops(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let c = "nokhwa_drops";
+        let rep = r.json(c)?;
+        f.check(c, rep["error"].is_null(), || {
+            format!("error: {}", rep["error"])
+        });
+        let seq = sequences(&rep);
+        f.check(c, seq.len() == 20, || format!("{} frames", seq.len()));
+        // The documented limit: nokhwa's count has no gaps, so nothing is counted lost ...
+        f.check(c, seq.windows(2).all(|w| w[1] == w[0] + 1), || {
+            format!("sequence {seq:?}")
+        });
+        f.check(c, num(&rep, "lost") == 0, || {
+            format!("lost = {}", rep["lost"])
+        });
+        // ... while the stamps show the frames the driver dropped (gaps of 2+ intervals).
+        let t = starts(&rep);
+        let gaps = t.windows(2).filter(|w| w[1] - w[0] > 150_000_000).count();
+        f.check(c, gaps > 0, || format!("no stamp gap at 50 % drops: {t:?}"));
+        Ok(())
+    }
+
+    /// Unplugged mid-stream: nokhwa's blocking wait ends in an error that says so, and the
+    /// frames before it stay in the report.
+    fn disconnect(r: &Reports, f: &mut Failures) -> Result<(), String> {
+        let c = "nokhwa_disconnect";
+        f.check(c, r.rc(c) == Some(1), || format!("exit {:?}", r.rc(c)));
+        let rep = r.json(c)?;
+        let e = error_of(&rep);
+        f.check(c, e.contains("disconnected"), || format!("error: {e}"));
+        let kept = sequences(&rep).len() as u64;
+        f.check(c, kept >= 5 && kept == num(&rep, "frames_received"), || {
+            format!(
+                "{kept} frames kept, frames_received {}",
+                rep["frames_received"]
+            )
+        });
+        Ok(())
+    }
+}
+
 #[test]
 fn vivid_guest_runs_the_cli_against_a_real_v4l2_driver() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vivid-guest-run");
@@ -661,6 +820,19 @@ fn vivid_guest_runs_the_cli_against_a_real_v4l2_driver() {
             _ => check_disconnect(&r, &mut f),
         };
         f.result(case, result);
+    }
+    #[cfg(feature = "nokhwa")]
+    {
+        let r_listing = nokhwa_cases::listing(&r, &mut f);
+        f.result("cameras", r_listing);
+        for case in nokhwa_cases::CASES {
+            let stderr = r.text(&format!("{case}.stderr"));
+            f.check(case, !stderr.contains("panicked"), || {
+                format!("panic:\n{stderr}")
+            });
+            let result = nokhwa_cases::check(case, &r, &mut f);
+            f.result(case, result);
+        }
     }
     assert!(
         f.0.is_empty(),

@@ -16,7 +16,7 @@ R="$H/reports"
 RES="$H/results"
 CAM=v4l2:/dev/video0
 # Per-frame debug lines from the V4L2 backend: the mid-stream cases wait on them.
-export RUST_LOG=warn,skinrig::rig::camera::v4l2=debug
+export RUST_LOG=warn,skinrig::rig::camera::v4l2=debug,skinrig::rig::camera::nokhwa=debug
 export NO_COLOR=1
 : >"$RES"
 fails=0
@@ -46,12 +46,15 @@ run_case() {
   check "$name" "$want" "$?"
 }
 
+# The backend's per-frame debug line that wait_frames counts.
+MARK='v4l2 frame received'
+
 # wait_frames STDERR N PID: waits until the backend has logged N received frames (at most
 # 30 s, and not past the process's exit). Returns non-zero if that did not happen.
 wait_frames() {
   i=0
   # The file may not exist yet: the background job creates it.
-  while [ "$(cat "$1" 2>/dev/null | grep -c 'v4l2 frame received')" -lt "$2" ]; do
+  while [ "$(cat "$1" 2>/dev/null | grep -c "$MARK")" -lt "$2" ]; do
     kill -0 "$3" 2>/dev/null || return 1
     i=$((i + 1))
     [ "$i" -gt 600 ] && return 1
@@ -130,10 +133,43 @@ mid_stream buf_error 0 inject_v4l2_buf_flag_error camera test $CAM $SMALL --fram
 # 10. A fatal streaming error mid-stream (vb2_queue_error: DQBUF answers EIO from then on).
 mid_stream fatal 1 inject_fatal_streaming_error camera test $CAM $SMALL --frames 500 --json
 
-# 11. The device disconnects mid-stream (last: vivid brings the node back only once every file
+# 11–14. The nokhwa backend through the same driver: free-run only, frames counted by skinrig
+# (nokhwa passes on no driver sequence number), docs/nokhwa.md.
+if grep -A2 '"backend": "nokhwa"' "$R/cameras.json" | grep -q '"built": true'; then
+  NK=nokhwa:0
+  # nokhwa opens only a device currently set to a format it knows, and it calls 8-bit grey
+  # GRAY where V4L2 says GREY: a clear error, not a hang or a panic.
+  v4l2-ctl -d /dev/video0 -v width=320,height=180,pixelformat=GREY
+  run_case nokhwa_grey 1 camera test $NK --frames 1 --json
+  v4l2-ctl -d /dev/video0 -v width=640,height=480,pixelformat=YUYV
+  run_case nokhwa_freerun 0 camera test $NK --format YUYV --width 320 --height 180 --fps 10 \
+    --frames 10 --set gain_automatic=0 --set gain=77 --json
+  v4l2-ctl -d /dev/video0 -C gain_automatic -C gain -V -P >"$R/nokhwa_freerun.v4l2ctl.txt" 2>&1
+  run_case nokhwa_software 1 camera test $NK --trigger software --width 320 --height 180 \
+    --frames 1 --json
+  # Frames the driver drops: nokhwa shows no gap in its count; only the stamps show them.
+  run_case nokhwa_drops 0 camera test $NK --format YUYV --width 320 --height 180 --fps 10 \
+    --frames 20 --set percentage_of_dropped_buffers=50 --json
+  v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=0
+else
+  echo "skip nokhwa: not in this build" >>"$RES"
+fi
+
+# 15. The device disconnects mid-stream (last: vivid brings the node back only once every file
 # on it is closed).
 mid_stream disconnect 1 disconnect camera test $CAM $SMALL --frames 500 --json
 ls -l /dev/video* >"$R/after-disconnect.txt" 2>&1
+
+# 16. The same through nokhwa, once the node is back (vivid re-registers it when the last file
+# on it closes): nokhwa's frame() blocks, so this checks the error arrives rather than a hang.
+if [ -n "${NK:-}" ]; then
+  i=0
+  while [ ! -e /dev/video0 ] && [ "$i" -lt 100 ]; do sleep 0.05; i=$((i + 1)); done
+  v4l2-ctl -d /dev/video0 -v width=320,height=180,pixelformat=YUYV
+  MARK='nokhwa frame received'
+  mid_stream nokhwa_disconnect 1 disconnect camera test $NK --format YUYV --width 320 \
+    --height 180 --fps 25 --frames 500 --json
+fi
 
 echo "ALL DONE" >>"$RES"
 exit "$fails"

@@ -37,7 +37,8 @@ pub enum CameraCommand {
 
 #[derive(Debug, Args)]
 pub struct CameraTestArgs {
-    /// `v4l2:/dev/videoN`, `aravis:<device id>` (as `skinrig cameras` lists it) or `sim`.
+    /// `v4l2:/dev/videoN`, `aravis:<device id>`, `nokhwa:<index>` (as `skinrig cameras` lists
+    /// them) or `sim`.
     pub camera: String,
     /// Frames to capture.
     #[arg(long, default_value_t = 10)]
@@ -129,9 +130,10 @@ fn parse_camera(spec: &str) -> anyhow::Result<(CameraBackend, Option<String>)> {
     let backend = match kind {
         "v4l2" => CameraBackend::V4l2,
         "aravis" => CameraBackend::Aravis,
+        "nokhwa" => CameraBackend::Nokhwa,
         "sim" => CameraBackend::Sim,
         other => bail!(
-            "camera '{spec}': unknown backend '{other}' (use v4l2:/dev/videoN, aravis:<id> or sim)"
+            "camera '{spec}': unknown backend '{other}' (use v4l2:/dev/videoN, aravis:<id>, nokhwa:<index> or sim)"
         ),
     };
     Ok((backend, device))
@@ -147,7 +149,9 @@ fn parse_trigger(
         ..TriggerSettings::default()
     };
     match spec {
-        None if backend == CameraBackend::V4l2 => t.kind = TriggerKind::FreeRun,
+        None if matches!(backend, CameraBackend::V4l2 | CameraBackend::Nokhwa) => {
+            t.kind = TriggerKind::FreeRun
+        }
         None | Some("software") => t.kind = TriggerKind::Software,
         Some("free-run") => t.kind = TriggerKind::FreeRun,
         Some(s) => match s.strip_prefix("serial:") {
@@ -425,7 +429,10 @@ struct BackendListing {
     error: Option<String>,
 }
 
-#[cfg_attr(not(any(feature = "v4l2", feature = "aravis")), allow(dead_code))]
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "aravis", feature = "nokhwa")),
+    allow(dead_code)
+)]
 fn listing<T: Serialize>(
     backend: &'static str,
     feature: &'static str,
@@ -447,7 +454,10 @@ fn listing<T: Serialize>(
     }
 }
 
-#[cfg_attr(all(feature = "v4l2", feature = "aravis"), allow(dead_code))]
+#[cfg_attr(
+    all(feature = "v4l2", feature = "aravis", feature = "nokhwa"),
+    allow(dead_code)
+)]
 fn not_built(backend: &'static str, feature: &'static str) -> BackendListing {
     BackendListing {
         backend,
@@ -480,8 +490,19 @@ fn list_aravis() -> BackendListing {
     }
 }
 
+fn list_nokhwa() -> BackendListing {
+    #[cfg(feature = "nokhwa")]
+    {
+        listing("nokhwa", "nokhwa", rig::camera::nokhwa::list())
+    }
+    #[cfg(not(feature = "nokhwa"))]
+    {
+        not_built("nokhwa", "nokhwa")
+    }
+}
+
 pub fn cameras(a: CamerasArgs) -> anyhow::Result<()> {
-    let all = [list_v4l2(), list_aravis()];
+    let all = [list_v4l2(), list_aravis(), list_nokhwa()];
     if a.json {
         println!(
             "{}",
@@ -521,7 +542,7 @@ pub fn cameras(a: CamerasArgs) -> anyhow::Result<()> {
 /// One line for a listed device: its identifying fields, whatever the backend calls them.
 fn summary(d: &serde_json::Value) -> String {
     let keys = [
-        "path", "id", "driver", "card", "vendor", "model", "serial", "address", "protocol",
+        "path", "id", "name", "driver", "card", "vendor", "model", "serial", "address", "protocol",
     ];
     keys.iter()
         .filter_map(|k| {

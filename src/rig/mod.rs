@@ -159,7 +159,7 @@ fn camera_config<'de, D: serde::Deserializer<'de>>(d: D) -> Result<CameraConfig,
         type Value = CameraConfig;
         fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
             f.write_str(
-                "a camera kind (\"sim\", \"v4l2\", \"aravis\", \"screen\") or a [rig.camera] table",
+                "a camera kind (\"sim\", \"v4l2\", \"aravis\", \"nokhwa\", \"screen\") or a [rig.camera] table",
             )
         }
         fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<CameraConfig, E> {
@@ -226,6 +226,9 @@ pub enum CameraBackend {
     Aravis,
     /// X11 screen grab of the projector window (cargo feature `screen`).
     Screen,
+    /// Webcams through nokhwa (cargo feature `nokhwa`): free-run only, the fallback where
+    /// V4L2 and Aravis are not available.
+    Nokhwa,
 }
 
 impl std::fmt::Display for CameraBackend {
@@ -235,6 +238,7 @@ impl std::fmt::Display for CameraBackend {
             Self::V4l2 => "v4l2",
             Self::Aravis => "aravis",
             Self::Screen => "screen",
+            Self::Nokhwa => "nokhwa",
         })
     }
 }
@@ -376,6 +380,7 @@ pub fn camera_built(kind: CameraBackend) -> Result<(), DeviceError> {
             "aravis",
         ),
         CameraBackend::Screen => (cfg!(feature = "screen"), "X11 screen-grab camera", "screen"),
+        CameraBackend::Nokhwa => (cfg!(feature = "nokhwa"), "nokhwa camera", "nokhwa"),
         CameraBackend::Sim => (true, "", ""),
     };
     if built {
@@ -416,6 +421,15 @@ pub fn open_camera(
         }),
         #[cfg(not(feature = "aravis"))]
         CameraBackend::Aravis => Err(DeviceError::Unsupported {
+            backend: backend.to_string(),
+            feature: backend.to_string(),
+        }),
+        #[cfg(feature = "nokhwa")]
+        CameraBackend::Nokhwa => Ok(Box::new(camera::nokhwa::NokhwaCamera::open(
+            settings, clock,
+        )?)),
+        #[cfg(not(feature = "nokhwa"))]
+        CameraBackend::Nokhwa => Err(DeviceError::Unsupported {
             backend: backend.to_string(),
             feature: backend.to_string(),
         }),
@@ -492,7 +506,13 @@ mod tests {
             .err()
             .map(|e| e.to_string())
             .unwrap_or_default();
-        assert!(err.contains("rig.projector = \"sim\""), "{err}");
+        // A build without the screen camera says that first: no other setting helps.
+        let want = if cfg!(feature = "screen") {
+            "rig.projector = \"sim\""
+        } else {
+            "cargo feature `screen`"
+        };
+        assert!(err.contains(want), "{err}");
     }
 
     #[test]
@@ -525,6 +545,7 @@ mod tests {
         for (kind, feature, built) in [
             (CameraBackend::V4l2, "v4l2", cfg!(feature = "v4l2")),
             (CameraBackend::Aravis, "aravis", cfg!(feature = "aravis")),
+            (CameraBackend::Nokhwa, "nokhwa", cfg!(feature = "nokhwa")),
         ] {
             if built {
                 assert!(camera_built(kind).is_ok());

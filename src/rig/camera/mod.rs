@@ -8,6 +8,10 @@
 
 #[cfg(feature = "aravis")]
 pub mod aravis;
+#[cfg(feature = "nokhwa")]
+pub mod nokhwa;
+#[cfg(any(feature = "v4l2", feature = "nokhwa"))]
+pub mod pixels;
 #[cfg(feature = "screen")]
 pub mod screen;
 pub mod sim;
@@ -44,6 +48,56 @@ impl Default for CameraSettings {
             gain_db: 0.0,
         }
     }
+}
+
+impl CameraSettings {
+    /// For a camera whose gain is in device units (V4L2, nokhwa): `exposure_us` must be a
+    /// positive number of µs and `gain_db` 0, the gain being set by name in `[rig.camera]
+    /// controls` instead. `backend` names whose units they are; `gain_hint` is appended to
+    /// the error (the device's gain range, say).
+    pub fn check_device_units(
+        &self,
+        backend: &str,
+        device: &str,
+        gain_hint: &str,
+    ) -> Result<(), DeviceError> {
+        if self.gain_db != 0.0 {
+            return Err(DeviceError::Config {
+                setting: "camera.gain_db".into(),
+                reason: format!(
+                    "{backend} gain is in device units, not dB, so {} dB cannot be set on {device}: leave gain_db at 0 and set [rig.camera] controls.gain{gain_hint}",
+                    self.gain_db
+                ),
+            });
+        }
+        if !(self.exposure_us.is_finite() && self.exposure_us > 0.0) {
+            return Err(DeviceError::Config {
+                setting: "camera.exposure_us".into(),
+                reason: format!("must be a positive number of µs, got {}", self.exposure_us),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// `v4l2-ctl`'s name for a control label: lower case, every run of characters that are not
+/// ASCII letters or digits becomes one `_`, none at either end (`Gain, Automatic` →
+/// `gain_automatic`). Applied to user keys too, so `Gain Automatic` and `GAIN-AUTOMATIC` match.
+pub fn control_name(label: &str) -> String {
+    let mut out = String::with_capacity(label.len());
+    let mut gap = false;
+    for c in label.chars() {
+        if c.is_ascii_alphanumeric() {
+            if gap && !out.is_empty() {
+                out.push('_');
+            }
+            gap = false;
+            out.push(c.to_ascii_lowercase());
+        } else {
+            gap = true;
+        }
+    }
+    out
 }
 
 /// One setting as the device took it: what was asked, what it reads back, or why it is absent.
@@ -194,5 +248,55 @@ pub fn unsupported_mode(camera: &str, mode: &TriggerMode, why: &str) -> DeviceEr
     DeviceError::Config {
         setting: format!("rig.trigger ({mode})"),
         reason: format!("{camera} cannot be triggered this way: {why}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_names_take_v4l2_ctl_spelling() {
+        assert_eq!(control_name("Gain, Automatic"), "gain_automatic");
+        assert_eq!(
+            control_name("Percentage of Dropped Buffers"),
+            "percentage_of_dropped_buffers"
+        );
+        assert_eq!(
+            control_name("Exposure Time, Absolute"),
+            "exposure_time_absolute"
+        );
+        assert_eq!(
+            control_name("  Inject VIDIOC_STREAMON Error "),
+            "inject_vidioc_streamon_error"
+        );
+        assert_eq!(control_name("U8 2x3x4x5 Array"), "u8_2x3x4x5_array");
+        assert_eq!(control_name("gain-automatic"), "gain_automatic");
+    }
+
+    #[test]
+    fn device_unit_cameras_refuse_db_gain_and_bad_exposures() {
+        let ok = CameraSettings::default();
+        assert!(ok.check_device_units("V4L2", "/dev/video0", "").is_ok());
+        let gain = CameraSettings {
+            gain_db: 3.0,
+            ..ok.clone()
+        };
+        let e = gain
+            .check_device_units("V4L2", "/dev/video0", " (gain 0..255)")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("camera.gain_db") && e.contains("/dev/video0") && e.contains("0..255"),
+            "{e}"
+        );
+        for bad in [0.0, -5.0, f64::NAN, f64::INFINITY] {
+            let s = CameraSettings {
+                exposure_us: bad,
+                ..ok.clone()
+            };
+            let e = s.check_device_units("nokhwa", "nokhwa:0", "").unwrap_err();
+            assert!(e.to_string().contains("camera.exposure_us"), "{e}");
+        }
     }
 }

@@ -95,25 +95,7 @@ impl ControlInfo {
     }
 }
 
-/// `v4l2-ctl`'s name for a control label: lower case, every run of characters that are not
-/// ASCII letters or digits becomes one `_`, none at either end (`Gain, Automatic` →
-/// `gain_automatic`). Applied to user keys too, so `Gain Automatic` and `GAIN-AUTOMATIC` match.
-pub fn normalize_name(label: &str) -> String {
-    let mut out = String::with_capacity(label.len());
-    let mut gap = false;
-    for c in label.chars() {
-        if c.is_ascii_alphanumeric() {
-            if gap && !out.is_empty() {
-                out.push('_');
-            }
-            gap = false;
-            out.push(c.to_ascii_lowercase());
-        } else {
-            gap = true;
-        }
-    }
-    out
-}
+pub use crate::rig::camera::control_name as normalize_name;
 
 pub fn type_name(code: u32) -> String {
     match code {
@@ -384,25 +366,6 @@ pub fn find<'a>(controls: &'a [ControlInfo], key: &str) -> Option<&'a ControlInf
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn names_follow_v4l2_ctl() {
-        assert_eq!(normalize_name("Gain, Automatic"), "gain_automatic");
-        assert_eq!(
-            normalize_name("Percentage of Dropped Buffers"),
-            "percentage_of_dropped_buffers"
-        );
-        assert_eq!(
-            normalize_name("Exposure Time, Absolute"),
-            "exposure_time_absolute"
-        );
-        assert_eq!(
-            normalize_name("  Inject VIDIOC_STREAMON Error "),
-            "inject_vidioc_streamon_error"
-        );
-        assert_eq!(normalize_name("U8 2x3x4x5 Array"), "u8_2x3x4x5_array");
-        assert_eq!(normalize_name("gain-automatic"), "gain_automatic");
-    }
 
     fn control(name: &str, id: u32, type_code: u32, flag_bits: u32) -> ControlInfo {
         ControlInfo {

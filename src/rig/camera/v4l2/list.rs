@@ -10,8 +10,8 @@ use serde::Serialize;
 
 use super::controls::{self, ControlInfo};
 use super::node_caps;
-use super::pixels::{self, Kind, YuvMatrix};
 use super::sys::{self, raw};
+use crate::rig::camera::pixels::{self, Kind, YuvMatrix};
 use crate::rig::DeviceError;
 
 /// One V4L2 node.

@@ -32,7 +32,7 @@
 //! streaming with `buffers` buffers.
 //!
 //! Receiving ([`Camera::receive`]): `poll()` with the timeout, then DQBUF. The buffer is copied
-//! out and queued again at once, then decoded (`pixels.rs`). A buffer the driver flags
+//! out and queued again at once, then decoded (`rig/camera/pixels.rs`). A buffer the driver flags
 //! `V4L2_BUF_FLAG_ERROR`, or one shorter than the format needs, is never returned: it is
 //! logged, counted ([`Camera::stream_stats`]), queued again, and the wait goes on until the
 //! deadline; its sequence number is used up, so the capture loop sees a lost frame. The 32-bit
@@ -52,9 +52,9 @@
 //! Streaming stops when the camera is dropped (STREAMOFF, munmap, REQBUFS 0); errors there are
 //! logged, never panicked on.
 
+mod colour;
 mod controls;
 mod list;
-mod pixels;
 mod stream;
 mod sys;
 
@@ -75,13 +75,13 @@ use super::{
     unsupported_mode, AcceptedCameraSettings, Camera, CameraInfo, CameraSettings, DeviceSetting,
     Frame, TimestampKind, TriggerMode,
 };
+use crate::rig::camera::pixels::{self, Kind, Layout, YuvMatrix};
 use crate::rig::clock::{Clock, HostTime};
 use crate::rig::{CameraConfig, DeviceError};
 use controls::{
     ControlInfo as Control, CID_AUTOGAIN, CID_AUTO_WHITE_BALANCE, CID_EXPOSURE,
     CID_EXPOSURE_ABSOLUTE, CID_EXPOSURE_AUTO, CID_GAIN, EXPOSURE_MANUAL,
 };
-use pixels::{Kind, Layout, YuvMatrix};
 use stream::{Stream, StreamError};
 use sys::raw;
 
@@ -787,28 +787,11 @@ impl Camera for V4l2Camera {
         settings: &CameraSettings,
     ) -> Result<AcceptedCameraSettings, DeviceError> {
         self.check_present()?;
-        if settings.gain_db != 0.0 {
-            let range = self
-                .control(CID_GAIN)
-                .map(|c| format!(" (this device: gain {}..{})", c.minimum, c.maximum))
-                .unwrap_or_else(|| " (this device has no gain control)".into());
-            return Err(DeviceError::Config {
-                setting: "camera.gain_db".into(),
-                reason: format!(
-                    "V4L2 gain is in device units, not dB, so {} dB cannot be set on {}: leave gain_db at 0 and set [rig.camera] controls.gain{range}",
-                    settings.gain_db, self.path
-                ),
-            });
-        }
-        if !(settings.exposure_us.is_finite() && settings.exposure_us > 0.0) {
-            return Err(DeviceError::Config {
-                setting: "camera.exposure_us".into(),
-                reason: format!(
-                    "must be a positive number of µs, got {}",
-                    settings.exposure_us
-                ),
-            });
-        }
+        let range = self
+            .control(CID_GAIN)
+            .map(|c| format!(" (this device: gain {}..{})", c.minimum, c.maximum))
+            .unwrap_or_else(|| " (this device has no gain control)".into());
+        settings.check_device_units("V4L2", &self.path, &range)?;
         // (control id, value written or None for read-only records), in the order written;
         // read back in the same order once everything is written.
         let mut written: Vec<(u32, Option<i64>)> = Vec::new();

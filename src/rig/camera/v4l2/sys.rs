@@ -183,44 +183,7 @@ pub fn is_gone(e: &io::Error) -> bool {
     matches!(e.raw_os_error(), Some(libc::ENODEV) | Some(libc::ENXIO))
 }
 
-/// Big-endian variant flag of a fourcc (`Y16 ` with it is `Y16-BE`).
-pub const FOURCC_BE: u32 = 1 << 31;
-
-/// `YUYV`, `Y16` (trailing spaces dropped), `Y16-BE` for the big-endian flag.
-pub fn fourcc_text(code: u32) -> String {
-    let bytes = (code & !FOURCC_BE).to_le_bytes();
-    let mut s: String = bytes
-        .iter()
-        .map(|&b| {
-            if b.is_ascii_graphic() || b == b' ' {
-                b as char
-            } else {
-                '?'
-            }
-        })
-        .collect();
-    s = s.trim_end().to_string();
-    if code & FOURCC_BE != 0 {
-        s.push_str("-BE");
-    }
-    s
-}
-
-/// Parses a fourcc as a user writes it: `YUYV`, `Y16` (padded with spaces), `Y16-BE`, case as
-/// given (fourccs are case-sensitive: `Y10 ` and `y10 ` differ).
-pub fn parse_fourcc(text: &str) -> Option<u32> {
-    let (base, be) = match text.strip_suffix("-BE") {
-        Some(b) => (b, true),
-        None => (text, false),
-    };
-    if base.is_empty() || base.len() > 4 || !base.bytes().all(|b| b.is_ascii_graphic()) {
-        return None;
-    }
-    let mut bytes = [b' '; 4];
-    bytes[..base.len()].copy_from_slice(base.as_bytes());
-    let code = u32::from_le_bytes(bytes);
-    Some(if be { code | FOURCC_BE } else { code })
-}
+pub use crate::rig::camera::pixels::{fourcc_text, parse_fourcc};
 
 #[cfg(test)]
 mod tests {

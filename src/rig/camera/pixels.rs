@@ -1,4 +1,5 @@
-//! Pixel formats: which fourccs this backend takes, and how a buffer becomes an [`Image`].
+//! Pixel formats of the V4L2-style backends (V4L2 itself, and nokhwa): which fourccs they
+//! take, and how a buffer becomes an [`Image`].
 //!
 //! Raw formats stay raw: greyscale (`GREY`, `Y10`, `Y12`, `Y16`, `Y16-BE`) and Bayer mosaics
 //! (8-bit, and 10/12/16-bit in 16-bit little-endian containers) become one channel of the
@@ -9,10 +10,50 @@
 //! gamma-encoded as the camera sent them, and the conversion is recorded in the accepted
 //! settings. Compressed formats (`MJPG`, `JPEG`, `H264`) are refused: decoding them needs a
 //! codec the project does not carry, and a lossy codec is no measurement format anyway.
+//!
+//! Pure data handling: no device, no ioctl (the V4L2 colorimetry that picks a [`YuvMatrix`]
+//! is in the V4L2 backend).
+
+/// Big-endian variant flag of a fourcc (`Y16 ` with it is `Y16-BE`).
+pub const FOURCC_BE: u32 = 1 << 31;
+
+/// `YUYV`, `Y16` (trailing spaces dropped), `Y16-BE` for the big-endian flag.
+pub fn fourcc_text(code: u32) -> String {
+    let bytes = (code & !FOURCC_BE).to_le_bytes();
+    let mut s: String = bytes
+        .iter()
+        .map(|&b| {
+            if b.is_ascii_graphic() || b == b' ' {
+                b as char
+            } else {
+                '?'
+            }
+        })
+        .collect();
+    s = s.trim_end().to_string();
+    if code & FOURCC_BE != 0 {
+        s.push_str("-BE");
+    }
+    s
+}
+
+/// Parses a fourcc as a user writes it: `YUYV`, `Y16` (padded with spaces), `Y16-BE`, case as
+/// given (fourccs are case-sensitive: `Y10 ` and `y10 ` differ).
+pub fn parse_fourcc(text: &str) -> Option<u32> {
+    let (base, be) = match text.strip_suffix("-BE") {
+        Some(b) => (b, true),
+        None => (text, false),
+    };
+    if base.is_empty() || base.len() > 4 || !base.bytes().all(|b| b.is_ascii_graphic()) {
+        return None;
+    }
+    let mut bytes = [b' '; 4];
+    bytes[..base.len()].copy_from_slice(base.as_bytes());
+    let code = u32::from_le_bytes(bytes);
+    Some(if be { code | FOURCC_BE } else { code })
+}
 
 use crate::image::Image;
-
-use super::sys::{parse_fourcc, raw};
 
 /// Which Y'CbCr matrix and range a YUV format uses.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,50 +71,6 @@ impl YuvMatrix {
         kb: 0.114,
         full_range: false,
     };
-
-    /// From the `v4l2_pix_format` fields, resolving the DEFAULT values the way the kernel's
-    /// `V4L2_MAP_*_DEFAULT` macros do.
-    pub fn from_format(colorspace: u32, ycbcr_enc: u32, quantization: u32) -> Self {
-        let enc = if ycbcr_enc == raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_DEFAULT {
-            match colorspace {
-                raw::v4l2_colorspace_V4L2_COLORSPACE_REC709
-                | raw::v4l2_colorspace_V4L2_COLORSPACE_DCI_P3 => {
-                    raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_709
-                }
-                raw::v4l2_colorspace_V4L2_COLORSPACE_BT2020 => {
-                    raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_BT2020
-                }
-                raw::v4l2_colorspace_V4L2_COLORSPACE_SMPTE240M => {
-                    raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_SMPTE240M
-                }
-                _ => raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_601,
-            }
-        } else {
-            ycbcr_enc
-        };
-        let full_range = match quantization {
-            raw::v4l2_quantization_V4L2_QUANTIZATION_FULL_RANGE => true,
-            raw::v4l2_quantization_V4L2_QUANTIZATION_LIM_RANGE => false,
-            // DEFAULT: full range only for JPEG's colorspace (the kernel's rule for YUV).
-            _ => colorspace == raw::v4l2_colorspace_V4L2_COLORSPACE_JPEG,
-        };
-        let (name, kr, kb) = match enc {
-            raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_709
-            | raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_XV709 => ("BT.709", 0.2126, 0.0722),
-            raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_BT2020
-            | raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_BT2020_CONST_LUM => {
-                ("BT.2020", 0.2627, 0.0593)
-            }
-            raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_SMPTE240M => ("SMPTE 240M", 0.212, 0.087),
-            _ => ("BT.601", 0.299, 0.114),
-        };
-        Self {
-            name,
-            kr,
-            kb,
-            full_range,
-        }
-    }
 
     /// Per-byte tables: R = y[Y] + rv[V], G = y[Y] + gu[U] + gv[V], B = y[Y] + bu[U].
     fn tables(&self) -> YuvTables {
@@ -483,21 +480,5 @@ mod tests {
                 && (px[4] - 200.0).abs() < 1e-3
                 && (px[8] - 50.0).abs() < 1e-3
         );
-    }
-
-    #[test]
-    fn matrix_defaults_follow_the_kernel() {
-        let m = YuvMatrix::from_format(raw::v4l2_colorspace_V4L2_COLORSPACE_SRGB, 0, 0);
-        assert_eq!((m.name, m.full_range), ("BT.601", false));
-        let m = YuvMatrix::from_format(raw::v4l2_colorspace_V4L2_COLORSPACE_REC709, 0, 0);
-        assert_eq!(m.name, "BT.709");
-        let m = YuvMatrix::from_format(raw::v4l2_colorspace_V4L2_COLORSPACE_JPEG, 0, 0);
-        assert!(m.full_range);
-        let m = YuvMatrix::from_format(
-            raw::v4l2_colorspace_V4L2_COLORSPACE_SRGB,
-            raw::v4l2_ycbcr_encoding_V4L2_YCBCR_ENC_709,
-            raw::v4l2_quantization_V4L2_QUANTIZATION_FULL_RANGE,
-        );
-        assert_eq!((m.name, m.full_range), ("BT.709", true));
     }
 }
