@@ -4,7 +4,10 @@ use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use skinrig::rig::{DeviceError, Operator, OperatorAction};
-use skinrig::session::{run_session_with, SessionConfig};
+use skinrig::session::{
+    resume_session, run_session_opts, RunOptions, SessionConfig, SessionObserver, SessionPhase,
+    SessionReport,
+};
 
 #[derive(Debug, Args)]
 pub struct SessionArgs {
@@ -12,8 +15,12 @@ pub struct SessionArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Session folder to create. Default: sessions/session-<unix time>.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub out: Option<PathBuf>,
+    /// Continue the interrupted session in this folder from the first frame its journal
+    /// lacks, with the config it recorded (`--config`, if given, must be that config).
+    #[arg(long, value_name = "DIR")]
+    pub resume: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -79,7 +86,46 @@ impl Operator for TerminalOperator {
     }
 }
 
+/// `SKINRIG_CRASH_AT`: the process aborts (as if killed) at a named point, so that tests and
+/// users can check what an interrupted session folder resumes to. `frame:N` after frame N is
+/// journaled, `written:N` after frame N's file is in place but before its journal line,
+/// `phase:NAME` when phase NAME begins (`capturing`, `separating`, `exporting`, `measuring`,
+/// `fitting`, `finishing`).
+struct CrashAt(String);
+
+impl CrashAt {
+    fn from_env() -> Option<Self> {
+        std::env::var("SKINRIG_CRASH_AT")
+            .ok()
+            .filter(|v| !v.is_empty())
+            .map(Self)
+    }
+    fn check(&self, point: String) {
+        if self.0 == point {
+            eprintln!("SKINRIG_CRASH_AT={point}: aborting");
+            std::process::abort();
+        }
+    }
+}
+
+impl SessionObserver for CrashAt {
+    fn phase(&mut self, phase: SessionPhase) {
+        self.check(format!("phase:{}", phase.name()));
+    }
+    fn frame_written(&mut self, order: usize, _file: &str) {
+        self.check(format!("written:{order}"));
+    }
+    fn frame_stored(&mut self, entry: &skinrig::session::FrameEntry, replayed: bool) {
+        if !replayed {
+            self.check(format!("frame:{}", entry.order));
+        }
+    }
+}
+
 pub fn run(a: SessionArgs) -> anyhow::Result<()> {
+    if let Some(dir) = a.resume.clone() {
+        return resume(a, dir);
+    }
     let cfg = load(a.config.as_ref())?;
     let dir = a.out.clone().unwrap_or_else(|| {
         let t = std::time::SystemTime::now()
@@ -88,32 +134,70 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
             .unwrap_or(0);
         PathBuf::from(format!("sessions/session-{t}"))
     });
-    let pb = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        let pb = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
-        if let Ok(style) =
-            ProgressStyle::with_template("{spinner} [{elapsed}] {bar:30} {pos}/{len} {msg}")
-        {
-            pb.set_style(style);
-        }
-        pb
-    };
+    let pb = progress_bar(a.quiet);
     let needs_window = skinrig::rig::needs_window_host(&cfg.rig);
     let report = {
         let (dir, pb) = (dir.clone(), pb.clone());
         super::window::with_host(needs_window, move || {
-            let operator: Option<Box<dyn Operator>> =
-                std::io::IsTerminal::is_terminal(&std::io::stdin()).then(|| {
-                    Box::new(TerminalOperator {
-                        progress: pb.clone(),
-                    }) as Box<dyn Operator>
-                });
-            run_session_with(&cfg, &dir, &pb, operator)
+            run_session_opts(&cfg, &dir, &pb, options(&pb))
                 .with_context(|| format!("session into {} failed", dir.display()))
         })?
     };
     pb.finish_and_clear();
+    print_report(&report);
+    Ok(())
+}
+
+fn progress_bar(quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
+    if let Ok(style) =
+        ProgressStyle::with_template("{spinner} [{elapsed}] {bar:30} {pos}/{len} {msg}")
+    {
+        pb.set_style(style);
+    }
+    pb
+}
+
+/// The operator on a terminal (if stdin is one) and the crash point, if one is set.
+fn options(pb: &ProgressBar) -> RunOptions {
+    let operator: Option<Box<dyn Operator>> = std::io::IsTerminal::is_terminal(&std::io::stdin())
+        .then(|| {
+            Box::new(TerminalOperator {
+                progress: pb.clone(),
+            }) as Box<dyn Operator>
+        });
+    RunOptions {
+        operator,
+        observer: CrashAt::from_env().map(|c| Box::new(c) as Box<dyn SessionObserver>),
+    }
+}
+
+fn resume(a: SessionArgs, dir: PathBuf) -> anyhow::Result<()> {
+    let user_cfg = match &a.config {
+        Some(p) => Some(SessionConfig::from_file(p)?),
+        None => None,
+    };
+    // The window host is needed if the recorded rig has the window projector.
+    let recorded = skinrig::session::run::read_manifest(&dir)
+        .with_context(|| format!("cannot resume {}", dir.display()))?;
+    let needs_window = skinrig::rig::needs_window_host(&recorded.config.rig);
+    let pb = progress_bar(a.quiet);
+    let report = {
+        let (dir, pb) = (dir.clone(), pb.clone());
+        super::window::with_host(needs_window, move || {
+            resume_session(&dir, user_cfg.as_ref(), &pb, options(&pb))
+                .with_context(|| format!("resuming the session in {} failed", dir.display()))
+        })?
+    };
+    pb.finish_and_clear();
+    print_report(&report);
+    Ok(())
+}
+
+fn print_report(report: &SessionReport) {
     println!("session     {}", report.dir.display());
     println!(
         "frames      {} captured ({} retries, {} stale, {} dropped)",
@@ -165,7 +249,15 @@ pub fn run(a: SessionArgs) -> anyhow::Result<()> {
         "outputs     direct.exr global.exr qa.exr{extra} previews/ frames/ manifest.json in {}",
         report.dir.display()
     );
-    Ok(())
+    if !report.manifest.resumed.is_empty() {
+        let r: Vec<String> = report
+            .manifest
+            .resumed
+            .iter()
+            .map(|r| format!("at frame {}", r.frames_kept))
+            .collect();
+        println!("resumed     {}", r.join(", "));
+    }
 }
 
 /// One profile region's lines of the summary: its totals, profiles and fits.

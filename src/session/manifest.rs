@@ -242,6 +242,21 @@ pub struct Manifest {
     /// region's own is in `measurement.regions[].line_spread`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub line_spread_missing: Option<String>,
+    /// When the session was resumed (`skinrig session --resume`), Unix seconds, and from
+    /// which frame each time.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub resumed: Vec<ResumeRecord>,
+}
+
+/// One resumption of an interrupted session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumeRecord {
+    pub unix_s: u64,
+    /// Frames taken from the journal; capture went on from this capture order.
+    pub frames_kept: usize,
+    /// Files removed before resuming: temporary files and the frame in flight at the crash.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub removed: Vec<String>,
 }
 
 /// One channel of the line spread function.
@@ -404,10 +419,80 @@ impl Journal {
 
     /// Reads a journal back; a torn last line (crash mid-write) is ignored.
     pub fn read(dir: &Path) -> std::io::Result<Vec<FrameEntry>> {
-        let text = std::fs::read_to_string(dir.join(JOURNAL_FILE))?;
-        Ok(text
-            .lines()
-            .filter_map(|l| serde_json::from_str(l).ok())
-            .collect())
+        Ok(Self::read_checked(dir)?.0)
+    }
+
+    /// Reads a journal back, strictly: every line but the last must be a frame entry with
+    /// the next capture order (anything else is corruption, an error naming the line); a
+    /// last line that does not parse, or has no newline after it, is the entry in flight at
+    /// a crash and is returned apart as `torn`.
+    pub fn read_checked(dir: &Path) -> std::io::Result<(Vec<FrameEntry>, bool)> {
+        let path = dir.join(JOURNAL_FILE);
+        let len = std::fs::metadata(&path)?.len();
+        if len > MAX_JOURNAL_BYTES {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!(
+                    "{} is {len} bytes, more than a session writes ({MAX_JOURNAL_BYTES})",
+                    path.display()
+                ),
+            ));
+        }
+        let text = std::fs::read_to_string(&path)?;
+        let complete = text.ends_with('\n');
+        let lines: Vec<&str> = text.lines().collect();
+        let mut entries = Vec::with_capacity(lines.len());
+        let mut torn = false;
+        for (i, line) in lines.iter().enumerate() {
+            let last = i + 1 == lines.len();
+            let parsed = serde_json::from_str::<FrameEntry>(line);
+            if last && (!complete || parsed.is_err()) {
+                torn = true;
+                break;
+            }
+            match parsed {
+                Ok(e) if e.order == entries.len() => entries.push(e),
+                Ok(e) => {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!(
+                            "{} line {}: capture order {}, expected {}",
+                            path.display(),
+                            i + 1,
+                            e.order,
+                            entries.len()
+                        ),
+                    ))
+                }
+                Err(e) => {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!("{} line {}: not a frame entry: {e}", path.display(), i + 1),
+                    ))
+                }
+            }
+        }
+        Ok((entries, torn))
+    }
+
+    /// Replaces the journal with `entries` (atomically: a crash leaves the old or the new).
+    pub fn rewrite(dir: &Path, entries: &[FrameEntry]) -> std::io::Result<()> {
+        let mut text = String::new();
+        for e in entries {
+            text.push_str(&serde_json::to_string(e).map_err(std::io::Error::other)?);
+            text.push('\n');
+        }
+        let path = dir.join(JOURNAL_FILE);
+        let tmp = dir.join(format!(".{JOURNAL_FILE}.tmp-{}", std::process::id()));
+        {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(text.as_bytes())?;
+            f.sync_all()?;
+        }
+        std::fs::rename(&tmp, &path)
     }
 }
+
+/// The most a journal may hold before it is refused unread: a session writes a few hundred
+/// lines of a few hundred bytes.
+pub const MAX_JOURNAL_BYTES: u64 = 64 << 20;

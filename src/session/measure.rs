@@ -16,7 +16,8 @@ use super::manifest::{
     FrameEntry, Journal, LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord,
     ProfileChannelRecord, ProfileRecord, RecordedRole, RegionRecord, WhiteReferenceRecord,
 };
-use super::run::SessionError;
+use super::resume::Replay;
+use super::run::{SessionError, SessionObserver};
 use crate::fit::measure::{
     measure_line_profile, region_mean, BracketFrame, LineProfileSettings, MeasuredProfile,
     PixelRect, ReferenceLimits, WhiteReference,
@@ -369,22 +370,53 @@ pub struct MeasurementFrames {
 /// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
 pub type StoreFrame = dyn Fn(&Path, usize, &str, &Image) -> Result<String, SessionError>;
 
-/// Runs the measurement plan: every frame is stored and journalled like the others.
-#[allow(clippy::too_many_arguments)]
+/// Where the measurement stage puts its frames: the session folder and journal, the
+/// manifest's list, the running capture order, the journal's frames to replay when resuming,
+/// and who watches.
+pub struct FrameSink<'a> {
+    pub dir: &'a Path,
+    pub journal: &'a Journal,
+    pub frames: &'a mut Vec<FrameEntry>,
+    pub order: &'a mut usize,
+    pub store: &'a StoreFrame,
+    pub replay: &'a mut Replay,
+    pub observer: &'a mut dyn SessionObserver,
+}
+
+impl FrameSink<'_> {
+    /// Journals a captured frame's entry (its file is in place).
+    fn journal(&mut self, entry: &FrameEntry) -> Result<(), SessionError> {
+        self.journal
+            .append(entry)
+            .map_err(|source| io::IoLayerError::Io {
+                path: self.dir.to_path_buf(),
+                action: "write",
+                source,
+            })?;
+        Ok(())
+    }
+
+    /// Records a frame, captured or replayed, in the manifest's list.
+    fn keep(&mut self, entry: FrameEntry, replayed: bool) {
+        self.observer.frame_stored(&entry, replayed);
+        self.frames.push(entry);
+        *self.order += 1;
+    }
+}
+
+/// Runs the measurement plan: every frame is stored and journalled like the others (or,
+/// when resuming, read back from the journal).
 pub fn capture_measurement(
     cfg: &SessionConfig,
     rig: &mut Rig,
     extras_base: usize,
     extra_names: &[String],
-    dir: &Path,
-    journal: &Journal,
-    frames_out: &mut Vec<FrameEntry>,
-    order: &mut usize,
+    sink: &mut FrameSink<'_>,
     progress: &indicatif::ProgressBar,
-    store: &StoreFrame,
 ) -> Result<MeasurementFrames, SessionError> {
     let mut out = MeasurementFrames::default();
     let mut exposure = cfg.camera.exposure_us;
+    let dir = sink.dir;
     let capture_err = |captured: usize, source| SessionError::Capture {
         captured,
         dir: dir.to_path_buf(),
@@ -400,34 +432,33 @@ pub fn capture_measurement(
                 exposure = accepted.exposure_us;
             }
             MeasurementStep::Operator { action, message } => {
-                rig.operator
-                    .perform(action, &message)
-                    .map_err(|e| SessionError::Operator {
-                        message: format!("{message}: {e}"),
-                    })?;
+                sink.replay.operator(rig, *sink.order, action, &message)?;
             }
             MeasurementStep::Dark => {
-                if let Some(frame) = rig::capture_dark(rig).map_err(|e| capture_err(*order, e))? {
-                    let file = store(dir, *order, "reference-dark", &frame.image)?;
-                    let entry = FrameEntry::new(
-                        *order,
-                        file.clone(),
-                        None,
-                        "reference-dark",
-                        RecordedRole::ReferenceDark,
-                        &frame,
-                    );
-                    journal
-                        .append(&entry)
-                        .map_err(|source| io::IoLayerError::Io {
-                            path: dir.to_path_buf(),
-                            action: "write",
-                            source,
-                        })?;
-                    frames_out.push(entry);
-                    *order += 1;
-                    out.reference_files.push(file);
-                    out.reference_dark = Some(frame.image);
+                let order = *sink.order;
+                let name = "reference-dark";
+                let role = RecordedRole::ReferenceDark;
+                let frame = match sink.replay.recorded(order, name, &role, true)? {
+                    Some(Some((entry, image))) => Some((entry, image, true)),
+                    Some(None) => None,
+                    None => {
+                        sink.replay.before_capture(rig)?;
+                        match rig::capture_dark(rig).map_err(|e| capture_err(order, e))? {
+                            Some(frame) => {
+                                let file = (sink.store)(dir, order, name, &frame.image)?;
+                                sink.observer.frame_written(order, &file);
+                                let entry = FrameEntry::new(order, file, None, name, role, &frame);
+                                sink.journal(&entry)?;
+                                Some((entry, frame.image, false))
+                            }
+                            None => None,
+                        }
+                    }
+                };
+                if let Some((entry, image, replayed)) = frame {
+                    out.reference_files.push(entry.file.clone());
+                    out.reference_dark = Some(image);
+                    sink.keep(entry, replayed);
                 }
                 progress.inc(1);
             }
@@ -447,22 +478,26 @@ pub fn capture_measurement(
                     _ => base_name,
                 };
                 progress.set_message(name.clone());
-                let cap = rig::capture_pattern(rig, index, &name, exposure, &cfg.capture)
-                    .map_err(|e| capture_err(*order, e))?;
-                let file = store(dir, *order, &name, &cap.frame.image)?;
-                let entry =
-                    FrameEntry::new(*order, file.clone(), None, &name, role.clone(), &cap.frame)
-                        .with_capture(&cap);
-                journal
-                    .append(&entry)
-                    .map_err(|source| io::IoLayerError::Io {
-                        path: dir.to_path_buf(),
-                        action: "write",
-                        source,
-                    })?;
-                frames_out.push(entry);
-                *order += 1;
-                let image = cap.frame.image;
+                let order = *sink.order;
+                let (entry, image, replayed) =
+                    match sink.replay.recorded(order, &name, &role, false)? {
+                        Some(Some((entry, image))) => (entry, image, true),
+                        _ => {
+                            sink.replay.before_capture(rig)?;
+                            let cap =
+                                rig::capture_pattern(rig, index, &name, exposure, &cfg.capture)
+                                    .map_err(|e| capture_err(order, e))?;
+                            let file = (sink.store)(dir, order, &name, &cap.frame.image)?;
+                            sink.observer.frame_written(order, &file);
+                            let entry =
+                                FrameEntry::new(order, file, None, &name, role.clone(), &cap.frame)
+                                    .with_capture(&cap);
+                            sink.journal(&entry)?;
+                            (entry, cap.frame.image, false)
+                        }
+                    };
+                let file = entry.file.clone();
+                sink.keep(entry, replayed);
                 let j = line_of_extra(extra).unwrap_or(0);
                 match role {
                     RecordedRole::ProfileBlack => out.bracket.push(BracketStep {

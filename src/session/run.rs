@@ -40,8 +40,11 @@ pub enum SessionError {
     Separate(#[from] SeparateError),
     #[error(transparent)]
     Io(#[from] IoLayerError),
-    #[error("session folder {0} already holds a session; choose another --out")]
+    #[error("session folder {0} already holds a session; choose another --out, or continue an interrupted one with `skinrig session --resume`")]
     FolderInUse(PathBuf),
+    /// The folder cannot be resumed, or not with these devices, config or plan.
+    #[error("cannot resume {dir}: {message}")]
+    Resume { dir: PathBuf, message: String },
     #[error("session {dir}: {message}")]
     Manifest { dir: PathBuf, message: String },
     /// A plan step needs a person at the rig, and nobody did it.
@@ -81,6 +84,67 @@ pub struct SessionReport {
     pub measurement: Option<super::measure::Measurement>,
     /// The fit of every channel's profile (absent when there is no profile or `[fit]` is off).
     pub fit: Option<super::fit_step::SessionFit>,
+}
+
+/// The phases of a session, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SessionPhase {
+    /// Devices open and configured, the manifest written: frames are captured.
+    Capturing,
+    Separating,
+    /// Writing the separated images and previews.
+    Exporting,
+    /// Albedo calibration and the line profiles.
+    Measuring,
+    Fitting,
+    /// Ground truth and the final manifest.
+    Finishing,
+}
+
+impl SessionPhase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Capturing => "capturing",
+            Self::Separating => "separating",
+            Self::Exporting => "exporting",
+            Self::Measuring => "measuring",
+            Self::Fitting => "fitting",
+            Self::Finishing => "finishing",
+        }
+    }
+}
+
+/// Who watches a session as it goes (a progress display, a control API's event stream).
+/// Every method has a default that does nothing.
+pub trait SessionObserver: Send {
+    /// A phase begins.
+    fn phase(&mut self, phase: SessionPhase) {
+        let _ = phase;
+    }
+    /// Capture `order`'s frame file is in place; its journal line is not written yet.
+    fn frame_written(&mut self, order: usize, file: &str) {
+        let _ = (order, file);
+    }
+    /// A frame is journaled (captured now, or read back from the journal when resuming:
+    /// `replayed`).
+    fn frame_stored(&mut self, entry: &FrameEntry, replayed: bool) {
+        let _ = (entry, replayed);
+    }
+}
+
+/// Nobody watching.
+#[derive(Debug, Default)]
+pub struct NoObserver;
+
+impl SessionObserver for NoObserver {}
+
+/// How a session is run beyond its config.
+#[derive(Default)]
+pub struct RunOptions {
+    /// The person at a real rig (the simulated rig has its own).
+    pub operator: Option<Box<dyn rig::Operator>>,
+    pub observer: Option<Box<dyn SessionObserver>>,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
@@ -247,13 +311,63 @@ pub fn run_session_with(
     progress: &ProgressBar,
     operator: Option<Box<dyn rig::Operator>>,
 ) -> Result<SessionReport, SessionError> {
+    run_session_opts(
+        cfg,
+        dir,
+        progress,
+        RunOptions {
+            operator,
+            observer: None,
+        },
+    )
+}
+
+/// [`run_session`] with an operator and an observer.
+pub fn run_session_opts(
+    cfg: &SessionConfig,
+    dir: &Path,
+    progress: &ProgressBar,
+    opts: RunOptions,
+) -> Result<SessionReport, SessionError> {
     let started = Instant::now();
     let set = check_config(cfg)?;
     let mut rig = open_rig(cfg)?;
-    if let (Some(op), None) = (operator, &rig.truth) {
+    let observer = attach(&mut rig, opts);
+    run_prepared(cfg, &set, rig, dir, progress, started, observer, None)
+}
+
+/// Continues the interrupted session in `dir` (see [`super::resume`]) with the config it
+/// recorded; `user_cfg`, if given, must be that config. The result is the whole session's,
+/// as if it had not been interrupted.
+pub fn resume_session(
+    dir: &Path,
+    user_cfg: Option<&SessionConfig>,
+    progress: &ProgressBar,
+    opts: RunOptions,
+) -> Result<SessionReport, SessionError> {
+    let started = Instant::now();
+    let resumable = super::resume::prepare(dir, user_cfg)?;
+    let cfg = resumable.manifest.config.clone();
+    let set = check_config(&cfg)?;
+    let mut rig = open_rig(&cfg)?;
+    let observer = attach(&mut rig, opts);
+    run_prepared(
+        &cfg,
+        &set,
+        rig,
+        dir,
+        progress,
+        started,
+        observer,
+        Some(resumable),
+    )
+}
+
+fn attach(rig: &mut rig::Rig, opts: RunOptions) -> Box<dyn SessionObserver> {
+    if let (Some(op), None) = (opts.operator, &rig.truth) {
         rig.operator = op;
     }
-    run_prepared(cfg, &set, rig, dir, progress, started)
+    opts.observer.unwrap_or_else(|| Box::new(NoObserver))
 }
 
 /// [`run_session`] on a rig opened by the caller (devices wired together by hand, as a test
@@ -266,7 +380,16 @@ pub fn run_session_on(
 ) -> Result<SessionReport, SessionError> {
     let started = Instant::now();
     let set = check_config(cfg)?;
-    run_prepared(cfg, &set, rig, dir, progress, started)
+    run_prepared(
+        cfg,
+        &set,
+        rig,
+        dir,
+        progress,
+        started,
+        Box::new(NoObserver),
+        None,
+    )
 }
 
 /// The config validated and its pattern set resolved and checked, before any device opens.
@@ -278,6 +401,25 @@ fn check_config(cfg: &SessionConfig) -> Result<PatternSet, SessionError> {
     Ok(set)
 }
 
+/// A recorded device or plan must be what the resumed session has now.
+fn check_same<T: PartialEq + std::fmt::Debug>(
+    dir: &Path,
+    what: &str,
+    recorded: &T,
+    now: &T,
+) -> Result<(), SessionError> {
+    if recorded == now {
+        return Ok(());
+    }
+    Err(SessionError::Resume {
+        dir: dir.to_path_buf(),
+        message: format!(
+            "the {what} differs from what the session recorded (recorded {recorded:?}, now {now:?}): resume with the same devices and software, or start a new session"
+        ),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
 fn run_prepared(
     cfg: &SessionConfig,
     set: &PatternSet,
@@ -285,6 +427,8 @@ fn run_prepared(
     dir: &Path,
     progress: &ProgressBar,
     started: Instant,
+    mut observer: Box<dyn SessionObserver>,
+    resume: Option<super::resume::Resumable>,
 ) -> Result<SessionReport, SessionError> {
     let sim = rig.truth.as_ref().map(|t| t.simulator());
     let pinfo = rig.projector.info();
@@ -306,8 +450,9 @@ fn run_prepared(
     let accepted = rig.camera.configure(&cfg.camera)?;
     info!(exposure_us = accepted.exposure_us, "camera configured");
 
-    prepare_dir(dir)?;
-    let journal = Journal::create(dir).map_err(io_err(dir))?;
+    if resume.is_none() {
+        prepare_dir(dir)?;
+    }
 
     let patterns: Vec<PatternEntry> = set
         .patterns
@@ -352,7 +497,32 @@ fn run_prepared(
         capture_wall_s: 0.0,
         measurement: None,
         line_spread_missing: None,
+        resumed: Vec::new(),
     };
+    let mut replay = super::resume::Replay::none(dir);
+    if let Some(r) = &resume {
+        let rec = &r.manifest;
+        check_same(dir, "pattern plan", &rec.patterns, &manifest.patterns)?;
+        check_same(dir, "projector", &rec.projector, &manifest.projector)?;
+        check_same(dir, "camera", &rec.camera, &manifest.camera)?;
+        check_same(
+            dir,
+            "camera's accepted settings",
+            &rec.camera_accepted,
+            &manifest.camera_accepted,
+        )?;
+        check_same(dir, "trigger", &rec.trigger, &manifest.trigger)?;
+        manifest.created_unix_s = rec.created_unix_s;
+        manifest.resumed = rec.resumed.clone();
+        manifest.resumed.push(super::resume::Replay::record(r));
+        replay = super::resume::Replay::from(r);
+        info!(
+            frames = replay.len(),
+            "resuming {}: {} frames from the journal",
+            dir.display(),
+            replay.len()
+        );
+    }
 
     // The separator's noise model: the config's, else what the simulated camera knows.
     let mut separation = cfg.separation.clone();
@@ -369,6 +539,10 @@ fn run_prepared(
     }
     manifest.config.separation = separation.clone();
     let mut separator = Separator::new(cinfo.width, cinfo.height, cinfo.channels, separation)?;
+    // The manifest before the journal: a folder with a journal can always be resumed.
+    write_manifest(dir, &manifest)?;
+    let journal = Journal::create(dir).map_err(io_err(dir))?;
+    observer.phase(SessionPhase::Capturing);
 
     let plan = capture_plan(set, cfg.session.capture_order, cfg.session.shuffle_seed);
     let measurement_steps = super::measure::measurement_plan(cfg)
@@ -384,49 +558,81 @@ fn run_prepared(
     progress.set_length(plan.len() as u64 + u64::from(cfg.session.dark_frame) + measurement_steps);
 
     let mut order = 0usize;
+    let capture_err = |captured: usize, source| SessionError::Capture {
+        captured,
+        dir: dir.to_path_buf(),
+        source,
+    };
     let capture_result = (|| -> Result<(), SessionError> {
         if cfg.session.dark_frame {
-            match rig::capture_dark(&mut rig) {
-                Ok(Some(frame)) => {
-                    let file = store_frame(dir, order, "dark", &frame.image)?;
-                    separator.set_dark(&frame.image)?;
-                    let entry =
-                        FrameEntry::new(order, file, None, "dark", RecordedRole::Dark, &frame);
-                    journal.append(&entry).map_err(io_err(dir))?;
-                    manifest.frames.push(entry);
-                    order += 1;
+            let recorded = replay.recorded(order, "dark", &RecordedRole::Dark, true)?;
+            let frame = match recorded {
+                Some(Some((entry, image))) => Some((entry, image, true)),
+                // The session's camera took no dark frame of its own.
+                Some(None) => None,
+                None => {
+                    replay.before_capture(&mut rig)?;
+                    match rig::capture_dark(&mut rig).map_err(|e| capture_err(order, e))? {
+                        Some(frame) => {
+                            let file = store_frame(dir, order, "dark", &frame.image)?;
+                            observer.frame_written(order, &file);
+                            let entry = FrameEntry::new(
+                                order,
+                                file,
+                                None,
+                                "dark",
+                                RecordedRole::Dark,
+                                &frame,
+                            );
+                            journal.append(&entry).map_err(io_err(dir))?;
+                            Some((entry, frame.image, false))
+                        }
+                        None => {
+                            warn!("camera cannot take a dark frame by itself; none subtracted");
+                            None
+                        }
+                    }
                 }
-                Ok(None) => warn!("camera cannot take a dark frame by itself; none subtracted"),
-                Err(source) => {
-                    return Err(SessionError::Capture {
-                        captured: order,
-                        dir: dir.to_path_buf(),
-                        source,
-                    })
-                }
+            };
+            if let Some((entry, image, replayed)) = frame {
+                separator.set_dark(&image)?;
+                observer.frame_stored(&entry, replayed);
+                manifest.frames.push(entry);
+                order += 1;
             }
             progress.inc(1);
         }
         for &pi in &plan {
             let p = &set.patterns[pi];
             progress.set_message(p.name.clone());
-            let cap =
-                rig::capture_pattern(&mut rig, pi, &p.name, accepted.exposure_us, &cfg.capture)
-                    .map_err(|source| SessionError::Capture {
-                        captured: order,
-                        dir: dir.to_path_buf(),
-                        source,
-                    })?;
-            let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
             let role = recorded_role(p);
-            let entry = FrameEntry::new(order, file, Some(pi), &p.name, role.clone(), &cap.frame)
-                .with_capture(&cap);
-            journal.append(&entry).map_err(io_err(dir))?;
+            let (entry, image, replayed) = match replay.recorded(order, &p.name, &role, false)? {
+                Some(Some((entry, image))) => (entry, image, true),
+                _ => {
+                    replay.before_capture(&mut rig)?;
+                    let cap = rig::capture_pattern(
+                        &mut rig,
+                        pi,
+                        &p.name,
+                        accepted.exposure_us,
+                        &cfg.capture,
+                    )
+                    .map_err(|e| capture_err(order, e))?;
+                    let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
+                    observer.frame_written(order, &file);
+                    let entry =
+                        FrameEntry::new(order, file, Some(pi), &p.name, role.clone(), &cap.frame)
+                            .with_capture(&cap);
+                    journal.append(&entry).map_err(io_err(dir))?;
+                    (entry, cap.frame.image, false)
+                }
+            };
+            observer.frame_stored(&entry, replayed);
             manifest.frames.push(entry);
             if let Some(fr) = frame_role(&role) {
                 // The frame is on disk; hand its buffer over so the separator can fold
                 // frames in batches without copying them.
-                separator.push_owned(cap.frame.image, fr, &p.name)?;
+                separator.push_owned(image, fr, &p.name)?;
             }
             order += 1;
             progress.inc(1);
@@ -440,12 +646,16 @@ fn run_prepared(
             &mut rig,
             extras_base,
             &extra_names,
-            dir,
-            &journal,
-            &mut manifest.frames,
-            &mut order,
+            &mut super::measure::FrameSink {
+                dir,
+                journal: &journal,
+                frames: &mut manifest.frames,
+                order: &mut order,
+                store: &store_frame,
+                replay: &mut replay,
+                observer: observer.as_mut(),
+            },
             progress,
-            &store_frame,
         )
     });
     manifest.capture_wall_s = started.elapsed().as_secs_f64();
@@ -459,6 +669,9 @@ fn run_prepared(
     };
 
     progress.set_message("separating");
+    manifest.status = "incomplete: separating".into();
+    write_manifest(dir, &manifest)?;
+    observer.phase(SessionPhase::Separating);
     let sep = match separator.finish() {
         Ok(s) => s,
         Err(e) => {
@@ -467,6 +680,7 @@ fn run_prepared(
             return Err(e.into());
         }
     };
+    observer.phase(SessionPhase::Exporting);
     let files = write_separation(dir, &sep, cfg.export.exr_compression, cfg.export.previews)?;
     manifest.separation = Some(separation_record(dir, &sep, files)?);
 
@@ -476,6 +690,7 @@ fn run_prepared(
             Some("no white reference in this session (calibration.white_reference = false)".into());
     } else {
         progress.set_message("measuring the profile");
+        observer.phase(SessionPhase::Measuring);
         let geo = super::measure::ProfileGeometry {
             pitch_mm_per_px,
             sim: sim.as_ref().map(|s| &s.ground_truth().params),
@@ -508,6 +723,7 @@ fn run_prepared(
     let mut fit = None;
     if let (Some(m), true) = (&measurement, cfg.fit.enabled) {
         progress.set_message("fitting");
+        observer.phase(SessionPhase::Fitting);
         let truth = sim
             .as_ref()
             .and_then(|s| s.ground_truth().params.two_layer.clone());
@@ -555,6 +771,7 @@ fn run_prepared(
         )?);
     }
 
+    observer.phase(SessionPhase::Finishing);
     let mut truth_error = None;
     if let Some(sim) = &sim {
         let gt = sim.ground_truth();
@@ -785,6 +1002,16 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, SessionError> {
                 manifest.format
             ),
         });
+    }
+    let mut manifest = manifest;
+    if manifest.status != "complete" {
+        // Interrupted: the journal knows every frame stored, the manifest only those up to
+        // its last phase.
+        match Journal::read_checked(dir) {
+            Ok((frames, _)) if frames.len() > manifest.frames.len() => manifest.frames = frames,
+            Ok(_) => {}
+            Err(e) => warn!("{}: journal: {e}", dir.display()),
+        }
     }
     Ok(manifest)
 }

@@ -236,6 +236,13 @@ pub trait Camera: Send {
     fn timestamp_uncertainty_ns(&self) -> u64 {
         0
     }
+    /// A resumed session goes on capturing after the frame whose counter was
+    /// `last_sequence` (the journal's last). A real camera counts on by itself and ignores
+    /// this; the simulated camera restarts its counter there, and with it its noise streams
+    /// and fault plan, so that a resumed session captures what the uninterrupted one would.
+    fn continue_after(&mut self, last_sequence: u64) {
+        let _ = last_sequence;
+    }
     /// The stream's counters where the camera keeps any (GenICam: completed, failed and
     /// underrun buffers, missing and resent packets), by the device's names.
     fn stream_stats(&self) -> std::collections::BTreeMap<String, u64> {

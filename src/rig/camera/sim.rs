@@ -474,6 +474,25 @@ impl Camera for SimCamera {
         }
     }
 
+    /// Triggered modes take one exposure per trigger, so after the frame counted
+    /// `last_sequence` the next exposure is that count plus one, and so is its noise index.
+    /// A free-running camera's slots restart from there too.
+    fn continue_after(&mut self, last_sequence: u64) {
+        self.exposures = last_sequence;
+        self.capture_index = last_sequence;
+        self.queue.clear();
+        self.filled.clear();
+        if let SimMode::FreeRun {
+            base_sequence,
+            base_index,
+            ..
+        } = &mut self.mode
+        {
+            *base_sequence = last_sequence;
+            *base_index = last_sequence;
+        }
+    }
+
     fn dark_frame(&mut self) -> Result<Option<Frame>, DeviceError> {
         self.check_connected()?;
         let clock = self.world.virtual_clock();
