@@ -11,6 +11,8 @@
 //! - [`session`]: config, capture plan, session store, manifest;
 //! - [`io`]: image readers and writers, atomic files.
 
+#[cfg(feature = "daemon")]
+pub mod daemon;
 pub mod fit;
 pub mod image;
 pub mod io;

@@ -10,6 +10,7 @@ mod bench_session;
 mod bench_window;
 mod calibrate;
 mod camera;
+mod daemon;
 mod fit;
 mod model;
 mod patterns;
@@ -67,6 +68,11 @@ pub enum Command {
     /// pulses; `trigger simulate` runs a simulated box on a new pseudo-terminal.
     #[command(subcommand)]
     Trigger(trigger::TriggerCommand),
+    /// Run sessions for clients of a control API (HTTP + JSON on a Unix socket,
+    /// docs/daemon.md): status, start, abort, resume, operator steps, events, previews.
+    Daemon(daemon::DaemonArgs),
+    /// Talk to a running daemon: `ctl status`, `ctl start NAME --wait`, `ctl events`, ...
+    Ctl(daemon::CtlArgs),
 }
 
 pub fn init_logging(verbose: u8) {
@@ -115,5 +121,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Cameras(a) => camera::cameras(a),
         Command::Camera(a) => camera::run(a),
         Command::Trigger(c) => trigger::run(c),
+        Command::Daemon(a) => daemon::daemon(a),
+        Command::Ctl(a) => daemon::ctl(a),
     }
 }

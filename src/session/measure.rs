@@ -442,6 +442,7 @@ pub fn capture_measurement(
                     Some(Some((entry, image))) => Some((entry, image, true)),
                     Some(None) => None,
                     None => {
+                        super::run::checkpoint(&mut *sink.observer)?;
                         sink.replay.before_capture(rig)?;
                         match rig::capture_dark(rig).map_err(|e| capture_err(order, e))? {
                             Some(frame) => {
@@ -483,6 +484,7 @@ pub fn capture_measurement(
                     match sink.replay.recorded(order, &name, &role, false)? {
                         Some(Some((entry, image))) => (entry, image, true),
                         _ => {
+                            super::run::checkpoint(&mut *sink.observer)?;
                             sink.replay.before_capture(rig)?;
                             let cap =
                                 rig::capture_pattern(rig, index, &name, exposure, &cfg.capture)

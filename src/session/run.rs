@@ -42,6 +42,9 @@ pub enum SessionError {
     Io(#[from] IoLayerError),
     #[error("session folder {0} already holds a session; choose another --out, or continue an interrupted one with `skinrig session --resume`")]
     FolderInUse(PathBuf),
+    /// Stopped on request (the control API's abort); the folder can be resumed.
+    #[error("stopped: {reason}")]
+    Stopped { reason: String },
     /// The folder cannot be resumed, or not with these devices, config or plan.
     #[error("cannot resume {dir}: {message}")]
     Resume { dir: PathBuf, message: String },
@@ -130,6 +133,19 @@ pub trait SessionObserver: Send {
     /// `replayed`).
     fn frame_stored(&mut self, entry: &FrameEntry, replayed: bool) {
         let _ = (entry, replayed);
+    }
+    /// Asked before every capture and at every phase: `Some(reason)` stops the session there
+    /// ([`SessionError::Stopped`]), leaving a folder that can be resumed.
+    fn stop_requested(&mut self) -> Option<String> {
+        None
+    }
+}
+
+/// Stops the session here if the observer asks.
+pub(crate) fn checkpoint(observer: &mut dyn SessionObserver) -> Result<(), SessionError> {
+    match observer.stop_requested() {
+        Some(reason) => Err(SessionError::Stopped { reason }),
+        None => Ok(()),
     }
 }
 
@@ -571,6 +587,7 @@ fn run_prepared(
                 // The session's camera took no dark frame of its own.
                 Some(None) => None,
                 None => {
+                    checkpoint(observer.as_mut())?;
                     replay.before_capture(&mut rig)?;
                     match rig::capture_dark(&mut rig).map_err(|e| capture_err(order, e))? {
                         Some(frame) => {
@@ -609,6 +626,7 @@ fn run_prepared(
             let (entry, image, replayed) = match replay.recorded(order, &p.name, &role, false)? {
                 Some(Some((entry, image))) => (entry, image, true),
                 _ => {
+                    checkpoint(observer.as_mut())?;
                     replay.before_capture(&mut rig)?;
                     let cap = rig::capture_pattern(
                         &mut rig,
@@ -672,6 +690,7 @@ fn run_prepared(
     manifest.status = "incomplete: separating".into();
     write_manifest(dir, &manifest)?;
     observer.phase(SessionPhase::Separating);
+    checkpoint(observer.as_mut())?;
     let sep = match separator.finish() {
         Ok(s) => s,
         Err(e) => {
@@ -681,6 +700,7 @@ fn run_prepared(
         }
     };
     observer.phase(SessionPhase::Exporting);
+    checkpoint(observer.as_mut())?;
     let files = write_separation(dir, &sep, cfg.export.exr_compression, cfg.export.previews)?;
     manifest.separation = Some(separation_record(dir, &sep, files)?);
 
@@ -691,6 +711,7 @@ fn run_prepared(
     } else {
         progress.set_message("measuring the profile");
         observer.phase(SessionPhase::Measuring);
+        checkpoint(observer.as_mut())?;
         let geo = super::measure::ProfileGeometry {
             pitch_mm_per_px,
             sim: sim.as_ref().map(|s| &s.ground_truth().params),
@@ -724,6 +745,7 @@ fn run_prepared(
     if let (Some(m), true) = (&measurement, cfg.fit.enabled) {
         progress.set_message("fitting");
         observer.phase(SessionPhase::Fitting);
+        checkpoint(observer.as_mut())?;
         let truth = sim
             .as_ref()
             .and_then(|s| s.ground_truth().params.two_layer.clone());
@@ -772,6 +794,7 @@ fn run_prepared(
     }
 
     observer.phase(SessionPhase::Finishing);
+    checkpoint(observer.as_mut())?;
     let mut truth_error = None;
     if let Some(sim) = &sim {
         let gt = sim.ground_truth();

@@ -412,7 +412,7 @@ impl FrameIdUnwrapper {
 /// The read-out and host latency allowed between the end of an exposure and the arrival of
 /// its frame's leader: one frame's transfer at the link rate (a camera reads its sensor out
 /// no faster than it can send it, and many buffer the whole frame first) plus
-/// [`HOST_LATENCY_MARGIN_NS`].
+/// a fixed host margin (`HOST_LATENCY_MARGIN_NS`).
 pub fn arrival_margin_ns(payload_bytes: usize, link_bytes_per_s: f64) -> u64 {
     let transfer_ns = if link_bytes_per_s.is_finite() && link_bytes_per_s > 0.0 {
         (payload_bytes as f64 / link_bytes_per_s * 1e9).min(10e9) as u64
