@@ -41,6 +41,8 @@ pub enum BenchCommand {
     /// The projector window: show→presented time and switches per second per graphics
     /// backend, and the upload counters proving a switch uploads nothing.
     Window(super::bench_window::BenchWindowArgs),
+    /// The daemon's overhead: the same session by the CLI's call and through the API.
+    Daemon(super::bench_daemon::BenchDaemonArgs),
 }
 
 #[derive(Debug, Args)]
@@ -68,6 +70,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Maps(m) => super::bench_maps::run(m),
         BenchCommand::Session(s) => super::bench_session::run(s),
         BenchCommand::Window(w) => super::bench_window::run(w),
+        BenchCommand::Daemon(d) => super::bench_daemon::run(d),
     }
 }
 

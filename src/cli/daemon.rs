@@ -107,8 +107,8 @@ fn default_socket() -> PathBuf {
 }
 
 /// One request; the status code and the body.
-fn request(
-    socket: &PathBuf,
+pub(super) fn request(
+    socket: &std::path::Path,
     method: &str,
     path: &str,
     body: Option<&str>,
@@ -178,7 +178,7 @@ fn print(v: &serde_json::Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn wait(socket: &PathBuf, id: &str) -> anyhow::Result<()> {
+fn wait(socket: &std::path::Path, id: &str) -> anyhow::Result<()> {
     loop {
         let (code, body) = request(socket, "GET", &format!("/sessions/{id}"), None)?;
         let v = answer(code, &body)?;

@@ -2,6 +2,7 @@
 
 pub mod alloc;
 mod bench;
+mod bench_daemon;
 mod bench_fit;
 mod bench_maps;
 mod bench_models;

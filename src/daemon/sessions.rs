@@ -498,6 +498,90 @@ impl Operator for DaemonOperator {
 mod tests {
     use super::*;
 
+    fn registry() -> (tempfile::TempDir, Arc<Registry>) {
+        let tmp = tempfile::tempdir().unwrap();
+        let cfg = SessionConfig::embedded_default().unwrap();
+        let r = Arc::new(Registry::open(tmp.path().to_path_buf(), cfg));
+        lock(&r.sessions).insert(
+            "t".into(),
+            SessionStatus {
+                id: "t".into(),
+                dir: tmp.path().join("t"),
+                state: SessionState::Running,
+                frames_captured: 0,
+                phase: None,
+                message: None,
+                error: None,
+                truth_error: None,
+            },
+        );
+        (tmp, r)
+    }
+
+    fn wait_for(r: &Registry, state: SessionState) -> SessionStatus {
+        for _ in 0..2000 {
+            if let Some(s) = r.get("t").filter(|s| s.state == state) {
+                return s;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        panic!("never {state:?}: {:?}", r.get("t"));
+    }
+
+    /// A session body that asks the operator once and then stops as aborted.
+    fn ask_operator(opts: RunOptions) -> Result<session::SessionReport, SessionError> {
+        let mut op = opts.operator.expect("the daemon's operator");
+        op.perform(
+            OperatorAction::PlaceWhiteReference { reflectance: 0.99 },
+            "place the target",
+        )?;
+        Err(SessionError::Stopped {
+            reason: "the step was done".into(),
+        })
+    }
+
+    #[test]
+    fn an_operator_step_waits_until_continue() {
+        let (_tmp, r) = registry();
+        let mut events = r.subscribe();
+        let running = r.spawn("t", ask_operator).unwrap();
+        *lock(&r.running) = Some(running);
+        let s = wait_for(&r, SessionState::Waiting);
+        assert_eq!(s.message.as_deref(), Some("place the target"));
+        r.proceed("t").unwrap();
+        // Continued: the body went on past the step (and ended as it says).
+        let s = wait_for(&r, SessionState::Failed);
+        assert!(s.error.unwrap_or_default().contains("the step was done"));
+        assert!(r.running_id().is_none());
+        let mut kinds = Vec::new();
+        while let Ok(e) = events.try_recv() {
+            kinds.push(e.kind);
+        }
+        assert!(
+            kinds.contains(&"waiting") && kinds.contains(&"state"),
+            "{kinds:?}"
+        );
+        // Nothing waits now.
+        assert!(matches!(r.proceed("t"), Err(Refusal::Conflict(_))));
+    }
+
+    #[test]
+    fn abort_ends_an_operator_wait() {
+        let (_tmp, r) = registry();
+        let running = r.spawn("t", ask_operator).unwrap();
+        *lock(&r.running) = Some(running);
+        wait_for(&r, SessionState::Waiting);
+        r.abort("t").unwrap();
+        let s = wait_for(&r, SessionState::Failed);
+        assert!(
+            s.error
+                .unwrap_or_default()
+                .contains("aborted while waiting"),
+            "{:?}",
+            r.get("t")
+        );
+    }
+
     #[test]
     fn names_are_names_not_paths() {
         for ok in ["s1", "face-2026.12.22", "A_b-c.d"] {
