@@ -259,10 +259,20 @@ impl Registry {
             error: None,
             truth_error: None,
         };
+        // The record first, for the thread's first updates; gone again if no thread starts.
+        // The thread's end waits for `running`, held here until the controls are in place.
         lock(&self.sessions).insert(name.to_string(), status.clone());
-        *running = Some(self.spawn(name, move |opts| {
+        let spawned = self.spawn(name, move |opts| {
             session::run_session_opts(&cfg, &dir, &ProgressBar::hidden(), opts)
-        })?);
+        });
+        let spawned = match spawned {
+            Ok(s) => s,
+            Err(e) => {
+                lock(&self.sessions).remove(name);
+                return Err(e);
+            }
+        };
+        *running = Some(spawned);
         drop(running);
         self.publish(name, "state", serde_json::json!({ "state": "running" }));
         Ok(status)
@@ -294,9 +304,18 @@ impl Registry {
             s.state = SessionState::Running;
             s.error = None;
         });
-        *running = Some(self.spawn(id, move |opts| {
+        let spawned = self.spawn(id, move |opts| {
             session::resume_session(&dir, None, &ProgressBar::hidden(), opts)
-        })?);
+        });
+        let spawned = match spawned {
+            Ok(s) => s,
+            Err(e) => {
+                let before = status.clone();
+                self.update(id, |s| *s = before);
+                return Err(e);
+            }
+        };
+        *running = Some(spawned);
         drop(running);
         self.publish(id, "state", serde_json::json!({ "state": "running" }));
         Ok(self.get(id).unwrap_or(status))
