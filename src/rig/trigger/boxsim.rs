@@ -627,11 +627,17 @@ impl Sim {
             let mut buf = [0u8; 16];
             while matches!(self.wake_rx.read(&mut buf), Ok(n) if n > 0) {}
         }
+        let opens_before = self.shared.opens.load(Ordering::SeqCst);
         if fds[1].revents != 0 {
             self.read_open_events(Instant::now())?;
         }
+        let reopened = self.shared.opens.load(Ordering::SeqCst) != opens_before;
         let ev = fds[2].revents;
-        if ev & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0 && ev & libc::POLLIN == 0 {
+        // A hang-up seen by this poll predates an open read from inotify after it (the last
+        // holder closed, then a controller opened the port again while this thread was not
+        // running): the port is held now, so the hang-up is stale.
+        let hung_up = ev & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0 && !reopened;
+        if hung_up && ev & libc::POLLIN == 0 {
             // Nobody holds the port (the close event is on its way): listen again on the next
             // open.
             self.listening = false;
