@@ -6,6 +6,7 @@
 //! every pattern with its period in px and mm, and every frame with its timing evidence.
 
 pub mod config;
+pub mod error;
 pub mod export;
 pub mod fit_step;
 pub mod manifest;

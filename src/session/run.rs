@@ -1,10 +1,10 @@
-//! Running a session: plan, capture, store, separate, export.
+//! Running a session: plan, capture, store, separate, export, measure, fit; resuming one
+//! through the same steps ([`super::resume`]).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::ProgressBar;
-use thiserror::Error;
 use tracing::{info, warn};
 
 use super::config::{CaptureOrder, ConfigError, SessionConfig};
@@ -15,55 +15,11 @@ use super::manifest::{
 };
 use crate::image::{Image, Mask};
 use crate::io::{self, IoLayerError};
-use crate::pattern::{Pattern, PatternError, PatternKind, PatternRole, PatternSet};
-use crate::rig::{self, CaptureError, DeviceError};
-use crate::separate::{CheckerShift, FrameRole, NoiseModel, SeparateError, Separation, Separator};
+use crate::pattern::{Pattern, PatternKind, PatternRole, PatternSet};
+use crate::rig::{self, DeviceError};
+use crate::separate::{CheckerShift, FrameRole, NoiseModel, Separation, Separator};
 
-/// Why a session stopped. Frames captured before the failure stay on disk, listed in the
-/// journal and in a manifest marked `incomplete`.
-#[derive(Debug, Error)]
-pub enum SessionError {
-    #[error(transparent)]
-    Config(#[from] ConfigError),
-    #[error(transparent)]
-    Pattern(#[from] PatternError),
-    #[error(transparent)]
-    Device(#[from] DeviceError),
-    #[error("capture failed after {captured} frames (kept in {dir}): {source}")]
-    Capture {
-        captured: usize,
-        dir: PathBuf,
-        #[source]
-        source: CaptureError,
-    },
-    #[error(transparent)]
-    Separate(#[from] SeparateError),
-    #[error(transparent)]
-    Io(#[from] IoLayerError),
-    #[error("session folder {0} already holds a session; choose another --out, or continue an interrupted one with `skinrig session --resume`")]
-    FolderInUse(PathBuf),
-    /// Stopped on request (the control API's abort); the folder can be resumed.
-    #[error("stopped: {reason}")]
-    Stopped { reason: String },
-    /// The folder cannot be resumed, or not with these devices, config or plan.
-    #[error("cannot resume {dir}: {message}")]
-    Resume { dir: PathBuf, message: String },
-    #[error("session {dir}: {message}")]
-    Manifest { dir: PathBuf, message: String },
-    /// A plan step needs a person at the rig, and nobody did it.
-    #[error("operator step: {message}")]
-    Operator { message: String },
-    /// Albedo calibration or profile measurement failed on the captured frames.
-    #[error("measurement: {0}")]
-    Fit(#[from] crate::fit::FitError),
-    /// A step failed in one of several profile regions.
-    #[error("profile region '{region}': {source}")]
-    Region {
-        region: String,
-        #[source]
-        source: Box<SessionError>,
-    },
-}
+pub use super::error::SessionError;
 
 /// What a finished session reports.
 #[derive(Debug, Clone)]
@@ -470,29 +426,7 @@ fn run_prepared(
         prepare_dir(dir)?;
     }
 
-    let patterns: Vec<PatternEntry> = set
-        .patterns
-        .iter()
-        .enumerate()
-        .map(|(index, p)| {
-            let axis = |i: usize| {
-                p.period_px()
-                    .map(|v| v[i])
-                    .filter(|v| v.is_finite() && *v > 0.0)
-            };
-            let mm = |px: Option<f64>| px.zip(pitch_mm_per_px).map(|(px, pitch)| px * pitch);
-            PatternEntry {
-                index,
-                name: p.name.clone(),
-                role: recorded_role(p),
-                lit_fraction: p.lit_fraction(),
-                period_x_px: axis(0),
-                period_y_px: axis(1),
-                period_x_mm: mm(axis(0)),
-                period_y_mm: mm(axis(1)),
-            }
-        })
-        .collect();
+    let patterns = pattern_entries(set, pitch_mm_per_px);
 
     let mut manifest = Manifest {
         format: MANIFEST_FORMAT.into(),
@@ -518,16 +452,7 @@ fn run_prepared(
     let mut replay = super::resume::Replay::none(dir);
     if let Some(r) = &resume {
         let rec = &r.manifest;
-        check_same(dir, "pattern plan", &rec.patterns, &manifest.patterns)?;
-        check_same(dir, "projector", &rec.projector, &manifest.projector)?;
-        check_same(dir, "camera", &rec.camera, &manifest.camera)?;
-        check_same(
-            dir,
-            "camera's accepted settings",
-            &rec.camera_accepted,
-            &manifest.camera_accepted,
-        )?;
-        check_same(dir, "trigger", &rec.trigger, &manifest.trigger)?;
+        check_resumed_rig(dir, rec, &manifest)?;
         manifest.created_unix_s = rec.created_unix_s;
         manifest.resumed = rec.resumed.clone();
         manifest.resumed.push(super::resume::Replay::record(r));
@@ -540,19 +465,7 @@ fn run_prepared(
         );
     }
 
-    // The separator's noise model: the config's, else what the simulated camera knows.
-    let mut separation = cfg.separation.clone();
-    if separation.noise.is_none() {
-        if let Some(sim) = &sim {
-            let cam = &sim.config().camera;
-            if !cam.noise_free {
-                separation.noise = Some(NoiseModel {
-                    gain_dn_per_electron: cam.gain_dn_per_e,
-                    read_noise_dn: cam.read_noise_e * cam.gain_dn_per_e,
-                });
-            }
-        }
-    }
+    let separation = separation_settings(cfg, sim.as_deref());
     manifest.config.separation = separation.clone();
     let mut separator = Separator::new(cinfo.width, cinfo.height, cinfo.channels, separation)?;
     // The manifest before the journal: a folder with a journal can always be resumed.
@@ -746,112 +659,215 @@ fn run_prepared(
         progress.set_message("fitting");
         observer.phase(SessionPhase::Fitting);
         checkpoint(observer.as_mut())?;
-        let truth = sim
-            .as_ref()
-            .and_then(|s| s.ground_truth().params.two_layer.clone());
-        let period_mm = super::fit_step::pattern_period_mm(&manifest.patterns);
-        let settings = cfg
-            .fit
-            .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
-        let records = manifest.measurement.as_ref().map(|r| r.regions.as_slice());
-        let plan = super::fit_step::SplitPlan::new(&cfg.fit, &manifest.patterns)?;
-        let mut regions = Vec::new();
-        for (i, reg) in m.regions.iter().enumerate() {
-            if reg.profiles.is_empty() {
-                continue;
-            }
-            let rec = records.and_then(|r| r.get(i));
-            regions.push(super::fit_step::RegionInput {
-                name: reg.name.clone(),
-                region_px: [reg.region.x0, reg.region.y0, reg.region.x1, reg.region.y1],
-                profiles: reg
-                    .profiles
-                    .iter()
-                    .map(|p| (p.channel, &p.profile))
-                    .collect(),
-                r_direct: reg.mean_direct.clone(),
-                r_indirect: reg.mean_indirect.clone(),
-                inputs: plan.inputs(
-                    dir,
-                    &cfg.fit,
-                    rec.and_then(|r| r.line_spread.as_ref()),
-                    rec.and_then(|r| r.profile.as_ref())
-                        .map(|p| p.line_width_mm),
-                    &rec.map(|r| super::fit_step::split_noise(&manifest, r, &cfg.fit))
-                        .unwrap_or_default(),
-                )?,
-            });
-        }
-        fit = Some(super::fit_step::fit_regions(
-            dir,
-            &regions,
-            &settings,
-            cfg.fit.refine,
-            truth.as_deref(),
-            Some((&m.r_direct, &m.r_indirect)),
-            super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
-        )?);
+        fit = Some(fit_measured(cfg, dir, &manifest, m, sim.as_deref())?);
     }
 
     observer.phase(SessionPhase::Finishing);
     checkpoint(observer.as_mut())?;
-    let mut truth_error = None;
-    if let Some(sim) = &sim {
-        let gt = sim.ground_truth();
-        let tdir = dir.join("truth");
-        std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
-        io::write_exr(
-            &tdir.join("direct.exr"),
-            &gt.direct,
-            cfg.export.exr_compression,
-        )?;
-        io::write_exr(
-            &tdir.join("global.exr"),
-            &gt.global,
-            cfg.export.exr_compression,
-        )?;
-        io::write_exr(
-            &tdir.join("background.exr"),
-            &gt.background.to_image(),
-            cfg.export.exr_compression,
-        )?;
-        let err = truth_error_of(&sep, &gt.direct, &gt.global, &gt.background);
-        truth_error = err;
-        // The finest pattern period on the subject sets how much global light leaks into direct.
-        let finest_mm = manifest
-            .patterns
-            .iter()
-            .flat_map(|p| [p.period_x_mm, p.period_y_mm])
-            .flatten()
-            .fold(f64::INFINITY, f64::min);
-        let kernel_mtf_at_pattern_rgb = finest_mm
-            .is_finite()
-            .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
-        let spread = gt
-            .params
-            .two_layer
-            .as_ref()
-            .is_some_and(|t| t.iter().all(|t| t.direct_spread));
-        let direct_kernel_mtf_at_pattern_rgb = (spread && finest_mm.is_finite()).then(|| {
-            crate::sim::SceneChannel::ALL.map(|ch| sim.direct_kernel_mtf(ch, 1.0 / finest_mm))
-        });
-        manifest.sim = Some(SimRecord {
-            kernel_mtf_at_pattern_rgb,
-            direct_kernel_mtf_at_pattern_rgb,
-            truth_files: vec![
-                "truth/direct.exr".into(),
-                "truth/global.exr".into(),
-                "truth/background.exr".into(),
-            ],
-            truth: serde_json::to_value(&gt.params).map_err(|e| SessionError::Manifest {
-                dir: dir.to_path_buf(),
-                message: e.to_string(),
-            })?,
-            error: err,
-        });
-    }
+    let truth_error = match &sim {
+        Some(sim) => record_truth(cfg, dir, sim, &sep, &mut manifest)?,
+        None => None,
+    };
     manifest.status = "complete".into();
     write_manifest(dir, &manifest)?;
+    Ok(report(
+        dir,
+        started,
+        &sep,
+        truth_error,
+        manifest,
+        measurement,
+        fit,
+    ))
+}
+
+/// Every pattern of `set` as the manifest records it, periods in px and (given the pitch) mm.
+fn pattern_entries(set: &PatternSet, pitch_mm_per_px: Option<f64>) -> Vec<PatternEntry> {
+    set.patterns
+        .iter()
+        .enumerate()
+        .map(|(index, p)| {
+            let axis = |i: usize| {
+                p.period_px()
+                    .map(|v| v[i])
+                    .filter(|v| v.is_finite() && *v > 0.0)
+            };
+            let mm = |px: Option<f64>| px.zip(pitch_mm_per_px).map(|(px, pitch)| px * pitch);
+            PatternEntry {
+                index,
+                name: p.name.clone(),
+                role: recorded_role(p),
+                lit_fraction: p.lit_fraction(),
+                period_x_px: axis(0),
+                period_y_px: axis(1),
+                period_x_mm: mm(axis(0)),
+                period_y_mm: mm(axis(1)),
+            }
+        })
+        .collect()
+}
+
+/// A resumed session's plan and devices must be what its manifest recorded.
+fn check_resumed_rig(dir: &Path, rec: &Manifest, now: &Manifest) -> Result<(), SessionError> {
+    check_same(dir, "pattern plan", &rec.patterns, &now.patterns)?;
+    check_same(dir, "projector", &rec.projector, &now.projector)?;
+    check_same(dir, "camera", &rec.camera, &now.camera)?;
+    check_same(
+        dir,
+        "camera's accepted settings",
+        &rec.camera_accepted,
+        &now.camera_accepted,
+    )?;
+    check_same(dir, "trigger", &rec.trigger, &now.trigger)
+}
+
+/// The separator's settings: the config's, with the noise model the simulated camera knows
+/// where the config gives none.
+fn separation_settings(
+    cfg: &SessionConfig,
+    sim: Option<&crate::sim::SimRig>,
+) -> crate::separate::SeparationSettings {
+    let mut separation = cfg.separation.clone();
+    if separation.noise.is_none() {
+        if let Some(sim) = sim {
+            let cam = &sim.config().camera;
+            if !cam.noise_free {
+                separation.noise = Some(NoiseModel {
+                    gain_dn_per_electron: cam.gain_dn_per_e,
+                    read_noise_dn: cam.read_noise_e * cam.gain_dn_per_e,
+                });
+            }
+        }
+    }
+    separation
+}
+
+/// The fit of every profile region of a measured session.
+fn fit_measured(
+    cfg: &SessionConfig,
+    dir: &Path,
+    manifest: &Manifest,
+    m: &super::measure::Measurement,
+    sim: Option<&crate::sim::SimRig>,
+) -> Result<super::fit_step::SessionFit, SessionError> {
+    let truth = sim.and_then(|s| s.ground_truth().params.two_layer.clone());
+    let period_mm = super::fit_step::pattern_period_mm(&manifest.patterns);
+    let settings = cfg
+        .fit
+        .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
+    let records = manifest.measurement.as_ref().map(|r| r.regions.as_slice());
+    let plan = super::fit_step::SplitPlan::new(&cfg.fit, &manifest.patterns)?;
+    let mut regions = Vec::new();
+    for (i, reg) in m.regions.iter().enumerate() {
+        if reg.profiles.is_empty() {
+            continue;
+        }
+        let rec = records.and_then(|r| r.get(i));
+        regions.push(super::fit_step::RegionInput {
+            name: reg.name.clone(),
+            region_px: [reg.region.x0, reg.region.y0, reg.region.x1, reg.region.y1],
+            profiles: reg
+                .profiles
+                .iter()
+                .map(|p| (p.channel, &p.profile))
+                .collect(),
+            r_direct: reg.mean_direct.clone(),
+            r_indirect: reg.mean_indirect.clone(),
+            inputs: plan.inputs(
+                dir,
+                &cfg.fit,
+                rec.and_then(|r| r.line_spread.as_ref()),
+                rec.and_then(|r| r.profile.as_ref())
+                    .map(|p| p.line_width_mm),
+                &rec.map(|r| super::fit_step::split_noise(manifest, r, &cfg.fit))
+                    .unwrap_or_default(),
+            )?,
+        });
+    }
+    super::fit_step::fit_regions(
+        dir,
+        &regions,
+        &settings,
+        cfg.fit.refine,
+        truth.as_deref(),
+        Some((&m.r_direct, &m.r_indirect)),
+        super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
+    )
+}
+
+/// On the simulated rig: the ground truth written to `truth/`, the separation's error
+/// against it and the simulator's record in the manifest.
+fn record_truth(
+    cfg: &SessionConfig,
+    dir: &Path,
+    sim: &crate::sim::SimRig,
+    sep: &Separation,
+    manifest: &mut Manifest,
+) -> Result<Option<TruthError>, SessionError> {
+    let gt = sim.ground_truth();
+    let tdir = dir.join("truth");
+    std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
+    io::write_exr(
+        &tdir.join("direct.exr"),
+        &gt.direct,
+        cfg.export.exr_compression,
+    )?;
+    io::write_exr(
+        &tdir.join("global.exr"),
+        &gt.global,
+        cfg.export.exr_compression,
+    )?;
+    io::write_exr(
+        &tdir.join("background.exr"),
+        &gt.background.to_image(),
+        cfg.export.exr_compression,
+    )?;
+    let err = truth_error_of(sep, &gt.direct, &gt.global, &gt.background);
+    // The finest pattern period on the subject sets how much global light leaks into direct.
+    let finest_mm = manifest
+        .patterns
+        .iter()
+        .flat_map(|p| [p.period_x_mm, p.period_y_mm])
+        .flatten()
+        .fold(f64::INFINITY, f64::min);
+    let kernel_mtf_at_pattern_rgb = finest_mm
+        .is_finite()
+        .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
+    let spread = gt
+        .params
+        .two_layer
+        .as_ref()
+        .is_some_and(|t| t.iter().all(|t| t.direct_spread));
+    let direct_kernel_mtf_at_pattern_rgb = (spread && finest_mm.is_finite()).then(|| {
+        crate::sim::SceneChannel::ALL.map(|ch| sim.direct_kernel_mtf(ch, 1.0 / finest_mm))
+    });
+    manifest.sim = Some(SimRecord {
+        kernel_mtf_at_pattern_rgb,
+        direct_kernel_mtf_at_pattern_rgb,
+        truth_files: vec![
+            "truth/direct.exr".into(),
+            "truth/global.exr".into(),
+            "truth/background.exr".into(),
+        ],
+        truth: serde_json::to_value(&gt.params).map_err(|e| SessionError::Manifest {
+            dir: dir.to_path_buf(),
+            message: e.to_string(),
+        })?,
+        error: err,
+    });
+    Ok(err)
+}
+
+/// The finished session's summary.
+fn report(
+    dir: &Path,
+    started: Instant,
+    sep: &Separation,
+    truth_error: Option<TruthError>,
+    manifest: Manifest,
+    measurement: Option<super::measure::Measurement>,
+    fit: Option<super::fit_step::SessionFit>,
+) -> SessionReport {
     let frames = manifest.frames.len();
     let sum = |f: fn(&FrameEntry) -> u32| {
         manifest
@@ -866,7 +882,7 @@ fn run_prepared(
         sum(|f| f.dropped_frames),
     );
     let (duplicate_frames, lost_frames) = (sum(|f| f.duplicate_frames), sum(|f| f.lost_frames));
-    Ok(SessionReport {
+    SessionReport {
         dir: dir.to_path_buf(),
         frames,
         retries,
@@ -881,7 +897,7 @@ fn run_prepared(
         manifest,
         measurement,
         fit,
-    })
+    }
 }
 
 fn check_estimator_fits_set(cfg: &SessionConfig, set: &PatternSet) -> Result<(), SessionError> {
