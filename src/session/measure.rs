@@ -13,11 +13,11 @@ use tracing::warn;
 
 use super::config::{ConfigError, SessionConfig};
 use super::manifest::{
-    FrameEntry, Journal, LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord,
-    ProfileChannelRecord, ProfileRecord, RecordedRole, RegionRecord, WhiteReferenceRecord,
+    LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord, ProfileChannelRecord,
+    ProfileRecord, RecordedRole, RegionRecord, WhiteReferenceRecord,
 };
-use super::resume::Replay;
-use super::run::{SessionError, SessionObserver};
+use super::run::SessionError;
+use super::sink::{FrameSink, Stored};
 use crate::fit::measure::{
     measure_line_profile, region_mean, BracketFrame, LineProfileSettings, MeasuredProfile,
     PixelRect, ReferenceLimits, WhiteReference,
@@ -25,7 +25,7 @@ use crate::fit::measure::{
 use crate::image::Image;
 use crate::io::{self, ExrCompression};
 use crate::pattern::{Pattern, PatternKind, PatternRole, PatternSet};
-use crate::rig::{self, CameraSettings, PatternRaster, Rig};
+use crate::rig::{CameraSettings, PatternRaster, Rig};
 use crate::separate::Separation;
 
 /// Calibrated reflectance images, written beside `direct.exr` / `global.exr`.
@@ -367,43 +367,6 @@ pub struct MeasurementFrames {
     pub reference_lines: Vec<BracketStep>,
 }
 
-/// How the session stores a frame: `(dir, order, name, image)` → its path relative to `dir`.
-pub type StoreFrame = dyn Fn(&Path, usize, &str, &Image) -> Result<String, SessionError>;
-
-/// Where the measurement stage puts its frames: the session folder and journal, the
-/// manifest's list, the running capture order, the journal's frames to replay when resuming,
-/// and who watches.
-pub struct FrameSink<'a> {
-    pub dir: &'a Path,
-    pub journal: &'a Journal,
-    pub frames: &'a mut Vec<FrameEntry>,
-    pub order: &'a mut usize,
-    pub store: &'a StoreFrame,
-    pub replay: &'a mut Replay,
-    pub observer: &'a mut dyn SessionObserver,
-}
-
-impl FrameSink<'_> {
-    /// Journals a captured frame's entry (its file is in place).
-    fn journal(&mut self, entry: &FrameEntry) -> Result<(), SessionError> {
-        self.journal
-            .append(entry)
-            .map_err(|source| io::IoLayerError::Io {
-                path: self.dir.to_path_buf(),
-                action: "write",
-                source,
-            })?;
-        Ok(())
-    }
-
-    /// Records a frame, captured or replayed, in the manifest's list.
-    fn keep(&mut self, entry: FrameEntry, replayed: bool) {
-        self.observer.frame_stored(&entry, replayed);
-        self.frames.push(entry);
-        *self.order += 1;
-    }
-}
-
 /// Runs the measurement plan: every frame is stored and journalled like the others (or,
 /// when resuming, read back from the journal).
 pub fn capture_measurement(
@@ -416,12 +379,6 @@ pub fn capture_measurement(
 ) -> Result<MeasurementFrames, SessionError> {
     let mut out = MeasurementFrames::default();
     let mut exposure = cfg.camera.exposure_us;
-    let dir = sink.dir;
-    let capture_err = |captured: usize, source| SessionError::Capture {
-        captured,
-        dir: dir.to_path_buf(),
-        source,
-    };
     for step in measurement_plan(cfg) {
         match step {
             MeasurementStep::Exposure { exposure_us } => {
@@ -435,36 +392,13 @@ pub fn capture_measurement(
                 sink.replay.operator(rig, *sink.order, action, &message)?;
             }
             MeasurementStep::Dark => {
-                let order = *sink.order;
-                let name = "reference-dark";
-                let role = RecordedRole::ReferenceDark;
-                let frame = match sink.replay.recorded(order, name, &role, true)? {
-                    Some(Some((entry, image))) => Some((entry, image, true)),
-                    Some(None) => None,
-                    None => {
-                        super::run::checkpoint(&mut *sink.observer)?;
-                        sink.replay.before_capture(rig)?;
-                        match rig::capture_dark(rig).map_err(|e| capture_err(order, e))? {
-                            Some(frame) => {
-                                let file = (sink.store)(dir, order, name, &frame.image)?;
-                                sink.observer.frame_written(order, &file);
-                                let entry = FrameEntry::new(order, file, None, name, role, &frame);
-                                sink.journal(&entry)?;
-                                Some((entry, frame.image, false))
-                            }
-                            None => None,
-                        }
-                    }
-                };
-                if let Some((entry, image, replayed)) = frame {
-                    out.reference_files.push(entry.file.clone());
-                    out.reference_dark = Some(image);
-                    sink.keep(entry, replayed);
+                if let Some(dark) = sink.dark(rig, "reference-dark", RecordedRole::ReferenceDark)? {
+                    out.reference_files.push(dark.file);
+                    out.reference_dark = Some(dark.image);
                 }
                 progress.inc(1);
             }
             MeasurementStep::Capture { extra, role } => {
-                let index = extras_base + extra;
                 let base_name = extra_names.get(extra).cloned().unwrap_or_default();
                 let name = match role {
                     RecordedRole::ProfileLine => format!("{base_name}-{}us", exposure.round()),
@@ -479,27 +413,15 @@ pub fn capture_measurement(
                     _ => base_name,
                 };
                 progress.set_message(name.clone());
-                let order = *sink.order;
-                let (entry, image, replayed) =
-                    match sink.replay.recorded(order, &name, &role, false)? {
-                        Some(Some((entry, image))) => (entry, image, true),
-                        _ => {
-                            super::run::checkpoint(&mut *sink.observer)?;
-                            sink.replay.before_capture(rig)?;
-                            let cap =
-                                rig::capture_pattern(rig, index, &name, exposure, &cfg.capture)
-                                    .map_err(|e| capture_err(order, e))?;
-                            let file = (sink.store)(dir, order, &name, &cap.frame.image)?;
-                            sink.observer.frame_written(order, &file);
-                            let entry =
-                                FrameEntry::new(order, file, None, &name, role.clone(), &cap.frame)
-                                    .with_capture(&cap);
-                            sink.journal(&entry)?;
-                            (entry, cap.frame.image, false)
-                        }
-                    };
-                let file = entry.file.clone();
-                sink.keep(entry, replayed);
+                let Stored { file, image } = sink.pattern(
+                    rig,
+                    extras_base + extra,
+                    None,
+                    &name,
+                    role.clone(),
+                    exposure,
+                    &cfg.capture,
+                )?;
                 let j = line_of_extra(extra).unwrap_or(0);
                 match role {
                     RecordedRole::ProfileBlack => out.bracket.push(BracketStep {

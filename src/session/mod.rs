@@ -13,6 +13,7 @@ pub mod manifest;
 pub mod measure;
 pub mod resume;
 pub mod run;
+pub mod sink;
 
 pub use config::{ConfigError, SessionConfig};
 pub use manifest::{FrameEntry, Manifest, RecordedRole};

@@ -43,6 +43,17 @@ pub struct Resumable {
     pub removed: Vec<String>,
 }
 
+impl Resumable {
+    /// The record of this resumption for the manifest.
+    pub fn record(&self) -> ResumeRecord {
+        ResumeRecord {
+            unix_s: super::run::unix_now_s(),
+            frames_kept: self.frames.len(),
+            removed: self.removed.clone(),
+        }
+    }
+}
+
 fn resume_err(dir: &Path, message: impl Into<String>) -> SessionError {
     SessionError::Resume {
         dir: dir.to_path_buf(),
@@ -304,18 +315,6 @@ impl Replay {
             );
         }
         Ok(())
-    }
-
-    /// The record of this resumption for the manifest.
-    pub fn record(r: &Resumable) -> ResumeRecord {
-        ResumeRecord {
-            unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0),
-            frames_kept: r.frames.len(),
-            removed: r.removed.clone(),
-        }
     }
 }
 

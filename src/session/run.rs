@@ -237,7 +237,7 @@ fn splitmix64(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn unix_now_s() -> u64 {
+pub(crate) fn unix_now_s() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
@@ -455,7 +455,7 @@ fn run_prepared(
         check_resumed_rig(dir, rec, &manifest)?;
         manifest.created_unix_s = rec.created_unix_s;
         manifest.resumed = rec.resumed.clone();
-        manifest.resumed.push(super::resume::Replay::record(r));
+        manifest.resumed.push(r.record());
         replay = super::resume::Replay::from(r);
         info!(
             frames = replay.len(),
@@ -487,48 +487,18 @@ fn run_prepared(
     progress.set_length(plan.len() as u64 + u64::from(cfg.session.dark_frame) + measurement_steps);
 
     let mut order = 0usize;
-    let capture_err = |captured: usize, source| SessionError::Capture {
-        captured,
-        dir: dir.to_path_buf(),
-        source,
+    let mut sink = super::sink::FrameSink {
+        dir,
+        journal: &journal,
+        frames: &mut manifest.frames,
+        order: &mut order,
+        replay: &mut replay,
+        observer: observer.as_mut(),
     };
-    let capture_result = (|| -> Result<(), SessionError> {
+    let capture_result = (|| -> Result<super::measure::MeasurementFrames, SessionError> {
         if cfg.session.dark_frame {
-            let recorded = replay.recorded(order, "dark", &RecordedRole::Dark, true)?;
-            let frame = match recorded {
-                Some(Some((entry, image))) => Some((entry, image, true)),
-                // The session's camera took no dark frame of its own.
-                Some(None) => None,
-                None => {
-                    checkpoint(observer.as_mut())?;
-                    replay.before_capture(&mut rig)?;
-                    match rig::capture_dark(&mut rig).map_err(|e| capture_err(order, e))? {
-                        Some(frame) => {
-                            let file = store_frame(dir, order, "dark", &frame.image)?;
-                            observer.frame_written(order, &file);
-                            let entry = FrameEntry::new(
-                                order,
-                                file,
-                                None,
-                                "dark",
-                                RecordedRole::Dark,
-                                &frame,
-                            );
-                            journal.append(&entry).map_err(io_err(dir))?;
-                            Some((entry, frame.image, false))
-                        }
-                        None => {
-                            warn!("camera cannot take a dark frame by itself; none subtracted");
-                            None
-                        }
-                    }
-                }
-            };
-            if let Some((entry, image, replayed)) = frame {
-                separator.set_dark(&image)?;
-                observer.frame_stored(&entry, replayed);
-                manifest.frames.push(entry);
-                order += 1;
+            if let Some(dark) = sink.dark(&mut rig, "dark", RecordedRole::Dark)? {
+                separator.set_dark(&dark.image)?;
             }
             progress.inc(1);
         }
@@ -536,59 +506,34 @@ fn run_prepared(
             let p = &set.patterns[pi];
             progress.set_message(p.name.clone());
             let role = recorded_role(p);
-            let (entry, image, replayed) = match replay.recorded(order, &p.name, &role, false)? {
-                Some(Some((entry, image))) => (entry, image, true),
-                _ => {
-                    checkpoint(observer.as_mut())?;
-                    replay.before_capture(&mut rig)?;
-                    let cap = rig::capture_pattern(
-                        &mut rig,
-                        pi,
-                        &p.name,
-                        accepted.exposure_us,
-                        &cfg.capture,
-                    )
-                    .map_err(|e| capture_err(order, e))?;
-                    let file = store_frame(dir, order, &p.name, &cap.frame.image)?;
-                    observer.frame_written(order, &file);
-                    let entry =
-                        FrameEntry::new(order, file, Some(pi), &p.name, role.clone(), &cap.frame)
-                            .with_capture(&cap);
-                    journal.append(&entry).map_err(io_err(dir))?;
-                    (entry, cap.frame.image, false)
-                }
-            };
-            observer.frame_stored(&entry, replayed);
-            manifest.frames.push(entry);
-            if let Some(fr) = frame_role(&role) {
+            let frame_role = frame_role(&role);
+            let stored = sink.pattern(
+                &mut rig,
+                pi,
+                Some(pi),
+                &p.name,
+                role,
+                accepted.exposure_us,
+                &cfg.capture,
+            )?;
+            if let Some(fr) = frame_role {
                 // The frame is on disk; hand its buffer over so the separator can fold
                 // frames in batches without copying them.
-                separator.push_owned(image, fr, &p.name)?;
+                separator.push_owned(stored.image, fr, &p.name)?;
             }
-            order += 1;
             progress.inc(1);
         }
-        Ok(())
-    })();
-    // The profile bracket and the white reference, after the subject's separation patterns.
-    let capture_result = capture_result.and_then(|()| {
+        // The profile bracket and the white reference, after the subject's separation
+        // patterns.
         super::measure::capture_measurement(
             cfg,
             &mut rig,
             extras_base,
             &extra_names,
-            &mut super::measure::FrameSink {
-                dir,
-                journal: &journal,
-                frames: &mut manifest.frames,
-                order: &mut order,
-                store: &store_frame,
-                replay: &mut replay,
-                observer: observer.as_mut(),
-            },
+            &mut sink,
             progress,
         )
-    });
+    })();
     manifest.capture_wall_s = started.elapsed().as_secs_f64();
     let measurement_frames = match capture_result {
         Ok(f) => f,
@@ -927,21 +872,6 @@ fn check_estimator_fits_set(cfg: &SessionConfig, set: &PatternSet) -> Result<(),
         .into()),
         None => Ok(()),
     }
-}
-
-fn store_frame(
-    dir: &Path,
-    order: usize,
-    name: &str,
-    image: &Image,
-) -> Result<String, SessionError> {
-    let stem = format!("frames/{order:03}-{name}");
-    let written = io::write_frame(&dir.join(&stem), image)?;
-    let rel = written
-        .strip_prefix(dir)
-        .map(|p| p.to_string_lossy().into_owned())
-        .unwrap_or_else(|_| written.to_string_lossy().into_owned());
-    Ok(rel)
 }
 
 fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), SessionError> {
