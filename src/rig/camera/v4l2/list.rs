@@ -179,25 +179,21 @@ pub fn describe(path: &str) -> V4l2Device {
 }
 
 fn formats(fd: RawFd) -> Vec<V4l2Format> {
-    let mut out = Vec::new();
-    for index in 0..1024 {
-        let mut d: raw::v4l2_fmtdesc = sys::zeroed();
-        d.index = index;
-        d.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
-        if sys::enum_fmt(fd, &mut d).is_err() {
-            break;
-        }
-        let kind = pixels::kind_of(d.pixelformat, YuvMatrix::BT601);
-        out.push(V4l2Format {
-            fourcc: sys::fourcc_text(d.pixelformat),
-            description: sys::c_text(&d.description),
-            supported: matches!(kind, Kind::Raw(_)),
-            compressed: d.flags & raw::V4L2_FMT_FLAG_COMPRESSED != 0 || kind == Kind::Compressed,
-            emulated: d.flags & raw::V4L2_FMT_FLAG_EMULATED != 0,
-            sizes: sizes(fd, d.pixelformat),
-        });
-    }
-    out
+    sys::capture_formats(fd)
+        .into_iter()
+        .map(|d| {
+            let kind = pixels::kind_of(d.pixelformat, YuvMatrix::BT601);
+            V4l2Format {
+                fourcc: sys::fourcc_text(d.pixelformat),
+                description: sys::c_text(&d.description),
+                supported: matches!(kind, Kind::Raw(_)),
+                compressed: d.flags & raw::V4L2_FMT_FLAG_COMPRESSED != 0
+                    || kind == Kind::Compressed,
+                emulated: d.flags & raw::V4L2_FMT_FLAG_EMULATED != 0,
+                sizes: sizes(fd, d.pixelformat),
+            }
+        })
+        .collect()
 }
 
 fn sizes(fd: RawFd, fourcc: u32) -> Vec<FrameSize> {

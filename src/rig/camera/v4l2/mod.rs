@@ -218,17 +218,10 @@ fn node_caps(cap: &raw::v4l2_capability) -> u32 {
 
 /// Every fourcc the node offers for video capture, with the driver's description.
 fn offered_formats(fd: RawFd) -> Vec<(u32, String)> {
-    let mut out = Vec::new();
-    for index in 0..1024 {
-        let mut d: raw::v4l2_fmtdesc = sys::zeroed();
-        d.index = index;
-        d.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
-        if sys::enum_fmt(fd, &mut d).is_err() {
-            break;
-        }
-        out.push((d.pixelformat, sys::c_text(&d.description)));
-    }
-    out
+    sys::capture_formats(fd)
+        .into_iter()
+        .map(|d| (d.pixelformat, sys::c_text(&d.description)))
+        .collect()
 }
 
 fn fps_text(fps: f64) -> String {
@@ -1155,17 +1148,22 @@ mod tests {
         assert_eq!(u.next(0), 0);
     }
 
-    #[test]
-    fn opening_a_missing_node_says_so() {
+    /// Why opening `device` fails ("" if it opens).
+    fn open_error(device: &str) -> String {
         let cfg = CameraConfig {
-            device: Some("v4l2:/dev/video-skinrig-none".into()),
+            device: Some(device.into()),
             ..CameraConfig::default()
         };
         let clock: Arc<dyn Clock> = Arc::new(crate::rig::clock::SystemClock::new());
-        let err = V4l2Camera::open(&cfg, clock)
+        V4l2Camera::open(&cfg, clock)
             .err()
             .map(|e| e.to_string())
-            .unwrap_or_default();
+            .unwrap_or_default()
+    }
+
+    #[test]
+    fn opening_a_missing_node_says_so() {
+        let err = open_error("v4l2:/dev/video-skinrig-none");
         assert!(
             err.contains("/dev/video-skinrig-none") && err.contains("skinrig cameras"),
             "{err}"
@@ -1174,15 +1172,7 @@ mod tests {
 
     #[test]
     fn opening_a_non_v4l2_file_fails_cleanly() {
-        let cfg = CameraConfig {
-            device: Some("/dev/null".into()),
-            ..CameraConfig::default()
-        };
-        let clock: Arc<dyn Clock> = Arc::new(crate::rig::clock::SystemClock::new());
-        let err = V4l2Camera::open(&cfg, clock)
-            .err()
-            .map(|e| e.to_string())
-            .unwrap_or_default();
+        let err = open_error("/dev/null");
         assert!(err.contains("not a V4L2 device"), "{err}");
     }
 

@@ -106,6 +106,22 @@ typed_ioctl!(querybuf, VIDIOC_QUERYBUF, v4l2_buffer);
 typed_ioctl!(qbuf, VIDIOC_QBUF, v4l2_buffer);
 typed_ioctl!(dqbuf, VIDIOC_DQBUF, v4l2_buffer);
 
+/// Every format the node offers for video capture (VIDIOC_ENUM_FMT until it refuses, at most
+/// 1024: a driver that never refuses cannot make this loop forever).
+pub fn capture_formats(fd: RawFd) -> Vec<v4l2_fmtdesc> {
+    let mut out = Vec::new();
+    for index in 0..1024 {
+        let mut d: v4l2_fmtdesc = zeroed();
+        d.index = index;
+        d.type_ = BUF_TYPE_VIDEO_CAPTURE;
+        if enum_fmt(fd, &mut d).is_err() {
+            break;
+        }
+        out.push(d);
+    }
+    out
+}
+
 pub fn streamon(fd: RawFd) -> io::Result<()> {
     let mut kind: c_int = BUF_TYPE_VIDEO_CAPTURE as c_int;
     // SAFETY: STREAMON takes a pointer to an int buffer type.
