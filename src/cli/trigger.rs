@@ -3,7 +3,7 @@
 //! pseudo-terminal, so that `trigger test` (and a session) can be tried without hardware.
 
 use anyhow::Result;
-use clap::{Subcommand, ValueEnum};
+use clap::{Args, Subcommand, ValueEnum};
 
 #[derive(Debug, Subcommand)]
 pub enum TriggerCommand {
@@ -35,40 +35,44 @@ pub enum TriggerCommand {
     },
     /// Run a simulated trigger box on a new pseudo-terminal: prints its port path on stdout,
     /// then runs until stdin closes (Ctrl-D) or it is killed.
-    Simulate {
-        /// Reset after every N pulses (counter back to 0, READY again).
-        #[arg(long, value_name = "N")]
-        reset_after: Option<u64>,
-        /// Such resets send no READY (only the counter shows them).
-        #[arg(long)]
-        quiet_reset: bool,
-        /// Opening the port does not reset the box: no READY, the counter carries on across
-        /// opens (a board without DTR reset).
-        #[arg(long)]
-        no_ready_on_open: bool,
-        /// From a reset to READY, ms (a bootloader's wait).
-        #[arg(long, default_value_t = 0.0)]
-        boot_delay_ms: f64,
-        /// Added before every OK, ms (a slow box).
-        #[arg(long, default_value_t = 0.0)]
-        reply_delay_ms: f64,
-        /// Never answer (commands are still carried out).
-        #[arg(long)]
-        silent: bool,
-        /// Noise on the line.
-        #[arg(long, value_enum, default_value_t = GarbageArg::None)]
-        garbage: GarbageArg,
-        /// Period of the simulated sync input (projector vsync) for SYNC 1, ms; without it
-        /// synced pulses end in `ERR sync timeout`.
-        #[arg(long)]
-        sync_period_ms: Option<f64>,
-        /// Protocol version to report.
-        #[arg(long, default_value = "1.0")]
-        box_version: String,
-        /// Keep running when stdin closes (stop it with a signal).
-        #[arg(long)]
-        until_killed: bool,
-    },
+    Simulate(SimulateArgs),
+}
+
+/// `trigger simulate`'s options.
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Reset after every N pulses (counter back to 0, READY again).
+    #[arg(long, value_name = "N")]
+    pub reset_after: Option<u64>,
+    /// Such resets send no READY (only the counter shows them).
+    #[arg(long)]
+    pub quiet_reset: bool,
+    /// Opening the port does not reset the box: no READY, the counter carries on across
+    /// opens (a board without DTR reset).
+    #[arg(long)]
+    pub no_ready_on_open: bool,
+    /// From a reset to READY, ms (a bootloader's wait).
+    #[arg(long, default_value_t = 0.0)]
+    pub boot_delay_ms: f64,
+    /// Added before every OK, ms (a slow box).
+    #[arg(long, default_value_t = 0.0)]
+    pub reply_delay_ms: f64,
+    /// Never answer (commands are still carried out).
+    #[arg(long)]
+    pub silent: bool,
+    /// Noise on the line.
+    #[arg(long, value_enum, default_value_t = GarbageArg::None)]
+    pub garbage: GarbageArg,
+    /// Period of the simulated sync input (projector vsync) for SYNC 1, ms; without it
+    /// synced pulses end in `ERR sync timeout`.
+    #[arg(long)]
+    pub sync_period_ms: Option<f64>,
+    /// Protocol version to report.
+    #[arg(long, default_value = "1.0")]
+    pub box_version: String,
+    /// Keep running when stdin closes (stop it with a signal).
+    #[arg(long)]
+    pub until_killed: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -110,7 +114,7 @@ mod imp {
     use skinrig::rig::trigger::serial::SerialTrigger;
     use skinrig::rig::{TriggerKind, TriggerSettings};
 
-    use super::{GarbageArg, TriggerCommand};
+    use super::{GarbageArg, SimulateArgs, TriggerCommand};
 
     pub fn run(cmd: TriggerCommand) -> Result<()> {
         match cmd {
@@ -145,29 +149,7 @@ mod imp {
                 }
                 test(&settings, pulses, interval_ms, json)
             }
-            TriggerCommand::Simulate {
-                reset_after,
-                quiet_reset,
-                no_ready_on_open,
-                boot_delay_ms,
-                reply_delay_ms,
-                silent,
-                garbage,
-                sync_period_ms,
-                box_version,
-                until_killed,
-            } => simulate(Simulate {
-                reset_after,
-                quiet_reset,
-                no_ready_on_open,
-                boot_delay_ms,
-                reply_delay_ms,
-                silent,
-                garbage,
-                sync_period_ms,
-                box_version,
-                until_killed,
-            }),
+            TriggerCommand::Simulate(a) => simulate(a),
         }
     }
 
@@ -336,26 +318,13 @@ mod imp {
         o
     }
 
-    struct Simulate {
-        reset_after: Option<u64>,
-        quiet_reset: bool,
-        no_ready_on_open: bool,
-        boot_delay_ms: f64,
-        reply_delay_ms: f64,
-        silent: bool,
-        garbage: GarbageArg,
-        sync_period_ms: Option<f64>,
-        box_version: String,
-        until_killed: bool,
-    }
-
     #[cfg(not(target_os = "linux"))]
-    fn simulate(_: Simulate) -> Result<()> {
+    fn simulate(_: SimulateArgs) -> Result<()> {
         bail!("the simulated trigger box runs on Linux only (it watches its pseudo-terminal with inotify)")
     }
 
     #[cfg(target_os = "linux")]
-    fn simulate(s: Simulate) -> Result<()> {
+    fn simulate(s: SimulateArgs) -> Result<()> {
         use skinrig::rig::trigger::boxsim::{BoxSim, BoxSimConfig, Garbage};
         use std::io::Read;
 

@@ -412,6 +412,16 @@ fn reset_error(device: &str, what: &str, pulses: u64, last: u64) -> DeviceError 
     )
 }
 
+/// [`reset_error`] for a box that announced its reset with `READY`.
+fn ready_error(device: &str, id: &Identity, pulses: u64, last: u64) -> DeviceError {
+    reset_error(
+        device,
+        &format!("it sent `READY {}`", id.text()),
+        pulses,
+        last,
+    )
+}
+
 impl SerialTrigger {
     /// Opens the box on `settings.port`, identifies it and reads its counter. Waits at most
     /// `ready_timeout_ms` for `READY`, then `reply_timeout_ms` for each answer.
@@ -621,12 +631,7 @@ impl SerialTrigger {
                 |l| match l {
                     BoxLine::Count(n) => Step::Done(Some(n)),
                     BoxLine::Ready(_) if opening => Step::Done(None),
-                    BoxLine::Ready(id) => Step::Broken(reset_error(
-                        &device,
-                        &format!("it sent `READY {}`", id.text()),
-                        pulses,
-                        last,
-                    )),
+                    BoxLine::Ready(id) => Step::Broken(ready_error(&device, &id, pulses, last)),
                     BoxLine::Err(reason) => Step::Refused(DeviceError::failed(
                         device.clone(),
                         format!("refused `COUNT?`: `ERR {reason}` (protocol 1.0 boxes answer it)"),
@@ -717,12 +722,7 @@ impl SerialTrigger {
         let (pulses, last) = (self.pulses, self.count);
         let context = format!("in reply to `{cmd}`");
         self.await_reply(&context, expect, deadline, |l| match l {
-            BoxLine::Ready(id) => Step::Broken(reset_error(
-                &device,
-                &format!("it sent `READY {}`", id.text()),
-                pulses,
-                last,
-            )),
+            BoxLine::Ready(id) => Step::Broken(ready_error(&device, &id, pulses, last)),
             BoxLine::Err(reason) => Step::Refused(DeviceError::failed(
                 device.clone(),
                 format!("refused `{cmd}`: `ERR {reason}`"),
@@ -820,12 +820,7 @@ impl SerialTrigger {
                      pulses this controller did not ask for; the last exposure is not trusted"
                     ),
                 )),
-                BoxLine::Ready(id) => Step::Broken(reset_error(
-                    &device,
-                    &format!("it sent `READY {}`", id.text()),
-                    session_pulses,
-                    last,
-                )),
+                BoxLine::Ready(id) => Step::Broken(ready_error(&device, &id, session_pulses, last)),
                 BoxLine::Err(reason) => Step::Refused(DeviceError::failed(
                     device.clone(),
                     format!("refused `{cmd}`: `ERR {reason}` (nothing was pulsed)"),
@@ -936,12 +931,7 @@ impl SerialTrigger {
                 skipped += raw.len() + 1;
                 match parse_box_line(&raw) {
                     Ok(BoxLine::Ready(id)) => {
-                        let e = reset_error(
-                            &self.device,
-                            &format!("it sent `READY {}`", id.text()),
-                            self.pulses,
-                            self.count,
-                        );
+                        let e = ready_error(&self.device, &id, self.pulses, self.count);
                         return Err(self.break_with(e));
                     }
                     Ok(other) => {
