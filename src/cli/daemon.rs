@@ -33,10 +33,7 @@ pub fn daemon(a: DaemonArgs) -> anyhow::Result<()> {
     };
     let needs_window = skinrig::rig::needs_window_host(&config.rig);
     let settings = skinrig::daemon::DaemonSettings {
-        socket: a
-            .socket
-            .clone()
-            .unwrap_or_else(skinrig::daemon::DaemonSettings::default_socket),
+        socket: a.socket.clone().unwrap_or_else(default_socket),
         root: a.root.clone(),
         config,
         max_body_bytes: a.max_body_bytes,
@@ -95,6 +92,8 @@ pub enum CtlCommand {
     Events,
 }
 
+/// `$XDG_RUNTIME_DIR/skinrig/daemon.sock`, else `/tmp/skinrig-<uid>/daemon.sock`: where the
+/// daemon listens and `ctl` connects unless `--socket` says otherwise.
 fn default_socket() -> PathBuf {
     match std::env::var_os("XDG_RUNTIME_DIR").filter(|v| !v.is_empty()) {
         Some(d) => PathBuf::from(d).join("skinrig").join("daemon.sock"),

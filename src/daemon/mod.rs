@@ -53,21 +53,6 @@ pub struct DaemonSettings {
     pub max_body_bytes: usize,
 }
 
-impl DaemonSettings {
-    /// The default socket: `$XDG_RUNTIME_DIR/skinrig/daemon.sock`, else
-    /// `/tmp/skinrig-<uid>/daemon.sock`.
-    pub fn default_socket() -> PathBuf {
-        match std::env::var_os("XDG_RUNTIME_DIR").filter(|v| !v.is_empty()) {
-            Some(d) => PathBuf::from(d).join("skinrig").join("daemon.sock"),
-            None => {
-                // SAFETY: getuid has no preconditions and cannot fail.
-                let uid = unsafe { libc::getuid() };
-                PathBuf::from(format!("/tmp/skinrig-{uid}")).join("daemon.sock")
-            }
-        }
-    }
-}
-
 /// Runs the daemon until it is stopped (SIGINT, SIGTERM). Blocks the calling thread.
 pub fn run(settings: DaemonSettings) -> Result<(), DaemonError> {
     std::fs::create_dir_all(&settings.root).map_err(|source| DaemonError::Io {

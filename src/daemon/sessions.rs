@@ -48,6 +48,22 @@ pub struct SessionStatus {
     pub truth_error: Option<session::manifest::TruthError>,
 }
 
+impl SessionStatus {
+    /// A session in `state` with nothing captured or said yet.
+    fn new(id: &str, dir: PathBuf, state: SessionState) -> Self {
+        Self {
+            id: id.to_string(),
+            dir,
+            state,
+            frames_captured: 0,
+            phase: None,
+            message: None,
+            error: None,
+            truth_error: None,
+        }
+    }
+}
+
 /// One published event (`GET /events`).
 #[derive(Debug, Clone, Serialize)]
 pub struct Event {
@@ -91,6 +107,17 @@ pub enum Refusal {
     Internal(String),
 }
 
+/// A second session while one runs is refused, not queued.
+fn one_at_a_time(running: &Option<Running>) -> Result<(), Refusal> {
+    match running {
+        Some(r) => Err(Refusal::Conflict(format!(
+            "session `{}` is running: one session at a time (abort it, or wait)",
+            r.id
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// The controls of the running session.
 struct Running {
     id: String,
@@ -127,29 +154,23 @@ impl Registry {
                     continue;
                 }
                 let status = match session::run::read_manifest(&dir) {
-                    Ok(m) => SessionStatus {
-                        id: name.clone(),
-                        dir: dir.clone(),
-                        state: if m.status == "complete" {
+                    Ok(m) => {
+                        let complete = m.status == "complete";
+                        let state = if complete {
                             SessionState::Complete
                         } else {
                             SessionState::Interrupted
-                        },
-                        frames_captured: m.frames.len(),
-                        phase: None,
-                        message: None,
-                        error: (m.status != "complete").then(|| m.status.clone()),
-                        truth_error: m.sim.as_ref().and_then(|s| s.error),
-                    },
+                        };
+                        SessionStatus {
+                            frames_captured: m.frames.len(),
+                            error: (!complete).then(|| m.status.clone()),
+                            truth_error: m.sim.as_ref().and_then(|s| s.error),
+                            ..SessionStatus::new(&name, dir.clone(), state)
+                        }
+                    }
                     Err(e) => SessionStatus {
-                        id: name.clone(),
-                        dir: dir.clone(),
-                        state: SessionState::Failed,
-                        frames_captured: 0,
-                        phase: None,
-                        message: None,
                         error: Some(e.to_string()),
-                        truth_error: None,
+                        ..SessionStatus::new(&name, dir.clone(), SessionState::Failed)
                     },
                 };
                 sessions.insert(name, status);
@@ -238,27 +259,13 @@ impl Registry {
             .map_err(|e| Refusal::BadRequest(e.to_string()))?;
         let dir = self.root.join(name);
         let mut running = lock(&self.running);
-        if let Some(r) = running.as_ref() {
-            return Err(Refusal::Conflict(format!(
-                "session `{}` is running: one session at a time (abort it, or wait)",
-                r.id
-            )));
-        }
+        one_at_a_time(&running)?;
         if lock(&self.sessions).contains_key(name) || dir.join("manifest.json").exists() {
             return Err(Refusal::Conflict(format!(
                 "a session `{name}` exists: choose another name, or resume it"
             )));
         }
-        let status = SessionStatus {
-            id: name.to_string(),
-            dir: dir.clone(),
-            state: SessionState::Running,
-            frames_captured: 0,
-            phase: None,
-            message: None,
-            error: None,
-            truth_error: None,
-        };
+        let status = SessionStatus::new(name, dir.clone(), SessionState::Running);
         // The record first, for the thread's first updates; gone again if no thread starts.
         // The thread's end waits for `running`, held here until the controls are in place.
         lock(&self.sessions).insert(name.to_string(), status.clone());
@@ -281,12 +288,7 @@ impl Registry {
     /// Resumes interrupted (or failed) session `id`.
     pub fn resume(self: &Arc<Self>, id: &str) -> Result<SessionStatus, Refusal> {
         let mut running = lock(&self.running);
-        if let Some(r) = running.as_ref() {
-            return Err(Refusal::Conflict(format!(
-                "session `{}` is running: one session at a time",
-                r.id
-            )));
-        }
+        one_at_a_time(&running)?;
         let status = self
             .get(id)
             .ok_or_else(|| Refusal::NotFound(format!("no session `{id}`")))?;
@@ -523,16 +525,7 @@ mod tests {
         let r = Arc::new(Registry::open(tmp.path().to_path_buf(), cfg));
         lock(&r.sessions).insert(
             "t".into(),
-            SessionStatus {
-                id: "t".into(),
-                dir: tmp.path().join("t"),
-                state: SessionState::Running,
-                frames_captured: 0,
-                phase: None,
-                message: None,
-                error: None,
-                truth_error: None,
-            },
+            SessionStatus::new("t", tmp.path().join("t"), SessionState::Running),
         );
         (tmp, r)
     }
