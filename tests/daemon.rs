@@ -16,18 +16,6 @@ use std::time::{Duration, Instant};
 use common::BIN;
 use serde_json::Value;
 
-/// The embedded simulated rig, without the line profile and fit, max-min separation: the
-/// quickest whole session.
-fn quick_config() -> String {
-    let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
-    let text = base.replace("[profile]\nenabled = true", "[profile]\nenabled = false");
-    assert_ne!(
-        text, base,
-        "config/sim.toml's [profile] table changed shape"
-    );
-    format!("{text}\n[fit]\nenabled = false\n\n[separation]\nestimator = \"max-min\"\n")
-}
-
 struct Daemon {
     child: Option<Child>,
     socket: PathBuf,
@@ -43,7 +31,7 @@ impl Daemon {
         std::fs::create_dir(&run).unwrap();
         std::fs::set_permissions(&run, std::fs::Permissions::from_mode(0o700)).unwrap();
         let config = tmp.path().join("quick.toml");
-        std::fs::write(&config, quick_config()).unwrap();
+        std::fs::write(&config, common::quick_session_config()).unwrap();
         let mut d = Self {
             child: None,
             socket: run.join("d.sock"),
@@ -175,23 +163,12 @@ fn http(socket: &Path, method: &str, path: &str, body: Option<&str>) -> (u16, St
     (code, rest.to_string())
 }
 
-fn files(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, d: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(d).unwrap().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                if rel != "manifest.json" && rel != "journal.jsonl" {
-                    out.insert(rel, std::fs::read(&p).unwrap());
-                }
-            }
-        }
-    }
-    let mut out = std::collections::BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
+/// A session folder's files but its manifest and journal (their clock readings differ).
+fn session_outputs(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let mut f = common::folder_files(dir);
+    f.remove("manifest.json");
+    f.remove("journal.jsonl");
+    f
 }
 
 #[test]
@@ -432,7 +409,10 @@ fn a_daemon_killed_mid_session_restarts_and_resumes_to_the_same_bytes() {
     assert_eq!(code, 202, "{v}");
     let end = d.wait_end("s");
     assert_eq!(end["state"], "complete", "{end}");
-    let (a, b) = (files(&reference), files(&d.root.join("s")));
+    let (a, b) = (
+        session_outputs(&reference),
+        session_outputs(&d.root.join("s")),
+    );
     assert_eq!(
         a.keys().collect::<Vec<_>>(),
         b.keys().collect::<Vec<_>>(),

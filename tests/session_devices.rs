@@ -95,8 +95,14 @@ fn a_camera_unplugged_mid_session_fails_clearly_and_keeps_every_frame() {
         msg.contains("disconnected") && msg.contains("unplugged"),
         "{msg}"
     );
-    let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
-    assert_eq!(journal.len(), 8);
+    assert_stopped_keeping(&dir, 8, &msg);
+}
+
+/// A session in `dir` that stopped (with `msg`) kept its first `frames` frames: journaled,
+/// on disk, and the manifest marked incomplete.
+fn assert_stopped_keeping(dir: &std::path::Path, frames: usize, msg: &str) {
+    let journal = skinrig::session::manifest::Journal::read(dir).unwrap();
+    assert_eq!(journal.len(), frames, "{msg}");
     for f in &journal {
         assert!(dir.join(&f.file).is_file(), "{f:?}");
     }
@@ -198,16 +204,7 @@ mod serial_box {
         let msg = err.to_string();
         assert!(msg.contains("reset"), "{msg}");
         // The dark frame and the 6 pulses before the reset.
-        let journal = skinrig::session::manifest::Journal::read(&dir).unwrap();
-        assert_eq!(journal.len(), 7, "{msg}");
-        for f in &journal {
-            assert!(dir.join(&f.file).is_file(), "{f:?}");
-        }
-        let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
-        assert!(
-            manifest.contains("\"status\": \"incomplete: "),
-            "{manifest}"
-        );
+        super::assert_stopped_keeping(&dir, 7, &msg);
     }
 }
 

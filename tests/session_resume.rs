@@ -14,22 +14,17 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 
-use common::{assert_clean_failure, stderr, stdout, BIN};
+use common::{assert_clean_failure, folder_files, stderr, stdout, BIN};
 use serde_json::Value;
 
-/// The embedded simulated rig with the white reference, without the line profile and fit (the
-/// measurement and fit phases are interrupted in `a_session_killed_while_fitting_resumes`).
+/// The quick config (common::quick_session_config), or with `fit` the embedded default whole
+/// (the measurement and fit phases are interrupted in `a_session_killed_while_fitting_resumes`).
 fn config_text(fit: bool) -> String {
-    let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
     if fit {
-        return base.to_string();
+        skinrig::session::config::DEFAULT_CONFIG_TOML.to_string()
+    } else {
+        common::quick_session_config()
     }
-    let text = base.replace("[profile]\nenabled = true", "[profile]\nenabled = false");
-    assert_ne!(
-        text, base,
-        "config/sim.toml's [profile] table changed shape"
-    );
-    format!("{text}\n[fit]\nenabled = false\n\n[separation]\nestimator = \"max-min\"\n")
 }
 
 struct Scratch {
@@ -78,24 +73,6 @@ fn resume(dir: &Path, extra: &[&str]) -> Output {
         .expect("the skinrig binary runs")
 }
 
-/// Every file under `dir` (relative path → bytes).
-fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(d).expect("readable folder").flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, std::fs::read(&p).expect("readable file"));
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
-}
-
 fn manifest(dir: &Path) -> Value {
     let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest.json");
     serde_json::from_str(&text).expect("manifest is JSON")
@@ -119,7 +96,7 @@ fn frame_identity(f: &Value) -> Value {
 
 /// `got` holds what `want` (an uninterrupted session) holds.
 fn assert_same_session(want: &Path, got: &Path, case: &str) {
-    let (a, b) = (files(want), files(got));
+    let (a, b) = (folder_files(want), folder_files(got));
     let names = |m: &BTreeMap<String, Vec<u8>>| m.keys().cloned().collect::<Vec<_>>();
     assert_eq!(names(&a), names(&b), "{case}: the folders hold other files");
     for (name, bytes) in &a {

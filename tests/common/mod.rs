@@ -52,3 +52,37 @@ pub fn assert_clean_failure(out: &Output, needles: &[&str]) {
         );
     }
 }
+
+/// The embedded simulated rig without the line profile and fit, separated by max-min: the
+/// quickest whole session (the white reference and its operator step stay).
+pub fn quick_session_config() -> String {
+    let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
+    let text = base.replace("[profile]\nenabled = true", "[profile]\nenabled = false");
+    assert_ne!(
+        text, base,
+        "config/sim.toml's [profile] table changed shape"
+    );
+    format!("{text}\n[fit]\nenabled = false\n\n[separation]\nestimator = \"max-min\"\n")
+}
+
+/// Every file under `dir`: relative path → bytes.
+pub fn folder_files(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(
+        root: &std::path::Path,
+        d: &std::path::Path,
+        out: &mut std::collections::BTreeMap<String, Vec<u8>>,
+    ) {
+        for e in std::fs::read_dir(d).expect("readable folder").flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).expect("readable file"));
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
