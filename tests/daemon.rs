@@ -140,6 +140,31 @@ impl Drop for Daemon {
     }
 }
 
+/// A GET's status code, header block and raw body (a preview's PNG, `Connection: close`, not
+/// chunked).
+fn http_bytes(socket: &Path, path: &str) -> (u16, String, Vec<u8>) {
+    let mut s = UnixStream::connect(socket).expect("the daemon answers");
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut raw = Vec::new();
+    let _ = s.read_to_end(&mut raw);
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("a header");
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let code = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (code, head.to_ascii_lowercase(), raw[split + 4..].to_vec())
+}
+
 /// One HTTP/1.1 request on the socket; the status code and the (unchunked) body.
 fn http(socket: &Path, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
     let mut s = UnixStream::connect(socket).expect("the daemon answers");
@@ -424,4 +449,84 @@ fn a_daemon_killed_mid_session_restarts_and_resumes_to_the_same_bytes() {
             "{name} differs from the uninterrupted session's"
         );
     }
+}
+
+#[test]
+fn an_operator_step_waits_for_continue_with_the_separation_so_far_in_the_preview() {
+    let d = Daemon::start();
+    let asked = common::quick_session_config()
+        .replace("[calibration]\n", "[calibration]\nask_operator = true\n");
+    assert!(asked.contains("ask_operator = true"));
+    let body = serde_json::json!({ "name": "asked", "config": asked }).to_string();
+    let (code, v) = d.call("POST", "/sessions", Some(&body));
+    assert_eq!(code, 201, "{v}");
+
+    // The session stops at the white target and says what a person must do.
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let waiting = loop {
+        let v = d.session("asked");
+        if v["state"] == "waiting" {
+            break v;
+        }
+        assert_eq!(v["state"], "running", "{v}");
+        assert!(Instant::now() < deadline, "never waiting: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let message = waiting["message"].as_str().unwrap_or_default();
+    assert!(message.contains("white reference target"), "{waiting}");
+    let (_, st) = d.call("GET", "/status", None);
+    assert_eq!(st["session"]["state"], "waiting", "{st}");
+
+    // Every subject frame is in, nothing is separated yet: the preview is the live one.
+    assert!(!d.root.join("asked").join("direct.exr").exists());
+    let (code, head, png) = http_bytes(&d.socket, "/sessions/asked/preview/direct.png");
+    assert_eq!(code, 200, "{head}");
+    assert!(head.contains("x-skinrig-preview: live; frames="), "{head}");
+    assert!(png.starts_with(b"\x89PNG"));
+    let live = image::load_from_memory(&png).unwrap().to_luma8();
+    assert!(
+        live.pixels().any(|p| p.0[0] > 0),
+        "a live preview with light in it"
+    );
+
+    // Confirming the wrong session is refused; the right one goes on (twice: target in, out).
+    let (code, v) = d.call("POST", "/sessions/other/continue", None);
+    assert_eq!(code, 404, "{v}");
+    let mut confirmed = 0;
+    let end = loop {
+        let v = d.session("asked");
+        match v["state"].as_str() {
+            Some("waiting") => {
+                let (code, c) = d.call("POST", "/sessions/asked/continue", None);
+                assert_eq!(code, 200, "{c}");
+                confirmed += 1;
+            }
+            Some("running") => {}
+            _ => break v,
+        }
+        assert!(Instant::now() < deadline, "never ended: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(end["state"], "complete", "{end}");
+    assert!(
+        confirmed >= 2,
+        "the target placed and taken away: {confirmed}"
+    );
+    let (code, head, _) = http_bytes(&d.socket, "/sessions/asked/preview/global.png");
+    assert_eq!(code, 200, "{head}");
+    assert!(head.contains("x-skinrig-preview: separation"), "{head}");
+
+    // Asking changes who confirms, not what is captured: the same bytes as a session whose
+    // simulated rig swaps the target by itself.
+    let (code, v) = d.call("POST", "/sessions", Some(r#"{"name": "plain"}"#));
+    assert_eq!(code, 201, "{v}");
+    assert_eq!(d.wait_end("plain")["state"], "complete");
+    assert_eq!(
+        session_outputs(&d.root.join("asked")),
+        session_outputs(&d.root.join("plain"))
+    );
+    // The simulated rig is the session's own: opened for each, never held.
+    let (_, st) = d.call("GET", "/status", None);
+    assert_eq!(st["devices"]["held"], false, "{st}");
+    assert_eq!(st["devices"]["opened"], 2, "{st}");
 }

@@ -151,27 +151,9 @@ fn without_a_display_the_window_commands_fail_clearly() {
     assert!(!t.contains("panicked"), "{t}");
 }
 
-#[test]
-fn loopback_session_frames_equal_the_patterns() {
-    let Some(x) = xvfb() else { return };
-    let rt = runtime_dir();
-    let dir = tempfile::tempdir().unwrap();
-    let out_dir = dir.path().join("s");
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/window-loopback.toml");
-    let out = skinrig(
-        &x,
-        rt.path(),
-        &[
-            "session",
-            "--quiet",
-            "--config",
-            config,
-            "--out",
-            out_dir.to_str().unwrap(),
-        ],
-    );
-    let t = text(&out);
-    assert!(out.status.success(), "{t}");
+/// Every frame of the loopback session in `out_dir` equals its pattern on every pixel, and was
+/// captured after its pattern was presented and the settle time.
+fn assert_frames_equal_the_patterns(out_dir: &Path) {
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("manifest.json")).unwrap())
             .unwrap();
@@ -199,11 +181,34 @@ fn loopback_session_frames_equal_the_patterns() {
             "frame of pattern {k} ('{}')",
             set.patterns[k].name
         );
-        // Every frame was captured after its pattern was presented and the settle time.
         let presented = f["presented_ns"].as_u64().unwrap();
         let exposed = f["exposure_start_ns"].as_u64().unwrap();
         assert!(exposed >= presented + 30_000_000, "{f}");
     }
+}
+
+#[test]
+fn loopback_session_frames_equal_the_patterns() {
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("s");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/window-loopback.toml");
+    let out = skinrig(
+        &x,
+        rt.path(),
+        &[
+            "session",
+            "--quiet",
+            "--config",
+            config,
+            "--out",
+            out_dir.to_str().unwrap(),
+        ],
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert_frames_equal_the_patterns(&out_dir);
     assert!(out_dir.join("direct.exr").exists());
 }
 
@@ -354,4 +359,93 @@ fn latency_calibration_runs_through_the_real_window() {
         let d = tr["delay_ms"].as_f64().unwrap();
         assert!((0.0..30.0).contains(&d), "{tr}");
     }
+}
+
+/// The daemon keeps a real rig open between sessions: the second session with the same `[rig]`
+/// takes the window and the screen camera as the first left them, and its frames are still
+/// the patterns, pixel for pixel.
+#[cfg(feature = "daemon")]
+#[test]
+fn the_daemon_holds_the_window_between_two_sessions() {
+    use std::process::Stdio;
+    use std::time::{Duration, Instant};
+
+    let Some(x) = xvfb() else { return };
+    let rt = runtime_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = rt.path().join("d.sock");
+    let root = dir.path().join("sessions");
+    let log = dir.path().join("daemon.log");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/window-loopback.toml");
+    let mut cmd = x.client_command(BIN);
+    cmd.args(["daemon", "--socket"])
+        .arg(&socket)
+        .arg("--root")
+        .arg(&root)
+        .args(["--config", config])
+        .env_remove("RUST_LOG")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("WGPU_BACKEND")
+        .env("XDG_RUNTIME_DIR", rt.path())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap());
+    if Path::new(LAVAPIPE_ICD).exists() {
+        cmd.env("VK_ICD_FILENAMES", LAVAPIPE_ICD);
+    }
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut daemon = Kill(cmd.spawn().expect("the daemon starts"));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::os::unix::net::UnixStream::connect(&socket).is_err() {
+        if let Ok(Some(status)) = daemon.0.try_wait() {
+            panic!(
+                "the daemon exited ({status}): {}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the daemon did not listen in 60 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ctl = |args: &[&str]| {
+        let out = Command::new(BIN)
+            .arg("ctl")
+            .arg("--socket")
+            .arg(&socket)
+            .args(args)
+            .env_remove("RUST_LOG")
+            .output()
+            .expect("ctl runs");
+        let t = format!(
+            "{}\ndaemon log:\n{}",
+            text(&out),
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        assert!(out.status.success(), "ctl {args:?}: {t}");
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    ctl(&["start", "first", "--wait"]);
+    let status: serde_json::Value = serde_json::from_str(&ctl(&["status"])).unwrap();
+    assert_eq!(status["devices"]["held"], true, "{status}");
+    assert_eq!(status["devices"]["sessions_on_held"], 1, "{status}");
+    ctl(&["start", "second", "--wait"]);
+    let status: serde_json::Value = serde_json::from_str(&ctl(&["status"])).unwrap();
+    let devices = &status["devices"];
+    assert_eq!(devices["held"], true, "{status}");
+    assert_eq!(devices["sessions_on_held"], 2, "{status}");
+    assert_eq!(
+        devices["opened"], 1,
+        "one rig opened for both sessions: {status}"
+    );
+    assert!(devices["projector"].is_string(), "{status}");
+    assert_frames_equal_the_patterns(&root.join("first"));
+    assert_frames_equal_the_patterns(&root.join("second"));
 }

@@ -13,7 +13,8 @@ use skinrig::image::Image;
 use skinrig::pattern::{PatternRole, PatternSet};
 use skinrig::separate::{EstimatorKind, FrameRole, NoiseModel, SeparationSettings, Separator};
 use skinrig::session::manifest::TruthError;
-use skinrig::session::run::{pattern_frame_role, truth_error_of};
+use skinrig::session::plan::pattern_frame_role;
+use skinrig::session::truth::truth_error_of;
 use skinrig::sim::{SimConfig, SimRig};
 
 #[derive(Debug, Args)]

@@ -90,6 +90,17 @@ pub enum CtlCommand {
     Wait { id: String },
     /// Print the event stream, one JSON line per event, until interrupted.
     Events,
+    /// Save a session's preview PNG: the separation so far while it runs, the written one
+    /// after.
+    Preview {
+        id: String,
+        /// `direct` or `global`.
+        #[arg(value_parser = ["direct", "global"])]
+        image: String,
+        /// Where to write the PNG.
+        #[arg(long, short)]
+        out: PathBuf,
+    },
 }
 
 /// `$XDG_RUNTIME_DIR/skinrig/daemon.sock`, else `/tmp/skinrig-<uid>/daemon.sock`: where the
@@ -105,13 +116,24 @@ fn default_socket() -> PathBuf {
     }
 }
 
-/// One request; the status code and the body.
+/// One request; the status code and the body as text.
 pub(super) fn request(
     socket: &std::path::Path,
     method: &str,
     path: &str,
     body: Option<&str>,
 ) -> anyhow::Result<(u16, String)> {
+    let (code, _, body) = request_bytes(socket, method, path, body)?;
+    Ok((code, String::from_utf8_lossy(&body).into_owned()))
+}
+
+/// One request; the status code, the header block and the body's bytes.
+fn request_bytes(
+    socket: &std::path::Path,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+) -> anyhow::Result<(u16, String, Vec<u8>)> {
     let mut s = UnixStream::connect(socket).with_context(|| {
         format!(
             "cannot reach the daemon at {} (is `skinrig daemon` running?)",
@@ -127,10 +149,12 @@ pub(super) fn request(
     )?;
     let mut raw = Vec::new();
     s.take(64 << 20).read_to_end(&mut raw)?;
-    let text = String::from_utf8_lossy(&raw);
-    let (head, rest) = text
-        .split_once("\r\n\r\n")
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
         .context("the daemon's answer has no header")?;
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let rest = &raw[split + 4..];
     let code: u16 = head
         .split_whitespace()
         .nth(1)
@@ -142,24 +166,34 @@ pub(super) fn request(
     let body = if chunked {
         dechunk(rest)
     } else {
-        rest.to_string()
+        rest.to_vec()
     };
-    Ok((code, body))
+    Ok((code, head, body))
 }
 
-fn dechunk(mut s: &str) -> String {
-    let mut out = String::new();
-    while let Some((size, rest)) = s.split_once("\r\n") {
+fn dechunk(mut s: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    while let Some(eol) = s.windows(2).position(|w| w == b"\r\n") {
+        let size = String::from_utf8_lossy(&s[..eol]);
         let Ok(n) = usize::from_str_radix(size.trim(), 16) else {
             break;
         };
+        let rest = &s[eol + 2..];
         if n == 0 || rest.len() < n {
             break;
         }
-        out.push_str(&rest[..n]);
-        s = rest[n..].trim_start_matches("\r\n");
+        out.extend_from_slice(&rest[..n]);
+        s = rest[n..].strip_prefix(b"\r\n").unwrap_or(&rest[n..]);
     }
     out
+}
+
+/// A header's value in a header block, by its lower-case name.
+fn header_value(head: &str, name: &str) -> Option<String> {
+    head.lines().find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        (k.trim().eq_ignore_ascii_case(name)).then(|| v.trim().to_string())
+    })
 }
 
 /// Prints the answer; a 4xx/5xx is an error with the daemon's reason.
@@ -238,6 +272,20 @@ pub fn ctl(a: CtlArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        CtlCommand::Preview { id, image, out } => {
+            let path = format!("/sessions/{id}/preview/{image}.png");
+            let (code, head, body) = request_bytes(&socket, "GET", &path, None)?;
+            if code >= 400 {
+                answer(code, &String::from_utf8_lossy(&body))?;
+            }
+            std::fs::write(&out, &body)
+                .with_context(|| format!("cannot write {}", out.display()))?;
+            print(&serde_json::json!({
+                "file": out,
+                "bytes": body.len(),
+                "source": header_value(&head, "x-skinrig-preview"),
+            }))
+        }
         CtlCommand::Events => {
             let mut s = UnixStream::connect(&socket)
                 .with_context(|| format!("cannot reach the daemon at {}", socket.display()))?;
@@ -263,9 +311,18 @@ mod tests {
     #[test]
     fn chunked_bodies_are_joined() {
         assert_eq!(
-            dechunk("5\r\nhello\r\n6\r\n world\r\n0\r\n\r\n"),
-            "hello world"
+            dechunk(b"5\r\nhello\r\n6\r\n world\r\n0\r\n\r\n"),
+            b"hello world"
         );
-        assert_eq!(dechunk("zz\r\n"), "");
+        assert_eq!(dechunk(b"zz\r\n"), b"");
+        // Bodies are bytes: a PNG's are not UTF-8.
+        assert_eq!(dechunk(b"2\r\n\x89P\r\n0\r\n\r\n"), b"\x89P");
+        assert_eq!(
+            header_value(
+                "HTTP/1.1 200 OK\r\nX-Skinrig-Preview: live; frames=3",
+                "x-skinrig-preview"
+            ),
+            Some("live; frames=3".into())
+        );
     }
 }

@@ -8,7 +8,7 @@ use skinrig::separate::{
     BlackLevel, EstimatorKind, FrameRole, NoiseModel, SeparationSettings, Separator,
 };
 use skinrig::session::export::write_separation;
-use skinrig::session::run::pattern_frame_role;
+use skinrig::session::plan::pattern_frame_role;
 
 #[derive(Debug, Args)]
 pub struct SeparateArgs {

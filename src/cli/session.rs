@@ -181,7 +181,7 @@ fn resume(a: SessionArgs, dir: PathBuf) -> anyhow::Result<()> {
         None => None,
     };
     // The window host is needed if the recorded rig has the window projector.
-    let recorded = skinrig::session::run::read_manifest(&dir)
+    let recorded = skinrig::session::read_manifest(&dir)
         .with_context(|| format!("cannot resume {}", dir.display()))?;
     let needs_window = skinrig::rig::needs_window_host(&recorded.config.rig);
     let pb = progress_bar(a.quiet);

@@ -70,6 +70,7 @@ async fn status(State(app): State<App>) -> Response {
         "root": app.registry.root(),
         "sessions": sessions.len(),
         "session": session,
+        "devices": app.registry.devices(),
     }))
     .into_response()
 }
@@ -150,7 +151,9 @@ async fn proceed(State(app): State<App>, UrlPath(id): UrlPath<String>) -> Respon
 }
 
 /// `direct.png` / `global.png`: the session's separation, at most 256 px wide, scaled to its
-/// 99th percentile, 8-bit sRGB-ish (a look, not data).
+/// 99th percentile, 8-bit sRGB-ish (a look, not data). Before the separation is written, the
+/// separation so far from the frames captured (header `x-skinrig-preview: live; frames=N`);
+/// after, the written one (`x-skinrig-preview: separation`).
 async fn preview(
     State(app): State<App>,
     UrlPath((id, image)): UrlPath<(String, String)>,
@@ -158,9 +161,9 @@ async fn preview(
     let Some(s) = app.registry.get(&id) else {
         return error(StatusCode::NOT_FOUND, format!("no session `{id}`"));
     };
-    let file = match image.as_str() {
-        "direct.png" => "direct.exr",
-        "global.png" => "global.exr",
+    let (which, file) = match image.as_str() {
+        "direct.png" => ("direct", crate::session::layout::DIRECT_FILE),
+        "global.png" => ("global", crate::session::layout::GLOBAL_FILE),
         _ => {
             return error(
                 StatusCode::NOT_FOUND,
@@ -169,17 +172,30 @@ async fn preview(
         }
     };
     let path = s.dir.join(file);
+    let registry = app.registry.clone();
+    let session_id = id.clone();
     let made = tokio::task::spawn_blocking(move || {
-        if !path.is_file() {
-            return Ok(None);
-        }
-        crate::io::read_image(&path)
-            .map_err(|e| e.to_string())
-            .and_then(|img| super::preview::png(&img, 256).map(Some))
+        let (img, source) = if path.is_file() {
+            let img = crate::io::read_image(&path).map_err(|e| e.to_string())?;
+            (img, "separation".to_string())
+        } else {
+            match registry.live_preview(&session_id, which) {
+                Some((img, frames)) => (img, format!("live; frames={frames}")),
+                None => return Ok(None),
+            }
+        };
+        super::preview::png(&img, 256).map(|png| Some((png, source)))
     })
     .await;
     match made {
-        Ok(Ok(Some(png))) => ([(header::CONTENT_TYPE, "image/png")], png).into_response(),
+        Ok(Ok(Some((png, source)))) => (
+            [
+                (header::CONTENT_TYPE, "image/png".to_string()),
+                (header::HeaderName::from_static("x-skinrig-preview"), source),
+            ],
+            png,
+        )
+            .into_response(),
         Ok(Ok(None)) => error(
             StatusCode::NOT_FOUND,
             format!("session `{id}` has no separation yet"),

@@ -2,13 +2,15 @@
 //! JSON bodies on a Unix socket (docs/daemon.md).
 //!
 //! Shape: the API runs on a tokio runtime; each session runs on a thread of its own through
-//! the same [`crate::session::run_session_opts`] the CLI uses, with an observer that updates
-//! the session's record and publishes events on a `tokio::sync::broadcast` channel. A client
+//! the same [`crate::session::SessionRun`] the CLI uses, on a rig lent by `devices` (a real
+//! rig stays open between sessions), with an observer that updates the session's record, feeds
+//! the live preview and publishes events on a `tokio::sync::broadcast` channel. A client
 //! that reads events slowly, or not at all, lags and misses events; it can never hold up a
 //! capture. Sessions live as folders under `--root`; a daemon restarted after a crash finds
 //! the folders it left and lists an unfinished one as `interrupted`, ready to resume.
 
 mod api;
+mod devices;
 mod preview;
 mod sessions;
 mod socket;
@@ -21,6 +23,7 @@ use tracing::info;
 
 use crate::session::SessionConfig;
 
+pub use devices::DevicesStatus;
 pub use sessions::{validate_name, SessionState, SessionStatus};
 
 /// Why the daemon cannot run.

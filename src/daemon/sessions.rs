@@ -11,9 +11,13 @@ use serde::Serialize;
 use tokio::sync::broadcast;
 use tracing::{info, warn};
 
-use crate::rig::{DeviceError, Operator, OperatorAction};
+use super::devices::{Devices, DevicesStatus};
+use super::preview::LivePreview;
+use crate::image::Image;
+use crate::rig::{DeviceError, Operator, OperatorAction, Rig};
 use crate::session::{
     self, FrameEntry, RunOptions, SessionConfig, SessionError, SessionObserver, SessionPhase,
+    SessionReport, SessionRun,
 };
 
 /// Where a session stands.
@@ -133,6 +137,9 @@ pub struct Registry {
     running: Mutex<Option<Running>>,
     events: broadcast::Sender<Event>,
     seq: AtomicU64,
+    devices: Devices,
+    /// The running (or last) session's separation so far.
+    live: Mutex<Option<(String, LivePreview)>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -153,7 +160,7 @@ impl Registry {
                 if validate_name(&name).is_err() || !dir.join("manifest.json").is_file() {
                     continue;
                 }
-                let status = match session::run::read_manifest(&dir) {
+                let status = match session::read_manifest(&dir) {
                     Ok(m) => {
                         let complete = m.status == "complete";
                         let state = if complete {
@@ -188,6 +195,8 @@ impl Registry {
             running: Mutex::new(None),
             events,
             seq: AtomicU64::new(0),
+            devices: Devices::default(),
+            live: Mutex::new(None),
         }
     }
 
@@ -239,6 +248,34 @@ impl Registry {
         lock(&self.sessions).get(id).cloned()
     }
 
+    pub fn devices(&self) -> DevicesStatus {
+        self.devices.status()
+    }
+
+    /// Session `id`'s separation so far (`direct` or `global`), from its frames, while it has
+    /// no written one.
+    pub fn live_preview(&self, id: &str, which: &str) -> Option<(Image, usize)> {
+        let live = lock(&self.live);
+        let (lid, preview) = live.as_ref()?;
+        (lid == id)
+            .then(|| preview.image(which).map(|im| (im, preview.frames())))
+            .flatten()
+    }
+
+    /// Runs a session on the devices `cfg` names (held between sessions, see
+    /// [`super::devices`]): `begin` plans it on the rig, then it is stepped to the end.
+    fn drive(
+        &self,
+        cfg: &SessionConfig,
+        opts: RunOptions,
+        begin: impl for<'a> FnOnce(&'a mut Rig, RunOptions) -> Result<SessionRun<'a>, SessionError>,
+    ) -> Result<SessionReport, SessionError> {
+        let mut lent = self.devices.lend(cfg)?;
+        let result = begin(&mut lent.rig, opts).and_then(SessionRun::run);
+        self.devices.give_back(lent, result.as_ref().err());
+        result
+    }
+
     pub fn running_id(&self) -> Option<String> {
         lock(&self.running).as_ref().map(|r| r.id.clone())
     }
@@ -269,8 +306,11 @@ impl Registry {
         // The record first, for the thread's first updates; gone again if no thread starts.
         // The thread's end waits for `running`, held here until the controls are in place.
         lock(&self.sessions).insert(name.to_string(), status.clone());
-        let spawned = self.spawn(name, move |opts| {
-            session::run_session_opts(&cfg, &dir, &ProgressBar::hidden(), opts)
+        let spawned = self.spawn(name, move |registry, opts| {
+            session::plan::check_config(&cfg)?;
+            registry.drive(&cfg, opts, |rig, opts| {
+                SessionRun::start(&cfg, rig, &dir, &ProgressBar::hidden(), opts)
+            })
         });
         let spawned = match spawned {
             Ok(s) => s,
@@ -306,8 +346,11 @@ impl Registry {
             s.state = SessionState::Running;
             s.error = None;
         });
-        let spawned = self.spawn(id, move |opts| {
-            session::resume_session(&dir, None, &ProgressBar::hidden(), opts)
+        let spawned = self.spawn(id, move |registry, opts| {
+            let cfg = session::read_manifest(&dir)?.config;
+            registry.drive(&cfg, opts, |rig, opts| {
+                SessionRun::resume(&dir, None, rig, &ProgressBar::hidden(), opts)
+            })
         });
         let spawned = match spawned {
             Ok(s) => s,
@@ -366,7 +409,7 @@ impl Registry {
     fn spawn(
         self: &Arc<Self>,
         id: &str,
-        work: impl FnOnce(RunOptions) -> Result<session::SessionReport, SessionError> + Send + 'static,
+        work: impl FnOnce(&Registry, RunOptions) -> Result<SessionReport, SessionError> + Send + 'static,
     ) -> Result<Running, Refusal> {
         let abort = Arc::new(AtomicBool::new(false));
         let proceed = Arc::new(Mutex::new(None));
@@ -385,6 +428,7 @@ impl Registry {
         let registry = self.clone();
         let id_owned = id.to_string();
         let aborted = abort.clone();
+        *lock(&self.live) = Some((id.to_string(), LivePreview::default()));
         std::thread::Builder::new()
             .name(format!("session-{id}"))
             .spawn(move || {
@@ -392,7 +436,7 @@ impl Registry {
                     operator: Some(Box::new(operator)),
                     observer: Some(Box::new(observer)),
                 };
-                let result = work(opts);
+                let result = work(&registry, opts);
                 registry.finish(&id_owned, result, aborted.load(Ordering::Acquire));
             })
             .map_err(|e| Refusal::Internal(format!("cannot start the session's thread: {e}")))?;
@@ -449,6 +493,14 @@ impl SessionObserver for DaemonObserver {
         self.registry.update(&self.id, |s| s.phase = Some(phase));
         self.registry
             .publish(&self.id, "phase", serde_json::json!({ "phase": phase }));
+    }
+
+    fn frame_image(&mut self, entry: &FrameEntry, image: &Image) {
+        if let Some((id, live)) = lock(&self.registry.live).as_mut() {
+            if *id == self.id {
+                live.add(&entry.role, image);
+            }
+        }
     }
 
     fn frame_stored(&mut self, entry: &FrameEntry, replayed: bool) {
@@ -541,7 +593,7 @@ mod tests {
     }
 
     /// A session body that asks the operator once and then stops as aborted.
-    fn ask_operator(opts: RunOptions) -> Result<session::SessionReport, SessionError> {
+    fn ask_operator(_: &Registry, opts: RunOptions) -> Result<SessionReport, SessionError> {
         let mut op = opts.operator.expect("the daemon's operator");
         op.perform(
             OperatorAction::PlaceWhiteReference { reflectance: 0.99 },

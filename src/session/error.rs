@@ -1,7 +1,7 @@
 //! Why a session stops, by whose fault: the config, the pattern set, a device, the capture,
 //! the separation, files, the session folder, the operator, the measurement.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
@@ -55,4 +55,13 @@ pub enum SessionError {
         #[source]
         source: Box<SessionError>,
     },
+}
+
+/// A failed write (or folder creation) at `path`, for `map_err`.
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoLayerError + '_ {
+    move |source| IoLayerError::Io {
+        path: path.to_path_buf(),
+        action: "write",
+        source,
+    }
 }

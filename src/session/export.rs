@@ -5,14 +5,12 @@ use std::path::Path;
 
 use serde::Serialize;
 
+use super::layout::{
+    preview_file, DIRECT_FILE, GLOBAL_FILE, PREVIEWS_DIR, QA_FILE, SEPARATION_JSON,
+};
 use crate::image::Image;
 use crate::io::{self, ExrCompression, PreviewSettings};
 use crate::separate::Separation;
-
-pub const DIRECT_FILE: &str = "direct.exr";
-pub const GLOBAL_FILE: &str = "global.exr";
-pub const QA_FILE: &str = "qa.exr";
-pub const SEPARATION_JSON: &str = "separation.json";
 
 /// What `separation.json` holds.
 #[derive(Debug, Serialize)]
@@ -52,14 +50,14 @@ pub fn write_separation(
     files.push(QA_FILE.to_string());
 
     if previews {
-        let pdir = dir.join("previews");
+        let pdir = dir.join(PREVIEWS_DIR);
         std::fs::create_dir_all(&pdir).map_err(|source| io::IoLayerError::Io {
             path: pdir.clone(),
             action: "create directory",
             source,
         })?;
         for (name, im) in [("direct", &sep.direct), ("global", &sep.global)] {
-            let rel = format!("previews/{name}.png");
+            let rel = preview_file(name);
             io::write_preview_png16(&dir.join(&rel), im, &PreviewSettings::default())?;
             files.push(rel);
         }

@@ -10,114 +10,28 @@
 use std::path::Path;
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use tracing::{info, warn};
 
-use super::run::SessionError;
+use super::config::{FitConfig, SessionConfig, SPLIT_CHOICES};
+use super::error::SessionError;
+use super::layout::{region_file, FIT_FILE};
 use crate::fit::maps::{
     compute_maps, Interface, MapInput, MapSet, MapTables, RegionIds, RegionParams,
     DEFAULT_TABLE_TOLERANCE,
 };
 use crate::fit::refine::{refine_with, RefineInputs};
 use crate::fit::report::{svg_with, FitReport};
-use crate::fit::seed::{seed, FarRegion, SeedSettings, Totals};
+use crate::fit::seed::{seed, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::io::IoLayerError;
 use crate::model::separation::noise::SplitNoise;
-use crate::model::{Boundary, PatternKind, SampledGeometry, SeparationResponse};
+use crate::model::{PatternKind, SampledGeometry, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
-
-/// `fit.json` of a session.
-pub const FIT_FILE: &str = "fit.json";
 
 /// Channel names, in channel order, for file names and reports.
 pub const CHANNEL_NAMES: [&str; 3] = ["R", "G", "B"];
-
-/// The `[fit]` table: the session's fit step.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FitConfig {
-    /// Run the fit after the profile is measured.
-    pub enabled: bool,
-    /// Relative refractive index of both layers against air; default: the simulated skin's
-    /// when the rig is simulated in two-layer mode, else 1.4.
-    pub eta: Option<f64>,
-    /// Top-layer thickness, mm; default: the simulated skin's, else 0.5.
-    pub thickness_mm: Option<f64>,
-    /// "classical" or "partial-current"; default: the simulated skin's, else classical.
-    pub boundary: Option<String>,
-    /// The seed's far region (`outer:F`, `below-peak:F`, `decades:F`, `beyond-mm:X`); default
-    /// the fitter's (`docs/fit.md`).
-    pub far_region: Option<String>,
-    /// Run the joint refinement after the seed.
-    pub refine: bool,
-    /// Convolve the refinement's model with the line spread function measured on the white
-    /// target (`lsf-<C>.csv`) when the session has one.
-    pub lsf: bool,
-    /// How the refinement uses the separated totals: `"pattern"` constrains the model's own
-    /// direct/global split as this session's separation makes it (the pattern's period, the
-    /// set's shifts and the optics' blur from the LSF; falls back to `"total"` where the pattern
-    /// has no modelled split); `"pattern-ideal"` the split of an ideal separation at that
-    /// period (continuous shifts, no blur); `"total"` takes R1 = R_direct.
-    pub split: String,
-    /// Correct the totals for the expected max/min bias of the separation's noisy frames
-    /// (`split = "pattern"` with a max/min separation and a noise model only; `docs/fit.md`,
-    /// "The noise's max/min bias").
-    pub noise_correction: bool,
-}
-
-impl Default for FitConfig {
-    fn default() -> Self {
-        Self {
-            enabled: true,
-            eta: None,
-            thickness_mm: None,
-            boundary: None,
-            far_region: None,
-            refine: true,
-            lsf: true,
-            split: "pattern".into(),
-            noise_correction: true,
-        }
-    }
-}
-
-impl FitConfig {
-    /// The fitter's settings, filling unset values from the simulated skin (if any).
-    pub fn resolve(
-        &self,
-        truth: Option<&TwoLayerTruth>,
-        period_mm: Option<f64>,
-    ) -> Result<SeedSettings, FitError> {
-        let mut s = SeedSettings {
-            period_mm,
-            ..SeedSettings::default()
-        };
-        s.eta = self.eta.or(truth.map(|t| t.eta)).unwrap_or(s.eta);
-        s.thickness_mm = self
-            .thickness_mm
-            .or(truth.map(|t| t.thickness_mm))
-            .unwrap_or(s.thickness_mm);
-        s.boundary = match self.boundary.as_deref() {
-            Some("classical") => Boundary::Classical,
-            Some("partial-current") => Boundary::PartialCurrent,
-            Some(other) => {
-                return Err(FitError::BadSetting {
-                    name: "fit.boundary",
-                    text: other.to_string(),
-                    why: "expected \"classical\" or \"partial-current\"".into(),
-                })
-            }
-            None => truth.map_or(s.boundary, |t| t.boundary.model()),
-        };
-        if let Some(f) = &self.far_region {
-            s.far_region = f.parse::<FarRegion>()?;
-        }
-        s.validate()?;
-        Ok(s)
-    }
-}
 
 /// The split a max/min separation with `patterns` makes, as the refinement models it: the
 /// first high-frequency pattern's kind and period on the subject. `None` where no pattern has a
@@ -305,9 +219,6 @@ pub fn split_noise(
         })
         .collect()
 }
-
-/// What `fit.split` accepts.
-pub const SPLIT_CHOICES: &str = "expected \"pattern\", \"pattern-ideal\" or \"total\"";
 
 /// Shifts the sampled split averages over where the manifest does not record them: this many
 /// equal steps of the period (per axis), close to continuous shifts.
@@ -797,7 +708,7 @@ pub fn fit_regions(
         }
         match outcome {
             Ok((report, plot)) => {
-                let file = super::measure::region_file("fit", &reg.name, several, &name, "svg");
+                let file = region_file("fit", &reg.name, several, &name, "svg");
                 crate::io::write_text(&dir.join(&file), &plot)?;
                 entry.plot = Some(file);
                 if let (Some(t), Some(l1), Some(l2)) = (&t, &report.layer1, &report.layer2) {
@@ -878,7 +789,7 @@ pub fn refit_session(
     out: &Path,
     adjust: impl FnOnce(&mut FitConfig),
 ) -> Result<SessionFit, SessionError> {
-    let manifest = super::run::read_manifest(dir)?;
+    let manifest = super::manifest::read_manifest(dir)?;
     let no = |message: String| SessionError::Manifest {
         dir: dir.to_path_buf(),
         message,
@@ -963,10 +874,63 @@ pub fn refit_session(
     )
 }
 
+/// The fit of every profile region of a measured session.
+pub(crate) fn fit_measured(
+    cfg: &SessionConfig,
+    dir: &Path,
+    manifest: &super::manifest::Manifest,
+    m: &super::measure::Measurement,
+    sim: Option<&crate::sim::SimRig>,
+) -> Result<super::fit_step::SessionFit, SessionError> {
+    let truth = sim.and_then(|s| s.ground_truth().params.two_layer.clone());
+    let period_mm = super::fit_step::pattern_period_mm(&manifest.patterns);
+    let settings = cfg
+        .fit
+        .resolve(truth.as_ref().and_then(|t| t.first()), period_mm)?;
+    let records = manifest.measurement.as_ref().map(|r| r.regions.as_slice());
+    let plan = super::fit_step::SplitPlan::new(&cfg.fit, &manifest.patterns)?;
+    let mut regions = Vec::new();
+    for (i, reg) in m.regions.iter().enumerate() {
+        if reg.profiles.is_empty() {
+            continue;
+        }
+        let rec = records.and_then(|r| r.get(i));
+        regions.push(super::fit_step::RegionInput {
+            name: reg.name.clone(),
+            region_px: [reg.region.x0, reg.region.y0, reg.region.x1, reg.region.y1],
+            profiles: reg
+                .profiles
+                .iter()
+                .map(|p| (p.channel, &p.profile))
+                .collect(),
+            r_direct: reg.mean_direct.clone(),
+            r_indirect: reg.mean_indirect.clone(),
+            inputs: plan.inputs(
+                dir,
+                &cfg.fit,
+                rec.and_then(|r| r.line_spread.as_ref()),
+                rec.and_then(|r| r.profile.as_ref())
+                    .map(|p| p.line_width_mm),
+                &rec.map(|r| super::fit_step::split_noise(manifest, r, &cfg.fit))
+                    .unwrap_or_default(),
+            )?,
+        });
+    }
+    super::fit_step::fit_regions(
+        dir,
+        &regions,
+        &settings,
+        cfg.fit.refine,
+        truth.as_deref(),
+        Some((&m.r_direct, &m.r_indirect)),
+        super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{Medium, TwoLayer};
+    use crate::model::{Boundary, Medium, TwoLayer};
     use crate::session::manifest::{PatternEntry, RecordedRole};
 
     fn entry(role: RecordedRole, lit: f64, x: Option<f64>, y: Option<f64>) -> PatternEntry {
@@ -1123,7 +1087,7 @@ mod tests {
         let roles: Vec<RecordedRole> = shipped
             .patterns
             .iter()
-            .map(crate::session::run::recorded_role)
+            .map(crate::session::plan::recorded_role)
             .filter(|r| matches!(r, RecordedRole::Stripes { .. }))
             .collect();
         assert_eq!(roles.len(), 8);

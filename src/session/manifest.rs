@@ -6,14 +6,16 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use tracing::warn;
 
 use super::config::SessionConfig;
+use super::error::SessionError;
+pub use super::layout::{JOURNAL_FILE, MANIFEST_FILE};
+use crate::io::{self, IoLayerError};
 use crate::rig::{AcceptedCameraSettings, CameraInfo, ProjectorInfo};
 
 /// Manifest format tag; bump on incompatible changes.
 pub const MANIFEST_FORMAT: &str = "skinrig-session/2";
-pub const MANIFEST_FILE: &str = "manifest.json";
-pub const JOURNAL_FILE: &str = "journal.jsonl";
 
 /// The role a frame played, as recorded (mirrors the pattern's role, plus `dark`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -496,3 +498,50 @@ impl Journal {
 /// The most a journal may hold before it is refused unread: a session writes a few hundred
 /// lines of a few hundred bytes.
 pub const MAX_JOURNAL_BYTES: u64 = 64 << 20;
+
+/// Writes the manifest into `dir` (atomically: a crash leaves the old one or the new).
+pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), SessionError> {
+    io::write_json(&dir.join(MANIFEST_FILE), manifest)?;
+    Ok(())
+}
+
+/// Reads and checks a session folder's `manifest.json`.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, SessionError> {
+    let mpath = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&mpath).map_err(|source| IoLayerError::Io {
+        path: mpath.clone(),
+        action: "read",
+        source,
+    })?;
+    let manifest: Manifest = serde_json::from_str(&text).map_err(|e| SessionError::Manifest {
+        dir: dir.to_path_buf(),
+        message: format!("{MANIFEST_FILE} is not a skinrig manifest: {e}"),
+    })?;
+    if manifest.format != MANIFEST_FORMAT {
+        return Err(SessionError::Manifest {
+            dir: dir.to_path_buf(),
+            message: format!(
+                "manifest format '{}' is not '{MANIFEST_FORMAT}'",
+                manifest.format
+            ),
+        });
+    }
+    let mut manifest = manifest;
+    if manifest.status != "complete" {
+        // Interrupted: the journal knows every frame stored, the manifest only those up to
+        // its last phase.
+        match Journal::read_checked(dir) {
+            Ok((frames, _)) if frames.len() > manifest.frames.len() => manifest.frames = frames,
+            Ok(_) => {}
+            Err(e) => warn!("{}: journal: {e}", dir.display()),
+        }
+    }
+    Ok(manifest)
+}
+
+pub(crate) fn unix_now_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}

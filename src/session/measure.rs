@@ -12,11 +12,12 @@ use std::path::Path;
 use tracing::warn;
 
 use super::config::{ConfigError, SessionConfig};
+use super::error::SessionError;
+use super::layout::{region_file, LSF_PREFIX, PROFILE_FILE, R_DIRECT_FILE, R_INDIRECT_FILE};
 use super::manifest::{
     LineSpreadChannelRecord, LineSpreadRecord, MeasurementRecord, ProfileChannelRecord,
     ProfileRecord, RecordedRole, RegionRecord, WhiteReferenceRecord,
 };
-use super::run::SessionError;
 use super::sink::{FrameSink, Stored};
 use crate::fit::measure::{
     measure_line_profile, region_mean, BracketFrame, LineProfileSettings, MeasuredProfile,
@@ -27,15 +28,6 @@ use crate::io::{self, ExrCompression};
 use crate::pattern::{Pattern, PatternKind, PatternRole, PatternSet};
 use crate::rig::{CameraSettings, PatternRaster, Rig};
 use crate::separate::Separation;
-
-/// Calibrated reflectance images, written beside `direct.exr` / `global.exr`.
-pub const R_DIRECT_FILE: &str = "r_direct.exr";
-/// The calibrated global (indirect) image.
-pub const R_INDIRECT_FILE: &str = "r_indirect.exr";
-/// The primary channel's line profile.
-pub const PROFILE_FILE: &str = "profile.csv";
-/// The line spread function of channel `C` is `lsf-<C>.csv` (see [`region_file`]).
-pub const LSF_PREFIX: &str = "lsf";
 
 /// Extra rasters the measurement stage uploads after the pattern set's: the first line,
 /// white, black, then the other lines ([`extra_of_line`]).
@@ -495,16 +487,6 @@ pub struct RegionMeasurement {
     pub mean_indirect: Vec<f64>,
     /// Mean DN per unit reflectance per channel over the region at the separation's exposure.
     pub dn_per_unit_reflectance: Vec<f64>,
-}
-
-/// The file of a region's per-channel output: `<prefix>-<C>.<ext>` in a one-region session
-/// (the names of sessions before regions), `<prefix>-<region>-<C>.<ext>` with several.
-pub fn region_file(prefix: &str, region: &str, several: bool, channel: &str, ext: &str) -> String {
-    if several {
-        format!("{prefix}-{region}-{channel}.{ext}")
-    } else {
-        format!("{prefix}-{channel}.{ext}")
-    }
 }
 
 /// Geometry the profile needs that the session knows (from the simulated rig or the config).

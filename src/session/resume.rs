@@ -26,8 +26,10 @@ use std::path::{Path, PathBuf};
 use tracing::{info, warn};
 
 use super::config::SessionConfig;
+use super::error::SessionError;
+use super::layout::{FOLDERS, FRAMES_DIR, JOURNAL_FILE};
+use super::manifest::read_manifest;
 use super::manifest::{FrameEntry, Journal, Manifest, RecordedRole, ResumeRecord};
-use super::run::{read_manifest, SessionError};
 use crate::image::Image;
 use crate::io;
 use crate::rig::{OperatorAction, Rig};
@@ -47,7 +49,7 @@ impl Resumable {
     /// The record of this resumption for the manifest.
     pub fn record(&self) -> ResumeRecord {
         ResumeRecord {
-            unix_s: super::run::unix_now_s(),
+            unix_s: super::manifest::unix_now_s(),
             frames_kept: self.frames.len(),
             removed: self.removed.clone(),
         }
@@ -124,7 +126,7 @@ pub fn prepare(dir: &Path, user_cfg: Option<&SessionConfig>) -> Result<Resumable
     }
     let mut removed = Vec::new();
     // Temporary files anywhere the session writes, and frames the journal does not name.
-    for sub in [".", "frames", "previews", "truth"] {
+    for sub in FOLDERS {
         let d = dir.join(sub);
         let Ok(entries) = std::fs::read_dir(&d) else {
             continue;
@@ -136,7 +138,7 @@ pub fn prepare(dir: &Path, user_cfg: Option<&SessionConfig>) -> Result<Resumable
             } else {
                 format!("{sub}/{name}")
             };
-            let stray_frame = sub == "frames" && !frames.iter().any(|f| f.file == rel);
+            let stray_frame = sub == FRAMES_DIR && !frames.iter().any(|f| f.file == rel);
             if (is_temp_name(&name) || stray_frame) && entry.path().is_file() {
                 std::fs::remove_file(entry.path()).map_err(|source| io::IoLayerError::Io {
                     path: entry.path(),
@@ -153,7 +155,7 @@ pub fn prepare(dir: &Path, user_cfg: Option<&SessionConfig>) -> Result<Resumable
     }
     removed.sort();
     Journal::rewrite(dir, &frames).map_err(|source| io::IoLayerError::Io {
-        path: dir.join(super::manifest::JOURNAL_FILE),
+        path: dir.join(JOURNAL_FILE),
         action: "write",
         source,
     })?;
@@ -324,6 +326,42 @@ fn perform(rig: &mut Rig, action: OperatorAction, message: &str) -> Result<(), S
         .map_err(|e| SessionError::Operator {
             message: format!("{message}: {e}"),
         })
+}
+
+/// A recorded device or plan must be what the resumed session has now.
+fn check_same<T: PartialEq + std::fmt::Debug>(
+    dir: &Path,
+    what: &str,
+    recorded: &T,
+    now: &T,
+) -> Result<(), SessionError> {
+    if recorded == now {
+        return Ok(());
+    }
+    Err(SessionError::Resume {
+        dir: dir.to_path_buf(),
+        message: format!(
+            "the {what} differs from what the session recorded (recorded {recorded:?}, now {now:?}): resume with the same devices and software, or start a new session"
+        ),
+    })
+}
+
+/// A resumed session's plan and devices must be what its manifest recorded.
+pub(crate) fn check_resumed_rig(
+    dir: &Path,
+    rec: &Manifest,
+    now: &Manifest,
+) -> Result<(), SessionError> {
+    check_same(dir, "pattern plan", &rec.patterns, &now.patterns)?;
+    check_same(dir, "projector", &rec.projector, &now.projector)?;
+    check_same(dir, "camera", &rec.camera, &now.camera)?;
+    check_same(
+        dir,
+        "camera's accepted settings",
+        &rec.camera_accepted,
+        &now.camera_accepted,
+    )?;
+    check_same(dir, "trigger", &rec.trigger, &now.trigger)
 }
 
 #[cfg(test)]

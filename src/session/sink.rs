@@ -7,9 +7,10 @@ use std::path::Path;
 
 use tracing::warn;
 
+use super::error::SessionError;
 use super::manifest::{FrameEntry, Journal, RecordedRole};
+use super::observer::{checkpoint, SessionObserver};
 use super::resume::Replay;
-use super::run::{checkpoint, SessionError, SessionObserver};
 use crate::image::Image;
 use crate::io::{self, IoLayerError};
 use crate::rig::{self, CaptureSettings, Frame, Rig};
@@ -137,6 +138,7 @@ impl FrameSink<'_> {
                 })?;
         }
         let file = entry.file.clone();
+        self.observer.frame_image(&entry, &image);
         self.observer.frame_stored(&entry, replayed);
         self.frames.push(entry);
         *self.order += 1;
@@ -152,7 +154,7 @@ pub fn store_frame(
     name: &str,
     image: &Image,
 ) -> Result<String, SessionError> {
-    let stem = format!("frames/{order:03}-{name}");
+    let stem = super::layout::frame_stem(order, name);
     let written = io::write_frame(&dir.join(&stem), image)?;
     let rel = written
         .strip_prefix(dir)

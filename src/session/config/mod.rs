@@ -3,6 +3,8 @@
 //! The embedded default (`config/sim.toml`) runs the simulated rig. A user config is read the
 //! same way; any table or key it leaves out takes its default, an unknown key is an error.
 
+mod fit;
+
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -13,8 +15,10 @@ use crate::rig::{CameraSettings, CaptureSettings, LatencySettings, RigSettings};
 use crate::separate::SeparationSettings;
 use crate::sim::{SimConfig, SimError};
 
+pub use fit::{FitConfig, SPLIT_CHOICES};
+
 /// The embedded default config: the simulated rig.
-pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../config/sim.toml");
+pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../../config/sim.toml");
 
 /// A config that can't be used. The user's fault: the message names the file and the key.
 #[derive(Debug, Error)]
@@ -118,6 +122,10 @@ pub struct CalibrationSettings {
     /// of its light cut), and the fit's split model, which meets the totals exactly, turns
     /// that into ≈ 1 % of σa. Saturated samples of a longer exposure are not used.
     pub line_exposures_us: Vec<f64>,
+    /// Put every operator step to the session's operator (the terminal, or the control API's
+    /// `continue`) on the simulated rig too, which then does the step itself once confirmed:
+    /// for rehearsing the operator's part and for testing clients. A real rig always asks.
+    pub ask_operator: bool,
 }
 
 impl Default for CalibrationSettings {
@@ -127,6 +135,7 @@ impl Default for CalibrationSettings {
             reflectance: 0.99,
             exposure_us: 2500.0,
             line_exposures_us: vec![40_000.0],
+            ask_operator: false,
         }
     }
 }
@@ -269,7 +278,7 @@ pub struct SessionConfig {
     pub export: ExportSettings,
     pub calibration: CalibrationSettings,
     pub profile: ProfileConfig,
-    pub fit: super::fit_step::FitConfig,
+    pub fit: FitConfig,
     pub sim: SimConfig,
 }
 
@@ -353,11 +362,7 @@ impl SessionConfig {
         ) {
             return Err(invalid(
                 "fit.split",
-                format!(
-                    "{}, got {:?}",
-                    super::fit_step::SPLIT_CHOICES,
-                    self.fit.split
-                ),
+                format!("{}, got {:?}", SPLIT_CHOICES, self.fit.split),
             ));
         }
         let cal = &self.calibration;

@@ -1,0 +1,118 @@
+//! On the simulated rig: the ground truth beside the session's results, and the separation's
+//! error against it.
+
+use std::path::Path;
+
+use super::config::SessionConfig;
+use super::error::{io_err, SessionError};
+use super::layout::{TRUTH_DIR, TRUTH_FILES};
+use super::manifest::{Manifest, SimRecord, TruthError};
+use crate::image::{Image, Mask};
+use crate::io;
+use crate::separate::Separation;
+
+/// On the simulated rig: the ground truth written to `truth/`, the separation's error
+/// against it and the simulator's record in the manifest.
+pub(crate) fn record_truth(
+    cfg: &SessionConfig,
+    dir: &Path,
+    sim: &crate::sim::SimRig,
+    sep: &Separation,
+    manifest: &mut Manifest,
+) -> Result<Option<TruthError>, SessionError> {
+    let gt = sim.ground_truth();
+    let tdir = dir.join(TRUTH_DIR);
+    std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
+    let background = gt.background.to_image();
+    for (file, image) in TRUTH_FILES
+        .iter()
+        .zip([&gt.direct, &gt.global, &background])
+    {
+        io::write_exr(&dir.join(file), image, cfg.export.exr_compression)?;
+    }
+    let err = truth_error_of(sep, &gt.direct, &gt.global, &gt.background);
+    // The finest pattern period on the subject sets how much global light leaks into direct.
+    let finest_mm = manifest
+        .patterns
+        .iter()
+        .flat_map(|p| [p.period_x_mm, p.period_y_mm])
+        .flatten()
+        .fold(f64::INFINITY, f64::min);
+    let kernel_mtf_at_pattern_rgb = finest_mm
+        .is_finite()
+        .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
+    let spread = gt
+        .params
+        .two_layer
+        .as_ref()
+        .is_some_and(|t| t.iter().all(|t| t.direct_spread));
+    let direct_kernel_mtf_at_pattern_rgb = (spread && finest_mm.is_finite()).then(|| {
+        crate::sim::SceneChannel::ALL.map(|ch| sim.direct_kernel_mtf(ch, 1.0 / finest_mm))
+    });
+    manifest.sim = Some(SimRecord {
+        kernel_mtf_at_pattern_rgb,
+        direct_kernel_mtf_at_pattern_rgb,
+        truth_files: TRUTH_FILES.iter().map(|f| f.to_string()).collect(),
+        truth: serde_json::to_value(&gt.params).map_err(|e| SessionError::Manifest {
+            dir: dir.to_path_buf(),
+            message: e.to_string(),
+        })?,
+        error: err,
+    });
+    Ok(err)
+}
+
+/// Relative RMSE and bias of direct and global against ground truth, over pixels that are
+/// foreground in the truth, not masked as background by the separation, and unsaturated.
+pub fn truth_error_of(
+    sep: &Separation,
+    gt_direct: &Image,
+    gt_global: &Image,
+    gt_background: &Mask,
+) -> Option<TruthError> {
+    if sep.direct.shape() != gt_direct.shape() || sep.global.shape() != gt_global.shape() {
+        return None;
+    }
+    let c = gt_direct.channels();
+    let (mut dd, mut dg, mut nd, mut ng, mut bd, mut bg) = (0.0f64, 0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut sd, mut sg) = (0.0f64, 0.0f64);
+    let mut pixels = 0usize;
+    for p in 0..gt_direct.pixel_count() {
+        let skip = gt_background.data().get(p).copied().unwrap_or(true)
+            || sep.qa.background.data().get(p).copied().unwrap_or(true)
+            || sep.qa.saturation.data().get(p).copied().unwrap_or(true);
+        if skip {
+            continue;
+        }
+        pixels += 1;
+        for ch in 0..c {
+            let i = p * c + ch;
+            let (ed, td) = (
+                f64::from(sep.direct.data()[i]),
+                f64::from(gt_direct.data()[i]),
+            );
+            let (eg, tg) = (
+                f64::from(sep.global.data()[i]),
+                f64::from(gt_global.data()[i]),
+            );
+            dd += (ed - td).powi(2);
+            dg += (eg - tg).powi(2);
+            nd += td * td;
+            ng += tg * tg;
+            bd += ed - td;
+            bg += eg - tg;
+            sd += td;
+            sg += tg;
+        }
+    }
+    if pixels == 0 || nd <= 0.0 || ng <= 0.0 {
+        return None;
+    }
+    Some(TruthError {
+        direct_rel_rmse: (dd / nd).sqrt(),
+        global_rel_rmse: (dg / ng).sqrt(),
+        direct_rel_bias: bd / sd,
+        global_rel_bias: bg / sg,
+        pixels,
+    })
+}
