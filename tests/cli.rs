@@ -451,11 +451,11 @@ fn session_missing_config_names_the_file() {
         "--out",
         s(&t.path().join("s")),
     ]);
-    assert_clean_failure(&out, &["absent.toml", "cannot read config"]);
+    assert_clean_failure(&out, &["absent.toml", "file not found"]);
 }
 
 /// Regression: errors that quote their cause in their message and also chain it as `source`
-/// printed the OS error twice; `main` now skips a cause an outer message already quotes.
+/// printed the cause twice; `main` skips a cause an outer message already quotes.
 #[test]
 fn missing_file_errors_state_the_cause_once() {
     let t = tempfile::tempdir().unwrap();
@@ -470,7 +470,7 @@ fn missing_file_errors_state_the_cause_once() {
     ]);
     assert_clean_failure(&out, &["absent.toml"]);
     assert_eq!(
-        stderr(&out).matches("os error 2").count(),
+        stderr(&out).matches("not found").count(),
         1,
         "{}",
         stderr(&out)
@@ -486,7 +486,7 @@ fn missing_file_errors_state_the_cause_once() {
     ]);
     assert_clean_failure(&out, &["absent-set.toml"]);
     assert_eq!(
-        stderr(&out).matches("os error 2").count(),
+        stderr(&out).matches("not found").count(),
         1,
         "{}",
         stderr(&out)
@@ -1065,4 +1065,73 @@ fn model_bad_flags_give_clear_errors() {
         ],
     );
     assert_clean_failure(&out, &["--sigma-t-prime-per-mm"]);
+}
+
+// ----------------------------------------------------------------------------------------------
+// Input that decides how much this process spends
+
+/// Regression: `--width 100000 --height 100000` reached 20 GB before it was stopped.
+#[test]
+fn patterns_render_refuses_a_raster_larger_than_any_projector() {
+    let t = tempfile::tempdir().unwrap();
+    let d = t.path().join("D");
+    let out = run(&[
+        "patterns",
+        "render",
+        "flat",
+        "--out",
+        s(&d),
+        "--width",
+        "100000",
+        "--height",
+        "100000",
+    ]);
+    assert_clean_failure(&out, &["at most 16384 px", "100000x100000"]);
+    assert!(!d.exists());
+}
+
+/// Regression: config and profile files were read whole, `/dev/zero` without end.
+#[test]
+fn endless_config_and_profile_files_are_refused_with_their_limit() {
+    let out = run(&["config", "/dev/zero"]);
+    assert_clean_failure(&out, &["/dev/zero", "longer than 16 MiB"]);
+    let out = run(&[
+        "fit",
+        "--profile",
+        "/dev/zero",
+        "--direct",
+        "0.3",
+        "--indirect",
+        "0.4",
+        "--eta",
+        "1.4",
+    ]);
+    assert_clean_failure(&out, &["/dev/zero", "longer than 256 MiB"]);
+}
+
+/// The pixel budget is the user's to set, and names itself when it refuses a frame.
+#[test]
+fn the_image_pixel_budget_refuses_a_frame_and_says_how_to_raise_it() {
+    let t = tempfile::tempdir().unwrap();
+    let frames: Vec<String> = (0..4)
+        .map(|i| {
+            let p = t.path().join(format!("f{i}.exr"));
+            let im = skinrig::image::Image::from_vec(64, 64, 1, vec![i as f32; 64 * 64]).unwrap();
+            skinrig::io::write_exr(&p, &im, skinrig::io::ExrCompression::None).unwrap();
+            p.display().to_string()
+        })
+        .collect();
+    let out_dir = t.path().join("out");
+    let mut args = vec![
+        "--max-image-pixels",
+        "1000",
+        "separate",
+        "--black-level",
+        "0",
+        "--out",
+        s(&out_dir),
+    ];
+    args.extend(frames.iter().map(String::as_str));
+    let out = run(&args);
+    assert_clean_failure(&out, &["f0.exr", "64x64", "--max-image-pixels"]);
 }

@@ -249,10 +249,11 @@ pub fn ctl(a: CtlArgs) -> anyhow::Result<()> {
             wait: w,
         } => {
             let config = match &config {
-                Some(p) => Some(
-                    std::fs::read_to_string(p)
-                        .with_context(|| format!("cannot read {}", p.display()))?,
-                ),
+                Some(p) => Some(skinrig::io::read_text_limited(
+                    p,
+                    "config",
+                    skinrig::io::MAX_TEXT_BYTES,
+                )?),
                 None => None,
             };
             let body = serde_json::json!({ "name": name, "config": config }).to_string();

@@ -158,9 +158,8 @@ pub fn run(a: FitArgs) -> Result<()> {
         bail!("--profile, --direct, --indirect and --eta are required without --session");
     };
     let name = path.display().to_string();
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read profile {name}"))?;
-    let profile = Profile::parse_csv(&text, &name).with_context(|| format!("profile {name}"))?;
+    let text = skinrig::io::read_text_limited(path, "profile", skinrig::io::MAX_TABLE_BYTES)?;
+    let profile = Profile::parse_csv(&text, &name)?;
     if let Some(g) = a.geometry {
         let g = Geometry::from(g);
         if g != profile.geometry() {
@@ -230,8 +229,7 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
     let lsf = match &a.lsf {
         Some(path) => {
             let name = path.display().to_string();
-            let text =
-                std::fs::read_to_string(path).with_context(|| format!("cannot read LSF {name}"))?;
+            let text = skinrig::io::read_text_limited(path, "LSF", skinrig::io::MAX_TABLE_BYTES)?;
             let p = Profile::parse_csv(&text, &name).with_context(|| format!("--lsf {name}"))?;
             Some(RefineInputs::lsf_from_profile(&p).with_context(|| format!("--lsf {name}"))?)
         }

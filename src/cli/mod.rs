@@ -29,6 +29,11 @@ pub struct Cli {
     /// More log output on stderr (-v info, -vv debug). RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     pub verbose: u8,
+    /// Largest image any command reads, in pixels (default 100000000, or
+    /// $SKINRIG_MAX_IMAGE_PIXELS): a file whose header declares more is refused before
+    /// anything is allocated for it.
+    #[arg(long, global = true, value_name = "PIXELS")]
+    pub max_image_pixels: Option<u64>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -108,6 +113,10 @@ pub fn error_chain(e: &anyhow::Error) -> String {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(p) = cli.max_image_pixels {
+        skinrig::io::set_max_image_pixels(p)
+            .map_err(|e| anyhow::anyhow!("--max-image-pixels: {e}"))?;
+    }
     match cli.command {
         Command::Session(a) => session::run(a),
         Command::Separate(a) => separate::run(a),

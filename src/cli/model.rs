@@ -130,6 +130,10 @@ pub struct MediumArgs {
     /// Monte Carlo seed (default 1).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Monte Carlo transport-step budget (default 2000000000); a run estimated above it by a
+    /// pilot is refused before it starts, and a run that reaches it stops with an error.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
 }
 
 #[derive(Debug, Args)]
@@ -349,6 +353,7 @@ fn build(a: &MediumArgs) -> Result<Built> {
             ("--g", a.g.is_some()),
             ("--photons", a.photons.is_some()),
             ("--seed", a.seed.is_some()),
+            ("--max-steps", a.max_steps.is_some()),
         ] {
             ensure!(!given, "{flag} is only used by --model mc");
         }
@@ -426,10 +431,26 @@ fn build(a: &MediumArgs) -> Result<Built> {
             let mut config = McConfig::new(layers);
             config.photons = a.photons.unwrap_or(100_000);
             config.seed = a.seed.unwrap_or(1);
+            if let Some(m) = a.max_steps {
+                config.max_steps = m;
+            }
             config.validate()?;
             Ok(Built::Mc { config, shape })
         }
     }
+}
+
+/// A Monte Carlo run, its estimated cost logged first (and refused when over budget).
+fn run_mc(config: &McConfig) -> Result<McResult> {
+    let plan = mc::plan(config)?;
+    tracing::info!(
+        "Monte Carlo: {} photons, about {:.2e} transport steps, about {:.1} s on {} threads",
+        config.photons,
+        plan.estimated_steps,
+        plan.estimated_s_one_thread / rayon::current_num_threads().max(1) as f64,
+        rayon::current_num_threads()
+    );
+    Ok(mc::run(config)?)
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -541,7 +562,7 @@ fn profile(a: ProfileArgs) -> Result<()> {
             let (grid, windows) = mc_windows(&a.r_mm)?;
             config.radial_grid = grid;
             config.line_grid = grid;
-            let res = mc::run(&config)?;
+            let res = run_mc(&config)?;
             let (rp, tp) = if line {
                 (&res.reflectance_line, &res.transmittance_line)
             } else {
@@ -592,7 +613,7 @@ fn total(a: TotalArgs) -> Result<()> {
             "source_depth_mm": m.source_depth_mm(), "source_in_top": m.source_in_top(),
         }),
         Built::Mc { config, shape } => {
-            let r: McResult = mc::run(&config)?;
+            let r: McResult = run_mc(&config)?;
             let semi = shape != McShape::Slab;
             json!({
                 "model": "mc",
@@ -905,7 +926,7 @@ fn compare(a: CompareArgs) -> Result<()> {
                 cfg.seed = a.seed;
                 cfg.radial_grid = grid;
                 cfg.line_grid = grid;
-                let res = mc::run(&cfg)?;
+                let res = run_mc(&cfg)?;
                 steps += res.steps;
                 let mut mcv = vec![(res.diffuse_reflectance.mean, res.diffuse_reflectance.stderr)];
                 mcv.extend(mc_bands(&res.reflectance_profile));

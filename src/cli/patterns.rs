@@ -37,6 +37,9 @@ pub enum PatternsCommand {
     },
 }
 
+/// Largest side of a rendered raster: twice an 8K projector's width.
+const MAX_RENDER_SIDE_PX: u32 = 16384;
+
 pub fn run(a: PatternsArgs) -> anyhow::Result<()> {
     match a.command {
         PatternsCommand::List => {
@@ -58,6 +61,12 @@ pub fn run(a: PatternsArgs) -> anyhow::Result<()> {
             anyhow::ensure!(
                 width > 0 && height > 0,
                 "--width and --height must be positive (got {width}x{height})"
+            );
+            // An 8K projector is 7680x4320; a raster is one byte a pixel, written per pattern.
+            anyhow::ensure!(
+                width <= MAX_RENDER_SIDE_PX && height <= MAX_RENDER_SIDE_PX,
+                "--width and --height must be at most {MAX_RENDER_SIDE_PX} px, the largest \
+                 projector raster rendered (got {width}x{height})"
             );
             let set = PatternSet::resolve(&set)?;
             std::fs::create_dir_all(&out)

@@ -68,6 +68,15 @@ pub enum IoLayerError {
         detail: String,
     },
 
+    /// The file declares, or holds, more than this process reads: an image over the pixel
+    /// budget (checked on the header, before any allocation), a text file over its limit.
+    #[error("{}: too large to read: {detail}", path.display())]
+    TooLarge {
+        path: PathBuf,
+        format: &'static str,
+        detail: String,
+    },
+
     /// The caller asked for something impossible (bad scale, wrong buffer length, bad layer name).
     #[error("{}: invalid request: {detail}", path.display())]
     InvalidArgument { path: PathBuf, detail: String },

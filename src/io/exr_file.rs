@@ -303,6 +303,29 @@ fn write_channels(
 fn read_parts(path: &Path) -> Result<Vec<Part>, IoLayerError> {
     use exr::prelude::traits::*;
 
+    let map_err = |e: exr::error::Error| match e {
+        exr::error::Error::Io(source) => IoLayerError::io(path, "read", source),
+        exr::error::Error::NotSupported(m) => IoLayerError::unsupported(path, FORMAT, m),
+        other => IoLayerError::decode(path, FORMAT, other.to_string()),
+    };
+    // The headers alone first: a declared size over the budget is refused before the decoder
+    // allocates anything for it.
+    let file = File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
+    let meta =
+        exr::meta::MetaData::read_from_buffered(BufReader::new(file), false).map_err(map_err)?;
+    let (mut pixels, mut samples) = (0u64, 0u64);
+    for h in meta.headers.iter() {
+        let (w, hgt) = (h.layer_size.width() as u64, h.layer_size.height() as u64);
+        let channels = h.channels.list.len() as u64;
+        pixels = pixels.saturating_add(w.saturating_mul(hgt));
+        samples = samples.saturating_add(w.saturating_mul(hgt).saturating_mul(channels));
+        super::limits::check_image_size(path, FORMAT, w, hgt, channels)?;
+    }
+    if meta.headers.len() > 1 {
+        // Several parts together: their samples count against one budget.
+        let per_pixel = samples.div_ceil(pixels.max(1));
+        super::limits::check_image_size(path, FORMAT, pixels, 1, per_pixel)?;
+    }
     let file = File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
     let image = exr::prelude::read()
         .no_deep_data()
@@ -314,11 +337,7 @@ fn read_parts(path: &Path) -> Result<Vec<Part>, IoLayerError> {
         // damaged file fails instead of decoding to plausible-looking wrong pixels.
         .pedantic()
         .from_buffered(BufReader::new(file))
-        .map_err(|e| match e {
-            exr::error::Error::Io(source) => IoLayerError::io(path, "read", source),
-            exr::error::Error::NotSupported(m) => IoLayerError::unsupported(path, FORMAT, m),
-            other => IoLayerError::decode(path, FORMAT, other.to_string()),
-        })?;
+        .map_err(map_err)?;
     let mut parts = Vec::new();
     for layer in image.layer_data {
         let (width, height) = (layer.size.width(), layer.size.height());
@@ -422,6 +441,35 @@ fn assemble(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Regression: a few hundred bytes whose header declares 100000 x 100000 aborted the
+    /// process in the decoder's allocation (exit 134); the header check refuses it first.
+    #[test]
+    fn a_header_declaring_a_huge_image_is_refused_before_allocation() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("huge.exr");
+        write_exr(&p, &ramp(1, 1, 3), ExrCompression::None).unwrap();
+        let mut bytes = std::fs::read(&p).unwrap();
+        let key = b"dataWindow\0box2i\0";
+        let at = bytes
+            .windows(key.len())
+            .position(|w| w == key)
+            .expect("a dataWindow attribute")
+            + key.len()
+            + 4;
+        bytes[at + 8..at + 12].copy_from_slice(&99_999i32.to_le_bytes());
+        bytes[at + 12..at + 16].copy_from_slice(&99_999i32.to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        assert!(bytes.len() < 1000);
+        let err = read_exr(&p).unwrap_err();
+        assert!(matches!(err, IoLayerError::TooLarge { .. }), "{err}");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("100000x100000") && msg.contains("huge.exr"),
+            "{msg}"
+        );
+        assert!(read_exr_layers(&p).is_err());
+    }
 
     fn ramp(w: usize, h: usize, c: usize) -> Image {
         let data = (0..w * h * c)

@@ -11,7 +11,10 @@
 //! - viewing copies: [`write_preview_png16`];
 //! - the session's raw frames: [`write_frame`] (PNG16 when lossless, else EXR);
 //! - per-pixel fit maps: [`write_map_sets`] (one EXR, a status channel, reason counts JSON);
-//! - JSON and text: [`write_json`], [`write_text`].
+//! - JSON and text: [`write_json`], [`write_text`]; text read back with a size limit:
+//!   [`read_text_limited`];
+//! - what a file may cost: every image header is checked against [`max_image_pixels`] before
+//!   any sample is allocated.
 //!
 //! All samples in memory are the linear `f32` of [`crate::image::Image`]; conversions happen here.
 
@@ -19,6 +22,7 @@ mod atomic;
 mod error;
 mod exr_file;
 mod frame;
+mod limits;
 mod maps;
 mod preview;
 mod raster;
@@ -29,6 +33,10 @@ pub use exr_file::{
     read_exr, read_exr_layers, write_exr, write_exr_layers, write_exr_planes, ExrCompression,
 };
 pub use frame::{fits_png16, write_frame};
+pub use limits::{
+    max_image_pixels, read_text_limited, set_max_image_pixels, DEFAULT_MAX_IMAGE_PIXELS,
+    MAX_IMAGE_PIXELS_ENV, MAX_TABLE_BYTES, MAX_TEXT_BYTES,
+};
 pub use maps::{read_map_plane, write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
 pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
 pub use raster::{

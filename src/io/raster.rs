@@ -312,21 +312,22 @@ fn read_raster(
     };
     let name = container.name();
     let file = File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
-    let decoded = ImageReader::with_format(BufReader::new(file), format)
-        .decode()
-        .map_err(|e| match e {
-            image::ImageError::IoError(source) => {
-                if source.kind() == std::io::ErrorKind::UnexpectedEof {
-                    IoLayerError::decode(path, name, format!("truncated: {source}"))
-                } else {
-                    IoLayerError::io(path, "read", source)
-                }
-            }
-            image::ImageError::Unsupported(u) => {
-                IoLayerError::unsupported(path, name, u.to_string())
-            }
-            other => IoLayerError::decode(path, name, other.to_string()),
-        })?;
+    let mut decoder = ImageReader::with_format(BufReader::new(file), format)
+        .into_decoder()
+        .map_err(|e| map_decode(path, name, e))?;
+    let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    let channels = u64::from(image::ImageDecoder::color_type(&decoder).channel_count());
+    super::limits::check_image_size(path, name, u64::from(w), u64::from(h), channels)?;
+    // The decoder's own allocation limit, from the same budget, covers what the header check
+    // cannot see (a TIFF's strips, a PNG's intermediate rows).
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(
+        super::limits::max_image_pixels()
+            .saturating_mul(16)
+            .max(64 << 20),
+    );
+    image::ImageDecoder::set_limits(&mut decoder, limits).map_err(|e| map_decode(path, name, e))?;
+    let decoded = DynamicImage::from_decoder(decoder).map_err(|e| map_decode(path, name, e))?;
     let (w, h) = (decoded.width() as usize, decoded.height() as usize);
     let lut = transfer_lut(transfer8);
     let u8s = |v: &[u8], c: usize| pick(v, c, |s| lut[usize::from(s)]);
@@ -355,6 +356,25 @@ fn read_raster(
         tracing::warn!(path = %path.display(), "alpha channel dropped on read");
     }
     Image::from_vec(w, h, channels, data).map_err(|e| IoLayerError::shape(path, e))
+}
+
+fn map_decode(path: &Path, name: &'static str, e: image::ImageError) -> IoLayerError {
+    match e {
+        image::ImageError::IoError(source) => {
+            if source.kind() == std::io::ErrorKind::UnexpectedEof {
+                IoLayerError::decode(path, name, format!("truncated: {source}"))
+            } else {
+                IoLayerError::io(path, "read", source)
+            }
+        }
+        image::ImageError::Unsupported(u) => IoLayerError::unsupported(path, name, u.to_string()),
+        image::ImageError::Limits(l) => IoLayerError::TooLarge {
+            path: path.to_path_buf(),
+            format: name,
+            detail: format!("the decoder's allocation limit: {l}"),
+        },
+        other => IoLayerError::decode(path, name, other.to_string()),
+    }
 }
 
 /// Keeps the colour channels of `stride`-sample pixels (1 of 2 for gray+alpha, 3 of 4 for RGBA).
@@ -395,6 +415,48 @@ pub(crate) fn srgb_to_linear(x: f64) -> f64 {
 mod tests {
     use super::*;
     use std::fs;
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in bytes {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+
+    /// A PNG whose IHDR (valid CRC) declares 100000 x 100000 16-bit RGB is refused on its
+    /// header, before the decoder allocates.
+    #[test]
+    fn a_png_header_declaring_a_huge_image_is_refused_before_allocation() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("huge.png");
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&100_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&100_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[16, 2, 0, 0, 0]);
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        png.extend_from_slice(&13u32.to_be_bytes());
+        png.extend_from_slice(&ihdr);
+        png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+        let idat = b"IDAT\x78\x9c";
+        png.extend_from_slice(&2u32.to_be_bytes());
+        png.extend_from_slice(idat);
+        png.extend_from_slice(&crc32(idat).to_be_bytes());
+        png.extend_from_slice(&0u32.to_be_bytes());
+        png.extend_from_slice(b"IEND");
+        png.extend_from_slice(&crc32(b"IEND").to_be_bytes());
+        fs::write(&p, &png).unwrap();
+        let err = read_image(&p).unwrap_err();
+        assert!(matches!(err, IoLayerError::TooLarge { .. }), "{err}");
+        assert!(err.to_string().contains("100000x100000"), "{err}");
+    }
 
     fn counts(w: usize, h: usize, c: usize) -> Image {
         let data = (0..w * h * c)

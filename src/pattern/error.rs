@@ -74,10 +74,10 @@ pub enum PatternError {
     },
 
     /// A pattern-set file could not be read.
-    #[error("cannot read pattern set file {}: {source}", path.display())]
+    #[error("pattern set {source}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        source: crate::io::IoLayerError,
     },
 }
 

@@ -97,10 +97,11 @@ impl PatternSet {
     /// Reads and parses a TOML file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, PatternError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| PatternError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::io::read_text_limited(path, "pattern set", crate::io::MAX_TEXT_BYTES)
+            .map_err(|source| PatternError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 

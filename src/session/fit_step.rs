@@ -148,7 +148,7 @@ impl SplitPlan {
                     continue;
                 };
                 let path = dir.join(&ch.file);
-                let lsf = std::fs::read_to_string(&path)
+                let lsf = crate::io::read_text_limited(&path, "LSF", crate::io::MAX_TABLE_BYTES)
                     .map_err(|e| e.to_string())
                     .and_then(|text| {
                         Profile::parse_csv(&text, &path.display().to_string())
@@ -821,11 +821,7 @@ pub fn refit_session(
                 .position(|n| *n == rec.channel)
                 .unwrap_or(0);
             let path = dir.join(&rec.file);
-            let text = std::fs::read_to_string(&path).map_err(|source| IoLayerError::Io {
-                path: path.clone(),
-                action: "read",
-                source,
-            })?;
+            let text = crate::io::read_text_limited(&path, "profile", crate::io::MAX_TABLE_BYTES)?;
             profiles.push((c, Profile::parse_csv(&text, &path.display().to_string())?));
         }
         read.push(profiles);

@@ -11,7 +11,7 @@ use tracing::warn;
 use super::config::SessionConfig;
 use super::error::SessionError;
 pub use super::layout::{JOURNAL_FILE, MANIFEST_FILE};
-use crate::io::{self, IoLayerError};
+use crate::io;
 use crate::rig::{AcceptedCameraSettings, CameraInfo, ProjectorInfo};
 
 /// Manifest format tag; bump on incompatible changes.
@@ -508,11 +508,7 @@ pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), SessionErro
 /// Reads and checks a session folder's `manifest.json`.
 pub fn read_manifest(dir: &Path) -> Result<Manifest, SessionError> {
     let mpath = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&mpath).map_err(|source| IoLayerError::Io {
-        path: mpath.clone(),
-        action: "read",
-        source,
-    })?;
+    let text = crate::io::read_text_limited(&mpath, "manifest", crate::io::MAX_TEXT_BYTES)?;
     let manifest: Manifest = serde_json::from_str(&text).map_err(|e| SessionError::Manifest {
         dir: dir.to_path_buf(),
         message: format!("{MANIFEST_FILE} is not a skinrig manifest: {e}"),

@@ -63,5 +63,6 @@ pub fn skin_like(photons: u64, seed: u64) -> McConfig {
         batches: 64,
         radial_grid: grid,
         line_grid: grid,
+        max_steps: super::config::DEFAULT_MAX_STEPS,
     }
 }

@@ -195,6 +195,18 @@ impl Grid {
     }
 }
 
+/// Most photons a run may launch: 10¹⁰ is hours of work on a workstation for any medium.
+pub const MAX_PHOTONS: u64 = 10_000_000_000;
+
+/// Default transport-step budget of a run ([`McConfig::max_steps`]): 2·10⁹ steps, a couple
+/// of minutes on one core at the ~20 M steps/s of `skinrig bench mc`, and 10⁶ photons of
+/// skin at g = 0.9 fit it many times over.
+pub const DEFAULT_MAX_STEPS: u64 = 2_000_000_000;
+
+fn default_max_steps() -> u64 {
+    DEFAULT_MAX_STEPS
+}
+
 /// More bins than this is a typo, and would cost `batches × bins` memory per tally.
 const MAX_BINS: usize = 1 << 20;
 
@@ -222,6 +234,11 @@ pub struct McConfig {
     pub radial_grid: Grid,
     /// Bins of the line-source profiles L_R(x), L_T(x) over `|x|`.
     pub line_grid: Grid,
+    /// Transport steps the run may take in all. [`super::plan`] estimates the run's steps
+    /// from a pilot before any work, and a run estimated above this budget is refused with
+    /// the estimate (a near-forward `g` multiplies the steps by `1/(1 − g)`).
+    #[serde(default = "default_max_steps")]
+    pub max_steps: u64,
 }
 
 impl McConfig {
@@ -241,6 +258,7 @@ impl McConfig {
             batches: 64,
             radial_grid: grid,
             line_grid: grid,
+            max_steps: DEFAULT_MAX_STEPS,
         }
     }
 
@@ -310,6 +328,16 @@ impl McConfig {
                 self.batches,
                 format!("must be >= {MIN_BATCHES} for batch standard errors"),
             ));
+        }
+        if self.photons > MAX_PHOTONS {
+            return Err(McError::config(
+                "photons",
+                self.photons,
+                format!("must be <= {MAX_PHOTONS}"),
+            ));
+        }
+        if self.max_steps == 0 {
+            return Err(McError::config("max_steps", self.max_steps, "must be > 0"));
         }
         if self.photons < u64::from(self.batches) {
             return Err(McError::config(

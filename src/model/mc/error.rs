@@ -19,6 +19,21 @@ pub enum McError {
         /// What the value must satisfy.
         reason: String,
     },
+    /// The run would take more transport steps than its budget (`max_steps`), by the
+    /// estimate of a pilot run: the caller's settings ask for more work than allowed.
+    #[error(
+        "the Monte Carlo run would take about {estimated_steps:.3e} transport steps \
+         ({steps_per_photon:.3e} per photon{}), over its budget max_steps = {max_steps:.3e}: \
+         use fewer photons, a g further from 1 (the profiles depend on σ's), or raise \
+         max_steps",
+        secs_hint(.estimated_s)
+    )]
+    Budget {
+        estimated_steps: f64,
+        steps_per_photon: f64,
+        estimated_s: f64,
+        max_steps: f64,
+    },
     /// A dedicated rayon pool could not be built.
     #[error("could not start a Monte Carlo thread pool of {threads} threads: {message}")]
     ThreadPool {
@@ -27,6 +42,15 @@ pub enum McError {
         /// The pool builder's message.
         message: String,
     },
+}
+
+/// ", about N s" for a known time estimate.
+fn secs_hint(s: &f64) -> String {
+    if s.is_finite() {
+        format!(", about {s:.0} s")
+    } else {
+        String::new()
+    }
 }
 
 impl McError {

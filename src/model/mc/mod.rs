@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub use bench::{skin_like, throughput, Throughput};
-pub use config::{Grid, Layer, McConfig, MIN_BATCHES};
+pub use config::{Grid, Layer, McConfig, DEFAULT_MAX_STEPS, MAX_PHOTONS, MIN_BATCHES};
 pub use error::McError;
 pub use photon::{MAX_STEPS_PER_PHOTON, ROULETTE_CHANCE, ROULETTE_THRESHOLD};
 pub use tally::{Estimate, Profile};
@@ -84,10 +84,80 @@ pub struct McResult {
     pub steps: u64,
 }
 
-/// Runs the simulation on the current rayon pool. Bit-identical for a given configuration,
-/// whatever the pool's size.
-pub fn run(config: &McConfig) -> Result<McResult, McError> {
+/// Photons of the pilot that [`plan`] traces to estimate a run's cost.
+const PILOT_PHOTONS: u64 = 64;
+/// Steps the pilot may take (about a second at most): a medium where the pilot's photons take
+/// more than this gets a lower bound of its cost (a photon cut short counts its steps so
+/// far), and the run itself then stops at its budget.
+const PILOT_STEPS: u64 = 20_000_000;
+
+/// What a run will cost, estimated before it starts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct McPlan {
+    /// Mean transport steps per photon in the pilot (a lower bound when the pilot's budget
+    /// ran out before its photons ended).
+    pub steps_per_photon: f64,
+    /// `steps_per_photon × photons`.
+    pub estimated_steps: f64,
+    /// Estimated run time on one thread, seconds, at the pilot's speed.
+    pub estimated_s_one_thread: f64,
+}
+
+/// Validates `config` and estimates its cost with a pilot of up to 64 photons on a stream of
+/// its own (the run's results do not depend on it); a run estimated over `config.max_steps`
+/// is [`McError::Budget`]. The estimate can be low (a heavy tail of long photons), so
+/// [`run`] also stops at the budget: each batch gets its share of `max_steps`.
+pub fn plan(config: &McConfig) -> Result<McPlan, McError> {
     config.validate()?;
+    let medium = Medium::new(config);
+    let binners = Binners {
+        radial: Binner::new(&config.radial_grid),
+        line: Binner::new(&config.line_grid),
+    };
+    let mut t = BatchTally::new(
+        config.layers.len(),
+        config.radial_grid.bins(),
+        config.line_grid.bins(),
+    );
+    let mut rng = Xoshiro256pp::for_batch(config.seed ^ 0x9e37_79b9_7f4a_7c15, u64::MAX);
+    let start = std::time::Instant::now();
+    let (mut steps, mut photons) = (0u64, 0u64);
+    // The pilot's share of the run's budget, so a pilot never costs more than the run could.
+    let share = (config.max_steps as f64 * PILOT_PHOTONS as f64 / config.photons as f64) as u64;
+    let pilot_steps = PILOT_STEPS.min(share.max(1_000));
+    while photons < PILOT_PHOTONS.min(config.photons) && steps < pilot_steps {
+        let (n, _) = medium.trace_capped(&mut rng, &binners, &mut t, pilot_steps - steps);
+        steps += n;
+        photons += 1;
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let steps_per_photon = steps as f64 / photons.max(1) as f64;
+    let estimated_steps = steps_per_photon * config.photons as f64;
+    let estimated_s_one_thread = seconds / steps.max(1) as f64 * estimated_steps;
+    if estimated_steps > config.max_steps as f64 {
+        return Err(McError::Budget {
+            estimated_steps,
+            steps_per_photon,
+            estimated_s: estimated_s_one_thread / rayon::current_num_threads().max(1) as f64,
+            max_steps: config.max_steps as f64,
+        });
+    }
+    Ok(McPlan {
+        steps_per_photon,
+        estimated_steps,
+        estimated_s_one_thread,
+    })
+}
+
+/// Runs the simulation on the current rayon pool. Bit-identical for a given configuration,
+/// whatever the pool's size. [`plan`] checks the run's cost first.
+pub fn run(config: &McConfig) -> Result<McResult, McError> {
+    plan(config)?;
+    run_planned(config)
+}
+
+/// The run itself, on a validated configuration, stopping at its step budget.
+fn run_planned(config: &McConfig) -> Result<McResult, McError> {
     let medium = Medium::new(config);
     let binners = Binners {
         radial: Binner::new(&config.radial_grid),
@@ -98,19 +168,40 @@ pub fn run(config: &McConfig) -> Result<McResult, McError> {
     let extra = config.photons % nb;
     let layers = config.layers.len();
     let (rb, lb) = (config.radial_grid.bins(), config.line_grid.bins());
+    // Each batch has its share of the step budget, so a run over budget stops at the same
+    // point whatever the number of threads.
+    let budget_per_batch = (config.max_steps / nb).max(1);
     // `collect` into a Vec keeps batch order, so the reduction below is sequential and fixed.
-    let batches: Vec<BatchTally> = (0..nb)
+    let batches: Vec<(BatchTally, bool)> = (0..nb)
         .into_par_iter()
         .map(|b| {
             let n = per + u64::from(b < extra);
             let mut rng = Xoshiro256pp::for_batch(config.seed, b);
             let mut t = BatchTally::new(layers, rb, lb);
+            let mut left = budget_per_batch;
             for _ in 0..n {
-                medium.trace(&mut rng, &binners, &mut t);
+                let cap = left.min(MAX_STEPS_PER_PHOTON);
+                let (steps, ended) = medium.trace_capped(&mut rng, &binners, &mut t, cap);
+                left = left.saturating_sub(steps);
+                if !ended && cap < MAX_STEPS_PER_PHOTON {
+                    return (t, true);
+                }
             }
-            t
+            (t, false)
         })
         .collect();
+    if batches.iter().any(|(_, over)| *over) {
+        let steps: u64 = batches.iter().map(|(t, _)| t.steps).sum();
+        let done: u64 = batches.iter().map(|(t, _)| t.photons).sum();
+        let steps_per_photon = steps as f64 / done.max(1) as f64;
+        return Err(McError::Budget {
+            estimated_steps: steps_per_photon * config.photons as f64,
+            steps_per_photon,
+            estimated_s: f64::INFINITY,
+            max_steps: config.max_steps as f64,
+        });
+    }
+    let batches: Vec<BatchTally> = batches.into_iter().map(|(t, _)| t).collect();
     Ok(reduce(config, &medium, &batches))
 }
 

@@ -100,8 +100,17 @@ impl Medium {
         Self { layers, specular }
     }
 
-    /// Launches and follows one photon to its end, tallying into `t`.
-    pub(crate) fn trace(&self, rng: &mut Xoshiro256pp, b: &Binners, t: &mut BatchTally) {
+    /// Launches and follows one photon to its end, tallying into `t`; the photon is dropped
+    /// (its weight `lost`) after `max_steps` steps. Returns the steps taken and whether the
+    /// photon ended on its own.
+    pub(crate) fn trace_capped(
+        &self,
+        rng: &mut Xoshiro256pp,
+        b: &Binners,
+        t: &mut BatchTally,
+        max_steps: u64,
+    ) -> (u64, bool) {
+        let mut ended = true;
         let last = self.layers.len() - 1;
         let mut w = 1.0 - self.specular;
         let (mut x, mut y, mut z) = (0.0f64, 0.0f64, 0.0f64);
@@ -113,8 +122,9 @@ impl Medium {
         let mut steps = 0u64;
         while w > 0.0 {
             steps += 1;
-            if steps > MAX_STEPS_PER_PHOTON {
+            if steps > max_steps {
                 t.lost += w;
+                ended = false;
                 break;
             }
             let l = &self.layers[li];
@@ -206,6 +216,7 @@ impl Medium {
         }
         t.steps += steps;
         t.photons += 1;
+        (steps, ended)
     }
 }
 

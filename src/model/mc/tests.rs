@@ -783,3 +783,50 @@ proptest! {
         }
     }
 }
+
+/// Regression: g = 0.999999 with 200 photons ran past a minute (σs = 10⁶ σ's, so ~10⁸ steps
+/// per photon); the pilot refuses it up front, in about a second.
+#[test]
+fn a_run_over_its_step_budget_is_refused_up_front() {
+    let layer = Layer::from_reduced(0.032, 0.74, 0.999999, 1.4, None).unwrap();
+    let mut c = McConfig::new(vec![layer]);
+    c.photons = 200;
+    let err = run(&c).unwrap_err();
+    assert!(matches!(err, McError::Budget { .. }), "{err}");
+    assert!(err.to_string().contains("max_steps"), "{err}");
+}
+
+/// A budget the pilot underestimates still holds: the run stops at it, at the same point
+/// whatever the number of threads.
+#[test]
+fn a_run_stops_at_its_step_budget() {
+    let mut c = config(vec![Layer::semi_infinite(0.032, 7.4, 0.9, 1.4)], 1_000, 3);
+    let full = run(&c).unwrap();
+    c.max_steps = full.steps / 2;
+    let on = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| run_planned(&c))
+    };
+    let (one, two) = (on(1).unwrap_err(), on(2).unwrap_err());
+    assert!(matches!(one, McError::Budget { .. }), "{one}");
+    assert_eq!(one, two);
+    // Each batch may spend its share, max_steps / batches: twice the need leaves every batch
+    // room.
+    c.max_steps = full.steps * 2;
+    assert_eq!(
+        run(&c).unwrap(),
+        full,
+        "a budget the run fits changes nothing"
+    );
+}
+
+#[test]
+fn absurd_photon_counts_are_refused() {
+    let mut c = McConfig::new(vec![Layer::semi_infinite(0.032, 7.4, 0.9, 1.4)]);
+    c.photons = 1_000_000_000_000;
+    let err = run(&c).unwrap_err();
+    assert!(err.to_string().contains("photons"), "{err}");
+}

@@ -23,11 +23,11 @@ pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../../config/sim.toml");
 /// A config that can't be used. The user's fault: the message names the file and the key.
 #[derive(Debug, Error)]
 pub enum ConfigError {
-    #[error("cannot read config {path}: {source}")]
+    #[error("config {source}")]
     Read {
         path: PathBuf,
         #[source]
-        source: std::io::Error,
+        source: crate::io::IoLayerError,
     },
     #[error("config {source_name}: {message}")]
     Parse {
@@ -289,10 +289,11 @@ impl SessionConfig {
     }
 
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::io::read_text_limited(path, "config", crate::io::MAX_TEXT_BYTES)
+            .map_err(|source| ConfigError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
