@@ -1135,3 +1135,89 @@ fn the_image_pixel_budget_refuses_a_frame_and_says_how_to_raise_it() {
     let out = run(&args);
     assert_clean_failure(&out, &["f0.exr", "64x64", "--max-image-pixels"]);
 }
+
+// ----------------------------------------------------------------------------------------------
+// Frames that cannot be separated together
+
+fn write_frames(dir: &Path, n: usize, value: impl Fn(usize, usize) -> f32) -> Vec<PathBuf> {
+    (0..n)
+        .map(|k| {
+            let p = dir.join(format!("f{k}.exr"));
+            let data = (0..64).map(|i| value(k, i)).collect();
+            let im = skinrig::image::Image::from_vec(8, 8, 1, data).unwrap();
+            skinrig::io::write_exr(&p, &im, skinrig::io::ExrCompression::None).unwrap();
+            p
+        })
+        .collect()
+}
+
+fn separate_frames(out: &Path, frames: &[PathBuf], extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["separate", "--black-level", "0", "--out", s(out)];
+    args.extend_from_slice(extra);
+    args.extend(frames.iter().map(|p| s(p)));
+    run(&args)
+}
+
+/// Regression: a 16-bit PNG (camera counts) among float EXR frames separated to direct =
+/// 30610, global = −1200 with exit 0.
+#[test]
+fn separate_refuses_frames_of_different_kinds_naming_both() {
+    let t = tempfile::tempdir().unwrap();
+    let mut frames = write_frames(t.path(), 4, |k, i| if (i + k) % 2 == 0 { 0.3 } else { 0.1 });
+    let png = t.path().join("counts.png");
+    let im = skinrig::io::read_image(&frames[1]).unwrap();
+    skinrig::io::write_png16(&png, &im, 65535.0).unwrap();
+    frames[1] = png;
+    let out = separate_frames(&t.path().join("o"), &frames, &[]);
+    assert_clean_failure(
+        &out,
+        &["counts.png", "16-bit integer counts", "f0.exr", "float"],
+    );
+    assert!(!t.path().join("o").exists());
+}
+
+/// 8-bit frames need their transfer function stated.
+#[test]
+fn separate_asks_how_8_bit_frames_encode_light() {
+    let t = tempfile::tempdir().unwrap();
+    let frames: Vec<PathBuf> = (0..2)
+        .map(|k| {
+            let p = t.path().join(format!("g{k}.png"));
+            let px: Vec<u8> = (0..64)
+                .map(|i| if (i + k) % 2 == 0 { 200 } else { 40 })
+                .collect();
+            skinrig::io::write_png8_gray(&p, 8, 8, &px).unwrap();
+            p
+        })
+        .collect();
+    let out = separate_frames(&t.path().join("o"), &frames, &[]);
+    assert_clean_failure(&out, &["g0.png", "8-bit", "--transfer8"]);
+    let out = separate_frames(&t.path().join("o"), &frames, &["--transfer8", "linear"]);
+    assert_success(&out);
+}
+
+/// Regression: one frame, or copies of one frame, "separated" with exit 0.
+#[test]
+fn separate_refuses_one_frame_and_copies_of_one_frame() {
+    let t = tempfile::tempdir().unwrap();
+    let frames = write_frames(t.path(), 3, |_, i| 1.0 + i as f32);
+    let out = separate_frames(&t.path().join("o"), &frames[..1], &[]);
+    assert_clean_failure(&out, &["1 high-frequency frame", "at least 2"]);
+    let copies = vec![frames[0].clone(), frames[0].clone(), frames[0].clone()];
+    let out = separate_frames(&t.path().join("o"), &copies, &[]);
+    assert_clean_failure(&out, &["equal at every foreground pixel"]);
+}
+
+/// Regression: with the odd frame first, the shape error blamed a good file; it now names
+/// the frame the shape came from too.
+#[test]
+fn a_shape_mismatch_names_the_first_frame_as_well() {
+    let t = tempfile::tempdir().unwrap();
+    let mut frames = write_frames(t.path(), 3, |k, i| if (i + k) % 2 == 0 { 0.3 } else { 0.1 });
+    let odd = t.path().join("odd.exr");
+    let im = skinrig::image::Image::from_vec(4, 4, 3, vec![0.2; 48]).unwrap();
+    skinrig::io::write_exr(&odd, &im, skinrig::io::ExrCompression::None).unwrap();
+    frames.insert(0, odd);
+    let out = separate_frames(&t.path().join("o"), &frames, &[]);
+    assert_clean_failure(&out, &["f0.exr", "the first, ", "odd.exr", "4x4x3"]);
+}

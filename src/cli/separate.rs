@@ -49,6 +49,11 @@ pub struct SeparateArgs {
     /// Camera read noise in DN (with --gain-dn-per-electron).
     #[arg(long, requires = "gain_dn_per_electron")]
     pub read_noise_dn: Option<f64>,
+    /// How 8-bit frames encode light: `linear` (camera counts) or `srgb` (a display
+    /// pipeline's output). Required when any frame is 8-bit: a wrong guess bends the
+    /// separation silently.
+    #[arg(long, value_parser = ["linear", "srgb"])]
+    pub transfer8: Option<String>,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -95,25 +100,28 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         if a.frames.is_empty() {
             bail!("no frames given: list the shifted-pattern frames after the options");
         }
+        let mut reader = FrameReader::new(a.transfer8.as_deref());
         // The first frame is read once: for its shape here, then pushed in the loop below.
-        let mut first = Some(io::read_image(&a.frames[0])?);
+        let mut first = Some(reader.read(&a.frames[0])?);
         let (w, h, c) = first.as_ref().map_or((0, 0, 0), |f| f.shape());
         let mut sep = Separator::new(w, h, c, settings.clone())?;
         if let Some(d) = &a.dark {
-            sep.set_dark(&io::read_image(d)?)
+            sep.set_dark(&reader.read(d)?)
                 .with_context(|| format!("dark frame {}", d.display()))?;
         }
         if let (Some(wp), Some(kp)) = (&a.white, &a.black) {
             sep.push(
-                &io::read_image(wp)?,
+                &reader.read(wp)?,
                 FrameRole::White,
                 &wp.display().to_string(),
-            )?;
+            )
+            .map_err(|e| reader.explain(e))?;
             sep.push(
-                &io::read_image(kp)?,
+                &reader.read(kp)?,
                 FrameRole::Black,
                 &kp.display().to_string(),
-            )?;
+            )
+            .map_err(|e| reader.explain(e))?;
         }
         let n = a.frames.len();
         let set_roles = match &a.pattern_set {
@@ -139,7 +147,7 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         for (k, path) in a.frames.iter().enumerate() {
             let image = match first.take() {
                 Some(f) => f,
-                None => io::read_image(path)?,
+                None => reader.read(path)?,
             };
             let role = if settings.estimator.needs_sinusoids() {
                 FrameRole::Sinusoid {
@@ -153,7 +161,8 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
                     lit_fraction: a.lit_fraction,
                 }
             };
-            sep.push_owned(image, role, &path.display().to_string())?;
+            sep.push_owned(image, role, &path.display().to_string())
+                .map_err(|e| reader.explain(e))?;
         }
         sep.finish()?
     };
@@ -169,4 +178,61 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// Reads the frames of one separation, all of one kind of sample: float radiance, 16-bit
+/// counts and 8-bit codes are on different scales, and a mix separates to nonsense.
+struct FrameReader {
+    transfer8: Option<io::Transfer8>,
+    first: Option<(PathBuf, io::SampleKind, (usize, usize, usize))>,
+}
+
+impl FrameReader {
+    fn new(transfer8: Option<&str>) -> Self {
+        let transfer8 = transfer8.map(|t| match t {
+            "srgb" => io::Transfer8::Srgb,
+            _ => io::Transfer8::Linear,
+        });
+        Self {
+            transfer8,
+            first: None,
+        }
+    }
+
+    fn read(&mut self, path: &std::path::Path) -> anyhow::Result<skinrig::image::Image> {
+        let (image, kind) = io::read_image_kind(path, self.transfer8.unwrap_or_default())?;
+        if kind == (io::SampleKind::Integer { bits: 8 }) && self.transfer8.is_none() {
+            bail!(
+                "{} is an 8-bit image: say how it encodes light with --transfer8 linear \
+                 (camera counts) or --transfer8 srgb (a display pipeline's output)",
+                path.display()
+            );
+        }
+        match &self.first {
+            None => self.first = Some((path.to_path_buf(), kind, image.shape())),
+            Some((first, first_kind, _)) if *first_kind != kind => bail!(
+                "{} holds {kind}, but {} holds {first_kind}: the frames of one separation \
+                 must all be of one kind (convert them, or capture them alike)",
+                path.display(),
+                first.display()
+            ),
+            Some(_) => {}
+        }
+        Ok(image)
+    }
+
+    /// A shape mismatch names the frame the shape came from, so the odd file is clear
+    /// whichever of the two it is.
+    fn explain(&self, e: skinrig::separate::SeparateError) -> anyhow::Error {
+        match (&e, &self.first) {
+            (
+                skinrig::separate::SeparateError::ShapeMismatch { .. },
+                Some((first, _, (w, h, c))),
+            ) => anyhow::Error::new(e).context(format!(
+                "the frames differ in shape: the first, {}, is {w}x{h}x{c}",
+                first.display()
+            )),
+            _ => e.into(),
+        }
+    }
 }

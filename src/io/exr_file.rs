@@ -155,7 +155,20 @@ pub fn write_exr_planes(
 /// [`IoLayerError::Unsupported`] naming the channels found; use [`read_exr_layers`] for layered
 /// files.
 pub fn read_exr(path: &Path) -> Result<Image, IoLayerError> {
+    read_exr_kind(path).map(|(image, _)| image)
+}
+
+/// [`read_exr`], and whether the file stores float or integer (u32) samples.
+pub(crate) fn read_exr_kind(
+    path: &Path,
+) -> Result<(Image, super::raster::SampleKind), IoLayerError> {
     let mut parts = read_parts(path)?;
+    let integer = parts.iter().flat_map(|p| &p.channels).any(|c| c.integer);
+    let kind = if integer {
+        super::raster::SampleKind::Integer { bits: 32 }
+    } else {
+        super::raster::SampleKind::Float
+    };
     if parts.len() != 1 {
         let names: Vec<String> = parts.iter().map(Part::describe).collect();
         return Err(IoLayerError::unsupported(
@@ -184,7 +197,10 @@ pub fn read_exr(path: &Path) -> Result<Image, IoLayerError> {
             ),
         ));
     }
-    assemble(path, part.width, part.height, part.channels)
+    Ok((
+        assemble(path, part.width, part.height, part.channels)?,
+        kind,
+    ))
 }
 
 /// Reads every layer of an EXR file: channels are grouped by the text before their last `.`
@@ -219,6 +235,8 @@ pub fn read_exr_layers(path: &Path) -> Result<Vec<(String, Image)>, IoLayerError
 struct RawChannel {
     name: String,
     samples: Vec<f32>,
+    /// Stored as u32 (counts), not float.
+    integer: bool,
 }
 
 /// One part (header) of an EXR file.
@@ -355,6 +373,7 @@ fn read_parts(path: &Path) -> Result<Vec<Part>, IoLayerError> {
                     ),
                 ));
             }
+            let integer = matches!(channel.sample_data, FlatSamples::U32(_));
             let samples: Vec<f32> = match channel.sample_data {
                 FlatSamples::F16(v) => v.iter().map(|s| s.to_f32()).collect(),
                 FlatSamples::F32(v) => v,
@@ -371,7 +390,11 @@ fn read_parts(path: &Path) -> Result<Vec<Part>, IoLayerError> {
                     ),
                 ));
             }
-            channels.push(RawChannel { name, samples });
+            channels.push(RawChannel {
+                name,
+                samples,
+                integer,
+            });
         }
         parts.push(Part {
             name: layer.attributes.layer_name.map(|t| t.to_string()),

@@ -40,6 +40,6 @@ pub use limits::{
 pub use maps::{read_map_plane, write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
 pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
 pub use raster::{
-    read_image, read_image_with, write_png16, write_png8_gray, write_tiff16, write_tiff_f32,
-    Transfer8,
+    read_image, read_image_kind, read_image_with, write_png16, write_png8_gray, write_tiff16,
+    write_tiff_f32, SampleKind, Transfer8,
 };

@@ -11,7 +11,6 @@ use image::{DynamicImage, ImageBuffer, ImageFormat, ImageReader, Luma, Rgb};
 use serde::{Deserialize, Serialize};
 
 use super::atomic::{atomic_write_with, WriteSeek};
-use super::exr_file::read_exr;
 use super::IoLayerError;
 use crate::image::Image;
 
@@ -102,8 +101,35 @@ pub fn read_image(path: &Path) -> Result<Image, IoLayerError> {
 /// names the file: missing, unknown extension, wrong signature, truncated or corrupt (with the
 /// decoder's message), unsupported colour layout or bit depth.
 pub fn read_image_with(path: &Path, transfer8: Transfer8) -> Result<Image, IoLayerError> {
+    read_image_kind(path, transfer8).map(|(image, _)| image)
+}
+
+/// What a file's samples are, as stored: frames of one separation must all be of one kind,
+/// since float radiance, 16-bit counts and 8-bit codes are on different scales.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SampleKind {
+    /// Floating point (EXR half/float, float TIFF).
+    Float,
+    /// Unsigned integer counts of this many bits (EXR u32 is 32).
+    Integer { bits: u8 },
+}
+
+impl std::fmt::Display for SampleKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SampleKind::Float => write!(f, "float samples"),
+            SampleKind::Integer { bits } => write!(f, "{bits}-bit integer counts"),
+        }
+    }
+}
+
+/// [`read_image_with`], and the kind of samples the file stores.
+pub fn read_image_kind(
+    path: &Path,
+    transfer8: Transfer8,
+) -> Result<(Image, SampleKind), IoLayerError> {
     match sniff(path)? {
-        Container::Exr => read_exr(path),
+        Container::Exr => super::exr_file::read_exr_kind(path),
         c @ (Container::Png | Container::Tiff) => read_raster(path, c, transfer8),
     }
 }
@@ -305,7 +331,7 @@ fn read_raster(
     path: &Path,
     container: Container,
     transfer8: Transfer8,
-) -> Result<Image, IoLayerError> {
+) -> Result<(Image, SampleKind), IoLayerError> {
     let format = match container {
         Container::Png => ImageFormat::Png,
         _ => ImageFormat::Tiff,
@@ -355,7 +381,16 @@ fn read_raster(
     if had_alpha {
         tracing::warn!(path = %path.display(), "alpha channel dropped on read");
     }
-    Image::from_vec(w, h, channels, data).map_err(|e| IoLayerError::shape(path, e))
+    let kind = match &decoded {
+        DynamicImage::ImageRgb32F(_) | DynamicImage::ImageRgba32F(_) => SampleKind::Float,
+        DynamicImage::ImageLuma16(_)
+        | DynamicImage::ImageLumaA16(_)
+        | DynamicImage::ImageRgb16(_)
+        | DynamicImage::ImageRgba16(_) => SampleKind::Integer { bits: 16 },
+        _ => SampleKind::Integer { bits: 8 },
+    };
+    let image = Image::from_vec(w, h, channels, data).map_err(|e| IoLayerError::shape(path, e))?;
+    Ok((image, kind))
 }
 
 fn map_decode(path: &Path, name: &'static str, e: image::ImageError) -> IoLayerError {

@@ -78,8 +78,11 @@ pub enum SeparateError {
          background threshold"
     )]
     NoForeground { white_label: String },
-    /// A NaN or infinite sample.
-    #[error("frame `{label}` has a non-finite sample ({value}) at pixel ({x}, {y}) channel {c}")]
+    /// A NaN, infinite or absurdly large sample.
+    #[error(
+        "frame `{label}` has an unusable sample ({value}) at pixel ({x}, {y}) channel {c}: \
+         samples must be finite and within ±1e12"
+    )]
     NonFiniteSample {
         label: String,
         value: f32,
@@ -128,6 +131,36 @@ pub enum SeparateError {
          folded in; start a new separator"
     )]
     Poisoned { label: String },
+    /// Fewer high-frequency frames than the estimator can separate from.
+    #[error(
+        "{got} high-frequency frame(s) given, but the `{estimator}` estimator needs at least \
+         {need}: every pixel must be seen lit and unlit (a pattern and its complement, or the \
+         set's shifts)"
+    )]
+    TooFewFrames {
+        estimator: EstimatorKind,
+        got: usize,
+        need: usize,
+    },
+    /// The high-frequency frames are equal at every pixel: no pattern reached the camera.
+    #[error(
+        "the {frames} high-frequency frames are equal at every foreground pixel, so direct would \
+         be 0 everywhere: the same frame given {frames} times, or a projector that showed no \
+         pattern"
+    )]
+    NoModulation { frames: usize },
+    /// A sample too large to be a measurement (a corrupt file): sums of frames would overflow.
+    #[error(
+        "a high-frequency frame has a sample of {value:e} at pixel ({x}, {y}) channel {c}, \
+         beyond ±{limit:e}: no camera count or radiance is that large (a corrupt frame?)"
+    )]
+    AbsurdSample {
+        value: f32,
+        limit: f32,
+        x: usize,
+        y: usize,
+        c: usize,
+    },
     /// An estimator name that `FromStr` does not know.
     #[error("unknown estimator `{name}`; valid names: {valid}")]
     UnknownEstimator { name: String, valid: String },

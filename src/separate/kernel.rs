@@ -275,19 +275,30 @@ fn fold_tile_registers(max: &mut [f32], min: &mut [f32], frames: &[&[f32]], init
     ok
 }
 
-/// Whether every sample is finite, vectorised like [`fold_checked`].
+/// Whether every sample is finite and within ±[`MAX_ABS_SAMPLE`], vectorised like
+/// [`fold_checked`].
 #[inline(always)]
 pub(crate) fn all_finite(samples: &[f32]) -> bool {
     let mut acc = [0.0f32; LANES];
+    let mut big = [0.0f32; LANES];
     let mut it = samples.chunks_exact(LANES);
     for f in &mut it {
         for l in 0..LANES {
             acc[l] += f[l] * 0.0;
+            big[l] = big[l].max(f[l].abs());
         }
     }
-    let tail: f32 = it.remainder().iter().map(|v| v * 0.0).sum();
+    let rest = it.remainder();
+    let tail: f32 = rest.iter().map(|v| v * 0.0).sum();
+    let tail_big = rest.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     acc.iter().sum::<f32>() + tail == 0.0
+        && big.iter().fold(tail_big, |m, &v| m.max(v)) <= MAX_ABS_SAMPLE
 }
+
+/// Largest magnitude a sample may have: far above any camera count (2³²) or radiance, and far
+/// enough below f32::MAX (3.4·10³⁸) that sums and differences of frames stay finite. A larger
+/// sample is a corrupt file, refused like a NaN.
+pub const MAX_ABS_SAMPLE: f32 = 1e12;
 
 /// Largest sample (NaN ignored), vectorised; −∞ for an empty slice.
 #[inline]
@@ -516,7 +527,15 @@ mod tests {
             }
         }
         assert!(all_finite(&[1.0; 33]));
-        assert!(all_finite(&[f32::MAX, -f32::MAX]));
+        assert!(all_finite(&[MAX_ABS_SAMPLE, -MAX_ABS_SAMPLE]));
+        assert!(!all_finite(&[f32::MAX, 1.0]));
+        assert!(!all_finite(
+            &[1.0; 33]
+                .iter()
+                .chain(&[-3e38])
+                .copied()
+                .collect::<Vec<_>>()
+        ));
     }
 
     #[test]

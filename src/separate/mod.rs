@@ -587,6 +587,73 @@ impl Separator {
         }
     }
 
+    /// What the running max and min say of the frames before anything is solved from them:
+    /// enough frames, a pattern seen somewhere, no absurd sample; negative samples noted.
+    fn check_max_min_state(
+        &self,
+        max: &[f32],
+        min: &[f32],
+        count: usize,
+        estimator: EstimatorKind,
+        notes: &mut Vec<String>,
+    ) -> Result<(), SeparateError> {
+        const NEED: usize = 2;
+        if count < NEED {
+            return Err(SeparateError::TooFewFrames {
+                estimator,
+                got: count,
+                need: NEED,
+            });
+        }
+        let c = self.channels;
+        let limit = kernel::MAX_ABS_SAMPLE;
+        let (mut modulated, mut negative, mut lowest) = (false, 0usize, 0.0f32);
+        for y in 0..self.height {
+            for &(x0, x1) in self.spans.row(y) {
+                let r = (y * self.width + x0) * c..(y * self.width + x1) * c;
+                let (Some(mx), Some(mn)) = (max.get(r.clone()), min.get(r.clone())) else {
+                    continue;
+                };
+                for (i, (&a, &b)) in mx.iter().zip(mn).enumerate() {
+                    modulated |= a > b;
+                    if b < 0.0 {
+                        negative += 1;
+                        lowest = lowest.min(b);
+                    }
+                    let bad = if a.abs() > limit {
+                        Some(a)
+                    } else if b.abs() > limit {
+                        Some(b)
+                    } else {
+                        None
+                    };
+                    if let Some(value) = bad {
+                        let k = x0 * c + i;
+                        return Err(SeparateError::AbsurdSample {
+                            value,
+                            limit,
+                            x: k / c,
+                            y,
+                            c: k % c,
+                        });
+                    }
+                }
+            }
+        }
+        if !modulated {
+            return Err(SeparateError::NoModulation { frames: count });
+        }
+        if negative > 0 {
+            let note = format!(
+                "{negative} sample(s) of the high-frequency frames' minimum are below 0 \
+                 (lowest {lowest}): check the dark frame and the black level"
+            );
+            tracing::warn!("{note}");
+            notes.push(note);
+        }
+        Ok(())
+    }
+
     fn check_shape(&self, frame: &Image, label: &str) -> Result<(), SeparateError> {
         let (w, h, c) = frame.shape();
         if (w, h, c) != (self.width, self.height, self.channels) {
@@ -637,7 +704,7 @@ impl Separator {
                     for ch in 0..c {
                         let i = (y * self.width + x) * c + ch;
                         if let Some(&v) = data.get(i) {
-                            if !v.is_finite() {
+                            if !v.is_finite() || v.abs() > kernel::MAX_ABS_SAMPLE {
                                 return SeparateError::NonFiniteSample {
                                     label: label.to_string(),
                                     value: v,
@@ -1213,6 +1280,12 @@ impl Separator {
             notes.push("no saturation_dn: saturation not checked".to_string());
         }
         let (b, black_level_source) = self.black_level(&background, &saturated)?;
+        if let Accum::MaxMin {
+            max, min, count, ..
+        } = &*accum
+        {
+            self.check_max_min_state(max, min, *count, estimator, &mut notes)?;
+        }
 
         let alpha = self.lit_fraction.as_ref().map(|(a, _)| *a);
         let mut fitted = None;

@@ -630,8 +630,18 @@ fn bad_inputs_give_clear_errors() {
         .push(&f, FrameRole::HighFrequency { lit_fraction: 1.0 }, "c")
         .unwrap_err();
     assert!(matches!(e, SeparateError::InvalidLitFraction { .. }), "{e}");
-    // The failed pushes left the separator usable.
-    sep.finish().unwrap();
+    // The failed pushes left the separator usable: it only lacks frames.
+    assert!(
+        matches!(
+            sep.finish().unwrap_err(),
+            SeparateError::TooFewFrames {
+                got: 1,
+                need: 2,
+                ..
+            }
+        ),
+        "one frame cannot be separated"
+    );
 
     let mut sep = Separator::new(
         4,
@@ -758,4 +768,73 @@ proptest! {
             prop_assert_eq!(bits(&m1), bits(&m2));
         }
     }
+}
+
+/// Regression: three copies of one frame "separated" with exit 0 (direct = 0 everywhere, the
+/// global = the frame); a pattern that never reached the camera is an error now.
+#[test]
+fn copies_of_one_frame_are_refused_as_unmodulated() {
+    let f = Image::from_vec(4, 3, 1, (0..12).map(|i| 10.0 + i as f32).collect()).unwrap();
+    let mut sep = Separator::new(
+        4,
+        3,
+        1,
+        settings(EstimatorKind::MaxMin, BlackLevel::Given(0.0)),
+    )
+    .unwrap();
+    for k in 0..3 {
+        sep.push(
+            &f,
+            FrameRole::HighFrequency { lit_fraction: 0.5 },
+            &format!("f{k}"),
+        )
+        .unwrap();
+    }
+    let e = sep.finish().unwrap_err();
+    assert_eq!(e, SeparateError::NoModulation { frames: 3 }, "{e}");
+}
+
+/// Regression: a 3e38 sample put `inf` into qa.exr; a sample beyond ±1e12 is refused, with
+/// its pixel, and negative samples are noted in the stats.
+#[test]
+fn absurd_samples_are_refused_and_negative_ones_noted() {
+    let lit = |v: f32| Image::from_vec(2, 2, 1, vec![v; 4]).unwrap();
+    let mut bad = lit(5.0);
+    bad.data_mut()[3] = 3e38;
+    let mut sep = Separator::new(
+        2,
+        2,
+        1,
+        settings(EstimatorKind::MaxMin, BlackLevel::Given(0.0)),
+    )
+    .unwrap();
+    let hf = FrameRole::HighFrequency { lit_fraction: 0.5 };
+    sep.push(&lit(1.0), hf, "a").unwrap();
+    let e = match sep.push(&bad, hf, "b") {
+        Err(e) => e,
+        Ok(()) => sep.finish().unwrap_err(),
+    };
+    assert!(
+        matches!(
+            e,
+            SeparateError::AbsurdSample { x: 1, y: 1, .. } | SeparateError::NonFiniteSample { .. }
+        ),
+        "{e}"
+    );
+
+    let mut sep = Separator::new(
+        2,
+        2,
+        1,
+        settings(EstimatorKind::MaxMin, BlackLevel::Given(0.0)),
+    )
+    .unwrap();
+    sep.push(&lit(-2.0), hf, "a").unwrap();
+    sep.push(&lit(4.0), hf, "b").unwrap();
+    let out = sep.finish().unwrap();
+    assert!(
+        out.stats.notes.iter().any(|n| n.contains("below 0")),
+        "{:?}",
+        out.stats.notes
+    );
 }
