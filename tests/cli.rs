@@ -1221,3 +1221,34 @@ fn a_shape_mismatch_names_the_first_frame_as_well() {
     let out = separate_frames(&t.path().join("o"), &frames, &[]);
     assert_clean_failure(&out, &["f0.exr", "the first, ", "odd.exr", "4x4x3"]);
 }
+
+/// Regression: `--black-level -0.1` was refused as "unexpected argument '-0'".
+#[test]
+fn a_negative_black_level_reaches_the_settings_check() {
+    let t = tempfile::tempdir().unwrap();
+    let frames = write_frames(t.path(), 2, |k, i| if (i + k) % 2 == 0 { 0.3 } else { 0.1 });
+    let mut args = vec!["separate", "--black-level", "-0.1", "--out", "o"];
+    args.extend(frames.iter().map(|p| s(p)));
+    let out = run(&args);
+    assert_clean_failure(&out, &["black", "-0.1"]);
+    assert!(
+        !stderr(&out).contains("unexpected argument"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+/// Regression: `patterns show` printed "coverage: FAILS" and exited 0.
+#[test]
+fn patterns_show_exits_1_when_the_coverage_check_fails() {
+    let out = run(&[
+        "patterns",
+        "show",
+        "nayar-checker",
+        "--blur-half-width-px",
+        "40",
+    ]);
+    assert_clean_failure(&out, &["fails the coverage check"]);
+    assert!(stdout(&out).contains("coverage: FAILS"), "{}", stdout(&out));
+    assert_success(&run(&["patterns", "show", "nayar-checker"]));
+}

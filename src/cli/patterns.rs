@@ -28,7 +28,8 @@ pub enum PatternsCommand {
         #[arg(long, default_value_t = 1080)]
         height: u32,
     },
-    /// Print a set's patterns with lit fraction, period and the coverage check.
+    /// Print a set's patterns with lit fraction, period and the coverage check; exits 1 when
+    /// the set fails the coverage check (some pixel never lit or never dark).
     Show {
         set: String,
         /// Blur half-width (projector px) the coverage check allows for.
@@ -103,7 +104,14 @@ pub fn run(a: PatternsArgs) -> anyhow::Result<()> {
             }
             match set.check_coverage(blur_half_width_px) {
                 Ok(()) => println!("coverage: ok (blur half-width {blur_half_width_px} px)"),
-                Err(e) => println!("coverage: FAILS: {e}"),
+                Err(e) => {
+                    println!("coverage: FAILS: {e}");
+                    anyhow::bail!(
+                        "pattern set '{}' fails the coverage check at blur half-width \
+                         {blur_half_width_px} px: {e}",
+                        set.name
+                    );
+                }
             }
         }
     }

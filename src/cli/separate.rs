@@ -11,6 +11,9 @@ use skinrig::session::export::write_separation;
 use skinrig::session::plan::pattern_frame_role;
 
 #[derive(Debug, Args)]
+// `--black-level -0.1` must reach the settings check (which says what is wrong with it), not
+// be read by clap as an unknown flag `-0`.
+#[command(allow_negative_numbers = true)]
 pub struct SeparateArgs {
     /// Re-separate a session folder from its manifest (frames and roles as recorded).
     #[arg(long, conflicts_with_all = ["white", "black", "dark", "frames"])]

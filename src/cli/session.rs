@@ -11,7 +11,7 @@ use skinrig::session::{
 
 #[derive(Debug, Args)]
 pub struct SessionArgs {
-    /// Session config (TOML). Default: the embedded simulated rig (`skinrig config default`).
+    /// Session config (TOML). Default: the embedded simulated rig (print it with `skinrig config`).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Session folder to create. Default: sessions/session-<unix time>.
