@@ -198,9 +198,9 @@ impl Grid {
 /// Most photons a run may launch: 10¹⁰ is hours of work on a workstation for any medium.
 pub const MAX_PHOTONS: u64 = 10_000_000_000;
 
-/// Default transport-step budget of a run ([`McConfig::max_steps`]): 2·10⁹ steps, a couple
-/// of minutes on one core at the ~20 M steps/s of `skinrig bench mc`, and 10⁶ photons of
-/// skin at g = 0.9 fit it many times over.
+/// Default transport-step budget of a run ([`McConfig::max_steps`]): 2·10⁹ steps, about two
+/// minutes on one core at the 1.5·10⁷ steps/s of `skinrig bench models` (docs/bench.md); 10⁶
+/// photons of the skin-like medium (≈1100 steps a photon) fit it.
 pub const DEFAULT_MAX_STEPS: u64 = 2_000_000_000;
 
 fn default_max_steps() -> u64 {
