@@ -1252,3 +1252,32 @@ fn patterns_show_exits_1_when_the_coverage_check_fails() {
     assert!(stdout(&out).contains("coverage: FAILS"), "{}", stdout(&out));
     assert_success(&run(&["patterns", "show", "nayar-checker"]));
 }
+
+/// Regression: `skinrig config FILE` printed configs that `session` then refused: a line
+/// index the pattern set does not have, a region outside the simulated camera's frame.
+#[test]
+fn config_file_refuses_what_a_session_would_refuse() {
+    let t = tempfile::tempdir().unwrap();
+    let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
+    for (from, to, needles) in [
+        (
+            "line_index = 0",
+            "line_index = 99",
+            ["profile.line_index", "99"],
+        ),
+        (
+            "region_px = [168, 148, 345, 186]",
+            "region_px = [168, 148, 9000, 186]",
+            ["profile.region_px", "outside the frame"],
+        ),
+    ] {
+        assert!(base.contains(from));
+        let p = t.path().join("c.toml");
+        std::fs::write(&p, base.replacen(from, to, 1)).unwrap();
+        let out = run(&["config", s(&p)]);
+        assert_clean_failure(&out, &needles);
+    }
+    let p = t.path().join("ok.toml");
+    std::fs::write(&p, base).unwrap();
+    assert_success(&run(&["config", s(&p)]));
+}

@@ -44,6 +44,7 @@ pub fn config(a: ConfigArgs) -> anyhow::Result<()> {
         None => print!("{}", skinrig::session::config::DEFAULT_CONFIG_TOML),
         Some(_) => {
             let cfg = load(a.file.as_ref())?;
+            skinrig::session::plan::check_before_devices(&cfg)?;
             print!(
                 "{}",
                 toml::to_string_pretty(&cfg).context("cannot print the resolved config")?

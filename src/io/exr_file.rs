@@ -175,7 +175,7 @@ pub(crate) fn read_exr_kind(
             path,
             FORMAT,
             format!(
-                "{} parts ({}); read_exr takes single-part files, use read_exr_layers",
+                "{} parts ({}): an image file here holds one image in one part",
                 parts.len(),
                 names.join("; ")
             ),
@@ -192,7 +192,8 @@ pub(crate) fn read_exr_kind(
             path,
             FORMAT,
             format!(
-                "channels [{}] form several layers; read_exr takes one image, use read_exr_layers",
+                "channels [{}] form several layers: an image file here holds one image (one \
+                 layer); write each layer to a file of its own",
                 part.channel_names().join(", ")
             ),
         ));
@@ -442,7 +443,8 @@ fn assemble(
             FORMAT,
             format!(
                 "cannot map channels [{}] to an image: expected one channel (read as Y), \
-                 R,G,B (+ optional A, dropped), Y,A, or C0..C(n-1)",
+                 R,G,B (+ optional A, dropped), Y,A, or C0..C(n-1); drop any other channel \
+                 (such as Z)",
                 names.join(", ")
             ),
         ));
@@ -604,7 +606,9 @@ mod tests {
         assert_eq!(layers[0], ("direct".to_string(), direct));
         assert_eq!(layers[1], ("saturated".to_string(), sat));
         let msg = read_exr(&p).unwrap_err().to_string();
-        assert!(msg.contains("read_exr_layers"), "{msg}");
+        // Regression: the message named the internal function to call instead.
+        assert!(!msg.contains("read_exr_layers"), "{msg}");
+        assert!(msg.contains("several layers"), "{msg}");
         assert!(msg.contains("direct.R"), "{msg}");
     }
 

@@ -92,7 +92,7 @@ pub fn read_image(path: &Path) -> Result<Image, IoLayerError> {
 ///
 /// The extension must be `.exr`, `.png`, `.tif` or `.tiff`; the first bytes then decide the
 /// format (a PNG named `.tif` is read as PNG, with a warning). Sample values:
-/// - EXR: as stored (see [`read_exr`]);
+/// - EXR: as stored (see [`read_exr`](super::read_exr));
 /// - 16-bit PNG/TIFF: the integer counts 0..65535, exactly;
 /// - 32-bit float TIFF (RGB): as stored;
 /// - 8-bit PNG/TIFF (and palette or 1/2/4-bit PNG, expanded to 8 bits): 0..255 by `transfer8`.

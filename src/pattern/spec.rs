@@ -80,11 +80,33 @@ pub struct CheckerSpec {
     /// Side of one square, projector px; the period is twice this.
     pub square_px: u32,
     /// Number of shifts along x and y.
+    #[serde(deserialize_with = "pair")]
     pub shifts: [u32; 2],
     /// Explicit shift steps along x and y; default: `2·square_px / shifts`, each offset
     /// rounded to whole pixels.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "optional_pair"
+    )]
     pub step_px: Option<[u32; 2]>,
+}
+
+/// An `[x, y]` pair, exactly two numbers: serde's fixed-size arrays ignore extra elements in
+/// TOML, so `shifts = [5, 5, 5]` would pass as `[5, 5]`.
+fn pair<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[u32; 2], D::Error> {
+    let v: Vec<u32> = Deserialize::deserialize(d)?;
+    match v.as_slice() {
+        [x, y] => Ok([*x, *y]),
+        _ => Err(serde::de::Error::invalid_length(
+            v.len(),
+            &"an array of length 2, [x, y]",
+        )),
+    }
+}
+
+fn optional_pair<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<[u32; 2]>, D::Error> {
+    pair(d).map(Some)
 }
 
 impl Default for CheckerSpec {

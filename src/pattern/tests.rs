@@ -861,3 +861,20 @@ fn image_and_mask_views() {
     assert_eq!(neg.patterns[0].name, "line-h-w1-y0");
     assert_eq!(line.patterns[2].name, "line-v-w2-x384");
 }
+
+/// Regression: `shifts = [5, 5, 5]` was read as `[5, 5]` (and `step_px` likewise).
+#[test]
+fn a_shift_pair_of_three_numbers_is_refused() {
+    for (key, value) in [("shifts", "[5, 5, 5]"), ("step_px", "[1]")] {
+        let extra = if key == "step_px" {
+            "shifts = [5, 5]\n"
+        } else {
+            ""
+        };
+        let text = format!(
+            "name = \"x\"\n[[group]]\nkind = \"checker\"\nsquare_px = 8\n{extra}{key} = {value}\n"
+        );
+        let e = PatternSet::from_toml_str(&text, "t.toml").unwrap_err();
+        assert!(e.to_string().contains("length 2"), "{key}: {e}");
+    }
+}

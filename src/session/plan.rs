@@ -153,6 +153,31 @@ pub(crate) fn check_config(cfg: &SessionConfig) -> Result<PatternSet, SessionErr
     Ok(set)
 }
 
+/// Everything a session would refuse in `cfg` that can be known before any device opens: the
+/// config check a session starts with, the profile's line frames, and, on the simulated
+/// camera (whose frame size the config states), the profile regions inside the frame.
+/// `skinrig config FILE` runs it, so a config it prints is one a session starts with.
+pub fn check_before_devices(cfg: &SessionConfig) -> Result<(), SessionError> {
+    check_config(cfg)?;
+    crate::session::measure::resolve_lines(cfg)?;
+    if cfg.profile.enabled && cfg.rig.camera.kind == crate::rig::CameraBackend::Sim {
+        let (w, h) = (
+            cfg.sim.camera.width as usize,
+            cfg.sim.camera.height as usize,
+        );
+        for (i, spec) in cfg.profile.resolved_regions().iter().enumerate() {
+            crate::fit::measure::PixelRect::from_array(spec.region_px)
+                .check(w, h)
+                .map_err(|e| ConfigError::Invalid {
+                    source_name: "session config".into(),
+                    key: cfg.profile.region_key(i, "region_px"),
+                    message: format!("region '{}': {e}", spec.name),
+                })?;
+        }
+    }
+    Ok(())
+}
+
 fn check_estimator_fits_set(cfg: &SessionConfig, set: &PatternSet) -> Result<(), SessionError> {
     let has_sin = set
         .patterns
