@@ -440,19 +440,6 @@ fn build(a: &MediumArgs) -> Result<Built> {
     }
 }
 
-/// A Monte Carlo run, its estimated cost logged first (and refused when over budget).
-fn run_mc(config: &McConfig) -> Result<McResult> {
-    let plan = mc::plan(config)?;
-    tracing::info!(
-        "Monte Carlo: {} photons, about {:.2e} transport steps, about {:.1} s on {} threads",
-        config.photons,
-        plan.estimated_steps,
-        plan.estimated_s_one_thread / rayon::current_num_threads().max(1) as f64,
-        rayon::current_num_threads()
-    );
-    Ok(mc::run(config)?)
-}
-
 // ----------------------------------------------------------------------------------------------
 // profile
 
@@ -562,7 +549,7 @@ fn profile(a: ProfileArgs) -> Result<()> {
             let (grid, windows) = mc_windows(&a.r_mm)?;
             config.radial_grid = grid;
             config.line_grid = grid;
-            let res = run_mc(&config)?;
+            let res = mc::run(&config)?;
             let (rp, tp) = if line {
                 (&res.reflectance_line, &res.transmittance_line)
             } else {
@@ -613,7 +600,7 @@ fn total(a: TotalArgs) -> Result<()> {
             "source_depth_mm": m.source_depth_mm(), "source_in_top": m.source_in_top(),
         }),
         Built::Mc { config, shape } => {
-            let r: McResult = run_mc(&config)?;
+            let r: McResult = mc::run(&config)?;
             let semi = shape != McShape::Slab;
             json!({
                 "model": "mc",
@@ -926,7 +913,7 @@ fn compare(a: CompareArgs) -> Result<()> {
                 cfg.seed = a.seed;
                 cfg.radial_grid = grid;
                 cfg.line_grid = grid;
-                let res = run_mc(&cfg)?;
+                let res = mc::run(&cfg)?;
                 steps += res.steps;
                 let mut mcv = vec![(res.diffuse_reflectance.mean, res.diffuse_reflectance.stderr)];
                 mcv.extend(mc_bands(&res.reflectance_profile));

@@ -110,10 +110,7 @@ pub struct McPlan {
 pub fn plan(config: &McConfig) -> Result<McPlan, McError> {
     config.validate()?;
     let medium = Medium::new(config);
-    let binners = Binners {
-        radial: Binner::new(&config.radial_grid),
-        line: Binner::new(&config.line_grid),
-    };
+    let binners = binners(config);
     let mut t = BatchTally::new(
         config.layers.len(),
         config.radial_grid.bins(),
@@ -152,17 +149,28 @@ pub fn plan(config: &McConfig) -> Result<McPlan, McError> {
 /// Runs the simulation on the current rayon pool. Bit-identical for a given configuration,
 /// whatever the pool's size. [`plan`] checks the run's cost first.
 pub fn run(config: &McConfig) -> Result<McResult, McError> {
-    plan(config)?;
+    let p = plan(config)?;
+    let threads = rayon::current_num_threads().max(1);
+    tracing::info!(
+        "Monte Carlo: {} photons, about {:.2e} transport steps, about {:.1} s on {threads} threads",
+        config.photons,
+        p.estimated_steps,
+        p.estimated_s_one_thread / threads as f64,
+    );
     run_planned(config)
+}
+
+fn binners(config: &McConfig) -> Binners {
+    Binners {
+        radial: Binner::new(&config.radial_grid),
+        line: Binner::new(&config.line_grid),
+    }
 }
 
 /// The run itself, on a validated configuration, stopping at its step budget.
 fn run_planned(config: &McConfig) -> Result<McResult, McError> {
     let medium = Medium::new(config);
-    let binners = Binners {
-        radial: Binner::new(&config.radial_grid),
-        line: Binner::new(&config.line_grid),
-    };
+    let binners = binners(config);
     let nb = u64::from(config.batches);
     let per = config.photons / nb;
     let extra = config.photons % nb;
