@@ -33,6 +33,9 @@ pub enum BenchCommand {
     /// Two-layer fit recovery: seed and refined bias/spread and time by far region and sample
     /// count on noisy forward-model profiles; --mc adds Monte Carlo profiles.
     Fit(super::bench_fit::BenchFitArgs),
+    /// The line-profile evaluator by sample count: weight table against spectral sum (time,
+    /// heap, agreement), and the whole fit's time and peak heap up to 10⁵ samples.
+    Line(super::bench_line::BenchLineArgs),
     /// The fit on the simulated rig as a session measures it: bias and spread over noise
     /// seeds, dynamic range and time, by HDR bracket.
     Session(super::bench_session::BenchSessionArgs),
@@ -67,6 +70,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Throughput(t) => throughput(t),
         BenchCommand::Models(m) => super::bench_models::run(m),
         BenchCommand::Fit(f) => super::bench_fit::run(f),
+        BenchCommand::Line(l) => super::bench_line::run(l),
         BenchCommand::Maps(m) => super::bench_maps::run(m),
         BenchCommand::Session(s) => super::bench_session::run(s),
         BenchCommand::Window(w) => super::bench_window::run(w),

@@ -4,6 +4,7 @@ pub mod alloc;
 mod bench;
 mod bench_daemon;
 mod bench_fit;
+mod bench_line;
 mod bench_maps;
 mod bench_models;
 mod bench_sep;

@@ -21,6 +21,15 @@
 //! The evaluator stores the weights w_j·Re[Ĥ(k_j)e^{ik_jx_i}] for every sample x_i, so one
 //! evaluation is N kernel evaluations and an N × (samples) product, independent of the LSF.
 //!
+//! Long profiles: the table is samples × N values (N up to [`MAX_NODES`]: 256 KiB a sample), so
+//! past [`MAX_TABLE_ENTRIES`] the evaluator instead sums the same series Re Σ_j c_j e^{ijΔk·x},
+//! c_j = w_j·Ĥ(k_j)·K̂(k_j), at the M ≥ 8N points x_m = m·X/M of one period by an inverse FFT
+//! and interpolates each sample from the six nearest points (Lagrange). A component at k is
+//! interpolated with a relative error ≈ 0.005·(k·X/M)⁶; K̂ weighs it by e^{−z_s k}, and with
+//! X/M ≤ 2π/(8k_N) = 0.023·z_s the worst product, at k = 6/z_s, is ≈ 1e-10 of the peak (tested
+//! against the table: [`LineMethod`]). Memory is M complex values plus 56 bytes a sample; an
+//! evaluation is one FFT of M points plus six products a sample.
+//!
 //! The LSF: [`LineSpread`] holds its samples as what a measured LSF's samples are, *bin means*:
 //! sample j stands for the cell of width c_j around it (half-way to each neighbour; at the ends
 //! the spacing to the one neighbour), and the LSF is the comb Σ_j w_j·δ(x − x_j), w_j ∝ h_j·c_j.
@@ -40,7 +49,10 @@
 
 use super::error::{check_above, InputError, ModelError};
 use super::{Slab, TwoLayer};
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
 use std::f64::consts::PI;
+use std::sync::Arc;
 
 /// Largest grid the evaluator builds.
 pub const MAX_NODES: usize = 1 << 15;
@@ -423,20 +435,99 @@ impl LineCache {
     }
 }
 
+/// Largest weight table (samples × nodes) [`ConvolvedLine::new`] stores (32 MiB of f64);
+/// beyond it the evaluator sums on a uniform x grid by FFT and interpolates.
+pub const MAX_TABLE_ENTRIES: usize = 1 << 22;
+
+/// The spectral evaluator's x grid has at least this many points per k node (module notes,
+/// "Long profiles").
+pub const SPECTRAL_OVERSAMPLING: usize = 8;
+
+/// How [`ConvolvedLine`] turns the kernel's values into the profile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LineMethod {
+    /// A stored weight per sample and node: exact to rounding, memory samples × nodes.
+    Table,
+    /// The series summed on a uniform x grid by FFT, then six-point Lagrange interpolation at
+    /// each sample: memory linear in samples + nodes, interpolation error ~1e-10 of the peak.
+    Spectral,
+}
+
 /// (h ∗ L)(x_i) of any kernel at fixed sample positions on a fixed grid.
 #[derive(Debug, Clone)]
 pub struct ConvolvedLine {
     grid: LineGrid,
     k: Vec<f64>,
     positions_mm: Vec<f64>,
+    sum: LineSum,
+}
+
+#[derive(Clone)]
+enum LineSum {
     /// Row-major (sample, node).
-    weights: Vec<f64>,
+    Table(Vec<f64>),
+    Spectral(Spectral),
+}
+
+impl std::fmt::Debug for LineSum {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LineSum::Table(w) => write!(f, "Table({} weights)", w.len()),
+            LineSum::Spectral(s) => write!(f, "Spectral(x grid of {})", s.size),
+        }
+    }
+}
+
+/// The profile as the Fourier series Re Σ_j c_j·e^{ijΔk·x}, c_j = w_j·Ĥ(k_j)·K̂(k_j), on the
+/// grid x_m = m·X/M (X = 2π/Δk, M a power of two ≥ [`SPECTRAL_OVERSAMPLING`] × nodes): one
+/// inverse FFT of the zero-padded c_j gives every x_m.
+#[derive(Clone)]
+struct Spectral {
+    /// w_j·Ĥ(k_j).
+    node_weights: Vec<Complex<f64>>,
+    size: usize,
+    fft: Arc<dyn Fft<f64>>,
+    /// Per sample: the grid index of its stencil's first point and the six Lagrange weights.
+    stencils: Vec<(usize, [f64; 6])>,
+}
+
+/// Six-point Lagrange weights at offsets −2…3 for a point `t` ∈ [0, 1) past offset 0.
+fn lagrange6(t: f64) -> [f64; 6] {
+    let mut w = [0.0; 6];
+    for (a, wa) in w.iter_mut().enumerate() {
+        let oa = a as f64 - 2.0;
+        let mut v = 1.0;
+        for b in 0..6 {
+            if b != a {
+                let ob = b as f64 - 2.0;
+                v *= (t - ob) / (oa - ob);
+            }
+        }
+        *wa = v;
+    }
+    w
 }
 
 impl ConvolvedLine {
-    /// Precomputes the weights for `positions_mm` (signed: an asymmetric LSF makes the
-    /// convolved profile asymmetric) on `grid`, with `lsf` or none (Ĥ ≡ 1).
+    /// Precomputes the evaluator for `positions_mm` (signed: an asymmetric LSF makes the
+    /// convolved profile asymmetric) on `grid`, with `lsf` or none (Ĥ ≡ 1): a weight table
+    /// while it stays within [`MAX_TABLE_ENTRIES`], the spectral sum beyond.
     pub fn new(positions_mm: &[f64], lsf: Option<&LineSpread>, grid: LineGrid) -> Self {
+        let method = if positions_mm.len().saturating_mul(grid.nodes()) <= MAX_TABLE_ENTRIES {
+            LineMethod::Table
+        } else {
+            LineMethod::Spectral
+        };
+        Self::with_method(positions_mm, lsf, grid, method)
+    }
+
+    /// [`ConvolvedLine::new`] with the summation chosen by the caller.
+    pub fn with_method(
+        positions_mm: &[f64],
+        lsf: Option<&LineSpread>,
+        grid: LineGrid,
+        method: LineMethod,
+    ) -> Self {
         let n = grid.nodes();
         let dk = grid.step_per_mm;
         let k: Vec<f64> = (0..n).map(|j| j as f64 * dk).collect();
@@ -444,21 +535,59 @@ impl ConvolvedLine {
             Some(l) => l.transform_on(&k),
             None => vec![(1.0, 0.0); n],
         };
-        let mut weights = Vec::with_capacity(n * positions_mm.len());
-        for &x in positions_mm {
-            // e^{ik_jx} by rotation from the last exact node (see `Rotation`).
-            let mut rot = Rotation::new(dk * x);
-            for (j, (&kj, &(hr, hi))) in k.iter().zip(&h).enumerate() {
-                let w = if j == 0 { dk / (2.0 * PI) } else { dk / PI };
-                let (s, c) = rot.at(j, kj * x);
-                weights.push(w * (hr * c - hi * s));
+        let node_weight = |j: usize| if j == 0 { dk / (2.0 * PI) } else { dk / PI };
+        let sum = match method {
+            LineMethod::Table => {
+                let mut weights = Vec::with_capacity(n * positions_mm.len());
+                for &x in positions_mm {
+                    // e^{ik_jx} by rotation from the last exact node (see `Rotation`).
+                    let mut rot = Rotation::new(dk * x);
+                    for (j, (&kj, &(hr, hi))) in k.iter().zip(&h).enumerate() {
+                        let (s, c) = rot.at(j, kj * x);
+                        weights.push(node_weight(j) * (hr * c - hi * s));
+                    }
+                }
+                LineSum::Table(weights)
             }
-        }
+            LineMethod::Spectral => {
+                let size = (SPECTRAL_OVERSAMPLING * n).next_power_of_two();
+                // The series' period X = 2π/Δk over M points.
+                let spacing_mm = 2.0 * PI / dk / size as f64;
+                let stencils = positions_mm
+                    .iter()
+                    .map(|&x| {
+                        let t = x / spacing_mm;
+                        let base = t.floor();
+                        let first = (base as i64 - 2).rem_euclid(size as i64) as usize;
+                        (first, lagrange6(t - base))
+                    })
+                    .collect();
+                Spectral {
+                    node_weights: h
+                        .iter()
+                        .enumerate()
+                        .map(|(j, &(hr, hi))| Complex::new(hr, hi) * node_weight(j))
+                        .collect(),
+                    size,
+                    fft: FftPlanner::new().plan_fft_inverse(size),
+                    stencils,
+                }
+                .into()
+            }
+        };
         Self {
             grid,
             k,
             positions_mm: positions_mm.to_vec(),
-            weights,
+            sum,
+        }
+    }
+
+    /// The summation in use.
+    pub fn method(&self) -> LineMethod {
+        match self.sum {
+            LineSum::Table(_) => LineMethod::Table,
+            LineSum::Spectral(_) => LineMethod::Spectral,
         }
     }
 
@@ -480,9 +609,29 @@ impl ConvolvedLine {
     /// The profile at every position from the kernel's values on [`Self::k_nodes`].
     pub fn apply(&self, kernel_hat_values: &[f64], out: &mut [f64]) {
         let n = self.k.len();
-        for (i, o) in out.iter_mut().enumerate().take(self.positions_mm.len()) {
-            let row = &self.weights[i * n..(i + 1) * n];
-            *o = row.iter().zip(kernel_hat_values).map(|(w, f)| w * f).sum();
+        match &self.sum {
+            LineSum::Table(weights) => {
+                for (i, o) in out.iter_mut().enumerate().take(self.positions_mm.len()) {
+                    let row = &weights[i * n..(i + 1) * n];
+                    *o = row.iter().zip(kernel_hat_values).map(|(w, f)| w * f).sum();
+                }
+            }
+            LineSum::Spectral(s) => {
+                let mut buf = vec![Complex::new(0.0, 0.0); s.size];
+                for ((b, w), &f) in buf.iter_mut().zip(&s.node_weights).zip(kernel_hat_values) {
+                    *b = w * f;
+                }
+                s.fft.process(&mut buf);
+                for (o, &(first, w)) in out.iter_mut().zip(&s.stencils) {
+                    let mut v = 0.0;
+                    for (a, wa) in w.iter().enumerate() {
+                        let m = first + a;
+                        let m = if m >= s.size { m - s.size } else { m };
+                        v += wa * buf[m].re;
+                    }
+                    *o = v;
+                }
+            }
         }
     }
 
@@ -495,6 +644,12 @@ impl ConvolvedLine {
     /// The two-layer model's convolved line profile R̂12 at every position.
     pub fn two_layer(&self, model: &TwoLayer, out: &mut [f64]) {
         self.evaluate(|k| model.hankel(k), out);
+    }
+}
+
+impl From<Spectral> for LineSum {
+    fn from(s: Spectral) -> Self {
+        LineSum::Spectral(s)
     }
 }
 
@@ -552,8 +707,10 @@ mod tests {
                     let ev = ConvolvedLine::new(&xs, l, grid);
                     let want = reference_weights(&xs, l, grid);
                     let scale = grid.step_per_mm / PI;
-                    let worst = ev
-                        .weights
+                    let LineSum::Table(weights) = &ev.sum else {
+                        panic!("a 65-sample evaluator stores its table");
+                    };
+                    let worst = weights
                         .iter()
                         .zip(&want)
                         .fold(0.0f64, |a, (g, w)| a.max((g - w).abs()));
@@ -669,6 +826,89 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// The spectral sum agrees with the table to ~1e-10 of the peak: two-layer models and
+    /// slabs, with and without an LSF (an asymmetric one too), at samples on both sides out to
+    /// the grid's reach, off the x grid's points.
+    #[test]
+    fn the_spectral_sum_matches_the_table() {
+        let (xl, vl) = box_gauss(0.1, 0.04, 0.01, 0.6);
+        let lsf = LineSpread::from_samples(&xl, &vl, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let skewed: Vec<f64> = xl
+            .iter()
+            .zip(&vl)
+            .map(|(x, v)| v * (1.0 + 0.8 * x.tanh()))
+            .collect();
+        let skew =
+            LineSpread::from_samples(&xl, &skewed, LineSpread::DEFAULT_TAIL_FRACTION).unwrap();
+        let xs: Vec<f64> = (0..=200).map(|i| -8.0 + 0.08 * i as f64 + 0.0037).collect();
+        let check =
+            |ev_t: &ConvolvedLine, ev_s: &ConvolvedLine, f: &dyn Fn(f64) -> f64, what: &str| {
+                assert_eq!(ev_t.method(), LineMethod::Table);
+                assert_eq!(ev_s.method(), LineMethod::Spectral);
+                let mut a = vec![0.0; xs.len()];
+                let mut b = vec![0.0; xs.len()];
+                ev_t.evaluate(f, &mut a);
+                ev_s.evaluate(f, &mut b);
+                let peak = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                let worst = a
+                    .iter()
+                    .zip(&b)
+                    .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    worst < 1e-9 * peak,
+                    "{what}: worst {worst:e} of peak {peak:e}"
+                );
+            };
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for (a2, s2) in [(0.03, 1.5), (0.005, 0.8), (0.3, 4.0)] {
+                let m = skin(b, a2, s2);
+                for l in [None, Some(&lsf), Some(&skew)] {
+                    let g = LineGrid::for_model(&m, 8.0, l.map_or(0.0, |l| l.half_support_mm()));
+                    let t = ConvolvedLine::with_method(&xs, l, g, LineMethod::Table);
+                    let sp = ConvolvedLine::with_method(&xs, l, g, LineMethod::Spectral);
+                    check(&t, &sp, &|k| m.hankel(k), &format!("{b:?} {a2} {s2}"));
+                }
+            }
+            for (albedo, st, d) in [(0.93, 4.3, 0.5), (0.5, 20.0, 0.5), (0.97, 8.0, 0.05)] {
+                let md = Medium::from_albedo(albedo, st, 1.4).unwrap();
+                let slab = Slab::with_bottom_eta(md, d, b, 1.0, 1e-9).unwrap();
+                let g = LineGrid::for_slab(&slab, 8.0);
+                let t = ConvolvedLine::with_method(&xs, None, g, LineMethod::Table);
+                let sp = ConvolvedLine::with_method(&xs, None, g, LineMethod::Spectral);
+                check(
+                    &t,
+                    &sp,
+                    &|k| slab.hankel_reflectance(k),
+                    &format!("slab {b:?} {albedo} {st} {d}"),
+                );
+            }
+        }
+    }
+
+    /// Past the table's limit the evaluator is spectral, and its memory is linear in the
+    /// samples: 10⁵ samples on a full grid.
+    #[test]
+    fn a_long_profile_takes_the_spectral_sum() {
+        let m = skin(Boundary::Classical, 0.03, 1.5);
+        let xs: Vec<f64> = (0..100_000).map(|i| -8.0 + 1.6e-4 * i as f64).collect();
+        let g = LineGrid::for_model(&m, 8.0, 0.0);
+        let ev = ConvolvedLine::new(&xs, None, g);
+        assert_eq!(ev.method(), LineMethod::Spectral);
+        let short = ConvolvedLine::new(&xs[..64], None, g);
+        assert_eq!(short.method(), LineMethod::Table);
+        let mut out = vec![0.0; xs.len()];
+        ev.two_layer(&m, &mut out);
+        for i in [0, 25_000, 50_000, 99_999] {
+            let want = m.line_profile(xs[i]);
+            assert!(
+                ((out[i] - want) / want).abs() < 1e-6,
+                "x {}: {} vs {want}",
+                xs[i],
+                out[i]
+            );
         }
     }
 
