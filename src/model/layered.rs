@@ -23,6 +23,13 @@
 //! P = α'1 (Kienle's case); for a thinner top layer z0 = l + (1 − lσ't1)/σ't2 in layer 2 with
 //! P = α'2, so that l → 0 moves the source to the bottom medium's dipole depth. z0 is continuous
 //! in l; P steps from α'1 to α'2 at l = 1/σ't1 (continuous when the albedos are equal).
+//! A top that thin scatters only the fraction ρ = lσ't1 of the light (as for the Kubelka–Munk
+//! slab, `multipole.rs`): R̂ = ρ·R̂_source-in-2 + (1 − ρ)·R̂_dip,2, the second term the bottom
+//! medium's own dipole against air. Without it a vanishing top still set the boundary (its z_b
+//! and the region above the interface stay medium 1's) and l → 0 gave 0.524 against the bottom
+//! alone's 0.487; with it l → 0 is the bottom's dipole exactly, and ρ = 1 at l = 1/σ't1 keeps R̂
+//! continuous there. Diffusion does not hold in a layer thinner than a mean free path; this
+//! only keeps the limit right.
 //!
 //! Solution, source in layer 1 (β = D2α2/q, w = l − z0 >= 0, L = l + z_b):
 //!   R̂(k) = R̂_dip,1(k)·M(k),
@@ -53,8 +60,13 @@ use super::{Boundary, Medium};
 enum Source {
     /// In layer 1 at z0 = 1/σ't1 (l >= z0), weight α'1: R̂ = R̂_dip,1·M.
     Top,
-    /// In layer 2 at z0 = l + (1 − lσ't1)/σ't2, weight α'2.
-    Bottom { depth_mm: f64, weight: f64 },
+    /// In layer 2 at z0 = l + (1 − lσ't1)/σ't2, weight α'2, for the fraction ρ = lσ't1 of
+    /// the light; the rest reaches layer 2 through a top too thin to scatter it (module docs).
+    Bottom {
+        depth_mm: f64,
+        weight: f64,
+        interacting: f64,
+    },
 }
 
 /// Exact two-layer diffusion: a top layer of `thickness_mm` over a semi-infinite layer, one
@@ -68,6 +80,8 @@ pub struct TwoLayerDiffusion {
     // The top medium's dipole with the top face's terms: R̂ = R̂_dip,1·M when the source is in
     // layer 1.
     top_dipole: Dipole,
+    // The bottom medium's own dipole against air: what a vanishing top layer leaves.
+    bottom_dipole: Dipole,
     source: Source,
     d1: f64,
     d2: f64,
@@ -103,16 +117,19 @@ impl TwoLayerDiffusion {
             Source::Bottom {
                 depth_mm: l + (1.0 - optical) / bottom.sigma_t_prime_per_mm(),
                 weight: bottom.albedo(),
+                interacting: optical,
             }
         };
         let d1 = top.diffusion_mm();
         let ratio = top.eta / bottom.eta;
+        let bottom_dipole = Dipole::with_terms(bottom, BoundaryTerms::new(boundary, bottom.eta)?);
         Ok(TwoLayerDiffusion {
             top,
             bottom,
             thickness_mm: l,
             terms,
             top_dipole,
+            bottom_dipole,
             source,
             d1,
             d2: bottom.diffusion_mm(),
@@ -209,7 +226,25 @@ impl TwoLayerDiffusion {
         let k = k_per_mm.abs();
         match self.source {
             Source::Top => self.top_dipole.hankel(k) * (1.0 + self.m_minus_one(k)),
-            Source::Bottom { depth_mm, weight } => self.hankel_bottom_source(k, depth_mm, weight),
+            Source::Bottom {
+                depth_mm,
+                weight,
+                interacting,
+            } => {
+                interacting * self.hankel_bottom_source(k, depth_mm, weight)
+                    + (1.0 - interacting) * self.bottom_dipole.hankel(k)
+            }
+        }
+    }
+
+    /// The boundary-value problem's own R̂(k) (without the thin top's unscattered share).
+    #[cfg(test)]
+    fn problem_hankel(&self, k: f64) -> f64 {
+        match self.source {
+            Source::Top => self.hankel(k),
+            Source::Bottom {
+                depth_mm, weight, ..
+            } => self.hankel_bottom_source(k, depth_mm, weight),
         }
     }
 
@@ -246,7 +281,19 @@ impl TwoLayerDiffusion {
                 self.top_dipole.reflectance_r(r_mm)
                     + q.inverse_2d(|k| self.remainder_hankel(k), ell, r_mm)
             }
-            Source::Bottom { .. } => q.inverse_2d(|k| self.hankel(k), ell, r_mm),
+            Source::Bottom {
+                depth_mm,
+                weight,
+                interacting,
+            } => {
+                let scattered = q.inverse_2d(
+                    |k| self.hankel_bottom_source(k, depth_mm, weight),
+                    ell,
+                    r_mm,
+                );
+                interacting * scattered
+                    + (1.0 - interacting) * self.bottom_dipole.reflectance_r(r_mm)
+            }
         }
     }
 
@@ -260,7 +307,19 @@ impl TwoLayerDiffusion {
                 self.top_dipole.line_profile(x_mm)
                     + q.inverse_cosine(|k| self.remainder_hankel(k), ell, x_mm)
             }
-            Source::Bottom { .. } => q.inverse_cosine(|k| self.hankel(k), ell, x_mm),
+            Source::Bottom {
+                depth_mm,
+                weight,
+                interacting,
+            } => {
+                let scattered = q.inverse_cosine(
+                    |k| self.hankel_bottom_source(k, depth_mm, weight),
+                    ell,
+                    x_mm,
+                );
+                interacting * scattered
+                    + (1.0 - interacting) * self.bottom_dipole.line_profile(x_mm)
+            }
         }
     }
 }
@@ -388,12 +447,11 @@ mod tests {
     }
 
     #[test]
-    fn vanishing_top_layer_leaves_the_bottom_under_the_top_strip() {
-        // Kienle's model keeps the top medium's extrapolated strip (z_b = 2A·D1 above the
-        // surface) however thin the layer, so l → 0 is the bottom medium under that strip: the
-        // bottom dipole only when the strip is made of the bottom medium (identical media,
-        // tested above). Checked against the limit written independently, for media with
-        // different D, σa and η.
+    fn vanishing_top_layer_leaves_the_bottom_dipole() {
+        // Kienle's problem keeps the top medium's extrapolated strip (z_b = 2A·D1 above the
+        // surface) however thin the layer: checked against that limit written independently.
+        // What the model returns weighs it by the scattered share ρ = lσ't1, so l → 0 is the
+        // bottom medium's own dipole against air.
         for b in BOUNDARIES {
             for (top, bottom) in [
                 (Medium::new(0.3, 4.0, 1.3), Medium::new(0.032, 0.74, 1.3)),
@@ -401,34 +459,46 @@ mod tests {
                 (Medium::new(0.0, 0.5, 1.0), Medium::new(0.02, 1.5, 1.5)),
             ] {
                 let (top, bottom) = (top.unwrap(), bottom.unwrap());
+                let alone = Dipole::new(bottom, b).unwrap();
                 // Layer 1 is still felt through e^{−α1l}: α1l = 1e-10 at k = 100.
                 let tl = TwoLayerDiffusion::new(top, 1e-12, bottom, b).unwrap();
                 assert!(!tl.source_in_top());
                 assert!((tl.source_depth_mm() - bottom.mean_free_path_mm()).abs() < 1e-9);
                 for k in [0.0, 0.1, 1.0, 10.0, 100.0] {
-                    let (got, want) = (tl.hankel(k), thin_limit(top, bottom, b, k));
+                    let (got, want) = (tl.problem_hankel(k), thin_limit(top, bottom, b, k));
                     assert!(
                         rel(got, want, 1e-300) < 1e-8,
                         "{b:?} {top:?} k {k}: {got} {want}"
                     );
+                    let (got, want) = (tl.hankel(k), alone.hankel(k));
+                    assert!(
+                        rel(got, want, 1e-300) < 1e-9,
+                        "{b:?} {top:?} k {k}: {got} vs the bottom alone {want}"
+                    );
                 }
-                // Convergence in l.
+                for x in [0.0, 0.5, 2.0] {
+                    let (got, want) = (tl.line_profile(x), alone.line_profile(x));
+                    assert!(rel(got, want, 1e-300) < 1e-6, "{b:?} x {x}: {got} {want}");
+                }
+                // Convergence in l, to the bottom alone.
                 let gap = |l: f64| {
                     let t = TwoLayerDiffusion::new(top, l, bottom, b).unwrap();
-                    (t.hankel(0.0) - thin_limit(top, bottom, b, 0.0)).abs()
+                    (t.hankel(0.0) - alone.total_reflectance()).abs()
                 };
                 assert!(gap(1e-4) < gap(1e-3) && gap(1e-3) < gap(1e-2));
             }
-            // How far that is from the bottom dipole for the epidermis over Skin1 red (measured:
-            // classical +2.4 %, partial-current −1.7 %): the strip matters, it is no rounding.
-            let (top, bottom) = (
-                Medium::new(0.3, 4.0, 1.3).unwrap(),
-                Medium::new(0.032, 0.74, 1.3).unwrap(),
-            );
-            let tl = TwoLayerDiffusion::new(top, 1e-10, bottom, b).unwrap();
-            let w = Dipole::new(bottom, b).unwrap().total_reflectance();
-            let dev = (tl.total_reflectance() - w) / w;
-            assert!(dev.abs() > 0.005 && dev.abs() < 0.04, "{b:?}: {dev}");
+            // Continuous where the source crosses into the top (ρ = 1 at l = 1/σ't1), for media
+            // of one albedo (the source's weight steps between the albedos otherwise).
+            let top = Medium::from_albedo(0.95, 4.0, 1.4).unwrap();
+            let bottom = Medium::from_albedo(0.95, 1.5, 1.4).unwrap();
+            let l1 = top.mean_free_path_mm();
+            let below = TwoLayerDiffusion::new(top, l1 * (1.0 - 1e-9), bottom, b).unwrap();
+            let above = TwoLayerDiffusion::new(top, l1 * (1.0 + 1e-9), bottom, b).unwrap();
+            assert!(!below.source_in_top() && above.source_in_top());
+            for k in [0.0, 1.0, 10.0] {
+                let (x, y) = (below.hankel(k), above.hankel(k));
+                assert!(rel(x, y, 1e-300) < 1e-6, "{b:?} k {k}: {x} {y}");
+            }
         }
     }
 
@@ -543,7 +613,7 @@ mod tests {
                 let (top, bottom) = (top.unwrap(), bottom.unwrap());
                 let tl = TwoLayerDiffusion::new(top, l, bottom, b).unwrap();
                 for k in [0.0, 0.05, 0.5, 2.0, 10.0, 40.0] {
-                    let (got, want) = (tl.hankel(k), hankel_by_matching(&tl, k));
+                    let (got, want) = (tl.problem_hankel(k), hankel_by_matching(&tl, k));
                     assert!(
                         rel(got, want, 1e-300) < 1e-10,
                         "{b:?} {top:?} l {l} k {k}: {got} vs {want}"
