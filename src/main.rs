@@ -14,9 +14,15 @@ fn main() -> ExitCode {
     cli::init_logging(args.verbose);
     match cli::run(args) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {}", cli::error_chain(&e));
-            ExitCode::FAILURE
-        }
+        Err(e) => match e.downcast_ref::<cli::NoResult>() {
+            Some(n) => {
+                eprintln!("skinrig: {n}");
+                ExitCode::from(2)
+            }
+            None => {
+                eprintln!("error: {}", cli::error_chain(&e));
+                ExitCode::FAILURE
+            }
+        },
     }
 }

@@ -484,3 +484,49 @@ fn bench_session_scores_each_bracket_and_reports_one_that_saturates() {
     assert!(dir.path().join("b1-s1/fit.json").is_file());
     assert!(dir.path().join("b1-s1/manifest.json").is_file());
 }
+
+/// A fit that runs but finds no estimate prints and writes fit.json and exits 2: not 0, which
+/// scripts would take for an estimate, nor 1, an error that wrote nothing.
+#[test]
+fn a_fit_without_an_estimate_writes_its_report_and_exits_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let pos = uniform_positions(8.0, 48);
+    let (p, _) = synthetic_profile(
+        &Truth::skin(),
+        Boundary::Classical,
+        Geometry::Line,
+        &pos,
+        None,
+    )
+    .unwrap();
+    let csv = dir.path().join("profile.csv");
+    std::fs::write(&csv, p.to_csv()).unwrap();
+    let out_dir = dir.path().join("out");
+    // Almost all of the light indirect behind a top layer that reflects 2 %: more than any
+    // 0.5 mm slab with that R1 transmits (the seed's R_ind(1 − R1) <= T1² fails).
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv.to_str().unwrap(),
+        "--direct",
+        "0.02",
+        "--indirect",
+        "0.97",
+        "--eta",
+        "1.4",
+        "--no-refine",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let printed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("fit.json")).unwrap()).unwrap();
+    assert_eq!(printed, written);
+    assert_eq!(written["layers_from"], "none");
+    let err = stderr(&o);
+    assert!(
+        err.contains("no estimate for") && err.contains("profile.csv"),
+        "{err}"
+    );
+}

@@ -217,7 +217,14 @@ pub fn run(a: FitArgs) -> Result<()> {
         skinrig::io::write_text(&sp, &plot)
             .with_context(|| format!("cannot write {}", sp.display()))?;
     }
-    emit(&json)
+    emit(&json)?;
+    if report.layers_from == "none" {
+        return Err(super::NoResult(format!(
+            "no estimate for {name}: neither the seed nor the refinement gave both layers (fit.json's stages and problems say why)"
+        ))
+        .into());
+    }
+    Ok(())
 }
 
 /// Most shifts per axis `--shifts` takes (the checker's set is N², and building the split's
@@ -296,5 +303,18 @@ fn run_session(dir: &std::path::Path, a: &FitArgs) -> Result<()> {
     .with_context(|| format!("fit of session {}", dir.display()))?;
     let mut json = serde_json::to_string_pretty(&fit).context("cannot serialise fit.json")?;
     json.push('\n');
-    emit(&json)
+    emit(&json)?;
+    let fitted = fit
+        .regions
+        .iter()
+        .flat_map(|r| &r.channels)
+        .any(|c| c.fit.as_ref().is_some_and(|f| f.layers_from != "none"));
+    if !fitted {
+        return Err(super::NoResult(format!(
+            "no estimate in any channel of {}: fit.json was written; its stages and problems say why",
+            out.display()
+        ))
+        .into());
+    }
+    Ok(())
 }

@@ -56,6 +56,10 @@ pub enum Command {
     Model(model::ModelArgs),
     /// Fit a two-layer model to one measured profile (`--profile`): the seed procedure step by
     /// step, then the joint refinement; prints fit.json, writes fit.json and fit.svg.
+    ///
+    /// Exit status: 0 when fit.json holds an estimate (`layers_from` "refined" or "seed"; with
+    /// --session, for at least one channel), 2 when it was written but holds none (every
+    /// `layers_from` is "none": fit.json's stages say why), 1 on an error (nothing written).
     Fit(fit::FitArgs),
     /// List the monitors the window system reports: index, name, position, size, refresh rate.
     Monitors(window::MonitorsArgs),
@@ -95,6 +99,19 @@ pub fn init_logging(verbose: u8) {
         .with_writer(std::io::stderr)
         .try_init();
 }
+
+/// A command that ran and wrote its output but without the result it exists for (a fit with no
+/// estimate): exit status 2, where an error is 1, so that scripts can tell the two apart.
+#[derive(Debug)]
+pub struct NoResult(pub String);
+
+impl std::fmt::Display for NoResult {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for NoResult {}
 
 /// The error and its causes, joined by ": ", skipping a cause that an outer message already
 /// quotes (library errors say what and where, often with the cause's text in their message).
