@@ -18,18 +18,17 @@
 //!
 //! Exitance R̂(k) = c_phi·φ1(0, k) + c_flux·D1∂zφ1(0, k), as for [`Dipole`].
 //!
-//! Source (the dipole's convention): at reduced optical depth 1, with the reduced albedo of the
-//! layer it lies in as its weight P. For l >= 1/σ't1 that is z0 = 1/σ't1 in layer 1 with
-//! P = α'1 (Kienle's case); for a thinner top layer z0 = l + (1 − lσ't1)/σ't2 in layer 2 with
-//! P = α'2, so that l → 0 moves the source to the bottom medium's dipole depth. z0 is continuous
-//! in l; P steps from α'1 to α'2 at l = 1/σ't1 (continuous when the albedos are equal).
-//! A top that thin scatters only the fraction ρ = lσ't1 of the light (as for the Kubelka–Munk
-//! slab, `multipole.rs`): R̂ = ρ·R̂_source-in-2 + (1 − ρ)·R̂_dip,2, the second term the bottom
-//! medium's own dipole against air. Without it a vanishing top still set the boundary (its z_b
-//! and the region above the interface stay medium 1's) and l → 0 gave 0.524 against the bottom
-//! alone's 0.487; with it l → 0 is the bottom's dipole exactly, and ρ = 1 at l = 1/σ't1 keeps R̂
-//! continuous there. Diffusion does not hold in a layer thinner than a mean free path; this
-//! only keeps the limit right.
+//! Source (the dipole's convention): at reduced optical depth 1, weight P. For l >= 1/σ't1 that
+//! is z0 = 1/σ't1 in layer 1 with P = α'1 (Kienle's case); for a thinner top layer
+//! z0 = l + (1 − lσ't1)/σ't2 in layer 2, so that l → 0 moves the source to the bottom medium's
+//! dipole depth. A top that thin scatters only the share ρ = lσ't1 of the light (as for the
+//! Kubelka–Munk slab, `multipole.rs`): that share is the source above, with P = α'1 (its first
+//! interaction is in the top), and R̂ = ρ·R̂_problem + (1 − ρ)·R̂_dip,2, the second term the
+//! bottom medium's own dipole against air for the light the top lets through. z0, P and R̂ are
+//! continuous in l (ρ = 1 at l = 1/σ't1), and l → 0 is the bottom's dipole exactly. Without the
+//! split a vanishing top still set the boundary (its z_b and the strip above the interface stay
+//! medium 1's): l → 0 gave 0.524 against the bottom alone's 0.487. Diffusion does not hold in a
+//! layer thinner than a mean free path; this keeps the limit and the continuity right.
 //!
 //! Solution, source in layer 1 (β = D2α2/q, w = l − z0 >= 0, L = l + z_b):
 //!   R̂(k) = R̂_dip,1(k)·M(k),
@@ -60,8 +59,9 @@ use super::{Boundary, Medium};
 enum Source {
     /// In layer 1 at z0 = 1/σ't1 (l >= z0), weight α'1: R̂ = R̂_dip,1·M.
     Top,
-    /// In layer 2 at z0 = l + (1 − lσ't1)/σ't2, weight α'2, for the fraction ρ = lσ't1 of
-    /// the light; the rest reaches layer 2 through a top too thin to scatter it (module docs).
+    /// In layer 2 at z0 = l + (1 − lσ't1)/σ't2, weight α'1, for the fraction ρ = lσ't1 of
+    /// the light first scattered in the top; the rest reaches layer 2 through a top too thin to
+    /// scatter it (module docs).
     Bottom {
         depth_mm: f64,
         weight: f64,
@@ -116,7 +116,7 @@ impl TwoLayerDiffusion {
             // optical depth.
             Source::Bottom {
                 depth_mm: l + (1.0 - optical) / bottom.sigma_t_prime_per_mm(),
-                weight: bottom.albedo(),
+                weight: top.albedo(),
                 interacting: optical,
             }
         };
@@ -441,8 +441,8 @@ mod tests {
             zb / d1
         };
         let q = (top.eta / bottom.eta).powi(2);
-        let j = bottom.albedo() * (-a2 / bottom.sigma_t_prime_per_mm()).exp()
-            / (1.0 + d2 * a2 * z1 / q);
+        let j =
+            top.albedo() * (-a2 / bottom.sigma_t_prime_per_mm()).exp() / (1.0 + d2 * a2 * z1 / q);
         t.c_flux * j + t.c_phi * z1 * j
     }
 
@@ -487,10 +487,10 @@ mod tests {
                 };
                 assert!(gap(1e-4) < gap(1e-3) && gap(1e-3) < gap(1e-2));
             }
-            // Continuous where the source crosses into the top (ρ = 1 at l = 1/σ't1), for media
-            // of one albedo (the source's weight steps between the albedos otherwise).
-            let top = Medium::from_albedo(0.95, 4.0, 1.4).unwrap();
-            let bottom = Medium::from_albedo(0.95, 1.5, 1.4).unwrap();
+            // Continuous where the source crosses into the top (ρ = 1 at l = 1/σ't1), media of
+            // different albedos too (the source's weight is α'1 on both sides).
+            let top = Medium::from_albedo(0.93, 4.0, 1.4).unwrap();
+            let bottom = Medium::from_albedo(0.99, 1.5, 1.4).unwrap();
             let l1 = top.mean_free_path_mm();
             let below = TwoLayerDiffusion::new(top, l1 * (1.0 - 1e-9), bottom, b).unwrap();
             let above = TwoLayerDiffusion::new(top, l1 * (1.0 + 1e-9), bottom, b).unwrap();
@@ -564,7 +564,7 @@ mod tests {
         } else {
             // φ1 = C1 sinh(a(z + zb)); φ2 = C2 cosh(α2(z − l)) + C3 sinh(α2(z − l)) up to z0,
             // C4 e^{−α2(z − z0)} below.
-            let p = bottom.albedo();
+            let p = top.albedo();
             let v0 = z0 - l;
             solve4([
                 [sh(a * (l + zb)), -q, 0.0, 0.0, 0.0],
@@ -625,11 +625,11 @@ mod tests {
 
     #[test]
     fn source_regimes_meet_at_one_mean_free_path() {
-        // With equal albedos the weight does not step, so both formulas must agree at
-        // l = 1/σ't1 (w = 0 in layer 1, v0 = 0 in layer 2).
+        // The weight is α'1 on both sides and ρ = 1 there, so both formulas must agree at
+        // l = 1/σ't1 (w = 0 in layer 1, v0 = 0 in layer 2), whatever the bottom's albedo.
         for b in BOUNDARIES {
             let top = Medium::from_albedo(0.9, 4.0, 1.4).unwrap();
-            let bottom = Medium::from_albedo(0.9, 1.0, 1.3).unwrap();
+            let bottom = Medium::from_albedo(0.98, 1.0, 1.3).unwrap();
             let l0 = 1.0 / top.sigma_t_prime_per_mm();
             let above = TwoLayerDiffusion::new(top, l0 * (1.0 + 1e-12), bottom, b).unwrap();
             let below = TwoLayerDiffusion::new(top, l0 * (1.0 - 1e-12), bottom, b).unwrap();
@@ -753,7 +753,11 @@ mod tests {
             prop_assert!(raw.is_finite() && (0.0..=1.0).contains(&raw), "total {}", raw);
             // The exitance never exceeds the flux through the surface, nor that the source's
             // weight (diffusion conserves energy).
-            let weight = if tl.source_in_top() { top.albedo() } else { bottom.albedo() };
+            let weight = if tl.source_in_top() {
+                top.albedo()
+            } else {
+                top.albedo().max(bottom.albedo())
+            };
             prop_assert!(raw <= weight * (1.0 + 1e-12), "total {} > weight {}", raw, weight);
             // R̂(k) <= R̂(0) is not asserted: R(r) itself may go negative (module docs).
             let h = tl.hankel(k);
