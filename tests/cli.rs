@@ -1281,3 +1281,55 @@ fn config_file_refuses_what_a_session_would_refuse() {
     std::fs::write(&p, base).unwrap();
     assert_success(&run(&["config", s(&p)]));
 }
+
+/// A top layer thinner than its transport mean free path is outside diffusion theory: the
+/// totals say so in `outside_validity` (null otherwise) and a profile warns on stderr.
+#[test]
+fn model_results_say_when_the_top_is_thinner_than_its_mean_free_path() {
+    let stack = |d: &'static str, m: &'static str| -> Vec<&'static str> {
+        vec![
+            "--model",
+            m,
+            "--sigma-a-per-mm",
+            "0.3",
+            "--sigma-s-prime-per-mm",
+            "4",
+            "--eta",
+            "1.4",
+            "--thickness-mm",
+            d,
+        ]
+        .into_iter()
+        .chain(if m == "multipole" {
+            vec![]
+        } else {
+            vec![
+                "--layer2-sigma-a-per-mm",
+                "0.03",
+                "--layer2-sigma-s-prime-per-mm",
+                "1.5",
+            ]
+        })
+        .collect()
+    };
+    for m in ["multipole", "two-layer", "two-layer-exact"] {
+        let thin = json_of(&model("total", &stack("0.02", m)));
+        assert_eq!(thin["thin_regime"], true, "{m}: {thin}");
+        let why = thin["outside_validity"].as_str().unwrap_or("");
+        assert!(
+            why.contains("thinner than its transport mean free path") && why.contains("0.2326"),
+            "{m}: {why}"
+        );
+        let thick = json_of(&model("total", &stack("0.5", m)));
+        assert!(thick["outside_validity"].is_null(), "{m}: {thick}");
+        let mut a = stack("0.02", m);
+        a.extend(["--geometry", "line", "--r-mm", "0:1:0.5"]);
+        let out = model("profile", &a);
+        assert_success(&out);
+        assert!(
+            stderr(&out).contains("thinner than its transport mean free path"),
+            "{m}: {}",
+            stderr(&out)
+        );
+    }
+}

@@ -8,10 +8,11 @@ use std::io::Write as _;
 use anyhow::{bail, ensure, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{json, Value};
+use skinrig::model::invariants::{invariants, Invariant};
 use skinrig::model::inverse::{dipole_albedo, slab_transmittance_from_reflectance};
 use skinrig::model::mc::{self, Grid, Layer, McConfig, McResult, Profile};
 use skinrig::model::special::gauss_legendre;
-use skinrig::model::stress::{stress, StressConfig, WorstCase};
+use skinrig::model::stress::{stress, StressConfig, StressPoint, WorstCase};
 use skinrig::model::{Boundary, Dipole, Medium, Slab, TwoLayer, TwoLayerDiffusion};
 
 #[derive(Debug, Args)]
@@ -495,6 +496,17 @@ fn window_average(p: &Profile, (i0, i1): (usize, usize)) -> (f64, f64) {
 
 fn profile(a: ProfileArgs) -> Result<()> {
     let built = build(&a.medium)?;
+    let thin = match &built {
+        Built::Slab(s) => thin_note(s.is_thin(), s.medium(), s.thickness_mm()),
+        Built::TwoLayer(m) => {
+            thin_note(m.top().is_thin(), m.top().medium(), m.top().thickness_mm())
+        }
+        Built::TwoLayerExact(m) => thin_note(!m.source_in_top(), m.top(), m.thickness_mm()),
+        _ => Value::Null,
+    };
+    if let Some(why) = thin.as_str() {
+        tracing::warn!("{why}");
+    }
     let line = a.geometry == Geometry::Line;
     let pos = if line { "x_mm" } else { "r_mm" };
     let unit = if line { "per_mm" } else { "per_mm2" };
@@ -577,6 +589,18 @@ fn profile(a: ProfileArgs) -> Result<()> {
 // ----------------------------------------------------------------------------------------------
 // total
 
+/// Why a (top) layer thinner than its transport mean free path is outside diffusion theory;
+/// `null` when it is not (docs/models.md, "Invariants").
+fn thin_note(thin: bool, m: &Medium, thickness_mm: f64) -> Value {
+    if !thin {
+        return Value::Null;
+    }
+    json!(format!(
+        "the (top) layer is thinner than its transport mean free path (l = 1/σ't = {:.4} mm > d = {thickness_mm} mm): diffusion does not hold there, and the values come from the thin-layer rule of docs/models.md, not from the physics",
+        m.mean_free_path_mm()
+    ))
+}
+
 fn total(a: TotalArgs) -> Result<()> {
     let b: Boundary = a.medium.boundary.into();
     let v = match build(&a.medium)? {
@@ -588,16 +612,21 @@ fn total(a: TotalArgs) -> Result<()> {
             "model": "multipole", "boundary": boundary_name(b),
             "R": s.total_reflectance(), "T": s.total_transmittance(),
             "T_on_axis": s.transmittance_on_axis(), "thin_regime": s.is_thin(),
+            "outside_validity": thin_note(s.is_thin(), s.medium(), s.thickness_mm()),
         }),
         Built::TwoLayer(m) => json!({
             "model": "two-layer", "boundary": boundary_name(b),
             "R": m.total_reflectance(), "T": Value::Null,
             "R_direct": m.direct_reflectance(), "R_indirect": m.indirect_reflectance(),
+            "thin_regime": m.top().is_thin(),
+            "outside_validity": thin_note(m.top().is_thin(), m.top().medium(), m.top().thickness_mm()),
         }),
         Built::TwoLayerExact(m) => json!({
             "model": "two-layer-exact", "boundary": boundary_name(b),
             "R": m.total_reflectance(), "T": Value::Null,
             "source_depth_mm": m.source_depth_mm(), "source_in_top": m.source_in_top(),
+            "thin_regime": !m.source_in_top(),
+            "outside_validity": thin_note(!m.source_in_top(), m.top(), m.thickness_mm()),
         }),
         Built::Mc { config, shape } => {
             let r: McResult = mc::run(&config)?;
@@ -679,6 +708,7 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
         ..StressConfig::default()
     };
     let rep = stress(&cfg)?;
+    let inv = invariants(&cfg)?;
     let mut o = String::new();
     let checks: [(&str, &str, &WorstCase); 7] = [
         (
@@ -724,17 +754,24 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
                 name.into(),
                 json!({
                     "error": w.error, "unit": unit, "samples": w.samples,
-                    "at": w.at.map(|p| json!({
-                        "boundary": boundary_name(p.boundary),
-                        "sigma_a_per_mm": p.sigma_a_per_mm,
-                        "sigma_s_prime_per_mm": p.sigma_s_prime_per_mm,
-                        "eta": p.eta,
-                        "thickness_mm": p.thickness_mm,
-                        "position_mm": p.position_mm,
-                    })),
+                    "at": w.at.map(point_json),
                 }),
             );
         }
+        m.insert(
+            "invariants".into(),
+            Value::Array(
+                inv.iter()
+                    .map(|i| {
+                        json!({
+                            "name": i.name, "what": i.what, "unit": i.unit, "bound": i.bound,
+                            "holds": i.holds(), "error": i.worst.error,
+                            "samples": i.worst.samples, "at": i.worst.at.map(point_json),
+                        })
+                    })
+                    .collect(),
+            ),
+        );
         m.insert("max_pairs".into(), json!(rep.max_pairs));
         m.insert("violations".into(), json!(rep.violations));
         m.insert("first_violation".into(), json!(rep.first_violation));
@@ -764,22 +801,7 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
         "check", "worst", "samples", "at"
     )?;
     for (name, unit, w) in checks {
-        let at = w.at.map_or("-".to_string(), |p| {
-            let mut s = format!(
-                "{} σa={:.3e} σ's={:.3e} η={:.3}",
-                boundary_name(p.boundary),
-                p.sigma_a_per_mm,
-                p.sigma_s_prime_per_mm,
-                p.eta
-            );
-            if let Some(d) = p.thickness_mm {
-                s += &format!(" d={d:.3e}");
-            }
-            if let Some(x) = p.position_mm {
-                s += &format!(" r={x:.3e}");
-            }
-            s
-        });
+        let at = w.at.map_or("-".to_string(), point_text);
         writeln!(
             o,
             "{name:<27} {:>9.2e} {:>8}  {at:<40} {unit}",
@@ -791,7 +813,69 @@ fn stress_cmd(a: StressArgs) -> Result<()> {
     if let Some(v) = &rep.first_violation {
         writeln!(o, "first_violation {v}")?;
     }
+    write_invariants(&mut o, &inv)?;
     emit(&o)
+}
+
+/// The invariant table: each invariant's worst case, its bound and whether it holds.
+fn write_invariants(o: &mut String, inv: &[Invariant]) -> std::fmt::Result {
+    writeln!(
+        o,
+        "# invariants and limits (error 0 = holds; `holds` compares the worst case with the bound)"
+    )?;
+    writeln!(
+        o,
+        "{:<31} {:>9} {:>8} {:>7} {:>5}  {:<58} what (unit)",
+        "invariant", "worst", "bound", "samples", "holds", "at"
+    )?;
+    for i in inv {
+        let at = i.worst.at.map_or("-".to_string(), point_text);
+        writeln!(
+            o,
+            "{:<31} {:>9.2e} {:>8.0e} {:>7} {:>5}  {at:<58} {} ({})",
+            i.name,
+            i.worst.error,
+            i.bound,
+            i.worst.samples,
+            if i.holds() { "yes" } else { "NO" },
+            i.what,
+            i.unit
+        )?;
+    }
+    let broken = inv.iter().filter(|i| !i.holds()).count();
+    writeln!(o, "invariants broken {broken} of {}", inv.len())
+}
+
+fn point_text(p: StressPoint) -> String {
+    let mut s = format!(
+        "{} σa={:.3e} σ's={:.3e} η={:.3}",
+        boundary_name(p.boundary),
+        p.sigma_a_per_mm,
+        p.sigma_s_prime_per_mm,
+        p.eta
+    );
+    if let Some(d) = p.thickness_mm {
+        s += &format!(" d={d:.3e}");
+    }
+    if let Some((a, b)) = p.bottom_per_mm {
+        s += &format!(" over {a:.0e}/{b}");
+    }
+    if let Some(x) = p.position_mm {
+        s += &format!(" r={x:.3e}");
+    }
+    s
+}
+
+fn point_json(p: StressPoint) -> Value {
+    json!({
+        "boundary": boundary_name(p.boundary),
+        "sigma_a_per_mm": p.sigma_a_per_mm,
+        "sigma_s_prime_per_mm": p.sigma_s_prime_per_mm,
+        "eta": p.eta,
+        "thickness_mm": p.thickness_mm,
+        "position_mm": p.position_mm,
+        "bottom_per_mm": p.bottom_per_mm,
+    })
 }
 
 // ----------------------------------------------------------------------------------------------

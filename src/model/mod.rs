@@ -35,6 +35,7 @@ pub mod dipole;
 pub mod error;
 pub mod fresnel;
 pub mod hankel;
+pub mod invariants;
 pub mod inverse;
 pub mod layer;
 pub mod layered;

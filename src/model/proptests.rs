@@ -134,4 +134,37 @@ proptest! {
             prop_assert!(e.contains("thickness_mm"), "{}", e);
         }
     }
+
+    /// The invariants `model stress` finds holding over its grid, off the grid: two-layer
+    /// totals in [0, 1] for both stacks, the thick-top limit, and the exact model's thin-top
+    /// limit (docs/models.md, "Invariants").
+    #[test]
+    fn two_layer_totals_and_limits_hold_off_the_grid(
+        top in medium(), (sa2, ss2) in (log_uniform(1e-6, 1e3), log_uniform(1e-3, 1e4)),
+        b in boundary(), d in log_uniform(1e-4, 1e2)
+    ) {
+        let bottom = Medium { sigma_a_per_mm: sa2, sigma_s_prime_per_mm: ss2, eta: top.eta };
+        let km = TwoLayer::index_matched(top, d, bottom, b).unwrap();
+        for v in [km.hankel(0.0), km.direct_reflectance(), km.indirect_reflectance()] {
+            prop_assert!(v.is_finite() && (0.0..=1.0).contains(&v), "KM total {}", v);
+        }
+        let exact = TwoLayerDiffusion::new(top, d, bottom, b).unwrap();
+        let r = exact.hankel(0.0);
+        prop_assert!(r.is_finite() && (0.0..=1.0).contains(&r), "exact total {}", r);
+        let alone = Dipole::new(bottom, b).unwrap().total_reflectance();
+        let thin = TwoLayerDiffusion::new(top, 1e-9 * top.mean_free_path_mm(), bottom, b).unwrap();
+        // The scattered share ρ = 1e-9 keeps its own reflectance: at most ~ρ off, absolutely.
+        prop_assert!((thin.total_reflectance() - alone).abs() <= 1e-6 * alone + 2e-9,
+            "exact thin {} vs bottom {}", thin.total_reflectance(), alone);
+        let top_alone = Dipole::new(top, b).unwrap().total_reflectance();
+        let deep = 40.0 * (top.mean_free_path_mm() + 1.0 / top.sigma_tr_per_mm());
+        if deep.is_finite() {
+            let km = TwoLayer::index_matched(top, deep, bottom, b).unwrap();
+            let ex = TwoLayerDiffusion::new(top, deep, bottom, b).unwrap();
+            for v in [km.total_reflectance(), ex.total_reflectance()] {
+                prop_assert!((v - top_alone).abs() <= 1e-6 * top_alone + 1e-300,
+                    "thick {} vs top {}", v, top_alone);
+            }
+        }
+    }
 }

@@ -69,6 +69,8 @@ pub struct StressPoint {
     pub thickness_mm: Option<f64>,
     /// r or x (mm), if a profile value.
     pub position_mm: Option<f64>,
+    /// Layer 2's (σa, σ's) (1/mm), if a two-layer stack ([`super::invariants`]).
+    pub bottom_per_mm: Option<(f64, f64)>,
 }
 
 /// The worst error of one check and where it occurred.
@@ -83,7 +85,7 @@ pub struct WorstCase {
 }
 
 impl WorstCase {
-    fn new() -> Self {
+    pub(crate) fn new() -> Self {
         WorstCase {
             error: 0.0,
             at: None,
@@ -91,7 +93,7 @@ impl WorstCase {
         }
     }
 
-    fn record(&mut self, error: f64, at: StressPoint) {
+    pub(crate) fn record(&mut self, error: f64, at: StressPoint) {
         self.samples += 1;
         let e = if error.is_nan() { f64::INFINITY } else { error };
         if e > self.error || self.at.is_none() {
@@ -126,7 +128,7 @@ pub struct StressReport {
     pub first_violation: Option<String>,
 }
 
-fn log_grid(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+pub(crate) fn log_grid(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     if n <= 1 {
         return vec![lo];
     }
@@ -148,6 +150,34 @@ fn integrate_radial(f: impl Fn(f64) -> f64, scale: f64) -> f64 {
     sum * h
 }
 
+/// The axes of a sweep over a [`StressConfig`].
+pub(crate) struct StressGrid {
+    pub sigma_a_per_mm: Vec<f64>,
+    pub sigma_s_prime_per_mm: Vec<f64>,
+    pub eta: Vec<f64>,
+    /// Finite thicknesses only.
+    pub thickness_mm: Vec<f64>,
+}
+
+impl StressConfig {
+    /// The grid's axes: σa, σ's and d log-spaced, η linear with half as many points (at
+    /// least 2), each axis `points_per_axis` clamped to 2…64.
+    pub(crate) fn grid(&self) -> StressGrid {
+        let n = self.points_per_axis.clamp(2, 64);
+        let log_axis = |(lo, hi): (f64, f64)| log_grid(lo.max(1e-300), hi, n);
+        let ne = (n / 2).max(2);
+        let (e0, e1) = self.eta_range;
+        StressGrid {
+            sigma_a_per_mm: log_axis(self.sigma_a_range_per_mm),
+            sigma_s_prime_per_mm: log_axis(self.sigma_s_prime_range_per_mm),
+            eta: (0..ne)
+                .map(|i| e0 + (e1 - e0) * i as f64 / (ne - 1) as f64)
+                .collect(),
+            thickness_mm: log_axis(self.thickness_range_mm),
+        }
+    }
+}
+
 /// Runs the sweep. Fails only on an invalid configuration.
 pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
     check_range(
@@ -167,7 +197,6 @@ pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
         config.thickness_range_mm.1,
     )?;
     check_within("tolerance", config.tolerance, 1e-15, 0.1)?;
-    let n = config.points_per_axis.clamp(2, 64);
     let mut rep = StressReport {
         dipole_total_vs_integral: WorstCase::new(),
         dipole_profile_transform: WorstCase::new(),
@@ -187,28 +216,12 @@ pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
         }
     };
     let q = HankelQuadrature::standard();
-    let sas = log_grid(
-        config.sigma_a_range_per_mm.0.max(1e-300),
-        config.sigma_a_range_per_mm.1,
-        n,
-    );
-    let sss = log_grid(
-        config.sigma_s_prime_range_per_mm.0.max(1e-300),
-        config.sigma_s_prime_range_per_mm.1,
-        n,
-    );
-    let ne = (n / 2).max(2);
-    let etas: Vec<f64> = (0..ne)
-        .map(|i| {
-            config.eta_range.0
-                + (config.eta_range.1 - config.eta_range.0) * i as f64 / (ne - 1) as f64
-        })
-        .collect();
-    let mut ds = log_grid(
-        config.thickness_range_mm.0.max(1e-300),
-        config.thickness_range_mm.1,
-        n,
-    );
+    let StressGrid {
+        sigma_a_per_mm: sas,
+        sigma_s_prime_per_mm: sss,
+        eta: etas,
+        thickness_mm: mut ds,
+    } = config.grid();
     ds.push(f64::INFINITY);
     for b in [Boundary::Classical, Boundary::PartialCurrent] {
         for &eta in &etas {
@@ -222,6 +235,7 @@ pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
                         eta,
                         thickness_mm,
                         position_mm,
+                        bottom_per_mm: None,
                     };
                     let dip = Dipole::new(medium, b)?;
                     let l = dip.z_r_mm();
