@@ -523,26 +523,95 @@ height = 32
 camera_from_projector = [[1.0, 0.0, -16.0], [0.0, 1.0, -16.0], [0.0, 0.0, 1.0]]
 "#;
 
+/// Writes [`TINY_SESSION`] into `t` and runs `session --out dir` with it.
+fn tiny_session(t: &Path, dir: &Path) -> Output {
+    let cfg = t.join("tiny.toml");
+    std::fs::write(&cfg, TINY_SESSION).unwrap();
+    run(&["session", "--quiet", "--config", s(&cfg), "--out", s(dir)])
+}
+
 #[test]
 fn session_refuses_a_folder_that_holds_a_session() {
     let t = tempfile::tempdir().unwrap();
-    let cfg = t.path().join("tiny.toml");
-    std::fs::write(&cfg, TINY_SESSION).unwrap();
     let dir = t.path().join("s");
-    let args = ["session", "--quiet", "--config", s(&cfg), "--out", s(&dir)];
 
-    let first = run(&args);
+    let first = tiny_session(t.path(), &dir);
     assert_success(&first);
     let manifest = dir.join("manifest.json");
     let before = std::fs::read(&manifest).expect("the first session wrote its manifest");
 
-    let second = run(&args);
+    let second = tiny_session(t.path(), &dir);
     assert_clean_failure(&second, &["already holds a session", s(&dir)]);
     assert_eq!(
         std::fs::read(&manifest).unwrap(),
         before,
         "the refused session must leave the old one untouched"
     );
+}
+
+/// Regression: `session --out D` into an existing folder that held no session wrote its files
+/// over the ones there. A folder holding any file is refused, naming it; an empty one is taken.
+#[test]
+fn session_refuses_a_folder_that_holds_other_files() {
+    let t = tempfile::tempdir().unwrap();
+    let dir = t.path().join("d");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::write(dir.join("direct.exr"), b"someone else's result").unwrap();
+
+    let out = tiny_session(t.path(), &dir);
+    assert_clean_failure(&out, &["already holds files", s(&dir), "direct.exr"]);
+    assert_eq!(
+        folder_files(&dir).into_iter().collect::<Vec<_>>(),
+        [("direct.exr".to_string(), b"someone else's result".to_vec())],
+        "the refused session must write nothing there"
+    );
+
+    let empty = t.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let out = tiny_session(t.path(), &empty);
+    assert_success(&out);
+    assert!(empty.join("manifest.json").is_file());
+}
+
+/// Regression: `separate --session S --out S` replaced direct/global but left the manifest's
+/// estimator, r_direct.exr and fit.json from the old separation. Re-separating into the
+/// session folder is refused (what derives from its separation would be stale), leaving it
+/// byte for byte as it was; a new folder takes the re-separation.
+#[test]
+fn separate_refuses_to_reseparate_a_session_in_its_own_folder() {
+    let t = tempfile::tempdir().unwrap();
+    let dir = t.path().join("s");
+    assert_success(&tiny_session(t.path(), &dir));
+    let before = folder_files(&dir);
+
+    for out_dir in [dir.clone(), dir.join(".")] {
+        let out = run(&[
+            "separate",
+            "--session",
+            s(&dir),
+            "--estimator",
+            "classify",
+            "--out",
+            s(&out_dir),
+        ]);
+        assert_clean_failure(
+            &out,
+            &["is the session folder", "r_direct.exr", "new folder"],
+        );
+    }
+    assert!(
+        folder_files(&dir) == before,
+        "the refused re-separation changed {}",
+        dir.display()
+    );
+
+    let again = t.path().join("again");
+    let args = ["separate", "--session", s(&dir), "--out", s(&again)];
+    assert_success(&run(&args));
+    assert!(again.join("direct.exr").is_file());
+    // A second re-separation into the same folder would mix with (replace) the first.
+    let second = run(&args);
+    assert_clean_failure(&second, &["already holds files", s(&again), "direct.exr"]);
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -572,6 +641,39 @@ fn patterns_render_zero_width_is_an_error() {
     ]);
     assert_clean_failure(&out, &["--width", "0x1080"]);
     assert!(!d.exists());
+}
+
+/// Regression: `patterns render` into a folder that held another set's PNGs added its own
+/// beside them, mixing two sets. A folder holding files is refused and left as it was.
+#[test]
+fn patterns_render_refuses_a_folder_holding_another_render() {
+    let t = tempfile::tempdir().unwrap();
+    let d = t.path().join("D");
+    let render = |set: &str| {
+        run(&[
+            "patterns",
+            "render",
+            set,
+            "--out",
+            s(&d),
+            "--width",
+            "16",
+            "--height",
+            "8",
+        ])
+    };
+    assert_success(&render("flat"));
+    let before = folder_files(&d);
+    assert_eq!(before.len(), 2, "{:?}", before.keys());
+    for set in ["stripes-vertical", "flat"] {
+        let out = render(set);
+        assert_clean_failure(&out, &["already holds files", s(&d), "000-"]);
+    }
+    assert!(
+        folder_files(&d) == before,
+        "the refused render changed {}",
+        d.display()
+    );
 }
 
 #[test]
@@ -1156,6 +1258,24 @@ fn separate_frames(out: &Path, frames: &[PathBuf], extra: &[&str]) -> std::proce
     args.extend_from_slice(extra);
     args.extend(frames.iter().map(|p| s(p)));
     run(&args)
+}
+
+/// `separate --out D` into a folder holding an earlier separation is refused: the new one
+/// would replace it file by file (or, with previews off, mix with it).
+#[test]
+fn separate_refuses_an_output_folder_that_holds_files() {
+    let t = tempfile::tempdir().unwrap();
+    let frames = write_frames(t.path(), 4, |k, i| if (i + k) % 2 == 0 { 0.3 } else { 0.1 });
+    let o = t.path().join("o");
+    assert_success(&separate_frames(&o, &frames, &[]));
+    let before = folder_files(&o);
+    let out = separate_frames(&o, &frames, &["--estimator", "classify"]);
+    assert_clean_failure(&out, &["--out", "already holds files", s(&o), "direct.exr"]);
+    assert!(
+        folder_files(&o) == before,
+        "the refused separation changed {}",
+        o.display()
+    );
 }
 
 /// Regression: a 16-bit PNG (camera counts) among float EXR frames separated to direct =

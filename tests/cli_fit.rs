@@ -530,3 +530,100 @@ fn a_fit_without_an_estimate_writes_its_report_and_exits_2() {
         "{err}"
     );
 }
+
+/// Regression: `fit --session S` replaced S's fit.json with no trace of the old one. A refit
+/// in place keeps every file of the fit it replaces in `previous/<n>/`, recorded in the
+/// manifest's `superseded` and the new fit.json's `previous`, and touches nothing else; a
+/// refit into another folder needs a new or empty one.
+#[test]
+fn fit_session_in_place_keeps_the_fit_it_replaces_and_records_it() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = t.path().join("s.toml");
+    let text = format!(
+        "{}\n[fit]\nrefine = false\n",
+        skinrig::session::config::DEFAULT_CONFIG_TOML
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let dir = t.path().join("s");
+    let d = dir.to_str().unwrap();
+    let o = run(&[
+        "session",
+        "--quiet",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        d,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let refit = |extra: &[&str]| {
+        let mut args = vec!["fit", "--session", d, "--no-refine"];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let json = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+
+    let mut want: Vec<String> = Vec::new();
+    for round in 1..=2 {
+        let before = folder_files(&dir);
+        let fit_files: Vec<String> = before
+            .keys()
+            .filter(|k| !k.contains('/'))
+            .filter(|k| {
+                *k == "fit.json"
+                    || k.starts_with("maps")
+                    || (k.starts_with("fit-") && k.ends_with(".svg"))
+            })
+            .cloned()
+            .collect();
+        assert!(
+            fit_files.iter().any(|f| f == "fit.json") && fit_files.len() > 1,
+            "{fit_files:?}"
+        );
+        let o = refit(&[]);
+        assert!(matches!(o.status.code(), Some(0 | 2)), "{}", stderr(&o));
+
+        let kept = format!("previous/{round}");
+        let after = folder_files(&dir);
+        for f in &fit_files {
+            assert_eq!(
+                after.get(&format!("{kept}/{f}")),
+                Some(&before[f]),
+                "round {round}: {f} was not kept unchanged in {kept}"
+            );
+        }
+        for (k, v) in &before {
+            if !fit_files.contains(k) && k != "manifest.json" {
+                assert_eq!(after.get(k), Some(v), "round {round}: {k} changed");
+            }
+        }
+        assert_eq!(json(&dir.join("fit.json"))["previous"], kept.as_str());
+        let m = json(&dir.join("manifest.json"));
+        let rec = &m["superseded"][round - 1];
+        assert_eq!(rec["kept_in"], kept.as_str(), "{m}");
+        assert_eq!(rec["by"], "fit --session");
+        assert_eq!(rec["files"], serde_json::json!(fit_files));
+        want = fit_files;
+    }
+    assert_eq!(
+        json(&dir.join("manifest.json"))["superseded"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+
+    // Another --out that holds files (the config) is refused; an empty one takes the refit.
+    let o = refit(&["--out", t.path().to_str().unwrap()]);
+    assert_clean_failure(&o, &["already holds files", t.path().to_str().unwrap()]);
+    let other = t.path().join("refit");
+    let o = refit(&["--out", other.to_str().unwrap()]);
+    assert!(matches!(o.status.code(), Some(0 | 2)), "{}", stderr(&o));
+    assert!(other.join("fit.json").is_file());
+    assert!(json(&other.join("fit.json")).get("previous").is_none());
+    assert!(
+        want.iter().all(|f| dir.join(f).is_file()),
+        "the session's own fit stays"
+    );
+}

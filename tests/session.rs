@@ -746,11 +746,12 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         }
     }
     // The ideal split (the refinement before the shifts and blur were modelled).
-    let ideal = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
-        cfg.enabled = true;
-        cfg.split = "pattern-ideal".into();
-    })
-    .expect("refit with the ideal split");
+    let ideal =
+        skinrig::session::fit_step::refit_session(&r.dir, &out.path().join("ideal"), |cfg| {
+            cfg.enabled = true;
+            cfg.split = "pattern-ideal".into();
+        })
+        .expect("refit with the ideal split");
     let red = &ideal.regions[0].channels[0];
     let rf = red.fit.as_ref().and_then(|f| f.refined.as_ref()).unwrap();
     assert_eq!(rf.inputs.shifts, None);
@@ -760,18 +761,19 @@ fn two_layer_session_fit_models_the_pattern_split_and_the_lsf() {
         "the ideal split biases σ's1 low: {e:?}"
     );
     // `split = "total"` is the old constraint (R1 = R_direct).
-    let total = skinrig::session::fit_step::refit_session(&r.dir, out.path(), |cfg| {
-        cfg.enabled = true;
-        cfg.split = "total".into();
-        cfg.lsf = false;
-    })
-    .expect("refit with total");
+    let total =
+        skinrig::session::fit_step::refit_session(&r.dir, &out.path().join("total"), |cfg| {
+            cfg.enabled = true;
+            cfg.split = "total".into();
+            cfg.lsf = false;
+        })
+        .expect("refit with total");
     for ch in &total.regions[0].channels {
         if let Some(rf) = ch.fit.as_ref().and_then(|f| f.refined.as_ref()) {
             assert_eq!(rf.inputs.constraint, "total");
             assert!(!rf.inputs.lsf);
             let plot = ch.plot.as_deref().expect("plot");
-            let svg = std::fs::read_to_string(out.path().join(plot)).unwrap();
+            let svg = std::fs::read_to_string(out.path().join("total").join(plot)).unwrap();
             assert!(!svg.contains("∗ LSF") && !svg.contains("no blur"), "{plot}");
         }
     }
@@ -887,7 +889,7 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
         );
     }
     // Off: the totals are taken as measured.
-    let off = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| {
+    let off = skinrig::session::fit_step::refit_session(&dir, &out.path().join("off"), |c| {
         c.enabled = true;
         c.noise_correction = false;
     })
@@ -904,8 +906,10 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
         r.as_object_mut().unwrap().remove("dn_per_unit_reflectance");
     }
     std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
-    let old = skinrig::session::fit_step::refit_session(&dir, out.path(), |c| c.enabled = true)
-        .expect("refit of an older folder");
+    let old = skinrig::session::fit_step::refit_session(&dir, &out.path().join("old"), |c| {
+        c.enabled = true
+    })
+    .expect("refit of an older folder");
     let rf = old.regions[0].channels[0]
         .fit
         .as_ref()

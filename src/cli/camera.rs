@@ -77,7 +77,8 @@ pub struct CameraTestArgs {
     /// Retries of a frame that was dropped or did not match.
     #[arg(long, default_value_t = 3)]
     pub retries: u32,
-    /// Write every received frame here (16-bit PNG, atomically) as it arrives.
+    /// Write every received frame here (16-bit PNG, atomically) as it arrives: a new or empty
+    /// folder (one holding files is refused).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print the report as JSON (also on failure, with `error`).
@@ -253,7 +254,7 @@ fn capture(a: &CameraTestArgs, d: &mut Devices, report: &mut TestReport) -> anyh
         .set_trigger_mode(&d.trigger.camera_mode())
         .context("cannot start the camera in the trigger's mode")?;
     if let Some(out) = &a.out {
-        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        skinrig::io::claim_output_dir(out).context("--out")?;
     }
     let exposure_ns = if exposure_us.is_finite() && exposure_us > 0.0 {
         ms_to_ns(exposure_us / 1e3)

@@ -68,7 +68,8 @@ pub struct FitArgs {
     pub profile: Option<PathBuf>,
     /// A captured session folder: fit its profile-<channel>.csv files with the region totals
     /// and the [fit] settings its manifest records (the flags below override them); writes
-    /// fit.json and fit-<channel>.svg into --out (default: the session folder).
+    /// fit.json and fit-<channel>.svg into --out (default: the session folder, whose previous
+    /// fit is then kept in previous/<n>/ and recorded in its manifest and the new fit.json).
     #[arg(long, value_name = "DIR")]
     pub session: Option<PathBuf>,
     /// The profile's geometry; must agree with the file's header if given.
@@ -143,7 +144,8 @@ pub struct FitArgs {
     /// Skip the joint refinement (report the seed only).
     #[arg(long)]
     pub no_refine: bool,
-    /// Folder for fit.json and fit.svg (created if needed); without it only stdout is written.
+    /// Folder for fit.json and fit.svg: a new or empty one (created if needed; one holding
+    /// files is refused); without it only stdout is written.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
 }
@@ -157,6 +159,9 @@ pub fn run(a: FitArgs) -> Result<()> {
     else {
         bail!("--profile, --direct, --indirect and --eta are required without --session");
     };
+    if let Some(dir) = &a.out {
+        skinrig::io::check_output_dir(dir).context("--out")?;
+    }
     let name = path.display().to_string();
     let text = skinrig::io::read_text_limited(path, "profile", skinrig::io::MAX_TABLE_BYTES)?;
     let profile = Profile::parse_csv(&text, &name)?;
@@ -208,8 +213,7 @@ pub fn run(a: FitArgs) -> Result<()> {
     let mut json = serde_json::to_string_pretty(&report).context("cannot serialise fit.json")?;
     json.push('\n');
     if let Some(dir) = &a.out {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create output folder {}", dir.display()))?;
+        skinrig::io::claim_output_dir(dir).context("--out")?;
         let jp = dir.join("fit.json");
         skinrig::io::write_text(&jp, &json)
             .with_context(|| format!("cannot write {}", jp.display()))?;

@@ -18,7 +18,8 @@ pub enum PatternsCommand {
     Render {
         /// Shipped set name or path to a pattern-set TOML file.
         set: String,
-        /// Output folder (created).
+        /// Output folder: a new or empty one (created; one holding files is refused, so two
+        /// sets never mix).
         #[arg(long)]
         out: PathBuf,
         /// Projector width in pixels.
@@ -70,8 +71,7 @@ pub fn run(a: PatternsArgs) -> anyhow::Result<()> {
                  projector raster rendered (got {width}x{height})"
             );
             let set = PatternSet::resolve(&set)?;
-            std::fs::create_dir_all(&out)
-                .with_context(|| format!("cannot create {}", out.display()))?;
+            skinrig::io::claim_output_dir(&out).context("--out")?;
             for (i, p) in set.patterns.iter().enumerate() {
                 let path = out.join(format!("{i:03}-{}.png", p.name));
                 let raster = p.render_u8(width, height, &set.gamma);

@@ -57,7 +57,8 @@ pub struct SeparateArgs {
     /// separation silently.
     #[arg(long, value_parser = ["linear", "srgb"])]
     pub transfer8: Option<String>,
-    /// Output folder.
+    /// Output folder: a new or empty one (one holding files is refused; with --session, the
+    /// session folder too, whose measurement and fit derive from its own separation).
     #[arg(long)]
     pub out: PathBuf,
     /// The shifted-pattern frames (or, for the sinusoid estimator, the N phases in order).
@@ -91,6 +92,19 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
     if a.session.is_none() && a.black_level.is_none() && a.white.is_none() {
         bail!("give --black-level B, or --white W --black K to estimate it");
     }
+    if let Some(dir) = a.session.as_ref().filter(|d| io::same_dir(d, &a.out)) {
+        bail!(
+            "--out {} is the session folder: its r_direct.exr, r_indirect.exr, region \
+             totals, fit.json and maps.exr derive from the separation it holds, and replacing \
+             that in place would leave them stale; write the re-separation to a new folder \
+             (e.g. --out {}-reseparated)",
+            a.out.display(),
+            dir.display()
+        );
+    }
+    // Checked before the separation (which may take a while) and again when the folder is
+    // taken.
+    io::check_output_dir(&a.out).context("--out")?;
 
     let sep = if let Some(dir) = &a.session {
         let (sep, _) = skinrig::session::reseparate(dir, apply)
@@ -170,8 +184,7 @@ pub fn run(a: SeparateArgs) -> anyhow::Result<()> {
         sep.finish()?
     };
     // Created only now: a failed separation leaves no empty output folder behind.
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    io::claim_output_dir(&a.out).context("--out")?;
     let files = write_separation(&a.out, &sep, io::ExrCompression::default(), true)?;
     println!(
         "separated with {} (b = {:.4}); wrote {} in {}",

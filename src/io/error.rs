@@ -97,6 +97,16 @@ pub enum IoLayerError {
         source: serde_json::Error,
     },
 
+    /// A command's output folder already holds files: results go only into a folder of their
+    /// own ([`crate::io::claim_output_dir`]).
+    #[error(
+        "{} already holds files ({listed}): results are written only into a new or empty \
+         folder, so that they never replace or mix with others (choose another folder, or \
+         empty it)",
+        path.display()
+    )]
+    FolderNotEmpty { path: PathBuf, listed: String },
+
     /// Preview settings out of range.
     #[error("invalid preview settings: {detail}")]
     InvalidSettings { detail: String },

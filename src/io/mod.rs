@@ -13,6 +13,8 @@
 //! - per-pixel fit maps: [`write_map_sets`] (one EXR, a status channel, reason counts JSON);
 //! - JSON and text: [`write_json`], [`write_text`]; text read back with a size limit:
 //!   [`read_text_limited`];
+//! - output folders: [`claim_output_dir`] takes a new or empty folder and refuses one holding
+//!   files, so results never replace or mix with others;
 //! - what a file may cost: every image header is checked against [`max_image_pixels`] before
 //!   any sample is allocated.
 //!
@@ -24,6 +26,7 @@ mod exr_file;
 mod frame;
 mod limits;
 mod maps;
+mod outdir;
 mod preview;
 mod raster;
 
@@ -38,6 +41,7 @@ pub use limits::{
     MAX_IMAGE_PIXELS_ENV, MAX_TABLE_BYTES, MAX_TEXT_BYTES,
 };
 pub use maps::{read_map_plane, write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
+pub use outdir::{check_output_dir, claim_output_dir, same_dir};
 pub use preview::{write_preview_png16, PreviewScale, PreviewSettings, PreviewTransfer};
 pub use raster::{
     read_image, read_image_kind, read_image_with, write_png16, write_png8_gray, write_tiff16,

@@ -15,7 +15,7 @@ use tracing::{info, warn};
 
 use super::config::{FitConfig, SessionConfig, SPLIT_CHOICES};
 use super::error::SessionError;
-use super::layout::{region_file, FIT_FILE};
+use super::layout::{is_fit_output, region_file, FIT_FILE};
 use crate::fit::maps::{
     compute_maps, Interface, MapInput, MapSet, MapTables, RegionIds, RegionParams,
     DEFAULT_TABLE_TOLERANCE,
@@ -25,7 +25,6 @@ use crate::fit::report::{svg_with, FitReport};
 use crate::fit::seed::{seed, SeedSettings, Totals};
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
-use crate::io::IoLayerError;
 use crate::model::separation::noise::SplitNoise;
 use crate::model::{PatternKind, SampledGeometry, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
@@ -364,6 +363,10 @@ pub struct SessionFit {
     /// Why the refinement's split model may not be what the separation did ([`split_caveat`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub split_caveat: Option<String>,
+    /// Where the fit this one replaced in the session folder was kept (`previous/<n>`, listed
+    /// in the manifest's `superseded`); absent when it replaced none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub previous: Option<String>,
 }
 
 /// The refinement models the split of a max/min separation over the set's shifts. Other
@@ -770,20 +773,28 @@ pub fn fit_regions(
         regions: out_regions,
         maps,
         split_caveat,
+        previous: None,
     };
-    let mut json = serde_json::to_string_pretty(&out).map_err(|e| SessionError::Manifest {
+    write_fit_json(dir, &out)?;
+    Ok(out)
+}
+
+/// Writes `fit` as `dir/fit.json`.
+fn write_fit_json(dir: &Path, fit: &SessionFit) -> Result<(), SessionError> {
+    let mut json = serde_json::to_string_pretty(fit).map_err(|e| SessionError::Manifest {
         dir: dir.to_path_buf(),
         message: format!("cannot serialise {FIT_FILE}: {e}"),
     })?;
     json.push('\n');
-    let path = dir.join(FIT_FILE);
-    crate::io::write_text(&path, &json)?;
-    Ok(out)
+    crate::io::write_text(&dir.join(FIT_FILE), &json)?;
+    Ok(())
 }
 
 /// Fits a captured session folder again (`skinrig fit --session DIR`): every profile region's
 /// profiles and totals its manifest records, with its `[fit]` settings as `adjust` leaves
-/// them; writes `fit.json`, the plots and the maps into `out`.
+/// them; writes `fit.json`, the plots and the maps into `out`. `out` is the session folder
+/// itself, whose fit this one replaces (the old one is kept in `previous/<n>/`, recorded in
+/// the manifest and in the new `fit.json`), or a new or empty folder.
 pub fn refit_session(
     dir: &Path,
     out: &Path,
@@ -826,11 +837,10 @@ pub fn refit_session(
         }
         read.push(profiles);
     }
-    std::fs::create_dir_all(out).map_err(|source| IoLayerError::Io {
-        path: out.to_path_buf(),
-        action: "create the output folder",
-        source,
-    })?;
+    let in_place = crate::io::same_dir(dir, out);
+    if !in_place {
+        crate::io::claim_output_dir(out)?;
+    }
     let plan = SplitPlan::new(&cfg, &manifest.patterns)?;
     let mut regions = Vec::new();
     for (reg, profiles) in m.regions.iter().zip(&read) {
@@ -859,7 +869,19 @@ pub fn refit_session(
         )),
         _ => None,
     };
-    fit_regions(
+    // Every input is read and checked: only now is the old fit moved aside, so a refit that
+    // cannot start leaves the folder as it was.
+    let kept = if in_place {
+        super::previous::set_aside(dir, "fit --session", is_fit_output)?
+    } else {
+        None
+    };
+    if let Some(k) = &kept {
+        let mut manifest = manifest.clone();
+        manifest.superseded.push(k.clone());
+        super::manifest::write_manifest(dir, &manifest)?;
+    }
+    let mut fit = fit_regions(
         out,
         &regions,
         &settings,
@@ -867,7 +889,12 @@ pub fn refit_session(
         truth.as_deref(),
         images.as_ref().map(|(a, b)| (a, b)),
         split_caveat(manifest.config.separation.estimator, &cfg.split),
-    )
+    )?;
+    if let Some(k) = kept {
+        fit.previous = Some(k.kept_in);
+        write_fit_json(out, &fit)?;
+    }
+    Ok(fit)
 }
 
 /// The fit of every profile region of a measured session.

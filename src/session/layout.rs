@@ -10,6 +10,7 @@
 //! r_direct.exr r_indirect.exr profile.csv lsf-<C>.csv   the measurement (albedo, profile)
 //! fit.json fit-<C>.svg maps.exr                          the fit
 //! truth/{direct,global,background}.exr                   simulated rig only
+//! previous/<n>/          results `fit --session` replaced in place (manifest `superseded`)
 //! ```
 
 /// The manifest.
@@ -38,6 +39,8 @@ pub const PROFILE_FILE: &str = "profile.csv";
 pub const LSF_PREFIX: &str = "lsf";
 /// The fit's parameters.
 pub const FIT_FILE: &str = "fit.json";
+/// Where results replaced in place are kept: `previous/<n>/`, n = 1, 2, …
+pub const PREVIOUS_DIR: &str = "previous";
 /// The simulator's ground truth.
 pub const TRUTH_DIR: &str = "truth";
 /// The ground truth's files, relative to the session folder.
@@ -52,6 +55,15 @@ pub const FOLDERS: [&str; 4] = [".", FRAMES_DIR, PREVIEWS_DIR, TRUTH_DIR];
 /// A separation preview, relative to the session folder: `previews/<name>.png`.
 pub fn preview_file(name: &str) -> String {
     format!("{PREVIEWS_DIR}/{name}.png")
+}
+
+/// Whether `name`, a file in the session folder, is the fit's: `fit.json`, a plot
+/// `fit-….svg`, or the per-pixel maps.
+pub fn is_fit_output(name: &str) -> bool {
+    name == FIT_FILE
+        || name == crate::io::MAPS_EXR
+        || name == crate::io::MAPS_STATUS_JSON
+        || (name.starts_with("fit-") && name.ends_with(".svg"))
 }
 
 /// Capture `order`'s frame file without its extension: `frames/NNN-<name>`.
@@ -82,6 +94,9 @@ mod tests {
             region_file("fit", "cheek", true, "G", "svg"),
             "fit-cheek-G.svg"
         );
+        assert!(is_fit_output("fit.json") && is_fit_output("fit-cheek-G.svg"));
+        assert!(is_fit_output("maps.exr") && is_fit_output("maps_status.json"));
+        assert!(!is_fit_output("fit.svg.tmp") && !is_fit_output("profile.csv"));
         for t in TRUTH_FILES {
             assert!(t.starts_with(TRUTH_DIR));
         }

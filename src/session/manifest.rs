@@ -248,6 +248,22 @@ pub struct Manifest {
     /// which frame each time.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub resumed: Vec<ResumeRecord>,
+    /// Results replaced in the folder after capture (`skinrig fit --session` refitting it),
+    /// oldest first, each kept in its own `previous/<n>/`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub superseded: Vec<SupersededRecord>,
+}
+
+/// Results a command replaced in a session folder, and where they were kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SupersededRecord {
+    pub unix_s: u64,
+    /// The command whose results replaced them (`fit --session`).
+    pub by: String,
+    /// The folder they were moved into, relative to the session folder: `previous/<n>`.
+    pub kept_in: String,
+    /// The files kept: their names in the session folder, and in `kept_in`.
+    pub files: Vec<String>,
 }
 
 /// One resumption of an interrupted session.

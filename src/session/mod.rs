@@ -10,9 +10,9 @@
 //! timing evidence.
 //!
 //! The modules depend one way: `layout` and `config` on nothing of the session; `error` on
-//! `config`; `manifest` on those; `plan`, `observer`, `resume`, `sink` on the manifest; the
-//! steps (`capture`, `measure`, `separation`, `export`, `fit_step`, `truth`) on those; `run`,
-//! the state machine, on everything.
+//! `config`; `manifest` on those; `plan`, `observer`, `previous`, `resume`, `sink` on the
+//! manifest; the steps (`capture`, `measure`, `separation`, `export`, `fit_step`, `truth`) on
+//! those; `run`, the state machine, on everything.
 
 pub mod capture;
 pub mod config;
@@ -24,6 +24,7 @@ pub mod manifest;
 pub mod measure;
 pub mod observer;
 pub mod plan;
+pub mod previous;
 pub mod resume;
 pub mod run;
 pub mod separation;

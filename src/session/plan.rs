@@ -122,11 +122,13 @@ fn splitmix64(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Prepares `dir` as a new session folder: it may exist, but must not hold a session.
+/// Prepares `dir` as a new session folder: it may exist, but must hold no file (a session's
+/// folder is refused as in use, any other as holding other results).
 pub(crate) fn prepare_dir(dir: &Path) -> Result<(), SessionError> {
     if dir.join(MANIFEST_FILE).exists() || dir.join(JOURNAL_FILE).exists() {
         return Err(SessionError::FolderInUse(dir.to_path_buf()));
     }
+    crate::io::check_output_dir(dir)?;
     let frames = dir.join(FRAMES_DIR);
     std::fs::create_dir_all(&frames).map_err(io_err(&frames))?;
     Ok(())

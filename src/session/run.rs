@@ -303,6 +303,7 @@ impl<'r> SessionRun<'r> {
             measurement: None,
             line_spread_missing: None,
             resumed: Vec::new(),
+            superseded: Vec::new(),
         };
         let mut replay = Replay::none(dir);
         if let Some(r) = &resume {
@@ -311,6 +312,7 @@ impl<'r> SessionRun<'r> {
             manifest.created_unix_s = rec.created_unix_s;
             manifest.resumed = rec.resumed.clone();
             manifest.resumed.push(r.record());
+            manifest.superseded = rec.superseded.clone();
             replay = Replay::from(r);
             info!(
                 frames = replay.len(),
