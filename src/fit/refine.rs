@@ -351,12 +351,12 @@ fn split_layers(
         let model = two_layer_model(&e, settings)?;
         let (d1, di) = if reference_split() {
             (
-                resp.direct(|k| model.top().hankel_reflectance(k)).0,
+                resp.direct(|k| model.direct_hankel(k)).0,
                 resp.direct(|k| model.indirect_hankel(k)).0,
             )
         } else {
             (
-                resp.direct_fast(|k| model.top().hankel_reflectance(k)),
+                resp.direct_fast(|k| model.direct_hankel(k)),
                 resp.direct_fast(|k| model.indirect_hankel(k)),
             )
         };
@@ -502,7 +502,7 @@ pub fn refine_from_with(
     let close = |a: f64, b: f64| (a - b).abs() <= 0.01 * b.abs().max(1e-7);
     while let Some(e) = cur.estimate {
         let bias = match two_layer_model(&e, settings).and_then(|m| {
-            let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
+            let k_hat = |k: f64| m.direct_hankel(k) + m.indirect_hankel(k);
             Ok(response.noise_bias(k_hat, noise)?)
         }) {
             Ok(Some(b)) => b,
@@ -881,7 +881,7 @@ fn refine_solve(
     let split_totals = match (&estimate, response) {
         (Some(e), Some(r)) => two_layer_model(e, settings).ok().map(|m| {
             let (r1, ind) = (m.direct_reflectance(), m.indirect_reflectance());
-            let d1 = r.direct_fast(|k| m.top().hankel_reflectance(k));
+            let d1 = r.direct_fast(|k| m.direct_hankel(k));
             let d2 = r.direct_fast(|k| m.indirect_hankel(k));
             (r1, ind, d1 / r1, d2 / ind)
         }),
@@ -1264,10 +1264,7 @@ mod tests {
         let noise = crate::model::separation::noise::test_camera(1500.0);
         let m = truth.model(b).unwrap();
         let bias = resp
-            .noise_bias(
-                |k| m.top().hankel_reflectance(k) + m.indirect_hankel(k),
-                &noise,
-            )
+            .noise_bias(|k| m.direct_hankel(k) + m.indirect_hankel(k), &noise)
             .unwrap()
             .unwrap();
         assert!(bias.direct > 2e-3 * clean.r_direct, "{bias:?} vs {clean:?}");

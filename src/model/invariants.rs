@@ -446,6 +446,7 @@ mod tests {
             "slab.totals_in_range",
             "slab.energy_without_absorption",
             "km.totals_in_range",
+            "km.thin_limit",
             "km.thick_limit",
             "exact.totals_in_range",
             "exact.thin_limit",

@@ -10,6 +10,16 @@
 //! and I(r) the inverse Hankel transform of Î(k) = T̂1T̂1'R̂2/(1 − R̂1'R̂2), which decays in k like
 //! e^{−(2(d − z_s) + l2)k}; the line profile likewise with the cosine transform.
 //!
+//! Thin tops. A top thinner than its transport mean free path (σ't1·d < 1) scatters only the
+//! share ρ = σ't1·d of the light, as in the exact model (`layered.rs`): that share sees the
+//! layered stack above, the rest reaches the bottom medium unscattered and leaves as the bottom
+//! medium's own dipole against air, R̂12 = ρ·(R̂1 + Î_KM) + (1 − ρ)·R̂_dip,2 (direct part ρ·R̂1,
+//! indirect the rest). The slab's thin rule alone (source clamped to its bottom face) left a
+//! layer of no thickness reflecting α'·w_R/L and the stack's d → 0 limit off the bottom's own
+//! reflectance (5.5× for a clear, index-matched top over a black bottom; `skinrig model
+//! stress`); with the split d → 0 is the bottom's dipole, ρ = 1 at σ't1·d = 1 keeps every
+//! quantity continuous, and for σ't1·d >= 1 nothing changes.
+//!
 //! Internal interface. Between two tissue layers the relevant index step is n1/n2, not the
 //! skin/air one: [`TwoLayer::index_matched`] gives the slab's bottom face `eta` = η1/η2 and the
 //! bottom dipole's top face η2/η1 (each `Medium::eta` is against air), so two layers of equal
@@ -110,6 +120,10 @@ pub struct TwoLayer {
     // The top slab seen from below (closed forms only): R1', T1'.
     top_from_below: Slab,
     bottom: Dipole,
+    // ρ = min(1, σ't1·d): the share of the light a thin top scatters (module docs).
+    interacting: f64,
+    // The bottom medium's own dipole against air: what the rest of the light sees.
+    bottom_alone: Dipole,
 }
 
 impl TwoLayer {
@@ -124,10 +138,14 @@ impl TwoLayer {
             .into());
         }
         let top_from_below = top.flipped_closed_form()?;
+        let optical = top.medium().sigma_t_prime_per_mm() * top.thickness_mm();
+        let bottom_alone = Dipole::new(*bottom.medium(), top.boundary_terms().boundary)?;
         Ok(TwoLayer {
             top,
             top_from_below,
             bottom,
+            interacting: optical.min(1.0),
+            bottom_alone,
         })
     }
 
@@ -163,24 +181,45 @@ impl TwoLayer {
         &self.bottom
     }
 
-    /// R̂12(k).
-    pub fn hankel(&self, k_per_mm: f64) -> f64 {
-        let r1 = self.top.hankel_reflectance(k_per_mm);
-        r1 + self.indirect_hankel(k_per_mm)
+    /// ρ: the share of the light the top scatters, min(1, σ't1·d) (module docs, thin tops).
+    pub fn interacting_fraction(&self) -> f64 {
+        self.interacting
     }
 
-    /// Î(k) = T̂1T̂1'R̂2/(1 − R̂1'R̂2), the light that passed the top layer.
+    /// R̂12(k) = ρ·(R̂1 + Î_KM) + (1 − ρ)·R̂_dip,2 (ρ = 1 unless the top is thin).
+    pub fn hankel(&self, k_per_mm: f64) -> f64 {
+        self.direct_hankel(k_per_mm) + self.indirect_hankel(k_per_mm)
+    }
+
+    /// The top layer's part of R̂12: ρ·R̂1(k).
+    pub fn direct_hankel(&self, k_per_mm: f64) -> f64 {
+        self.interacting * self.top.hankel_reflectance(k_per_mm)
+    }
+
+    /// The light that passed the top layer: ρ·T̂1T̂1'R̂2/(1 − R̂1'R̂2) + (1 − ρ)·R̂_dip,2.
     pub fn indirect_hankel(&self, k_per_mm: f64) -> f64 {
         let t1 = self.top.hankel_transmittance(k_per_mm);
         let r1b = self.top_from_below.hankel_reflectance(k_per_mm);
         let t1b = self.top_from_below.hankel_transmittance(k_per_mm);
         let r2 = self.bottom.hankel(k_per_mm);
-        t1 * t1b * r2 / (1.0 - r1b * r2)
+        let layered = t1 * t1b * r2 / (1.0 - r1b * r2);
+        if self.interacting < 1.0 {
+            self.interacting * layered
+                + (1.0 - self.interacting) * self.bottom_alone.hankel(k_per_mm)
+        } else {
+            layered
+        }
     }
 
-    /// R1: the top layer's total reflectance (the seed method's R_direct).
+    /// ρ·R1: the top layer's total reflectance (the seed method's R_direct; R1 itself unless
+    /// the top is thin).
     pub fn direct_reflectance(&self) -> f64 {
-        self.top.total_reflectance()
+        self.direct_hankel(0.0).clamp(0.0, 1.0)
+    }
+
+    /// The top layer's part of the line profile, ρ·L1(x) (1/mm).
+    pub fn direct_line_profile(&self, x_mm: f64) -> f64 {
+        self.interacting * self.top.line_reflectance(x_mm)
     }
 
     /// T1T1'R2/(1 − R2R1') (the seed method's R_indirect).
@@ -206,21 +245,20 @@ impl TwoLayer {
         )
     }
 
-    /// Two-layer profile R12(r) (1/mm²) = R1(r) (image sum) + I(r) (transform).
+    /// Two-layer profile R12(r) (1/mm²) = ρ·R1(r) (image sum) + I(r) (transform).
     pub fn profile(&self, r_mm: f64) -> f64 {
-        self.top.reflectance_r(r_mm)
-            + self.indirect_profile_with(r_mm, HankelQuadrature::standard())
+        self.profile_with(r_mm, HankelQuadrature::standard())
     }
 
     /// R12(r) with a caller's quadrature (a different Ogata step).
     pub fn profile_with(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
-        self.top.reflectance_r(r_mm) + self.indirect_profile_with(r_mm, q)
+        self.interacting * self.top.reflectance_r(r_mm) + self.indirect_profile_with(r_mm, q)
     }
 
-    /// Two-layer line profile (1/mm) = L1(x) + (1/π)∫Î(k)cos(kx)dk.
+    /// Two-layer line profile (1/mm) = ρ·L1(x) + (1/π)∫Î(k)cos(kx)dk.
     pub fn line_profile(&self, x_mm: f64) -> f64 {
         let q = HankelQuadrature::standard();
-        self.top.line_reflectance(x_mm)
+        self.direct_line_profile(x_mm)
             + q.inverse_cosine(
                 |k| self.indirect_hankel(k),
                 self.indirect_decay_length(),
@@ -394,5 +432,52 @@ mod tests {
         }
         let want = tl.indirect_reflectance();
         assert!(((sum * h - want) / want).abs() < 1e-6, "{} {want}", sum * h);
+    }
+
+    /// A vanishing top leaves the bottom medium's own dipole against air; the split into the
+    /// top's share is continuous where the top stops being thin, and direct + indirect is the
+    /// whole.
+    #[test]
+    fn a_vanishing_top_leaves_the_bottom_dipole_and_the_split_is_continuous() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for (top, bottom) in [
+                (Medium::new(0.3, 4.0, 1.4), Medium::new(0.03, 1.5, 1.4)),
+                (Medium::new(1e-6, 1e4, 1.0), Medium::new(1.0, 1.0, 1.0)),
+                (Medium::new(0.01, 1.0, 1.4), Medium::new(0.5, 2.0, 1.3)),
+            ] {
+                let (top, bottom) = (top.unwrap(), bottom.unwrap());
+                let alone = Dipole::new(bottom, b).unwrap();
+                let l1 = top.mean_free_path_mm();
+                let tl = TwoLayer::index_matched(top, 1e-9 * l1, bottom, b).unwrap();
+                assert!(tl.interacting_fraction() < 1e-8);
+                for k in [0.0, 0.3, 3.0, 30.0] {
+                    let (got, want) = (tl.hankel(k), alone.hankel(k));
+                    // The top's share ρ < 1e-8 keeps its own reflectance: ~ρ off, absolutely.
+                    assert!(
+                        (got - want).abs() <= 1e-8 * want + 2e-9,
+                        "{b:?} {top:?} k {k}: {got} vs the bottom alone {want}"
+                    );
+                    let parts = tl.direct_hankel(k) + tl.indirect_hankel(k);
+                    assert!((parts - got).abs() <= 1e-15 * got.max(1e-300));
+                }
+                // Off x = 0: the top's share is a spike of weight ρ·R1 and width ~d there,
+                // whose height does not vanish with d (its weight does).
+                for x in [0.05, 0.5, 2.0] {
+                    let (got, want) = (tl.line_profile(x), alone.line_profile(x));
+                    assert!(
+                        (got - want).abs() <= 1e-6 * want,
+                        "{b:?} x {x}: {got} vs {want}"
+                    );
+                }
+                let below = TwoLayer::index_matched(top, l1 * (1.0 - 1e-10), bottom, b).unwrap();
+                let above = TwoLayer::index_matched(top, l1 * (1.0 + 1e-10), bottom, b).unwrap();
+                assert!(below.interacting_fraction() < 1.0);
+                assert_eq!(above.interacting_fraction(), 1.0);
+                for k in [0.0, 1.0, 10.0] {
+                    let (x, y) = (below.hankel(k), above.hankel(k));
+                    assert!((x - y).abs() <= 1e-6 * y, "{b:?} k {k}: {x} vs {y}");
+                }
+            }
+        }
     }
 }

@@ -1010,7 +1010,7 @@ mod tests {
             let bottom = Medium::new(a2, s2, 1.4).unwrap();
             let m = std::sync::Arc::new(TwoLayer::index_matched(top, 0.5, bottom, b).unwrap());
             let m2 = m.clone();
-            out.push(Box::new(move |k| m.top().hankel_reflectance(k)));
+            out.push(Box::new(move |k| m.direct_hankel(k)));
             out.push(Box::new(move |k| m2.indirect_hankel(k)));
         }
         out.push(Box::new(|k| (-0.02 * (k.hypot(0.3) - 0.3)).exp()));

@@ -328,7 +328,7 @@ pub struct TruthSplit {
 /// [`TruthSplit`] of one channel's truth under `response`.
 pub fn truth_split(t: &TwoLayerTruth, response: &SeparationResponse) -> Option<TruthSplit> {
     let m = t.model().ok()?;
-    let k_hat = |k: f64| m.top().hankel_reflectance(k) + m.indirect_hankel(k);
+    let k_hat = |k: f64| m.direct_hankel(k) + m.indirect_hankel(k);
     let split = response.split(k_hat);
     let ideal = SeparationResponse::new(response.kind(), response.period_mm())
         .ok()?
@@ -1216,7 +1216,7 @@ mod tests {
             .blurred(|k| (-0.5 * (0.1 * k).powi(2)).exp())
             .unwrap();
         let (r1, ind) = (m.direct_reflectance(), m.indirect_reflectance());
-        let d1 = resp.direct_fast(|k| m.top().hankel_reflectance(k));
+        let d1 = resp.direct_fast(|k| m.direct_hankel(k));
         let d2 = resp.direct_fast(|k| m.indirect_hankel(k));
         let u = Unsplit {
             direct_fraction_r1: d1 / r1,

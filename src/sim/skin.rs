@@ -410,8 +410,7 @@ impl ChannelSkin {
         }
         if r1 > 0.0 {
             self.model
-                .top()
-                .hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
+                .direct_hankel(2.0 * std::f64::consts::PI * freq_per_mm)
                 / r1
         } else {
             0.0
@@ -704,8 +703,9 @@ mod tests {
             );
             // With the pixel box (the area average) they would be off by 50× the tolerance.
             assert!((m2s / (m2c + pitch * pitch / 6.0) - 1.0).abs() > 5e-3);
-            // The kernel holds what the continuous profile has inside its radius.
-            let r1 = m.direct_reflectance();
+            // The kernel holds what the continuous profile has inside its radius (the slab's
+            // own: a thin top's share ρ scales the kernel's weight, not its shape).
+            let r1 = m.top().total_reflectance();
             assert!((k.energy_in_radius - total / r1).abs() < 1e-4, "{k:?}");
             assert!((0.99..1.01).contains(&k.energy_in_radius));
         }

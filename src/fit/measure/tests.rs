@@ -424,7 +424,7 @@ fn simulated_two_layer_profile_matches_the_model() {
         let sim_truth =
             |x: f64| t.indirect_reflectance * 0.5 * (at(x - 0.5 * pitch) + at(x + 0.5 * pitch));
         // The continuous model (differs from the sampled kernel by its truncation).
-        let model = |x: f64| m.line_profile(x) - m.top().line_reflectance(x);
+        let model = |x: f64| m.line_profile(x) - m.direct_line_profile(x);
         let p = &profiles[c];
         let s = p.profile.samples();
         // Indirect part, 0.5 ≤ |x| ≤ 4 mm: residuals in units of the stated stderr, and the
