@@ -1453,3 +1453,66 @@ fn model_results_say_when_the_top_is_thinner_than_its_mean_free_path() {
         );
     }
 }
+
+/// Regression: on sharp checkerboard frames (every camera pixel fully lit or dark, as the
+/// loopback rig captures them) `fit` gave direct 0.322–0.366 for a true 0.30 and flagged
+/// nothing. Now it recognises binary frames and is exact there, as max-min and classify are.
+#[test]
+fn separate_fit_is_exact_on_sharp_checkerboards() {
+    use skinrig::pattern::{PatternRole, PatternSet};
+    let t = tempfile::tempdir().unwrap();
+    let set = PatternSet::shipped("nayar-checker").unwrap();
+    let (w, h, ld, lg) = (64usize, 48usize, 0.30f32, 0.39f32);
+    let mut hf = Vec::new();
+    let (mut white, mut black) = (None, None);
+    for p in &set.patterns {
+        let drive = p.render_u8(w as u32, h as u32, &set.gamma);
+        let frame = |v: &dyn Fn(u8) -> f32| gray(w, h, |x, y| v(drive[y * w + x]));
+        match p.role() {
+            PatternRole::White => {
+                white = Some(write_exr(t.path(), "white.exr", &frame(&|_| ld + lg)))
+            }
+            PatternRole::Black => black = Some(write_exr(t.path(), "black.exr", &frame(&|_| 0.0))),
+            _ => {
+                let im = frame(&|d| if d > 127 { ld + 0.5 * lg } else { 0.5 * lg });
+                hf.push(write_exr(t.path(), &format!("{}.exr", p.name), &im));
+            }
+        }
+    }
+    let (white, black) = (white.unwrap(), black.unwrap());
+    for estimator in ["fit", "max-min", "classify"] {
+        let o = t.path().join(estimator);
+        let mut args = vec![
+            "separate",
+            "--pattern-set",
+            "nayar-checker",
+            "--white",
+            s(&white),
+            "--black",
+            s(&black),
+            "--estimator",
+            estimator,
+            "--out",
+            s(&o),
+        ];
+        args.extend(hf.iter().map(|p| s(p)));
+        let out = run(&args);
+        assert_success(&out);
+        for (file, truth) in [("direct.exr", ld), ("global.exr", lg)] {
+            let im = io::read_image(&o.join(file)).unwrap();
+            let worst = im
+                .data()
+                .iter()
+                .map(|v| (v - truth).abs() / truth)
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst < 1e-4,
+                "{estimator} {file}: worst relative error {worst}"
+            );
+        }
+        let json = std::fs::read_to_string(o.join("separation.json")).unwrap();
+        if estimator == "fit" {
+            assert!(json.contains("\"coverage_scale\": \"binary\""), "{json}");
+        }
+    }
+}

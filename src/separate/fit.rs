@@ -46,6 +46,24 @@ const AFFINE_ITERATIONS: usize = 3;
 /// ESF learning passes and the pixels sampled for it.
 const ESF_PASSES: usize = 3;
 const ESF_SAMPLE_PIXELS: usize = 20_000;
+/// The frames count as binary (every sample fully lit or dark) when, at the median sampled
+/// pixel and axis, |û| scatters about its mean by at most this many times the noise variance
+/// (pure noise: ≈ 1; one partially lit sample on a blurred rig: hundreds or more).
+const BINARY_MAX_SCATTER: f64 = 4.0;
+/// A blurred square wave rises monotonically from its trough to its crest (for blur narrower
+/// than a square, the shift sets' design limit). A learned ESF that dips by more than this
+/// inside a half period was not resolved by the samples (typically frames whose camera pixels
+/// all sit at the same phase of the projector grid, so whole bins are never sampled).
+const ESF_MAX_DIP: f64 = 0.03;
+/// Half the span of a pixel's normalised samples must be 1 within this many noise σ plus this
+/// absolute tolerance (what the plateau level leaves: `fit.plateau_level` 0.99 lets samples
+/// 1 % short of the plateau in); on an axis where it is not, the coverage is scaled by the
+/// extremes instead.
+const EDGE_NOISE_SIGMAS: f64 = 4.0;
+const EDGE_MODEL_TOLERANCE: f64 = 0.01;
+/// Above this fraction of pixels scaled by their extremes, `separation.json` says so (noise
+/// alone sends ≈ 0.1 % there).
+const EXTREMES_NOTE_FRACTION: f64 = 0.01;
 
 /// Where one checkerboard frame sits: square size and offsets in projector pixels, as
 /// rasterised by `pattern` (lit where `⌊(x − oₓ)/s⌋ + ⌊(y − o_y)/s⌋` is even).
@@ -54,6 +72,21 @@ const ESF_SAMPLE_PIXELS: usize = 20_000;
 pub struct CheckerShift {
     pub square_px: u32,
     pub offset_px: [u32; 2],
+}
+
+/// How the `fit` estimator scaled each pixel's coverage to ±1 (in `separation.json`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CoverageScale {
+    /// The learned edge spread function: plateau samples average ±1.
+    #[default]
+    EdgeModel,
+    /// The frames are binary (sharp patterns, camera pixels on the projector grid): every
+    /// sample is fully lit or dark, so the coverage is exactly ±1.
+    Binary,
+    /// The learned edge spread function did not hold (see `esf_dip`): each pixel's most and
+    /// least lit samples are taken as ±1, as `max-min` does, with every sample still fitted.
+    Extremes,
 }
 
 /// What the `fit` estimator learned and how often its model held (in `separation.json`).
@@ -73,6 +106,21 @@ pub struct FitStats {
     pub rank1_residual_median: f64,
     /// Radius of the guided filter on the global component (0: not smoothed).
     pub global_smoothing_px: usize,
+    /// Which coverage scale the fit used.
+    #[serde(default)]
+    pub coverage_scale: CoverageScale,
+    /// Fraction of fitted pixels whose coverage was scaled by their extremes on some axis
+    /// (their samples did not follow the edge model; 1 with `coverage_scale = "extremes"`).
+    #[serde(default)]
+    pub extremes_fraction: f64,
+    /// Median over sampled pixels and axes of the scatter of |û| about its mean, in units of
+    /// the noise variance: ≲ 1 for binary frames (then `coverage_scale` is `binary`).
+    #[serde(default)]
+    pub binary_scatter: f64,
+    /// Largest dip of the learned ESF inside a half period (0 for a monotone edge); above
+    /// 0.03 the edge model is not used (`coverage_scale = "extremes"`).
+    #[serde(default)]
+    pub esf_dip: f64,
 }
 
 /// The shift grid of the frames: `index[k] = (i, j)` into the distinct x and y offsets.
@@ -186,6 +234,8 @@ pub(crate) struct FitOutput {
     pub l_plus: Vec<f32>,
     pub l_minus: Vec<f32>,
     pub stats: FitStats,
+    /// Why the fit departed from its edge model, for `separation.json`'s notes.
+    pub notes: Vec<String>,
 }
 
 /// A periodic edge spread function sampled at `PHASE_BINS` points over one period.
@@ -272,9 +322,19 @@ impl Esf {
     }
 }
 
+/// The residual of an affine rank-1 fit.
+#[derive(Clone, Copy)]
+struct Rank1 {
+    /// Residual energy as a fraction of the energy about the mean.
+    fraction: f64,
+    /// Noise of each component of the unit vectors û, ŵ (residual RMS per degree of freedom
+    /// over σ).
+    noise: f64,
+}
+
 /// Affine rank-1 fit `a + σ·u·wᵀ` of the channel-summed samples `m` (nx × ny, row-major in
-/// i): unit vectors into `u` and `w`; returns the residual energy fraction.
-fn rank1(m: &[f64], nx: usize, ny: usize, u: &mut [f64], w: &mut [f64]) -> f64 {
+/// i): unit vectors into `u` and `w`.
+fn rank1(m: &[f64], nx: usize, ny: usize, u: &mut [f64], w: &mut [f64]) -> Rank1 {
     let n = (nx * ny) as f64;
     let mut a = m.iter().sum::<f64>() / n;
     let mut sigma = 0.0;
@@ -330,10 +390,60 @@ fn rank1(m: &[f64], nx: usize, ny: usize, u: &mut [f64], w: &mut [f64]) -> f64 {
             res += e * e;
         }
     }
-    if total > 0.0 {
-        res / total
-    } else {
-        1.0
+    let dof = (nx * ny).saturating_sub(nx + ny).max(1) as f64;
+    Rank1 {
+        fraction: if total > 0.0 { res / total } else { 1.0 },
+        noise: (res / dof).sqrt() / sigma.max(1e-300),
+    }
+}
+
+/// How far the samples of one axis are from two levels ±a: Σ(|vₖ| − a)² over (n − 1)·noise²
+/// (a floor of 10⁻⁶·a stands for f32 rounding in noise-free frames).
+fn binary_scatter(v: &[f64], noise: f64) -> f64 {
+    let n = v.len().max(2) as f64;
+    let a = v.iter().map(|x| x.abs()).sum::<f64>() / n;
+    let var = noise * noise + (1e-6 * a) * (1e-6 * a);
+    let chi: f64 = v.iter().map(|x| (x.abs() - a).powi(2)).sum();
+    chi / ((n - 1.0) * var.max(1e-300))
+}
+
+/// Median of the binary scatter over the sampled pixels' two axes.
+fn median_binary_scatter(factors: &[(Vec<f64>, Vec<f64>, Rank1)]) -> f64 {
+    let mut all: Vec<f64> = factors
+        .iter()
+        .flat_map(|(u, w, r)| [binary_scatter(u, r.noise), binary_scatter(w, r.noise)])
+        .filter(|v| v.is_finite())
+        .collect();
+    if all.is_empty() {
+        return f64::INFINITY;
+    }
+    let mid = all.len() / 2;
+    all.select_nth_unstable_by(mid, f64::total_cmp);
+    all[mid]
+}
+
+/// ±1 coverage of one axis when every sample is fully lit or dark.
+fn binary_axis(uhat: &[f64], out: &mut [f64]) {
+    for (o, &u) in out.iter_mut().zip(uhat) {
+        *o = u.signum();
+    }
+}
+
+/// ±1 coverage of one axis with the most and least lit samples at ±1 (the shift sets are
+/// designed so that every point is fully lit in one frame and fully dark in another).
+fn extremes_axis(uhat: &[f64], out: &mut [f64]) {
+    let (lo, hi) = uhat
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    // Not recentred: the affine rank-1 split fixes where û is 0, and an offset in u has no
+    // place in the coverage model.
+    let half = 0.5 * (hi - lo);
+    for (o, &u) in out.iter_mut().zip(uhat) {
+        *o = if half > 0.0 {
+            (u / half).clamp(-MAX_COVERAGE_SWING, MAX_COVERAGE_SWING)
+        } else {
+            0.0
+        };
     }
 }
 
@@ -368,16 +478,25 @@ fn phase_of(uhat: &[f64], templates: &[f64], period: f64) -> (f64, f64) {
     (phi, if best < 0.0 { -1.0 } else { 1.0 })
 }
 
-/// ±1 coverage of one axis: `uhat` scaled so its plateau samples (|ESF| ≥ level) average ±1;
-/// returns whether there was a plateau sample.
+/// What the edge model made of one axis of one pixel.
+struct AxisFit {
+    /// Some sample was on a plateau.
+    plateau: bool,
+    /// The normalised samples reach ±1: half their range is 1 within noise plus
+    /// `EDGE_MODEL_TOLERANCE`.
+    holds: bool,
+}
+
+/// ±1 coverage of one axis: `uhat` scaled so its plateau samples (|ESF| ≥ level) average ±1.
+/// `noise` is the noise of each component of `uhat`.
 fn normalise_axis(
     uhat: &[f64],
     offsets: &[f64],
     esf: &Esf,
     templates: &[f64],
-    level: f64,
+    (level, noise): (f64, f64),
     out: &mut [f64],
-) -> bool {
+) -> AxisFit {
     let (phi, sign) = phase_of(uhat, templates, esf.period);
     let (mut sum, mut count) = (0.0, 0usize);
     let (mut yf, mut ff) = (0.0, 0.0);
@@ -406,11 +525,45 @@ fn normalise_axis(
     for (o, &u) in out.iter_mut().zip(uhat) {
         *o = (sign * u / scale).clamp(-MAX_COVERAGE_SWING, MAX_COVERAGE_SWING);
     }
-    plateau
+    // The shift sets are designed so that every point is fully lit in one frame and fully
+    // dark in another: whatever the blur within that design, the normalised coverage spans
+    // [−1, 1]. An edge model that does not fit the pixel shows as a span off 1, and the span
+    // is exactly what sets D (D ∝ 1/scale). Noise widens the span by ≈ 0.6σ at most pixels.
+    let (lo, hi) = out
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let tol = EDGE_NOISE_SIGMAS * noise / scale + EDGE_MODEL_TOLERANCE;
+    let holds = (0.5 * (hi - lo) - 1.0).abs() <= tol;
+    AxisFit { plateau, holds }
+}
+
+impl Esf {
+    /// The largest fall of f on its way up from the trough (t = P/2 + ε → P) and then from
+    /// the crest down to the edge, in plateau units: 0 for a monotone edge.
+    fn dip(&self) -> f64 {
+        // One positive lobe, bins 0 … P/2 (f > 0 there; the other lobe is its negative).
+        let lobe = &self.f[..PHASE_BINS / 2];
+        let peak = lobe
+            .iter()
+            .enumerate()
+            .fold((0, f64::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b });
+        let mut worst = 0.0f64;
+        let mut run = f64::MIN;
+        for &v in &lobe[..=peak.0] {
+            run = run.max(v);
+            worst = worst.max(run - v);
+        }
+        run = f64::MIN;
+        for &v in lobe[peak.0..].iter().rev() {
+            run = run.max(v);
+            worst = worst.max(run - v);
+        }
+        worst
+    }
 }
 
 /// Learns the ESF from up to `ESF_SAMPLE_PIXELS` factors (x and y axes pooled).
-fn learn_esf(factors: &[(Vec<f64>, Vec<f64>)], grid: &Grid) -> Esf {
+fn learn_esf(factors: &[(Vec<f64>, Vec<f64>, Rank1)], grid: &Grid) -> Esf {
     let period = grid.period_px;
     let mut esf = Esf::ramp(period, period / 16.0);
     for _ in 0..ESF_PASSES {
@@ -418,7 +571,7 @@ fn learn_esf(factors: &[(Vec<f64>, Vec<f64>)], grid: &Grid) -> Esf {
         let ty = esf.templates(&grid.oy);
         let mut acc = vec![0.0f64; PHASE_BINS];
         let mut cnt = vec![0.0f64; PHASE_BINS];
-        for (u, w) in factors {
+        for (u, w, _) in factors {
             for (v, offsets, templates) in [(u, &grid.ox, &tx), (w, &grid.oy, &ty)] {
                 let (phi, sign) = phase_of(v, templates, period);
                 let (mut yf, mut ff) = (0.0, 0.0);
@@ -631,18 +784,42 @@ pub(crate) fn fit(input: &FitInput<'_>) -> FitOutput {
         .filter(|&p| !input.masked.get(p).copied().unwrap_or(true))
         .collect();
     let stride = fg.len().div_ceil(ESF_SAMPLE_PIXELS).max(1);
-    let factors: Vec<(Vec<f64>, Vec<f64>)> = fg
+    let factors: Vec<(Vec<f64>, Vec<f64>, Rank1)> = fg
         .par_iter()
         .step_by(stride)
         .map(|&p| {
             let mut m = vec![0.0; nx * ny];
             grid_sums(p, &mut m);
             let (mut u, mut v) = (vec![0.0; nx], vec![0.0; ny]);
-            rank1(&m, nx, ny, &mut u, &mut v);
-            (u, v)
+            let r = rank1(&m, nx, ny, &mut u, &mut v);
+            (u, v, r)
         })
         .collect();
+    // Binary frames first: there the ESF is a step sampled at one phase, so learning it from
+    // the samples leaves bins it never saw (and, with them, a plateau that dips and a scale
+    // a few per cent off: +13 % in direct on sharp 5 × 5 checkerboards).
+    let binary_scatter = median_binary_scatter(&factors);
     let esf = learn_esf(&factors, grid);
+    let esf_dip = esf.dip();
+    let mut notes = Vec::new();
+    let coverage_scale = if binary_scatter <= BINARY_MAX_SCATTER {
+        tracing::info!(
+            "fit: binary frames (median scatter {binary_scatter:.2} noise variances): coverage ±1"
+        );
+        CoverageScale::Binary
+    } else if esf_dip > ESF_MAX_DIP {
+        let why = format!(
+            "fit: the learned edge spread function dips by {:.1} % inside a square (the samples \
+             do not resolve the edge); coverage scaled by each pixel's extremes instead, as \
+             max-min does",
+            100.0 * esf_dip
+        );
+        tracing::warn!("{why}");
+        notes.push(why);
+        CoverageScale::Extremes
+    } else {
+        CoverageScale::EdgeModel
+    };
     let tx = esf.templates(&grid.ox);
     let ty = esf.templates(&grid.oy);
     let level = input.settings.plateau_level;
@@ -653,22 +830,43 @@ pub(crate) fn fit(input: &FitInput<'_>) -> FitOutput {
     let mut global = vec![0.0f64; n];
     // Coverage x_k = b + (1 − b)·c_k of every fitted pixel (needed again by the refit).
     let mut x_of = vec![0.0f32; pixels * nk];
-    let per_pixel: Vec<(bool, f64)> = direct
+    let per_pixel: Vec<(bool, bool, f64)> = direct
         .par_chunks_mut(c)
         .zip(global.par_chunks_mut(c))
         .zip(x_of.par_chunks_mut(nk.max(1)))
         .enumerate()
         .map(|(p, ((dd, gg), xs))| {
             if input.masked.get(p).copied().unwrap_or(true) {
-                return (false, f64::NAN);
+                return (false, true, f64::NAN);
             }
             let mut m = vec![0.0; nx * ny];
             grid_sums(p, &mut m);
             let (mut u, mut v) = (vec![0.0; nx], vec![0.0; ny]);
-            let residual = rank1(&m, nx, ny, &mut u, &mut v);
+            let r1 = rank1(&m, nx, ny, &mut u, &mut v);
             let (mut un, mut vn) = (vec![0.0; nx], vec![0.0; ny]);
-            let pu = normalise_axis(&u, &grid.ox, &esf, &tx, level, &mut un);
-            let pv = normalise_axis(&v, &grid.oy, &esf, &ty, level, &mut vn);
+            let (plateau, held) = match coverage_scale {
+                CoverageScale::EdgeModel => {
+                    let fu = normalise_axis(&u, &grid.ox, &esf, &tx, (level, r1.noise), &mut un);
+                    let fv = normalise_axis(&v, &grid.oy, &esf, &ty, (level, r1.noise), &mut vn);
+                    if !fu.holds {
+                        extremes_axis(&u, &mut un);
+                    }
+                    if !fv.holds {
+                        extremes_axis(&v, &mut vn);
+                    }
+                    (fu.plateau && fv.plateau, fu.holds && fv.holds)
+                }
+                CoverageScale::Binary => {
+                    binary_axis(&u, &mut un);
+                    binary_axis(&v, &mut vn);
+                    (true, true)
+                }
+                CoverageScale::Extremes => {
+                    extremes_axis(&u, &mut un);
+                    extremes_axis(&v, &mut vn);
+                    (false, false)
+                }
+            };
             // Orientation: the lit pattern must make the pixel brighter.
             let mean = m.iter().sum::<f64>() / m.len().max(1) as f64;
             let mut corr = 0.0;
@@ -687,7 +885,7 @@ pub(crate) fn fit(input: &FitInput<'_>) -> FitOutput {
                 dd[ch] = dv;
                 gg[ch] = gv;
             }
-            (pu && pv, residual)
+            (plateau, held, r1.fraction)
         })
         .collect();
 
@@ -741,13 +939,31 @@ pub(crate) fn fit(input: &FitInput<'_>) -> FitOutput {
             });
     }
 
-    let fitted: Vec<&(bool, f64)> = per_pixel.iter().filter(|(_, r)| !r.is_nan()).collect();
-    let plateau_fraction = if fitted.is_empty() {
-        0.0
-    } else {
-        fitted.iter().filter(|(p, _)| *p).count() as f64 / fitted.len() as f64
+    let fitted: Vec<&(bool, bool, f64)> =
+        per_pixel.iter().filter(|(_, _, r)| !r.is_nan()).collect();
+    let fraction = |count: usize| {
+        if fitted.is_empty() {
+            0.0
+        } else {
+            count as f64 / fitted.len() as f64
+        }
     };
-    let mut residuals: Vec<f64> = fitted.iter().map(|(_, r)| *r).collect();
+    let plateau_fraction = fraction(fitted.iter().filter(|(p, _, _)| *p).count());
+    let extremes_fraction = match coverage_scale {
+        CoverageScale::EdgeModel => fraction(fitted.iter().filter(|(_, h, _)| !*h).count()),
+        CoverageScale::Binary => 0.0,
+        CoverageScale::Extremes => 1.0,
+    };
+    if coverage_scale == CoverageScale::EdgeModel && extremes_fraction > EXTREMES_NOTE_FRACTION {
+        let why = format!(
+            "fit: on {:.1} % of the pixels the samples do not follow the learned edge spread \
+             function; their coverage was scaled by their extremes, as max-min does",
+            100.0 * extremes_fraction
+        );
+        tracing::warn!("{why}");
+        notes.push(why);
+    }
+    let mut residuals: Vec<f64> = fitted.iter().map(|(_, _, r)| *r).collect();
     residuals.sort_by(f64::total_cmp);
     let rank1_residual_median = residuals.get(residuals.len() / 2).copied().unwrap_or(0.0);
 
@@ -770,11 +986,20 @@ pub(crate) fn fit(input: &FitInput<'_>) -> FitOutput {
         stats: FitStats {
             grid: [nx, ny],
             period_px: grid.period_px,
-            esf_rise_px: esf.rise(),
+            esf_rise_px: if coverage_scale == CoverageScale::Binary {
+                0.0
+            } else {
+                esf.rise()
+            },
             plateau_fraction,
             rank1_residual_median,
             global_smoothing_px: r,
+            coverage_scale,
+            extremes_fraction,
+            binary_scatter,
+            esf_dip,
         },
+        notes,
     }
 }
 
@@ -1031,6 +1256,162 @@ mod tests {
             .collect();
         let err = super::Grid::new(&few).err().unwrap();
         assert!(err.contains("at least 3"), "{err}");
+    }
+
+    /// The shipped `nayar-checker` offsets (the 5 × 5 grid of 8 px squares).
+    const NAYAR_OFFSETS: [f64; 5] = [0.0, 3.0, 6.0, 10.0, 13.0];
+
+    fn nayar_roles() -> Vec<FrameRole> {
+        let mut roles = Vec::new();
+        for &oy in &NAYAR_OFFSETS {
+            for &ox in &NAYAR_OFFSETS {
+                roles.push(FrameRole::Checker(CheckerShift {
+                    square_px: 8,
+                    offset_px: [ox as u32, oy as u32],
+                }));
+            }
+        }
+        roles
+    }
+
+    /// The issue's scene: direct 0.30, global 0.39 everywhere (in DN × 1000).
+    fn uniform_scene(w: usize, h: usize, c: usize) -> Scene {
+        Scene {
+            width: w,
+            height: h,
+            channels: c,
+            ld: vec![300.0; w * h * c],
+            lg: vec![390.0; w * h * c],
+        }
+    }
+
+    /// α = ½, no dark offset.
+    fn capture(b: f64, noise_rel: f64) -> Capture {
+        Capture {
+            alpha: 0.5,
+            b,
+            noise_rel,
+            dark_dn: 0.0,
+        }
+    }
+
+    fn nayar_separation(
+        scene: &Scene,
+        blur: f64,
+        cap: &Capture,
+        estimator: EstimatorKind,
+        rng: &mut SynthRng,
+    ) -> Separation {
+        let cov = checker_grid(
+            scene.width,
+            scene.height,
+            SQUARE,
+            &NAYAR_OFFSETS,
+            &NAYAR_OFFSETS,
+            blur,
+        );
+        let frames = pattern_frames(scene, &cov, cap, rng);
+        let settings = SeparationSettings {
+            estimator,
+            black_level: BlackLevel::Given(cap.b),
+            ..fit_settings(4)
+        };
+        separate(scene, &frames, &nayar_roles(), cap, settings, rng)
+    }
+
+    fn worst_rel(est: &Image, truth: &[f64]) -> f64 {
+        est.data()
+            .iter()
+            .zip(truth)
+            .map(|(&e, &t)| (f64::from(e) - t).abs() / t)
+            .fold(0.0, f64::max)
+    }
+
+    /// Regression: on sharp frames (every sample fully lit or dark, camera pixels on the
+    /// projector grid, as the loopback rig captures) the learned ESF never saw the bins
+    /// between the sample phases, its plateau dipped below the plateau level, and the
+    /// fallback scale put direct at 0.322–0.366 (truth 0.30) with nothing flagged.
+    #[test]
+    fn sharp_checkerboards_are_exact() {
+        for (b, c) in [(0.0, 1), (0.05, 3)] {
+            let mut rng = SynthRng::new(5);
+            let scene = uniform_scene(64, 48, c);
+            let cap = capture(b, 0.0);
+            let out = nayar_separation(&scene, 0.0, &cap, EstimatorKind::Fit, &mut rng);
+            let stats = out.stats.fit.clone().unwrap();
+            assert_eq!(stats.coverage_scale, CoverageScale::Binary, "{stats:?}");
+            let (ed, eg) = (
+                worst_rel(&out.direct, &scene.ld),
+                worst_rel(&out.global, &scene.lg),
+            );
+            assert!(ed < 1e-5 && eg < 1e-5, "b {b}: direct {ed}, global {eg}");
+        }
+        // A random scene (direct and global independent per sample): still exact.
+        let mut rng = SynthRng::new(9);
+        let scene = Scene::random(48, 40, 3, (100.0, 1500.0), (100.0, 3000.0), &mut rng);
+        let cap = capture(0.02, 0.0);
+        let cov = checker_grid(48, 40, SQUARE, &NAYAR_OFFSETS, &NAYAR_OFFSETS, 0.0);
+        let frames = pattern_frames(&scene, &cov, &cap, &mut rng);
+        let settings = SeparationSettings {
+            black_level: BlackLevel::Given(0.02),
+            ..fit_settings(0)
+        };
+        let out = separate(&scene, &frames, &nayar_roles(), &cap, settings, &mut rng);
+        let ed = worst_rel(&out.direct, &scene.ld);
+        let eg = worst_rel(&out.global, &scene.lg);
+        assert!(ed < 1e-4 && eg < 1e-4, "direct {ed}, global {eg}");
+    }
+
+    /// With noise, sharp frames use every sample at its exact ±1 coverage: no max/min bias.
+    #[test]
+    fn sharp_noisy_checkerboards_beat_max_min_without_bias() {
+        let scene = uniform_scene(64, 48, 3);
+        let cap = capture(0.02, 0.01);
+        let run = |estimator| {
+            let mut rng = SynthRng::new(21);
+            nayar_separation(&scene, 0.0, &cap, estimator, &mut rng)
+        };
+        let (fit, max_min) = (run(EstimatorKind::Fit), run(EstimatorKind::MaxMin));
+        assert_eq!(
+            fit.stats.fit.as_ref().map(|s| s.coverage_scale),
+            Some(CoverageScale::Binary)
+        );
+        let keep = |_| true;
+        let (ef, em) = (
+            rel_rmse(&fit.direct, &scene.ld, keep),
+            rel_rmse(&max_min.direct, &scene.ld, keep),
+        );
+        let mean = |im: &Image| {
+            im.data().iter().map(|&v| f64::from(v)).sum::<f64>() / im.data().len() as f64
+        };
+        let bias = mean(&fit.direct) / 300.0 - 1.0;
+        assert!(ef < 0.5 * em, "fit {ef}, max-min {em}");
+        assert!(bias.abs() < 2e-3, "direct bias {bias}");
+    }
+
+    /// Slightly blurred frames on the projector grid: the ESF is sampled at a few phases only.
+    /// Every pixel whose normalised coverage does not span [−1, 1] is scaled by its extremes
+    /// (exact without noise, since the shift set puts every point on both plateaus), and the
+    /// fraction is reported.
+    #[test]
+    fn unresolved_edges_fall_back_to_the_extremes_and_say_so() {
+        for blur in [0.25, 0.5, 1.0, 1.5] {
+            let mut rng = SynthRng::new(5);
+            let scene = uniform_scene(64, 48, 1);
+            let cap = capture(0.0, 0.0);
+            let out = nayar_separation(&scene, blur, &cap, EstimatorKind::Fit, &mut rng);
+            let stats = out.stats.fit.clone().unwrap();
+            let ed = worst_rel(&out.direct, &scene.ld);
+            let eg = worst_rel(&out.global, &scene.lg);
+            assert!(ed < 1e-4 && eg < 1e-4, "blur {blur}: {ed} {eg} {stats:?}");
+            if stats.extremes_fraction > 0.01 {
+                assert!(
+                    out.stats.notes.iter().any(|n| n.contains("extremes")),
+                    "blur {blur}: {:?}",
+                    out.stats.notes
+                );
+            }
+        }
     }
 
     #[test]

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use crate::image::{Image, Mask};
 
 pub use error::SeparateError;
-pub use fit::{CheckerShift, FitStats};
+pub use fit::{CheckerShift, CoverageScale, FitStats};
 pub use kernel::{fold_max_min, fold_max_min_batch};
 pub use settings::{
     BlackLevel, ClassifySettings, EstimatorKind, FitSettings, NoiseModel, SeparationSettings,
@@ -1292,7 +1292,10 @@ impl Separator {
         if let (EstimatorKind::Fit, Accum::MaxMin { frames, .. }) = (estimator, &*accum) {
             match fit::Grid::new(&self.checker_shifts) {
                 Ok(grid) => {
-                    fitted = Some(self.solve_fit(frames, &grid, &background, &saturated, b)?);
+                    let (maps, stats, fit_notes) =
+                        self.solve_fit(frames, &grid, &background, &saturated, b)?;
+                    notes.extend(fit_notes);
+                    fitted = Some((maps, stats));
                 }
                 Err(why) => {
                     tracing::warn!("fit: {why}; separating by classify instead");
@@ -1672,7 +1675,7 @@ impl Separator {
         background: &[bool],
         saturated: &[bool],
         b: f64,
-    ) -> Result<(Maps, FitStats), SeparateError> {
+    ) -> Result<(Maps, FitStats, Vec<String>), SeparateError> {
         let (w, c) = (self.width, self.channels);
         let masked: Vec<bool> = background
             .iter()
@@ -1735,7 +1738,7 @@ impl Separator {
             used: 0,
             offered: 0,
         };
-        Ok((maps, out.stats))
+        Ok((maps, out.stats, out.notes))
     }
 }
 

@@ -117,6 +117,38 @@ pub(crate) fn checkerboards(
     out
 }
 
+/// Checkerboards of side `square_px` on the grid `offsets_x` × `offsets_y` (x inner), in the
+/// `pattern` convention (lit where `⌊(x − oₓ)/s⌋ + ⌊(y − o_y)/s⌋` is even; projector px =
+/// camera px), with a box blur of half-width `blur_px` (0: every sample fully lit or dark).
+pub(crate) fn checker_grid(
+    width: usize,
+    height: usize,
+    square_px: f64,
+    offsets_x: &[f64],
+    offsets_y: &[f64],
+    blur_px: f64,
+) -> Coverage {
+    let lit = |x: usize, o: f64| {
+        let (u0, u1) = (x as f64 - o - blur_px, x as f64 + 1.0 - o + blur_px);
+        even_measure(u0, u1, square_px) / (u1 - u0)
+    };
+    let mut out = Vec::new();
+    for &oy in offsets_y {
+        for &ox in offsets_x {
+            let mut cov = Vec::with_capacity(width * height);
+            for y in 0..height {
+                let ay = lit(y, oy);
+                for x in 0..width {
+                    let ax = lit(x, ox);
+                    cov.push(ax * ay + (1.0 - ax) * (1.0 - ay));
+                }
+            }
+            out.push(cov);
+        }
+    }
+    out
+}
+
 /// Vertical stripes, period `period_px`, lit width `lit_px` (α = lit/period), shifted by one
 /// pixel `period_px` times: every pixel is fully lit or fully dark in each frame.
 pub(crate) fn stripes(width: usize, height: usize, period_px: usize, lit_px: usize) -> Coverage {
