@@ -32,7 +32,7 @@ pub use gamma::{GammaTable, DEFAULT_GAMMA, DRIVE_LEVELS};
 pub use set::{parse_spec, PatternSet, DEFAULT_SET};
 pub use spec::{
     CheckerSpec, FlatSpec, GroupSpec, LineSpec, PatternSetSpec, SinusoidSpec, StripesSpec,
-    KNOWN_KINDS,
+    KNOWN_KINDS, MAX_SET_FRAMES,
 };
 
 /// Which way stripes, sinusoids and lines run.

@@ -10,6 +10,12 @@ use super::Orientation;
 /// Pattern kinds accepted in `[[group]]` tables, as written in `kind = "…"`.
 pub const KNOWN_KINDS: &[&str] = &["checker", "stripes", "sinusoid", "white", "black", "line"];
 
+/// Most frames one set may expand to: every frame is captured (and rasterised) once per
+/// session, and 4096 frames are minutes of capture at camera rates, far above any published
+/// separation set; a count from a typo or a corrupt file is refused before anything is built
+/// for it.
+pub const MAX_SET_FRAMES: u64 = 4096;
+
 /// A whole pattern-set file.
 ///
 /// ```toml
@@ -253,6 +259,19 @@ impl GroupSpec {
         let bad = |key: &str, value: &dyn std::fmt::Display, reason: &str| {
             PatternError::bad(origin, at, key, value, reason)
         };
+        let count = self.frame_count();
+        if count > MAX_SET_FRAMES {
+            let key = match self {
+                GroupSpec::Sinusoid(_) => "phases",
+                GroupSpec::Line(_) => "positions_px",
+                _ => "shifts",
+            };
+            return Err(bad(
+                key,
+                &format!("({count} frames)"),
+                &format!("a set makes at most {MAX_SET_FRAMES} frames"),
+            ));
+        }
         match self {
             GroupSpec::Checker(c) => {
                 if c.square_px == 0 {
@@ -414,6 +433,21 @@ impl GroupSpec {
             ));
         }
         Ok(Some(offsets))
+    }
+
+    /// How many frames [`GroupSpec::frames`] makes, without making them.
+    pub fn frame_count(&self) -> u64 {
+        match self {
+            GroupSpec::Checker(c) => u64::from(c.shifts[0].max(1)) * u64::from(c.shifts[1].max(1)),
+            GroupSpec::Stripes(s) => u64::from(s.shifts.max(1)),
+            GroupSpec::Sinusoid(s) => s.phases as u64,
+            GroupSpec::White(_) | GroupSpec::Black(_) => 1,
+            GroupSpec::Line(l) => match (&l.position_px, &l.positions_px) {
+                (Some(_), _) => 1,
+                (None, Some(ps)) => ps.len() as u64,
+                (None, None) => 0,
+            },
+        }
     }
 
     /// Expands the group into frames (call [`GroupSpec::validate`] first).
@@ -592,10 +626,20 @@ impl PatternSetSpec {
             }
             seen_rank = r;
         }
-        let mut names: Vec<(String, usize)> = Vec::new();
+        let total: u64 = self.groups.iter().map(GroupSpec::frame_count).sum();
+        if total > MAX_SET_FRAMES {
+            return Err(PatternError::bad(
+                origin,
+                "set",
+                "group",
+                format!("({total} frames)"),
+                format!("a set makes at most {MAX_SET_FRAMES} frames"),
+            ));
+        }
+        let mut names: std::collections::HashMap<String, usize> = Default::default();
         for (i, g) in self.groups.iter().enumerate() {
             for f in g.frames(i) {
-                if let Some((_, other)) = names.iter().find(|(n, _)| *n == f.name) {
+                if let Some(other) = names.get(&f.name) {
                     return Err(PatternError::bad(
                         origin,
                         format!("group {i} ({})", g.kind_name()),
@@ -604,7 +648,7 @@ impl PatternSetSpec {
                         format!("frame name already produced by group {other}: frames are saved by name"),
                     ));
                 }
-                names.push((f.name, i));
+                names.insert(f.name, i);
             }
         }
         Ok(())

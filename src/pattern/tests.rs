@@ -878,3 +878,45 @@ fn a_shift_pair_of_three_numbers_is_refused() {
         assert!(e.to_string().contains("length 2"), "{key}: {e}");
     }
 }
+
+/// Regression (found by tests/fuzz_readers.rs): a frame count from a typo or a corrupt file
+/// (`phases = 4294967295`) made the set try to build every frame and abort the process on the
+/// allocation; every count over the cap is refused, naming the key, before anything is built.
+#[test]
+fn a_set_of_more_frames_than_the_cap_is_refused_before_it_is_built() {
+    let cases = [
+        (
+            "[[group]]\nkind = \"sinusoid\"\norientation = \"vertical\"\nperiod_px = 16\nphases = 4294967295\n",
+            "phases",
+        ),
+        (
+            "[[group]]\nkind = \"checker\"\nsquare_px = 1000000\nshifts = [100000, 100000]\n",
+            "shifts",
+        ),
+        (
+            "[[group]]\nkind = \"stripes\"\norientation = \"vertical\"\nperiod_px = 16\nwidth_px = 8\nshifts = 4294967295\n",
+            "shifts",
+        ),
+        (
+            "[[group]]\nkind = \"checker\"\nsquare_px = 64\nshifts = [64, 64]\n\
+             [[group]]\nkind = \"checker\"\nsquare_px = 32\nshifts = [64, 64]\n",
+            "group",
+        ),
+    ];
+    for (groups, key) in cases {
+        let text = format!("name = \"big\"\n{groups}");
+        let e = PatternSet::from_toml_str(&text, "big.toml").unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains(&format!("`{key}`")), "{msg}");
+        assert!(msg.contains("at most 4096 frames"), "{msg}");
+    }
+    let at_cap =
+        "name = \"cap\"\n[[group]]\nkind = \"checker\"\nsquare_px = 64\nshifts = [64, 64]\n";
+    assert_eq!(
+        PatternSet::from_toml_str(at_cap, "cap.toml")
+            .unwrap()
+            .patterns
+            .len(),
+        4096
+    );
+}
