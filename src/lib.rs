@@ -9,7 +9,8 @@
 //! - [`fit`]: the two-layer fitter (profile, seed procedure, refinement, per-pixel maps);
 //! - [`rig`]: device traits (`Projector`, `Camera`), backends and the capture loop;
 //! - [`session`]: config, capture plan, session store, manifest;
-//! - [`io`]: image readers and writers, atomic files.
+//! - [`io`]: image readers and writers, atomic files;
+//! - [`num`]: numbers in messages.
 
 #[cfg(feature = "daemon")]
 pub mod daemon;
@@ -18,6 +19,7 @@ pub mod image;
 pub mod io;
 mod mem;
 pub mod model;
+pub mod num;
 pub mod pattern;
 pub mod rig;
 pub mod separate;

@@ -1516,3 +1516,126 @@ fn separate_fit_is_exact_on_sharp_checkerboards() {
         }
     }
 }
+
+/// Regression: an error found in a config after parsing (an estimator the set cannot serve, a
+/// line index the set lacks) said "config session config:"; it names the file once.
+#[test]
+fn a_config_error_names_the_file_once() {
+    let t = tempfile::tempdir().unwrap();
+    let p = t.path().join("est.toml");
+    std::fs::write(&p, "[separation]\nestimator = \"sinusoid\"\n").unwrap();
+    let out_dir = t.path().join("out");
+    for out in [
+        run(&["config", s(&p)]),
+        run(&[
+            "session",
+            "--config",
+            s(&p),
+            "--out",
+            s(&out_dir),
+            "--quiet",
+        ]),
+    ] {
+        assert_clean_failure(
+            &out,
+            &[
+                &format!("config {}: separation.estimator:", s(&p)),
+                "sinusoid",
+            ],
+        );
+        let err = stderr(&out);
+        assert_eq!(err.matches("config").count(), 1, "{err}");
+    }
+}
+
+/// Regression: a huge or tiny value came back in an error written out in full (a 301-digit
+/// number for 1e300); every message writes it in exponent notation.
+#[test]
+fn huge_and_tiny_values_are_written_short_in_errors() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = |name: &str, text: &str| {
+        let p = t.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let blur = cfg("blur.toml", "[session]\nblur_half_width_px = -1e300\n");
+    let exposure = cfg("exp.toml", "[camera]\nexposure_us = -9e300\n");
+    let settle = cfg("settle.toml", "[capture]\nsettle_ms = -1e300\n");
+    let unsorted = t.path().join("unsorted.csv");
+    std::fs::write(&unsorted, "x_mm,L\n0,1\n1,1\n2,1\n3,1\n9e300,1\n9e300,1\n").unwrap();
+    let good = t.path().join("good.csv");
+    std::fs::write(&good, "x_mm,L\n0,6\n1,5\n2,4\n3,3\n4,2\n5,1\n").unwrap();
+    let (unsorted, good) = (s(&unsorted), s(&good));
+    let fit = |profile: &'static str, direct: &'static str, eta: &'static str| {
+        let p = if profile == "unsorted" {
+            unsorted
+        } else {
+            good
+        };
+        vec![
+            "fit",
+            "--profile",
+            p,
+            "--direct",
+            direct,
+            "--indirect",
+            "0.4",
+            "--eta",
+            eta,
+        ]
+    };
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["config", s(&blur)], "got -1e300"),
+        (vec!["config", s(&exposure)], "got -9e300"),
+        (
+            vec!["config", s(&settle)],
+            "settle.toml: capture.settle_ms must be ≥ 0 ms, got -1e300",
+        ),
+        (
+            fit("unsorted", "0.3", "1.4"),
+            "x_mm = 9e300 does not increase (previous 9e300)",
+        ),
+        (fit("good", "0.3", "1e300"), "`eta` = 1e300"),
+        (fit("good", "1e300", "1.4"), "= 1e300"),
+        (
+            vec![
+                "model",
+                "total",
+                "--model",
+                "dipole",
+                "--sigma-a-per-mm",
+                "0.01",
+                "--sigma-s-prime-per-mm",
+                "1",
+                "--eta",
+                "1e300",
+            ],
+            "`eta` = 1e300",
+        ),
+        (
+            vec![
+                "model",
+                "total",
+                "--model",
+                "dipole",
+                "--sigma-a-per-mm=-1e-300",
+                "--sigma-s-prime-per-mm",
+                "1",
+                "--eta",
+                "1.4",
+            ],
+            "= -1e-300",
+        ),
+    ];
+    for (args, needle) in cases {
+        let out = run(&args);
+        assert_clean_failure(&out, &[needle]);
+        let err = stderr(&out);
+        let longest_number = err
+            .split(|c: char| !c.is_ascii_digit())
+            .map(str::len)
+            .max()
+            .unwrap_or(0);
+        assert!(longest_number < 20, "{args:?}: a long number in\n{err}");
+    }
+}

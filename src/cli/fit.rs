@@ -241,7 +241,8 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
         Some(path) => {
             let name = path.display().to_string();
             let text = skinrig::io::read_text_limited(path, "LSF", skinrig::io::MAX_TABLE_BYTES)?;
-            let p = Profile::parse_csv(&text, &name).with_context(|| format!("--lsf {name}"))?;
+            // The profile's errors name the file; the flag says which input it was.
+            let p = Profile::parse_csv(&text, &name).context("--lsf")?;
             Some(RefineInputs::lsf_from_profile(&p).with_context(|| format!("--lsf {name}"))?)
         }
         None => None,
@@ -261,7 +262,10 @@ fn refine_inputs(a: &FitArgs) -> Result<RefineInputs> {
             let offsets = SeparationResponse::equal_offsets(k, n);
             let width = a.line_width_mm.unwrap_or(0.0);
             if !(width.is_finite() && width >= 0.0) {
-                bail!("--line-width-mm must be finite and ≥ 0, got {width}");
+                bail!(
+                    "--line-width-mm must be finite and ≥ 0, got {}",
+                    skinrig::num::Num(width)
+                );
             }
             let r = SampledGeometry::new(k, p, &offsets)
                 .and_then(|g| g.blurred_through(lsf.as_ref(), width));

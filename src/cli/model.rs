@@ -14,6 +14,7 @@ use skinrig::model::mc::{self, Grid, Layer, McConfig, McResult, Profile};
 use skinrig::model::special::gauss_legendre;
 use skinrig::model::stress::{stress, StressConfig, StressPoint, WorstCase};
 use skinrig::model::{Boundary, Dipole, Medium, Slab, TwoLayer, TwoLayerDiffusion};
+use skinrig::num::Num;
 
 #[derive(Debug, Args)]
 pub struct ModelArgs {
@@ -275,20 +276,23 @@ fn parse_range(s: &str) -> std::result::Result<RangeSpec, String> {
     let stop = num("STOP", parts[1])?;
     let step = num("STEP", parts[2])?;
     if start < 0.0 {
-        return Err(format!("START = {start} must be at least 0"));
+        return Err(format!("START = {} must be at least 0", Num(start)));
     }
     if stop < start {
         return Err(format!(
-            "STOP = {stop} is below START = {start}: the range is inverted"
+            "STOP = {} is below START = {}: the range is inverted",
+            Num(stop),
+            Num(start)
         ));
     }
     if step <= 0.0 {
-        return Err(format!("STEP = {step} must be greater than 0"));
+        return Err(format!("STEP = {} must be greater than 0", Num(step)));
     }
     let n = ((stop - start) / step * (1.0 + 1e-12) + 1e-9).floor() + 1.0;
     if n > MAX_SAMPLES as f64 {
         return Err(format!(
-            "{n} samples is more than the {MAX_SAMPLES} allowed; use a larger STEP"
+            "{} samples is more than the {MAX_SAMPLES} allowed; use a larger STEP",
+            Num(n)
         ));
     }
     let points = (0..n as usize).map(|i| start + step * i as f64).collect();
@@ -321,7 +325,8 @@ enum McShape {
 fn check_thickness(d: f64) -> Result<f64> {
     ensure!(
         d.is_finite() && d > 0.0,
-        "--thickness-mm = {d} must be finite and greater than 0"
+        "--thickness-mm = {} must be finite and greater than 0",
+        Num(d)
     );
     Ok(d)
 }
@@ -666,7 +671,8 @@ fn invert(a: InvertArgs) -> Result<()> {
             if let Some(st) = a.sigma_t_prime_per_mm {
                 ensure!(
                     st.is_finite() && st > 0.0,
-                    "--sigma-t-prime-per-mm = {st} must be finite and greater than 0"
+                    "--sigma-t-prime-per-mm = {} must be finite and greater than 0",
+                    Num(st)
                 );
                 v["sigma_a_per_mm"] = json!((1.0 - albedo) * st);
                 v["sigma_s_prime_per_mm"] = json!(albedo * st);
@@ -957,7 +963,7 @@ fn compare(a: CompareArgs) -> Result<()> {
     ensure!(
         a.thickness_mm > 0.0 && a.thickness_mm.is_finite(),
         "--thickness-mm = {} must be finite and > 0",
-        a.thickness_mm
+        Num(a.thickness_mm)
     );
     let gl = gauss_legendre(8);
     let grid = Grid::Linear {

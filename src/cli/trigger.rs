@@ -145,7 +145,10 @@ mod imp {
                     .map_err(anyhow::Error::msg)
                     .context("invalid trigger settings (from the command-line flags)")?;
                 if !interval_ms.is_finite() || interval_ms < 0.0 {
-                    bail!("--interval-ms must be ≥ 0, got {interval_ms}");
+                    bail!(
+                        "--interval-ms must be ≥ 0, got {}",
+                        skinrig::num::Num(interval_ms)
+                    );
                 }
                 test(&settings, pulses, interval_ms, json)
             }
@@ -330,7 +333,10 @@ mod imp {
 
         let ms = |flag: &str, v: f64| -> Result<Duration> {
             if !v.is_finite() || !(0.0..=600_000.0).contains(&v) {
-                bail!("--{flag} must be in 0..=600000 ms, got {v}");
+                bail!(
+                    "--{flag} must be in 0..=600000 ms, got {}",
+                    skinrig::num::Num(v)
+                );
             }
             Ok(Duration::from_nanos(ms_to_ns(v)))
         };
@@ -342,7 +348,7 @@ mod imp {
         }
         let sync_period = match s.sync_period_ms {
             Some(v) if v > 0.0 => Some(ms("sync-period-ms", v)?),
-            Some(v) => bail!("--sync-period-ms must be > 0, got {v}"),
+            Some(v) => bail!("--sync-period-ms must be > 0, got {}", skinrig::num::Num(v)),
             None => None,
         };
         if s.reset_after == Some(0) {

@@ -178,7 +178,8 @@ pub fn project(a: ProjectArgs) -> anyhow::Result<()> {
     if let Some(r) = a.rate {
         anyhow::ensure!(
             r.is_finite() && r > 0.0,
-            "--rate must be a positive number of patterns per second, got {r}"
+            "--rate must be a positive number of patterns per second, got {}",
+            skinrig::num::Num(r)
         );
     }
     let set = PatternSet::resolve(&a.set)?;
@@ -294,7 +295,7 @@ fn verify(
     anyhow::ensure!(
         a.settle_ms.is_finite() && a.settle_ms >= 0.0,
         "--settle-ms must be ≥ 0, got {}",
-        a.settle_ms
+        skinrig::num::Num(a.settle_ms)
     );
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let mut window = host.open_projector(settings, clock.clone(), None)?;

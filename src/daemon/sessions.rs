@@ -288,11 +288,11 @@ impl Registry {
     ) -> Result<SessionStatus, Refusal> {
         validate_name(name).map_err(Refusal::BadRequest)?;
         let cfg = match config_text {
-            Some(text) => SessionConfig::from_toml_str(text, "the request's config")
+            Some(text) => SessionConfig::from_toml_str(text, "of the start request")
                 .map_err(|e| Refusal::BadRequest(e.to_string()))?,
             None => self.config.clone(),
         };
-        cfg.validate("the request's config")
+        cfg.validate("of the start request")
             .map_err(|e| Refusal::BadRequest(e.to_string()))?;
         let dir = self.root.join(name);
         let mut running = lock(&self.running);

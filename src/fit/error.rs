@@ -7,6 +7,7 @@
 use thiserror::Error;
 
 use crate::model::ModelError;
+use crate::num::Num;
 
 /// Everything that can go wrong in [`crate::fit`].
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -25,7 +26,7 @@ pub enum FitError {
     #[error("profile {source_name}: {what}")]
     BadProfile { source_name: String, what: String },
     /// A fit parameter or setting is out of range.
-    #[error("parameter `{name}` = {value}: {why}")]
+    #[error("parameter `{name}` = {}: {why}", Num(*.value))]
     BadParameter {
         name: &'static str,
         value: f64,
@@ -98,8 +99,10 @@ pub enum FitError {
     },
     /// A profile sample is saturated in every exposure of the bracket (caller's capture).
     #[error(
-        "line profile, channel {channel}, x = {pos_mm:.3} mm: saturated in every exposure of \
-         the bracket (shortest {shortest_exposure_us} µs); add a shorter exposure"
+        "line profile, channel {channel}, x = {:.3} mm: saturated in every exposure of \
+         the bracket (shortest {} µs); add a shorter exposure",
+        Num(*.pos_mm),
+        Num(*.shortest_exposure_us)
     )]
     SaturatedBracket {
         channel: usize,
@@ -110,7 +113,7 @@ pub enum FitError {
     #[error("line profile: {why}")]
     LineNotFound { why: String },
     /// A region's parameters for the per-pixel maps are out of range.
-    #[error("region {region}: parameter `{name}` = {value} {why}")]
+    #[error("region {region}: parameter `{name}` = {} {why}", Num(*.value))]
     BadRegion {
         /// The region index.
         region: usize,
@@ -139,7 +142,9 @@ pub enum FitError {
     /// The refinement's split constraint (the model's direct/global split at the pattern's
     /// period equal to the measured totals) found no albedos at a trial σ't.
     #[error(
-        "split constraint at sigma_t1_prime_per_mm = {sigma_t1}, sigma_t2_prime_per_mm = {sigma_t2}: {why}"
+        "split constraint at sigma_t1_prime_per_mm = {}, sigma_t2_prime_per_mm = {}: {why}",
+        Num(*.sigma_t1),
+        Num(*.sigma_t2)
     )]
     SplitConstraint {
         /// The trial σ't1 (1/mm).

@@ -23,6 +23,7 @@
 use std::fmt::Write as _;
 
 use super::error::FitError;
+use crate::num::Num;
 
 /// How the profile was excited.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -96,20 +97,22 @@ impl Profile {
             if !s.pos_mm.is_finite() || !s.value.is_finite() {
                 return Err(bad(format!(
                     "sample {i}: {pos_name} = {}, {value_name} = {} must be finite",
-                    s.pos_mm, s.value
+                    Num(s.pos_mm),
+                    Num(s.value)
                 )));
             }
             if geometry == Geometry::Point && s.pos_mm < 0.0 {
                 return Err(bad(format!(
                     "sample {i}: r_mm = {} is negative (a point profile is radial)",
-                    s.pos_mm
+                    Num(s.pos_mm)
                 )));
             }
             if let Some(e) = s.stderr {
                 if !(e.is_finite() && e > 0.0) {
                     return Err(bad(format!(
-                        "sample {i} at {pos_name} = {}: stderr = {e} must be positive and finite",
-                        s.pos_mm
+                        "sample {i} at {pos_name} = {}: stderr = {} must be positive and finite",
+                        Num(s.pos_mm),
+                        Num(e)
                     )));
                 }
             }
@@ -117,7 +120,8 @@ impl Profile {
                 if s.pos_mm <= prev.pos_mm {
                     return Err(bad(format!(
                         "sample {i}: {pos_name} = {} does not increase (previous {})",
-                        s.pos_mm, prev.pos_mm
+                        Num(s.pos_mm),
+                        Num(prev.pos_mm)
                     )));
                 }
             }

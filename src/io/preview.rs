@@ -53,14 +53,17 @@ impl PreviewSettings {
     pub fn validate(&self) -> Result<(), IoLayerError> {
         if !(self.percentile > 0.0 && self.percentile <= 100.0) {
             return Err(IoLayerError::InvalidSettings {
-                detail: format!("percentile must be in (0, 100], got {}", self.percentile),
+                detail: format!(
+                    "percentile must be in (0, 100], got {}",
+                    crate::num::Num(self.percentile)
+                ),
             });
         }
         if !(self.percentile_level > 0.0 && self.percentile_level <= 1.0) {
             return Err(IoLayerError::InvalidSettings {
                 detail: format!(
                     "percentile_level must be in (0, 1], got {}",
-                    self.percentile_level
+                    crate::num::Num(self.percentile_level)
                 ),
             });
         }

@@ -7,6 +7,8 @@
 
 use thiserror::Error;
 
+use crate::num::Num;
+
 /// Everything that can go wrong in [`crate::model`].
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ModelError {
@@ -25,7 +27,7 @@ pub enum InputError {
     #[error("parameter `{name}` = {value} must be finite")]
     NotFinite { name: &'static str, value: f64 },
     /// A parameter is below its allowed minimum (for example a negative coefficient).
-    #[error("parameter `{name}` = {value} must be {bound_kind} {bound}")]
+    #[error("parameter `{name}` = {} must be {bound_kind} {}", Num(*.value), Num(*.bound))]
     OutOfRange {
         name: &'static str,
         value: f64,
@@ -35,7 +37,9 @@ pub enum InputError {
     },
     /// A range whose lower end is not below its upper end.
     #[error(
-        "range `{name}` = [{lo}, {hi}] is empty or inverted: the lower end must be below the upper"
+        "range `{name}` = [{}, {}] is empty or inverted: the lower end must be below the upper",
+        Num(*.lo),
+        Num(*.hi)
     )]
     InvertedRange {
         name: &'static str,
@@ -43,7 +47,7 @@ pub enum InputError {
         hi: f64,
     },
     /// A parameter that breaks a rule of its own (said in `why`).
-    #[error("parameter `{name}` = {value}: {why}")]
+    #[error("parameter `{name}` = {}: {why}", Num(*.value))]
     Rejected {
         name: &'static str,
         value: f64,
@@ -52,8 +56,11 @@ pub enum InputError {
     /// A requested total (reflectance or transmittance) that the model cannot produce with any
     /// albedo in [0, 1] for the given fixed parameters.
     #[error(
-        "`{name}` = {value} is not attainable: with the given fixed parameters the model spans \
-         [{min}, {max}]"
+        "`{name}` = {} is not attainable: with the given fixed parameters the model spans \
+         [{}, {}]",
+        Num(*.value),
+        Num(*.min),
+        Num(*.max)
     )]
     Unattainable {
         name: &'static str,
@@ -64,8 +71,11 @@ pub enum InputError {
     /// A requested total that the model produces with two albedos (its total is not monotone
     /// in α' over [`min`, `max`]), so the inversion has no unique answer.
     #[error(
-        "`{name}` = {value} is ambiguous: with the given fixed parameters the model reaches \
-         every total in ({min}, {max}] with two albedos"
+        "`{name}` = {} is ambiguous: with the given fixed parameters the model reaches \
+         every total in ({}, {}] with two albedos",
+        Num(*.value),
+        Num(*.min),
+        Num(*.max)
     )]
     Ambiguous {
         name: &'static str,
@@ -80,8 +90,11 @@ pub enum InputError {
 pub enum NumericalError {
     /// The image series needs more pairs than the cap to meet the requested tolerance.
     #[error(
-        "the multipole needs more than {cap} image pairs to reach tolerance {tolerance} \
-         (thickness_mm = {thickness_mm}, sigma_tr_per_mm = {sigma_tr_per_mm}); loosen the tolerance"
+        "the multipole needs more than {cap} image pairs to reach tolerance {} \
+         (thickness_mm = {}, sigma_tr_per_mm = {}); loosen the tolerance",
+        Num(*.tolerance),
+        Num(*.thickness_mm),
+        Num(*.sigma_tr_per_mm)
     )]
     TooManyImagePairs {
         cap: usize,
@@ -91,7 +104,8 @@ pub enum NumericalError {
     },
     /// A bracketed root search did not converge.
     #[error(
-        "root search for `{what}` did not converge after {iterations} iterations (target {target})"
+        "root search for `{what}` did not converge after {iterations} iterations (target {})",
+        Num(*.target)
     )]
     NoConvergence {
         what: &'static str,

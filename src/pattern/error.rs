@@ -154,7 +154,7 @@ impl PatternError {
             origin: origin.to_string(),
             location: location.into(),
             key: key.into(),
-            value: value.to_string(),
+            value: crate::num::short(value.to_string()),
             reason: reason.into(),
         }
     }

@@ -54,7 +54,7 @@ impl CaptureSettings {
         if !self.settle_ms.is_finite() || self.settle_ms < 0.0 {
             return Err(format!(
                 "capture.settle_ms must be ≥ 0 ms, got {}",
-                self.settle_ms
+                crate::num::Num(self.settle_ms)
             ));
         }
         if !self.receive_timeout_ms.is_finite()
@@ -63,7 +63,7 @@ impl CaptureSettings {
         {
             return Err(format!(
                 "capture.receive_timeout_ms must be in (0, 600000] ms, got {}",
-                self.receive_timeout_ms
+                crate::num::Num(self.receive_timeout_ms)
             ));
         }
         if self.max_retries > 100 {
@@ -78,7 +78,7 @@ impl CaptureSettings {
         {
             return Err(format!(
                 "capture.timestamp_tolerance_ms must be in [0, 1000] ms, got {}",
-                self.timestamp_tolerance_ms
+                crate::num::Num(self.timestamp_tolerance_ms)
             ));
         }
         Ok(())

@@ -58,6 +58,7 @@ use super::capture::{shoot, FrameFaults, Shot};
 use super::clock::ms_to_ns;
 use super::projector::PatternRaster;
 use super::{CameraSettings, DeviceError, Frame, Rig};
+use crate::num::Num;
 
 /// Index of the black raster in the uploaded list.
 const BLACK: usize = 0;
@@ -123,7 +124,7 @@ impl Default for LatencySettings {
 fn setting(key: &str, value: impl std::fmt::Display, reason: impl Into<String>) -> LatencyError {
     LatencyError::Setting {
         key: key.to_string(),
-        value: value.to_string(),
+        value: crate::num::short(value.to_string()),
         reason: reason.into(),
     }
 }
@@ -234,10 +235,14 @@ pub enum LatencyError {
     /// The white level is not clearly above the black level: the camera does not see the
     /// projector (the rig's setup, not a measurement).
     #[error(
-        "no contrast: the white level {white_dn:.2} DN is not clearly above the black level \
-         {black_dn:.2} DN (contrast {contrast_dn:.2} DN, needs > {required_dn:.2} DN) in {region}; \
+        "no contrast: the white level {:.2} DN is not clearly above the black level \
+         {:.2} DN (contrast {:.2} DN, needs > {:.2} DN) in {region}; \
          the camera does not see the projector: point it at the projected area, open the lens or \
-         lengthen latency.exposure_us (or the display lags more than 2 × latency.max_lag_ms)"
+         lengthen latency.exposure_us (or the display lags more than 2 × latency.max_lag_ms)",
+        Num(*.white_dn),
+        Num(*.black_dn),
+        Num(*.contrast_dn),
+        Num(*.required_dn)
     )]
     NoContrast {
         black_dn: f64,
@@ -248,9 +253,12 @@ pub enum LatencyError {
     },
     /// Even the last probe of the search range saw black.
     #[error(
-        "trial {trial}: the display-to-capture delay exceeds latency.max_lag_ms = {max_lag_ms} ms: \
-         an exposure starting {offset_ms:.2} ms after present still saw black (fraction \
-         {fraction:.2} of the way to white); raise max_lag_ms"
+        "trial {trial}: the display-to-capture delay exceeds latency.max_lag_ms = {} ms: \
+         an exposure starting {:.2} ms after present still saw black (fraction \
+         {:.2} of the way to white); raise max_lag_ms",
+        Num(*.max_lag_ms),
+        Num(*.offset_ms),
+        Num(*.fraction)
     )]
     ExceedsMaxLag {
         trial: u32,

@@ -189,7 +189,8 @@ impl CameraConfig {
         if let Some(f) = self.frame_rate_hz {
             if !f.is_finite() || f <= 0.0 || f > 100_000.0 {
                 return Err(format!(
-                    "rig.camera.frame_rate_hz must be in (0, 100000], got {f}"
+                    "rig.camera.frame_rate_hz must be in (0, 100000], got {}",
+                    crate::num::Num(f)
                 ));
             }
         }

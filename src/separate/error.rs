@@ -3,6 +3,7 @@
 use thiserror::Error;
 
 use super::settings::EstimatorKind;
+use crate::num::Num;
 
 /// Everything that can go wrong while configuring a [`super::Separator`], pushing frames into it
 /// or finishing it. Messages name the frame (its label), the setting or the pixel concerned.
@@ -43,8 +44,10 @@ pub enum SeparateError {
     NoHighFrequencyFrames { estimator: EstimatorKind },
     /// A high-frequency frame's lit fraction differs from the run's.
     #[error(
-        "frame `{label}` has lit fraction {got}, but the earlier high-frequency frames of this \
-         run (first: `{first_label}`) have {expected}; one run must share one lit fraction"
+        "frame `{label}` has lit fraction {}, but the earlier high-frequency frames of this \
+         run (first: `{first_label}`) have {}; one run must share one lit fraction",
+        Num(*.got),
+        Num(*.expected)
     )]
     MixedLitFraction {
         label: String,
@@ -53,7 +56,7 @@ pub enum SeparateError {
         got: f64,
     },
     /// A lit fraction outside (0, 1).
-    #[error("frame `{label}`: lit fraction {value} must lie strictly between 0 and 1")]
+    #[error("frame `{label}`: lit fraction {} must lie strictly between 0 and 1", Num(*.value))]
     InvalidLitFraction { label: String, value: f64 },
     /// `BlackLevel::FromWhiteBlack` without the frames it needs.
     #[error(
@@ -63,9 +66,10 @@ pub enum SeparateError {
     MissingWhiteBlack { missing: &'static str },
     /// The estimated black level is unusable.
     #[error(
-        "black level estimated from white `{white_label}` and black `{black_label}` is {value}, \
+        "black level estimated from white `{white_label}` and black `{black_label}` is {}, \
          outside [0, 1): check the frames' roles and the dark frame, and that the capture's settle \
-         latency covers the projector's input lag (a frame showing the previous pattern does this)"
+         latency covers the projector's input lag (a frame showing the previous pattern does this)",
+        Num(*.value)
     )]
     BlackLevelOutOfRange {
         value: f64,
@@ -80,8 +84,9 @@ pub enum SeparateError {
     NoForeground { white_label: String },
     /// A NaN, infinite or absurdly large sample.
     #[error(
-        "frame `{label}` has an unusable sample ({value}) at pixel ({x}, {y}) channel {c}: \
-         samples must be finite and within ±1e12"
+        "frame `{label}` has an unusable sample ({}) at pixel ({x}, {y}) channel {c}: \
+         samples must be finite and within ±1e12",
+        Num(f64::from(*.value))
     )]
     NonFiniteSample {
         label: String,
@@ -116,7 +121,7 @@ pub enum SeparateError {
     #[error("dark frame `{label}`: a dark frame is already set")]
     DuplicateDark { label: String },
     /// A result that is NaN or infinite (never returned as an image).
-    #[error("non-finite {what} ({value}) at pixel ({x}, {y}) channel {c}")]
+    #[error("non-finite {what} ({}) at pixel ({x}, {y}) channel {c}", Num(*.value))]
     NonFiniteResult {
         what: &'static str,
         value: f64,

@@ -312,7 +312,7 @@ impl SeparationSettings {
 fn invalid(key: &'static str, value: impl fmt::Display, reason: &str) -> SeparateError {
     SeparateError::InvalidSetting {
         key,
-        value: value.to_string(),
+        value: crate::num::short(value.to_string()),
         reason: reason.to_string(),
     }
 }

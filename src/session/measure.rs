@@ -11,7 +11,7 @@ use std::path::Path;
 
 use tracing::warn;
 
-use super::config::{ConfigError, SessionConfig};
+use super::config::SessionConfig;
 use super::error::SessionError;
 use super::layout::{region_file, LSF_PREFIX, PROFILE_FILE, R_DIRECT_FILE, R_INDIRECT_FILE};
 use super::manifest::{
@@ -165,13 +165,8 @@ pub struct ProfileLine {
     pub gamma: crate::pattern::GammaTable,
 }
 
-fn invalid(key: &str, message: String) -> SessionError {
-    ConfigError::Invalid {
-        source_name: "session config".into(),
-        key: key.into(),
-        message,
-    }
-    .into()
+fn invalid(cfg: &SessionConfig, key: &str, message: String) -> SessionError {
+    cfg.invalid(key, message).into()
 }
 
 /// Resolves `profile.pattern_set` and picks the line frames the profile regions use, in the
@@ -190,6 +185,7 @@ pub fn resolve_lines(cfg: &SessionConfig) -> Result<Vec<ProfileLine>, SessionErr
     for index in cfg.profile.line_indices() {
         let p = lines.get(index).ok_or_else(|| {
             invalid(
+                cfg,
                 "profile.line_index",
                 format!(
                     "{index} but set '{}' has {} line frame(s)",
@@ -199,7 +195,11 @@ pub fn resolve_lines(cfg: &SessionConfig) -> Result<Vec<ProfileLine>, SessionErr
             )
         })?;
         let PatternKind::Line { width_px, .. } = p.kind else {
-            return Err(invalid("profile.pattern_set", "not a line pattern".into()));
+            return Err(invalid(
+                cfg,
+                "profile.pattern_set",
+                "not a line pattern".into(),
+            ));
         };
         out.push(ProfileLine {
             line_index: index,
@@ -321,6 +321,7 @@ pub fn check_fits(
             .is_none_or(|r| r.data.iter().all(|&v| v == 0))
         {
             return Err(invalid(
+                cfg,
                 "profile.pattern_set",
                 format!(
                     "line {index} of '{}' lights no pixel of the {}x{} projector",
@@ -334,7 +335,7 @@ pub fn check_fits(
     for (i, r) in cfg.profile.resolved_regions().iter().enumerate() {
         PixelRect::from_array(r.region_px)
             .check(camera_width, camera_height)
-            .map_err(|e| invalid(&cfg.profile.region_key(i, "region_px"), e.to_string()))?;
+            .map_err(|e| invalid(cfg, &cfg.profile.region_key(i, "region_px"), e.to_string()))?;
     }
     Ok(())
 }
@@ -530,6 +531,7 @@ pub fn process_measurement(
     let white = frames.reference_white.as_ref().ok_or_else(no_ref)?;
     let dark = frames.reference_dark.as_ref().ok_or_else(|| {
         invalid(
+            cfg,
             "calibration.white_reference",
             "the camera cannot take a dark frame by itself, which the calibration needs".into(),
         )
@@ -599,12 +601,14 @@ pub fn process_measurement(
         let pr = &cfg.profile;
         let pitch = geo.pitch_mm_per_px.ok_or_else(|| {
             invalid(
+                cfg,
                 "session.pitch_mm_per_px",
                 "the line's width in mm needs the projector pitch on the subject".into(),
             )
         })?;
         if primary >= channels.len() {
             return Err(invalid(
+                cfg,
                 "profile.primary_channel",
                 format!(
                     "{primary}, but the camera has {} channel(s)",
@@ -621,6 +625,7 @@ pub fn process_measurement(
                 .position(|l| l.line_index == index)
                 .ok_or_else(|| {
                     invalid(
+                        cfg,
                         "profile.line_index",
                         format!("line {index} of region '{}' was not captured", spec.name),
                     )
@@ -629,6 +634,7 @@ pub fn process_measurement(
             let region = PixelRect::from_array(spec.region_px);
             let (mm_per_camera_px, source) = region_scale(pr, spec, geo).ok_or_else(|| {
                 invalid(
+                    cfg,
                     &pr.region_key(i, "mm_per_camera_px"),
                     "a real rig must state its camera pixel size on the subject \
                          (profile.mm_per_camera_px, or per region)"

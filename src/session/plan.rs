@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::config::{CaptureOrder, ConfigError, SessionConfig};
+use super::config::{CaptureOrder, SessionConfig};
 use super::error::{io_err, SessionError};
 use super::layout::{FRAMES_DIR, JOURNAL_FILE, MANIFEST_FILE};
 use super::manifest::{PatternEntry, RecordedRole};
@@ -148,7 +148,7 @@ pub fn open_rig(cfg: &SessionConfig) -> Result<rig::Rig, DeviceError> {
 
 /// The config validated and its pattern set resolved and checked, before any device opens.
 pub(crate) fn check_config(cfg: &SessionConfig) -> Result<PatternSet, SessionError> {
-    cfg.validate("session config")?;
+    cfg.validate(cfg.origin())?;
     let set = PatternSet::resolve(&cfg.session.pattern_set)?;
     set.check_coverage(cfg.session.blur_half_width_px)?;
     check_estimator_fits_set(cfg, &set)?;
@@ -170,10 +170,11 @@ pub fn check_before_devices(cfg: &SessionConfig) -> Result<(), SessionError> {
         for (i, spec) in cfg.profile.resolved_regions().iter().enumerate() {
             crate::fit::measure::PixelRect::from_array(spec.region_px)
                 .check(w, h)
-                .map_err(|e| ConfigError::Invalid {
-                    source_name: "session config".into(),
-                    key: cfg.profile.region_key(i, "region_px"),
-                    message: format!("region '{}': {e}", spec.name),
+                .map_err(|e| {
+                    cfg.invalid(
+                        cfg.profile.region_key(i, "region_px"),
+                        format!("region '{}': {e}", spec.name),
+                    )
                 })?;
         }
     }
@@ -196,15 +197,15 @@ fn check_estimator_fits_set(cfg: &SessionConfig, set: &PatternSet) -> Result<(),
         _ => None,
     };
     match problem {
-        Some(why) => Err(ConfigError::Invalid {
-            source_name: "session config".into(),
-            key: "separation.estimator".into(),
-            message: format!(
-                "estimator '{}' {why} (pattern set '{}')",
-                cfg.separation.estimator, set.name
-            ),
-        }
-        .into()),
+        Some(why) => Err(cfg
+            .invalid(
+                "separation.estimator",
+                format!(
+                    "estimator '{}' {why} (pattern set '{}')",
+                    cfg.separation.estimator, set.name
+                ),
+            )
+            .into()),
         None => Ok(()),
     }
 }

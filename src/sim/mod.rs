@@ -64,7 +64,10 @@ pub enum SimError {
         got: usize,
     },
     /// A capture asked for an impossible exposure.
-    #[error("exposure_us = {value} for capture {capture_index}: must be finite and in (0, 1e8]")]
+    #[error(
+        "exposure_us = {} for capture {capture_index}: must be finite and in (0, 1e8]",
+        crate::num::Num(*.value)
+    )]
     Exposure { capture_index: u64, value: f64 },
     /// Building an image failed (a bug if it happens: shapes are validated up front).
     #[error("simulator image: {0}")]

@@ -15,7 +15,7 @@ fn bad(
 ) -> SimError {
     SimError::Setting {
         key: key.into(),
-        value: value.to_string(),
+        value: crate::num::short(value.to_string()),
         reason: reason.into(),
     }
 }

@@ -47,7 +47,7 @@ pub enum McError {
 /// ", about N s" for a known time estimate.
 fn secs_hint(s: &f64) -> String {
     if s.is_finite() {
-        format!(", about {s:.0} s")
+        format!(", about {:.0} s", crate::num::Num(*s))
     } else {
         String::new()
     }

@@ -73,7 +73,10 @@ impl CameraSettings {
         if !(self.exposure_us.is_finite() && self.exposure_us > 0.0) {
             return Err(DeviceError::Config {
                 setting: "camera.exposure_us".into(),
-                reason: format!("must be a positive number of µs, got {}", self.exposure_us),
+                reason: format!(
+                    "must be a positive number of µs, got {}",
+                    crate::num::Num(self.exposure_us)
+                ),
             });
         }
         Ok(())

@@ -360,7 +360,7 @@ impl Camera for ScreenCamera {
         if !settings.exposure_us.is_finite() || settings.exposure_us <= 0.0 {
             return Err(self.fail(format!(
                 "exposure_us must be positive, got {}",
-                settings.exposure_us
+                crate::num::Num(settings.exposure_us)
             )));
         }
         if settings.gain_db != 0.0 {

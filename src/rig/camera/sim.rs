@@ -380,7 +380,7 @@ impl Camera for SimCamera {
         if !settings.exposure_us.is_finite() || settings.exposure_us <= 0.0 {
             return Err(Self::sim_error(format!(
                 "exposure_us must be positive, got {}",
-                settings.exposure_us
+                crate::num::Num(settings.exposure_us)
             )));
         }
         // Like real sensors: whole microseconds, within the supported range.

@@ -100,7 +100,8 @@ impl TriggerSettings {
         ] {
             if !v.is_finite() || v <= 0.0 || v > 600_000.0 {
                 return Err(format!(
-                    "rig.trigger.{key} must be in (0, 600000] ms, got {v}"
+                    "rig.trigger.{key} must be in (0, 600000] ms, got {}",
+                    crate::num::Num(v)
                 ));
             }
         }

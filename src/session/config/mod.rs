@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::io::ExrCompression;
+use crate::num::Num;
 use crate::rig::{CameraSettings, CaptureSettings, LatencySettings, RigSettings};
 use crate::separate::SeparationSettings;
 use crate::sim::{SimConfig, SimError};
@@ -34,7 +35,9 @@ pub enum ConfigError {
         source_name: String,
         message: String,
     },
-    #[error("config {source_name}: {key}: {message}")]
+    /// `source_name` is where the config came from ([`SessionConfig::origin`]), empty when
+    /// that is not known.
+    #[error("config{}: {}", at(source_name), keyed(key, message))]
     Invalid {
         source_name: String,
         key: String,
@@ -264,6 +267,41 @@ impl ProfileConfig {
     }
 }
 
+/// " NAME" after "config" in a message, nothing for an unknown origin.
+fn at(source_name: &str) -> String {
+    if source_name.is_empty() {
+        String::new()
+    } else {
+        format!(" {source_name}")
+    }
+}
+
+/// Where a config was read from (a file name, `<embedded config/sim.toml>`), for the errors
+/// found in it after parsing (a pattern set it names, a region outside the frame). Not part of
+/// the config's value: the same settings read from two files are equal, and a manifest does not
+/// record it.
+#[derive(Debug, Clone, Default)]
+pub struct ConfigOrigin(String);
+
+impl PartialEq for ConfigOrigin {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+/// "KEY: MESSAGE", the message alone where it starts with the key already (the settings of a
+/// table check themselves and name their full key: "capture.settle_ms must be ..."), and
+/// "KEY = VALUE: ..." for a message that starts with "= VALUE".
+fn keyed(key: &str, message: &str) -> String {
+    if message.starts_with(key) {
+        message.to_string()
+    } else if message.starts_with("= ") {
+        format!("{key} {message}")
+    } else {
+        format!("{key}: {message}")
+    }
+}
+
 /// A whole session config file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -280,6 +318,8 @@ pub struct SessionConfig {
     pub profile: ProfileConfig,
     pub fit: FitConfig,
     pub sim: SimConfig,
+    #[serde(skip)]
+    pub(crate) origin: ConfigOrigin,
 }
 
 impl SessionConfig {
@@ -299,12 +339,28 @@ impl SessionConfig {
 
     /// Parses and validates. `source_name` appears in every error.
     pub fn from_toml_str(text: &str, source_name: &str) -> Result<Self, ConfigError> {
-        let cfg: SessionConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let mut cfg: SessionConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
             source_name: source_name.to_string(),
             message: e.to_string(),
         })?;
+        cfg.origin = ConfigOrigin(source_name.to_string());
         cfg.validate(source_name)?;
         Ok(cfg)
+    }
+
+    /// Where the config was read from (what [`Self::from_toml_str`] was given), empty for a
+    /// config built in code or read back from a manifest.
+    pub fn origin(&self) -> &str {
+        &self.origin.0
+    }
+
+    /// An [`ConfigError::Invalid`] for `key` of this config, naming where it came from.
+    pub fn invalid(&self, key: impl Into<String>, message: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            source_name: self.origin().to_string(),
+            key: key.into(),
+            message: message.into(),
+        }
     }
 
     pub fn validate(&self, source_name: &str) -> Result<(), ConfigError> {
@@ -332,14 +388,14 @@ impl SessionConfig {
         if !s.blur_half_width_px.is_finite() || s.blur_half_width_px < 0.0 {
             return Err(invalid(
                 "session.blur_half_width_px",
-                format!("must be ≥ 0, got {}", s.blur_half_width_px),
+                format!("must be ≥ 0, got {}", Num(s.blur_half_width_px)),
             ));
         }
         if let Some(p) = s.pitch_mm_per_px {
             if !p.is_finite() || p <= 0.0 {
                 return Err(invalid(
                     "session.pitch_mm_per_px",
-                    format!("must be > 0 mm/px, got {p}"),
+                    format!("must be > 0 mm/px, got {}", Num(p)),
                 ));
             }
         }
@@ -347,7 +403,7 @@ impl SessionConfig {
         if !e.is_finite() || e <= 0.0 {
             return Err(invalid(
                 "camera.exposure_us",
-                format!("must be > 0 µs, got {e}"),
+                format!("must be > 0 µs, got {}", Num(e)),
             ));
         }
         self.capture.validate().map_err(|m| invalid("capture", m))?;
@@ -370,13 +426,13 @@ impl SessionConfig {
         if !(cal.reflectance.is_finite() && cal.reflectance > 0.0 && cal.reflectance <= 1.0) {
             return Err(invalid(
                 "calibration.reflectance",
-                format!("must be in (0, 1], got {}", cal.reflectance),
+                format!("must be in (0, 1], got {}", Num(cal.reflectance)),
             ));
         }
         if !(cal.exposure_us.is_finite() && cal.exposure_us > 0.0) {
             return Err(invalid(
                 "calibration.exposure_us",
-                format!("must be > 0 µs, got {}", cal.exposure_us),
+                format!("must be > 0 µs, got {}", Num(cal.exposure_us)),
             ));
         }
         if let Some(e) = cal
@@ -387,8 +443,9 @@ impl SessionConfig {
             return Err(invalid(
                 "calibration.line_exposures_us",
                 format!(
-                    "every exposure must be longer than calibration.exposure_us ({} µs), got {e}",
-                    cal.exposure_us
+                    "every exposure must be longer than calibration.exposure_us ({} µs), got {}",
+                    Num(cal.exposure_us),
+                    Num(*e)
                 ),
             ));
         }
@@ -418,7 +475,7 @@ impl SessionConfig {
             {
                 return Err(invalid(
                     "profile.exposures_us",
-                    format!("every exposure must be > 0 µs, got {e}"),
+                    format!("every exposure must be > 0 µs, got {}", Num(*e)),
                 ));
             }
             if !pr.regions.is_empty() && pr.region_px != ProfileConfig::default().region_px {
@@ -449,7 +506,7 @@ impl SessionConfig {
                 if let Some(v) = r.mm_per_camera_px.filter(|v| !(v.is_finite() && *v > 0.0)) {
                     return Err(invalid(
                         &pr.region_key(i, "mm_per_camera_px"),
-                        format!("must be > 0 mm, got {v}"),
+                        format!("must be > 0 mm, got {}", Num(v)),
                     ));
                 }
                 if regions[..i].iter().any(|o| o.name == r.name) {
@@ -466,14 +523,14 @@ impl SessionConfig {
             ] {
                 if let Some(v) = v {
                     if !(v.is_finite() && v > 0.0) {
-                        return Err(invalid(key, format!("must be > 0 mm, got {v}")));
+                        return Err(invalid(key, format!("must be > 0 mm, got {}", Num(v))));
                     }
                 }
             }
             if !(pr.noise_floor_dn.is_finite() && pr.noise_floor_dn >= 0.0) {
                 return Err(invalid(
                     "profile.noise_floor_dn",
-                    format!("must be ≥ 0 DN, got {}", pr.noise_floor_dn),
+                    format!("must be ≥ 0 DN, got {}", Num(pr.noise_floor_dn)),
                 ));
             }
         }

@@ -145,7 +145,7 @@ impl WindowSettings {
         if !self.pace_hz.is_finite() || self.pace_hz <= 0.0 || self.pace_hz > 10_000.0 {
             return Err(format!(
                 "rig.window.pace_hz must be in (0, 10000] Hz, got {}",
-                self.pace_hz
+                crate::num::Num(self.pace_hz)
             ));
         }
         for (key, v) in [
@@ -153,7 +153,7 @@ impl WindowSettings {
             ("rig.window.show_timeout_ms", self.show_timeout_ms),
         ] {
             if !v.is_finite() || v <= 0.0 {
-                return Err(format!("{key} must be > 0 ms, got {v}"));
+                return Err(format!("{key} must be > 0 ms, got {}", crate::num::Num(v)));
             }
         }
         if let MonitorSelector::Name(n) = &self.monitor {
