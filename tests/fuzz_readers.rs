@@ -19,7 +19,9 @@
 //! The case counts (300 per image target, 2000 per text target, 600 for arbitrary bytes) keep
 //! this file under a minute in a debug build on two cores; set `SKINRIG_FUZZ_CASES=N` to run N
 //! cases per target (e.g. 20000 in a release build for a night's run). A failing
-//! case is shrunk by proptest and its seed kept in `proptest-regressions/fuzz_readers.txt`.
+//! case is shrunk by proptest and its seed kept in `tests/fuzz_readers.proptest-regressions`
+//! (one there is a TIFF whose tag reserves 197 MB while its header is parsed:
+//! [`TIFF_HEADER_LIMIT`]).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
