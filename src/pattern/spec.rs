@@ -435,7 +435,7 @@ impl GroupSpec {
         Ok(Some(offsets))
     }
 
-    /// How many frames [`GroupSpec::frames`] makes, without making them.
+    /// How many frames `GroupSpec::frames` makes, without making them.
     pub fn frame_count(&self) -> u64 {
         match self {
             GroupSpec::Checker(c) => u64::from(c.shifts[0].max(1)) * u64::from(c.shifts[1].max(1)),
