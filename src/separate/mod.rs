@@ -17,6 +17,30 @@ mod settings;
 mod solve;
 #[cfg(test)]
 mod testgen;
+/// What `Separator::check_max_min_state` gathers over rows.
+#[derive(Debug, Clone, Copy, Default)]
+struct StateStats {
+    modulated: bool,
+    negative: usize,
+    lowest: f32,
+    /// The first absurd sample: (row, sample index from the row's start, value).
+    absurd: Option<(usize, usize, f32)>,
+}
+
+impl StateStats {
+    fn merge(a: Self, b: Self) -> Self {
+        StateStats {
+            modulated: a.modulated || b.modulated,
+            negative: a.negative + b.negative,
+            lowest: a.lowest.min(b.lowest),
+            absurd: match (a.absurd, b.absurd) {
+                (Some(x), Some(y)) => Some(if (x.0, x.1) <= (y.0, y.1) { x } else { y }),
+                (x, y) => x.or(y),
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests;
 
@@ -607,39 +631,50 @@ impl Separator {
         }
         let c = self.channels;
         let limit = kernel::MAX_ABS_SAMPLE;
-        let (mut modulated, mut negative, mut lowest) = (false, 0usize, 0.0f32);
-        for y in 0..self.height {
-            for &(x0, x1) in self.spans.row(y) {
-                let r = (y * self.width + x0) * c..(y * self.width + x1) * c;
-                let (Some(mx), Some(mn)) = (max.get(r.clone()), min.get(r.clone())) else {
-                    continue;
-                };
-                for (i, (&a, &b)) in mx.iter().zip(mn).enumerate() {
-                    modulated |= a > b;
-                    if b < 0.0 {
-                        negative += 1;
-                        lowest = lowest.min(b);
-                    }
-                    let bad = if a.abs() > limit {
-                        Some(a)
-                    } else if b.abs() > limit {
-                        Some(b)
-                    } else {
-                        None
+        // Parallel over rows like `check_finite`; the first absurd sample in raster order is the
+        // one reported, whatever order the rows finish in.
+        let stat = (0..self.height)
+            .into_par_iter()
+            .with_min_len(rows_per_task(self.row_len()))
+            .map(|y| {
+                let mut st = StateStats::default();
+                for &(x0, x1) in self.spans.row(y) {
+                    let r = (y * self.width + x0) * c..(y * self.width + x1) * c;
+                    let (Some(mx), Some(mn)) = (max.get(r.clone()), min.get(r)) else {
+                        continue;
                     };
-                    if let Some(value) = bad {
-                        let k = x0 * c + i;
-                        return Err(SeparateError::AbsurdSample {
-                            value,
-                            limit,
-                            x: k / c,
-                            y,
-                            c: k % c,
-                        });
+                    for (i, (&a, &b)) in mx.iter().zip(mn).enumerate() {
+                        st.modulated |= a > b;
+                        if b < 0.0 {
+                            st.negative += 1;
+                            st.lowest = st.lowest.min(b);
+                        }
+                        let bad = if a.abs() > limit {
+                            Some(a)
+                        } else if b.abs() > limit {
+                            Some(b)
+                        } else {
+                            None
+                        };
+                        if let Some(value) = bad {
+                            st.absurd = Some((y, x0 * c + i, value));
+                            return st;
+                        }
                     }
                 }
-            }
+                st
+            })
+            .reduce(StateStats::default, StateStats::merge);
+        if let Some((y, k, value)) = stat.absurd {
+            return Err(SeparateError::AbsurdSample {
+                value,
+                limit,
+                x: k / c,
+                y,
+                c: k % c,
+            });
         }
+        let (modulated, negative, lowest) = (stat.modulated, stat.negative, stat.lowest);
         if !modulated {
             return Err(SeparateError::NoModulation { frames: count });
         }

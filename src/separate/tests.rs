@@ -838,3 +838,31 @@ fn absurd_samples_are_refused_and_negative_ones_noted() {
         out.stats.notes
     );
 }
+
+/// The rows' checks of the final max/min state run in parallel; the absurd sample reported is
+/// the first in raster order whichever rows finish first, and the counts add up.
+#[test]
+fn the_state_check_reports_the_first_absurd_sample_in_raster_order() {
+    let row = |y: usize, absurd: Option<(usize, f32)>, negative: usize| StateStats {
+        modulated: y == 2,
+        negative,
+        lowest: -(negative as f32),
+        absurd: absurd.map(|(k, v)| (y, k, v)),
+    };
+    let rows = [
+        row(0, None, 1),
+        row(1, Some((7, 2e12)), 0),
+        row(2, Some((3, 5e12)), 2),
+        row(3, Some((0, 9e12)), 0),
+    ];
+    for order in [[0, 1, 2, 3], [3, 2, 1, 0], [2, 0, 3, 1]] {
+        let s = order
+            .iter()
+            .map(|&i| rows[i])
+            .fold(StateStats::default(), StateStats::merge);
+        assert_eq!(s.absurd, Some((1, 7, 2e12)), "{order:?}");
+        assert!(s.modulated);
+        assert_eq!(s.negative, 3);
+        assert_eq!(s.lowest, -2.0);
+    }
+}
