@@ -579,9 +579,12 @@ fn check_fatal(r: &Reports, f: &mut Failures) -> Result<(), String> {
         err.contains("fatal streaming error") && err.contains("VIDIOC_DQBUF"),
         || format!("error {err:?}"),
     );
+    // The guest presses the control once the driver has handed out 5 buffers; the fifth may
+    // still be in the capture loop when DQBUF starts failing, so 4 of them may be the frames
+    // the report keeps.
     let seq = sequences(&rep);
     let received = num(&rep, "frames_received");
-    f.check(c, received >= 5 && seq.len() as u64 == received, || {
+    f.check(c, received >= 4 && seq.len() as u64 == received, || {
         format!("{received} received, {} listed", seq.len())
     });
     Ok(())
@@ -597,10 +600,10 @@ fn check_disconnect(r: &Reports, f: &mut Failures) -> Result<(), String> {
         err.contains("disconnected") && err.contains("No such device"),
         || format!("error {err:?}"),
     );
-    // The frames received before it stay in the report.
+    // The frames received before it stay in the report (at least 4: see check_fatal).
     let seq = sequences(&rep);
     let received = num(&rep, "frames_received");
-    f.check(c, received >= 5 && seq.len() as u64 == received, || {
+    f.check(c, received >= 4 && seq.len() as u64 == received, || {
         format!("{received} received, {} listed", seq.len())
     });
     f.check(c, strictly_increasing(&seq), || format!("sequence {seq:?}"));
@@ -752,8 +755,9 @@ mod nokhwa_cases {
         let rep = r.json(c)?;
         let e = error_of(&rep);
         f.check(c, e.contains("disconnected"), || format!("error: {e}"));
+        // At least 4: the fifth buffer may still be in the loop at the unplug (check_fatal).
         let kept = sequences(&rep).len() as u64;
-        f.check(c, kept >= 5 && kept == num(&rep, "frames_received"), || {
+        f.check(c, kept >= 4 && kept == num(&rep, "frames_received"), || {
             format!(
                 "{kept} frames kept, frames_received {}",
                 rep["frames_received"]
