@@ -562,7 +562,7 @@ impl ConvolvedLine {
                         (first, lagrange6(t - base))
                     })
                     .collect();
-                Spectral {
+                LineSum::Spectral(Spectral {
                     node_weights: h
                         .iter()
                         .enumerate()
@@ -571,8 +571,7 @@ impl ConvolvedLine {
                     size,
                     fft: FftPlanner::new().plan_fft_inverse(size),
                     stencils,
-                }
-                .into()
+                })
             }
         };
         Self {
@@ -644,12 +643,6 @@ impl ConvolvedLine {
     /// The two-layer model's convolved line profile R̂12 at every position.
     pub fn two_layer(&self, model: &TwoLayer, out: &mut [f64]) {
         self.evaluate(|k| model.hankel(k), out);
-    }
-}
-
-impl From<Spectral> for LineSum {
-    fn from(s: Spectral) -> Self {
-        LineSum::Spectral(s)
     }
 }
 

@@ -253,18 +253,18 @@ pub fn invariants(config: &StressConfig) -> Result<Vec<Invariant>, ModelError> {
                             bottom_per_mm: bottom,
                         };
                     slab_checks(&mut rows, &mut fail, top, b, &ds, config.tolerance, &at)?;
+                    let top_alone = Dipole::new(top, b)?.total_reflectance();
+                    let thin = 1e-6 * l1;
+                    let thick = 40.0 * (l1 + 1.0 / top.sigma_tr_per_mm().max(1e-300));
                     for &(sa2, ss2) in &BOTTOMS_PER_MM {
                         let bottom = Medium::new(sa2, ss2, eta)?;
                         let bt = Some((sa2, ss2));
                         let alone = Dipole::new(bottom, b)?.total_reflectance();
-                        let top_alone = Dipole::new(top, b)?.total_reflectance();
                         for &d in &ds {
                             two_layer_checks(&mut rows, &mut fail, top, d, bottom, b, &|x| {
                                 at(Some(d), x, bt)
                             });
                         }
-                        let thin = 1e-6 * l1;
-                        let thick = 40.0 * (l1 + 1.0 / top.sigma_tr_per_mm().max(1e-300));
                         match TwoLayer::index_matched(top, thin, bottom, b) {
                             Ok(m) => rows[idx::KM_THIN].worst.record(
                                 rel(m.total_reflectance(), alone),

@@ -122,8 +122,9 @@ pub struct TwoLayer {
     bottom: Dipole,
     // ρ = min(1, σ't1·d): the share of the light a thin top scatters (module docs).
     interacting: f64,
-    // The bottom medium's own dipole against air: what the rest of the light sees.
-    bottom_alone: Dipole,
+    // The bottom medium's own dipole against air, what the rest of the light sees: built only
+    // for a thin top (ρ < 1), since the fit constructs a model per trial.
+    bottom_alone: Option<Dipole>,
 }
 
 impl TwoLayer {
@@ -138,13 +139,20 @@ impl TwoLayer {
             .into());
         }
         let top_from_below = top.flipped_closed_form()?;
-        let optical = top.medium().sigma_t_prime_per_mm() * top.thickness_mm();
-        let bottom_alone = Dipole::new(*bottom.medium(), top.boundary_terms().boundary)?;
+        let interacting = (top.medium().sigma_t_prime_per_mm() * top.thickness_mm()).min(1.0);
+        let bottom_alone = if interacting < 1.0 {
+            Some(Dipole::new(
+                *bottom.medium(),
+                top.boundary_terms().boundary,
+            )?)
+        } else {
+            None
+        };
         Ok(TwoLayer {
             top,
             top_from_below,
             bottom,
-            interacting: optical.min(1.0),
+            interacting,
             bottom_alone,
         })
     }
@@ -203,11 +211,11 @@ impl TwoLayer {
         let t1b = self.top_from_below.hankel_transmittance(k_per_mm);
         let r2 = self.bottom.hankel(k_per_mm);
         let layered = t1 * t1b * r2 / (1.0 - r1b * r2);
-        if self.interacting < 1.0 {
-            self.interacting * layered
-                + (1.0 - self.interacting) * self.bottom_alone.hankel(k_per_mm)
-        } else {
-            layered
+        match &self.bottom_alone {
+            Some(alone) => {
+                self.interacting * layered + (1.0 - self.interacting) * alone.hankel(k_per_mm)
+            }
+            None => layered,
         }
     }
 
