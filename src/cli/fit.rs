@@ -8,6 +8,7 @@ use clap::{Args, ValueEnum};
 use skinrig::fit::refine::{refine_with, RefineInputs};
 use skinrig::fit::report::{svg_with, FitReport};
 use skinrig::fit::seed::{seed, FarRegion, SeedSettings, Totals};
+use skinrig::fit::transport::{refine_transport, TransportInputs};
 use skinrig::fit::{Geometry, Profile};
 use skinrig::model::{PatternKind, SampledGeometry, SeparationResponse};
 
@@ -144,6 +145,23 @@ pub struct FitArgs {
     /// Skip the joint refinement (report the seed only).
     #[arg(long)]
     pub no_refine: bool,
+    /// A transport table (`skinrig model table build`): after the diffusion refinement, fit
+    /// the Monte Carlo transport model from it (line profiles; the table's η must be --eta).
+    #[arg(long, value_name = "FILE", conflicts_with = "session")]
+    pub transport_table: Option<PathBuf>,
+    /// Henyey–Greenstein g of the medium, for the transport stage (must be the table's).
+    #[arg(
+        long,
+        value_name = "G",
+        default_value_t = 0.9,
+        requires = "transport_table"
+    )]
+    pub g: f64,
+    /// The profile's samples are averages over bins of this width (mm) centred on their
+    /// positions (a Monte Carlo line tally), for the transport stage; without it they are
+    /// point values (an --lsf holds the camera's own bin).
+    #[arg(long, value_name = "MM", requires = "transport_table")]
+    pub bin_mm: Option<f64>,
     /// Folder for fit.json and fit.svg: a new or empty one (created if needed; one holding
     /// files is refused); without it only stdout is written.
     #[arg(long, value_name = "DIR")]
@@ -208,7 +226,31 @@ pub fn run(a: FitArgs) -> Result<()> {
                 .with_context(|| format!("refinement on {name}"))?,
         )
     };
-    let report = FitReport::new(&profile, &settings, &sd, rf.as_ref());
+    let tr = match &a.transport_table {
+        Some(path) => {
+            let table = super::table::read_table(path).context("--transport-table")?;
+            let start = rf
+                .as_ref()
+                .and_then(|r| r.estimate)
+                .or(sd.estimate)
+                .map(|e| (e.top.sigma_s_prime_per_mm, e.bottom.sigma_s_prime_per_mm))
+                .unwrap_or_else(|| {
+                    let [(a1, b1), (a2, b2), ..] = table.ranges(settings.thickness_mm);
+                    ((a1 * b1).sqrt(), (a2 * b2).sqrt())
+                });
+            let ti = TransportInputs {
+                table: &table,
+                g: a.g,
+                bin_mm: a.bin_mm,
+            };
+            Some(
+                refine_transport(&profile, totals, start, &settings, &inputs, ti)
+                    .with_context(|| format!("transport stage on {name}"))?,
+            )
+        }
+        None => None,
+    };
+    let report = FitReport::new(&profile, &settings, &sd, rf.as_ref()).with_transport(tr.as_ref());
     let plot = svg_with(&profile, &settings, &sd, rf.as_ref(), inputs.lsf.as_ref());
     let mut json = serde_json::to_string_pretty(&report).context("cannot serialise fit.json")?;
     json.push('\n');
@@ -224,7 +266,7 @@ pub fn run(a: FitArgs) -> Result<()> {
     emit(&json)?;
     if report.layers_from == "none" {
         return Err(super::NoResult(format!(
-            "no estimate for {name}: neither the seed nor the refinement gave both layers (fit.json's stages and problems say why)"
+            "no estimate for {name}: no stage (seed, refinement, transport) gave both layers (fit.json's stages and problems say why)"
         ))
         .into());
     }

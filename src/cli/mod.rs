@@ -18,6 +18,7 @@ mod model;
 mod patterns;
 mod separate;
 mod session;
+mod table;
 mod trigger;
 mod window;
 

@@ -35,6 +35,8 @@ pub enum ModelCommand {
     /// Dipole and two-layer models (Kubelka–Munk and exact) against the Monte Carlo on the
     /// published skin parameters, band by band in radius.
     Compare(CompareArgs),
+    /// Transport tables from the Monte Carlo: build, show, check against a direct run.
+    Table(super::table::TableArgs),
 }
 
 pub fn run(a: ModelArgs) -> Result<()> {
@@ -44,6 +46,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
         ModelCommand::Invert(i) => invert(i),
         ModelCommand::Stress(s) => stress_cmd(s),
         ModelCommand::Compare(c) => compare(c),
+        ModelCommand::Table(t) => super::table::run(t),
     }
 }
 

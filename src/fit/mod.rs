@@ -21,6 +21,7 @@ pub mod profile;
 pub mod refine;
 pub mod report;
 pub mod seed;
+pub mod transport;
 
 pub use error::FitError;
 pub use profile::{Geometry, Profile, ProfileSample};

@@ -20,6 +20,7 @@ use super::refine::{two_layer_model, LayerUncertainty, RefineSummary, Refined};
 use super::seed::{
     slab_value, two_layer_value, FarRegion, LayerEstimate, SeedResult, SeedSettings, StageFit,
 };
+use super::transport::{TableSummary, TransportStage};
 use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::{Boundary, TwoLayer};
 
@@ -217,6 +218,40 @@ pub struct FitReport {
     pub seed: SeedReport,
     /// The joint refinement (`null` if not run).
     pub refined: Option<RefinedReport>,
+    /// The transport stage (absent unless a transport table was given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub transport: Option<TransportReport>,
+}
+
+/// The transport stage's part of the report (`docs/fit.md`, "The transport stage").
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TransportReport {
+    /// Converged off the table's box with an estimate and a reduced χ² within bounds.
+    pub valid: bool,
+    /// What went wrong.
+    pub problems: Vec<String>,
+    /// Layer 1 (`reflectance` = R̂1(0), the light that never entered layer 2).
+    pub layer1: Option<LayerReport>,
+    /// Layer 2 (`reflectance` = Î(0), the light that entered it and came back).
+    pub layer2: Option<LayerReport>,
+    /// Diagnostics (`params` = σ's1, σ's2).
+    pub stage: StageReport,
+    /// The table used.
+    pub table: TableSummary,
+    /// Where the solver started (σ's1, σ's2), 1/mm, and whether a grid search chose it.
+    pub start_sigma_s_prime_per_mm: (f64, f64),
+    /// Whether the start could not meet the totals and a grid point replaced it.
+    pub start_searched: bool,
+    /// R̂1(0) at the estimate.
+    pub model_r1: Option<f64>,
+    /// Î(0) at the estimate.
+    pub model_r_indirect: Option<f64>,
+    /// With a split: the fraction of R̂1 the separation calls direct.
+    pub model_direct_fraction_r1: Option<f64>,
+    /// With a split: the fraction of Î the separation calls direct.
+    pub model_direct_fraction_indirect: Option<f64>,
+    /// Kernel evaluations.
+    pub model_evaluations: usize,
 }
 
 /// "classical" or "partial-current".
@@ -308,7 +343,38 @@ impl FitReport {
             layer2,
             seed: seed_report,
             refined: refined_report,
+            transport: None,
         }
+    }
+
+    /// Adds the transport stage; where it is valid, `layer1`/`layer2` come from it
+    /// (`layers_from` = "transport").
+    pub fn with_transport(mut self, t: Option<&TransportStage>) -> Self {
+        let Some(t) = t else {
+            return self;
+        };
+        let r = TransportReport {
+            valid: t.valid,
+            problems: t.problems.clone(),
+            layer1: t.estimate.map(|e| LayerReport::new(&e.top, None, true)),
+            layer2: t.estimate.map(|e| LayerReport::new(&e.bottom, None, false)),
+            stage: StageReport::new("transport", &t.fit),
+            table: t.table.clone(),
+            start_sigma_s_prime_per_mm: t.start_sigma_s_prime_per_mm,
+            start_searched: t.start_searched,
+            model_r1: t.model_r1,
+            model_r_indirect: t.model_r_indirect,
+            model_direct_fraction_r1: t.model_direct_fraction_r1,
+            model_direct_fraction_indirect: t.model_direct_fraction_indirect,
+            model_evaluations: t.model_evaluations,
+        };
+        if r.valid {
+            self.layers_from = "transport";
+            self.layer1 = r.layer1;
+            self.layer2 = r.layer2;
+        }
+        self.transport = Some(r);
+        self
     }
 }
 

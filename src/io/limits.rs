@@ -85,21 +85,7 @@ pub const MAX_TABLE_BYTES: u64 = 256 << 20;
 /// mark is dropped: spreadsheet tools write one, and it would otherwise sit, invisible, in the
 /// first field.
 pub fn read_text_limited(path: &Path, what: &str, max_bytes: u64) -> Result<String, IoLayerError> {
-    let file = std::fs::File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
-    let mut bytes = Vec::new();
-    file.take(max_bytes.saturating_add(1))
-        .read_to_end(&mut bytes)
-        .map_err(|e| IoLayerError::io(path, "read", e))?;
-    if bytes.len() as u64 > max_bytes {
-        return Err(IoLayerError::TooLarge {
-            path: path.to_path_buf(),
-            format: "text",
-            detail: format!(
-                "the {what} is longer than {} MiB, the most read",
-                max_bytes >> 20
-            ),
-        });
-    }
+    let mut bytes = read_limited(path, what, max_bytes, "text")?;
     let start = if bytes.starts_with(&[0xEF, 0xBB, 0xBF]) {
         3
     } else {
@@ -116,6 +102,40 @@ pub fn read_text_limited(path: &Path, what: &str, max_bytes: u64) -> Result<Stri
             ),
         )
     })
+}
+
+/// Reads a binary file of at most `max_bytes` whole (a longer or endless one is
+/// [`IoLayerError::TooLarge`] after `max_bytes + 1` bytes).
+pub fn read_bytes_limited(
+    path: &Path,
+    what: &str,
+    max_bytes: u64,
+) -> Result<Vec<u8>, IoLayerError> {
+    read_limited(path, what, max_bytes, "binary")
+}
+
+fn read_limited(
+    path: &Path,
+    what: &str,
+    max_bytes: u64,
+    format: &'static str,
+) -> Result<Vec<u8>, IoLayerError> {
+    let file = std::fs::File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
+    let mut bytes = Vec::new();
+    file.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| IoLayerError::io(path, "read", e))?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(IoLayerError::TooLarge {
+            path: path.to_path_buf(),
+            format,
+            detail: format!(
+                "the {what} is longer than {} MiB, the most read",
+                max_bytes >> 20
+            ),
+        });
+    }
+    Ok(bytes)
 }
 
 #[cfg(test)]

@@ -37,8 +37,8 @@ pub use exr_file::{
 };
 pub use frame::{fits_png16, write_frame};
 pub use limits::{
-    max_image_pixels, read_text_limited, set_max_image_pixels, DEFAULT_MAX_IMAGE_PIXELS,
-    MAX_IMAGE_PIXELS_ENV, MAX_TABLE_BYTES, MAX_TEXT_BYTES,
+    max_image_pixels, read_bytes_limited, read_text_limited, set_max_image_pixels,
+    DEFAULT_MAX_IMAGE_PIXELS, MAX_IMAGE_PIXELS_ENV, MAX_TABLE_BYTES, MAX_TEXT_BYTES,
 };
 pub use maps::{read_map_plane, write_map_sets, MAPS_EXR, MAPS_STATUS_JSON};
 pub use outdir::{check_output_dir, claim_output_dir, same_dir};

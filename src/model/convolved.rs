@@ -70,7 +70,7 @@ pub struct LineSpread {
     discarded_fraction: f64,
 }
 
-fn sinc(u: f64) -> f64 {
+pub(crate) fn sinc(u: f64) -> f64 {
     if u.abs() < 1e-4 {
         1.0 - u * u / 6.0
     } else {

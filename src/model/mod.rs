@@ -44,6 +44,7 @@ pub mod multipole;
 pub mod separation;
 pub mod special;
 pub mod stress;
+pub mod transport;
 
 mod kernel;
 

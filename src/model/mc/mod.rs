@@ -37,7 +37,7 @@ pub use error::McError;
 pub use photon::{MAX_STEPS_PER_PHOTON, ROULETTE_CHANCE, ROULETTE_THRESHOLD};
 pub use tally::{Estimate, Profile};
 
-use photon::Medium;
+use photon::{Medium, Sink};
 use rng::Xoshiro256pp;
 use tally::{BatchTally, Binner, Binners, Reducer};
 
@@ -201,16 +201,21 @@ fn run_planned(config: &McConfig) -> Result<McResult, McError> {
     if batches.iter().any(|(_, over)| *over) {
         let steps: u64 = batches.iter().map(|(t, _)| t.steps).sum();
         let done: u64 = batches.iter().map(|(t, _)| t.photons).sum();
-        let steps_per_photon = steps as f64 / done.max(1) as f64;
-        return Err(McError::Budget {
-            estimated_steps: steps_per_photon * config.photons as f64,
-            steps_per_photon,
-            estimated_s: f64::INFINITY,
-            max_steps: config.max_steps as f64,
-        });
+        return Err(over_budget(config, steps, done));
     }
     let batches: Vec<BatchTally> = batches.into_iter().map(|(t, _)| t).collect();
     Ok(reduce(config, &medium, &batches))
+}
+
+/// The error of a run that reached its step budget after `steps` steps of `done` photons.
+fn over_budget(config: &McConfig, steps: u64, done: u64) -> McError {
+    let steps_per_photon = steps as f64 / done.max(1) as f64;
+    McError::Budget {
+        estimated_steps: steps_per_photon * config.photons as f64,
+        steps_per_photon,
+        estimated_s: f64::INFINITY,
+        max_steps: config.max_steps as f64,
+    }
 }
 
 /// Runs the simulation on a dedicated pool of `threads` threads (the result is the same as
@@ -255,4 +260,114 @@ fn reduce(config: &McConfig, medium: &Medium, batches: &[BatchTally]) -> McResul
         transmittance_line: red.profile(&config.line_grid, false, |b| &b.t_line),
         steps: batches.iter().map(|b| b.steps).sum(),
     }
+}
+
+/// Receives every exit of a path-resolved run ([`run_exits`]): the transport tables reweight
+/// each exit by the absorption of the path it took.
+pub trait ExitSink: Send {
+    /// Weight `w` left through the top surface (`up`) or the bottom at (`x_mm`, `y_mm`), after
+    /// `path_top_mm` of path in the top layer and `path_below_mm` in the layers below it.
+    fn exit(
+        &mut self,
+        up: bool,
+        x_mm: f64,
+        y_mm: f64,
+        w: f64,
+        path_top_mm: f64,
+        path_below_mm: f64,
+    );
+}
+
+/// One batch of a path-resolved run.
+#[derive(Debug, Clone)]
+pub struct ExitBatch<S> {
+    /// The batch's sink.
+    pub sink: S,
+    /// Photons the batch launched.
+    pub photons: u64,
+    /// Transport steps it took.
+    pub steps: u64,
+    /// Weight dropped by the step cap.
+    pub lost: f64,
+}
+
+struct ExitAdapter<S> {
+    sink: S,
+    photons: u64,
+    steps: u64,
+    lost: f64,
+}
+
+impl<S: ExitSink> Sink for ExitAdapter<S> {
+    #[inline]
+    fn absorb(&mut self, _layer: usize, _dw: f64) {}
+
+    #[inline]
+    fn exit(&mut self, up: bool, x: f64, y: f64, w: f64, _scattered: bool, path_mm: [f64; 2]) {
+        self.sink.exit(up, x, y, w, path_mm[0], path_mm[1]);
+    }
+
+    #[inline]
+    fn lose(&mut self, w: f64) {
+        self.lost += w;
+    }
+
+    #[inline]
+    fn photon_done(&mut self, steps: u64) {
+        self.steps += steps;
+        self.photons += 1;
+    }
+}
+
+/// Runs `config` (checked and planned like [`run`]) with every exit handed to a sink of its
+/// batch, made by `make(batch)`; returns the batches in order. Deterministic like [`run`]:
+/// batch `b` has the stream `(seed, b)` and the same photons, whatever the pool's size. The
+/// grids of `config` are not used.
+pub fn run_exits<S: ExitSink>(
+    config: &McConfig,
+    make: impl Fn(u64) -> S + Sync,
+) -> Result<Vec<ExitBatch<S>>, McError> {
+    plan(config)?;
+    let medium = Medium::new(config);
+    let nb = u64::from(config.batches);
+    let per = config.photons / nb;
+    let extra = config.photons % nb;
+    let budget_per_batch = (config.max_steps / nb).max(1);
+    let batches: Vec<(ExitBatch<S>, bool)> = (0..nb)
+        .into_par_iter()
+        .map(|b| {
+            let n = per + u64::from(b < extra);
+            let mut rng = Xoshiro256pp::for_batch(config.seed, b);
+            let mut a = ExitAdapter {
+                sink: make(b),
+                photons: 0,
+                steps: 0,
+                lost: 0.0,
+            };
+            let mut left = budget_per_batch;
+            let mut over = false;
+            for _ in 0..n {
+                let cap = left.min(MAX_STEPS_PER_PHOTON);
+                let (steps, ended) = medium.trace_into(&mut rng, &mut a, cap);
+                left = left.saturating_sub(steps);
+                if !ended && cap < MAX_STEPS_PER_PHOTON {
+                    over = true;
+                    break;
+                }
+            }
+            let batch = ExitBatch {
+                sink: a.sink,
+                photons: a.photons,
+                steps: a.steps,
+                lost: a.lost,
+            };
+            (batch, over)
+        })
+        .collect();
+    if batches.iter().any(|(_, over)| *over) {
+        let steps: u64 = batches.iter().map(|(b, _)| b.steps).sum();
+        let done: u64 = batches.iter().map(|(b, _)| b.photons).sum();
+        return Err(over_budget(config, steps, done));
+    }
+    Ok(batches.into_iter().map(|(b, _)| b).collect())
 }

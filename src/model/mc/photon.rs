@@ -10,6 +10,49 @@ use super::fresnel::{critical_cos, fresnel};
 use super::rng::Xoshiro256pp;
 use super::tally::{BatchTally, Binners};
 
+/// Where a traced photon's events go: the run's binned tallies ([`Tallying`]), or a
+/// path-resolved sink (`mc::ExitSink`, for the transport tables).
+pub(crate) trait Sink {
+    /// `dw` deposited in layer `layer`.
+    fn absorb(&mut self, layer: usize, dw: f64);
+    /// Weight `w` leaves through the top (`up`) or bottom surface at (`x`, `y`), after
+    /// `path_mm[0]` mm in the top layer and `path_mm[1]` mm in the layers below it.
+    fn exit(&mut self, up: bool, x: f64, y: f64, w: f64, scattered: bool, path_mm: [f64; 2]);
+    /// Weight dropped by the step cap or a degenerate path.
+    fn lose(&mut self, w: f64);
+    /// The photon ended after `steps` steps.
+    fn photon_done(&mut self, steps: u64);
+}
+
+/// The run's binned tallies as a [`Sink`].
+pub(crate) struct Tallying<'a> {
+    pub(crate) binners: &'a Binners,
+    pub(crate) tally: &'a mut BatchTally,
+}
+
+impl Sink for Tallying<'_> {
+    #[inline]
+    fn absorb(&mut self, layer: usize, dw: f64) {
+        self.tally.absorbed[layer] += dw;
+    }
+
+    #[inline]
+    fn exit(&mut self, up: bool, x: f64, y: f64, w: f64, scattered: bool, _path_mm: [f64; 2]) {
+        self.tally.exit(self.binners, up, x, y, w, scattered);
+    }
+
+    #[inline]
+    fn lose(&mut self, w: f64) {
+        self.tally.lost += w;
+    }
+
+    #[inline]
+    fn photon_done(&mut self, steps: u64) {
+        self.tally.steps += steps;
+        self.tally.photons += 1;
+    }
+}
+
 /// Weight below which Russian roulette is played (MCML's `WEIGHT`).
 pub const ROULETTE_THRESHOLD: f64 = 1e-4;
 /// Survival probability in Russian roulette; a survivor's weight is divided by it, which keeps
@@ -110,6 +153,24 @@ impl Medium {
         t: &mut BatchTally,
         max_steps: u64,
     ) -> (u64, bool) {
+        self.trace_into(
+            rng,
+            &mut Tallying {
+                binners: b,
+                tally: t,
+            },
+            max_steps,
+        )
+    }
+
+    /// [`Medium::trace_capped`] into any [`Sink`]; also tracks the path length spent in the
+    /// top layer and below it.
+    pub(crate) fn trace_into<S: Sink>(
+        &self,
+        rng: &mut Xoshiro256pp,
+        t: &mut S,
+        max_steps: u64,
+    ) -> (u64, bool) {
         let mut ended = true;
         let last = self.layers.len() - 1;
         let mut w = 1.0 - self.specular;
@@ -120,10 +181,11 @@ impl Medium {
         let mut s_left = 0.0f64;
         let mut scattered = false;
         let mut steps = 0u64;
+        let mut path_mm = [0.0f64; 2];
         while w > 0.0 {
             steps += 1;
             if steps > max_steps {
-                t.lost += w;
+                t.lose(w);
                 ended = false;
                 break;
             }
@@ -148,9 +210,10 @@ impl Medium {
                 x += s * ux;
                 y += s * uy;
                 z += s * uz;
+                path_mm[usize::from(li > 0)] += s;
                 s_left = 0.0;
                 let dw = w * l.absorb;
-                t.absorbed[li] += dw;
+                t.absorb(li, dw);
                 w -= dw;
                 if l.scatters {
                     let cos_t = hg_cos(l.g, rng.uniform());
@@ -162,11 +225,12 @@ impl Medium {
                 if !db.is_finite() {
                     // A clear layer travelled exactly parallel to its faces: cannot arise from
                     // the normal beam, but must not loop forever.
-                    t.lost += w;
+                    t.lose(w);
                     break;
                 }
                 x += db * ux;
                 y += db * uy;
+                path_mm[usize::from(li > 0)] += db;
                 if l.mu_t > 0.0 {
                     s_left = (s_left - db * l.mu_t).max(0.0);
                 }
@@ -190,7 +254,7 @@ impl Medium {
                     // Unbiased and with less variance than an all-or-none choice.
                     let out = w * (1.0 - r);
                     if out > 0.0 {
-                        t.exit(b, up, x, y, out, scattered);
+                        t.exit(up, x, y, out, scattered, path_mm);
                     }
                     w *= r;
                     uz = -uz;
@@ -214,8 +278,7 @@ impl Medium {
                 }
             }
         }
-        t.steps += steps;
-        t.photons += 1;
+        t.photon_done(steps);
         (steps, ended)
     }
 }

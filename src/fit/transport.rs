@@ -1,0 +1,601 @@
+//! The transport stage: the two-layer fit against the Monte Carlo transport table
+//! ([`crate::model::transport`]) instead of the diffusion models, started from the diffusion
+//! refinement (`docs/fit.md`, "The transport stage").
+//!
+//! Free parameters: σ's1 and σ's2 (log scale, in the table's box at the given thickness). The
+//! totals are hard constraints as in the diffusion refinement: for a trial (σ's1, σ's2), σa1 is
+//! the absorption whose top-layer light R̂1(0) is R1 and σa2 the one whose indirect light Î(0)
+//! is I (both monotone one-dimensional roots in the table). Without a separation response
+//! R1 = R_direct and I = R_indirect; with one, R1 is found so that the split's direct part
+//! D(R̂1) + D(Î) is R_direct with R1 + I = R_direct + R_indirect (secant steps from the
+//! fixed point with frozen direct fractions, as [`crate::fit::refine::layers_at_with`]).
+//!
+//! Residuals are the refinement's: (model − y)/stderr with per-sample uncertainties, ln model −
+//! ln y with unit weights without. Transport holds at the source, so no sample is excluded
+//! unless [`RefineInputs::exclude_mean_free_paths`] asks for it.
+
+use std::cell::{Cell, OnceCell};
+
+use serde::Serialize;
+
+use super::error::FitError;
+use super::lm::{minimize, FitOutcome, ParamSpec};
+use super::profile::{Geometry, Profile};
+use super::refine::{RefineInputs, MAX_REDUCED_CHI2};
+use super::seed::{
+    linear_data, log_data, LayerEstimate, LogData, SeedSettings, StageFit, Totals, TwoLayerEstimate,
+};
+use crate::model::convolved::{ConvolvedLine, LineGrid};
+use crate::model::transport::{TransportError, TransportKernel, TransportTable};
+use crate::model::SeparationResponse;
+
+/// Most root-finding passes of the split constraint.
+const SPLIT_ITERATIONS: usize = 60;
+/// Points of the scan that brackets the split's R1 when the last trial's does not.
+const SPLIT_SCAN: usize = 24;
+
+/// What the transport stage needs beyond the refinement's inputs.
+#[derive(Debug, Clone, Copy)]
+pub struct TransportInputs<'a> {
+    /// The table (its g and η are the medium's).
+    pub table: &'a TransportTable,
+    /// The medium's Henyey–Greenstein g (must be the table's).
+    pub g: f64,
+    /// Samples are averages over bins of this width (mm) centred on their positions (a Monte
+    /// Carlo line tally); `None`: point values (an LSF, if any, already holds the camera's bin).
+    pub bin_mm: Option<f64>,
+}
+
+/// The table a stage used, for `fit.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TableSummary {
+    /// Henyey–Greenstein g of the table's media.
+    pub g: f64,
+    /// Refractive index of both layers.
+    pub eta: f64,
+    /// Photons per table node.
+    pub photons_per_node: u64,
+    /// (σ's1·d, σ's2·d) runs.
+    pub runs: usize,
+    /// Largest relative standard error of a tabulated total.
+    pub max_relative_stderr_total: f64,
+}
+
+/// The transport stage's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TransportStage {
+    /// The table used.
+    pub table: TableSummary,
+    /// Where the solver started (σ's1, σ's2), 1/mm.
+    pub start_sigma_s_prime_per_mm: (f64, f64),
+    /// Whether the start could not be evaluated and a grid search chose it instead.
+    pub start_searched: bool,
+    /// The estimate at the end (`transmittance` is not tabulated: `None`; layer 2's
+    /// `reflectance` is the light that entered it and came back, Î(0)).
+    pub estimate: Option<TwoLayerEstimate>,
+    /// The fit (`params` = σ's1, σ's2).
+    pub fit: StageFit,
+    /// Converged, off the box, with an evaluable estimate and a reduced χ² within bounds.
+    pub valid: bool,
+    /// What went wrong, in words.
+    pub problems: Vec<String>,
+    /// The model's R1 = R̂1(0) and Î(0) at the estimate.
+    pub model_r1: Option<f64>,
+    /// Î(0) at the estimate.
+    pub model_r_indirect: Option<f64>,
+    /// With a split: the fractions of R1 and Î the separation calls direct.
+    pub model_direct_fraction_r1: Option<f64>,
+    /// With a split: likewise for Î.
+    pub model_direct_fraction_indirect: Option<f64>,
+    /// Kernel evaluations.
+    pub model_evaluations: usize,
+}
+
+/// The medium at (σ's1, σ's2) that meets the totals, and its kernel.
+#[derive(Debug, Clone)]
+struct Trial {
+    sigma_a1: f64,
+    sigma_a2: f64,
+    kernel: TransportKernel,
+}
+
+struct Problem<'a> {
+    table: &'a TransportTable,
+    d_mm: f64,
+    totals: Totals,
+    response: Option<&'a SeparationResponse>,
+    last_r1: Cell<Option<f64>>,
+}
+
+impl Problem<'_> {
+    /// The medium with R1 = `r1`, I = `indirect` at (σ's1, σ's2).
+    fn at(&self, s1: f64, s2: f64, r1: f64, indirect: f64) -> Result<Trial, TransportError> {
+        let a1 = self.table.sigma_a1_for(self.d_mm, s1, r1)?;
+        let a2 = self.table.sigma_a2_for(self.d_mm, s1, a1, s2, indirect)?;
+        let kernel = self.table.kernel(self.d_mm, s1, a1, s2, a2)?;
+        Ok(Trial {
+            sigma_a1: a1,
+            sigma_a2: a2,
+            kernel,
+        })
+    }
+
+    /// The trial meeting the constraint.
+    fn trial(&self, s1: f64, s2: f64) -> Result<Trial, String> {
+        let t = self.totals;
+        let Some(resp) = self.response else {
+            return self
+                .at(s1, s2, t.r_direct, t.r_indirect)
+                .map_err(|e| e.to_string());
+        };
+        let total = t.r_direct + t.r_indirect;
+        // D(R1) − R_direct for the model with R1 = r, I = total − r; `None` where no absorption
+        // meets (r, total − r).
+        let excess = |r: f64| -> Option<(Trial, f64)> {
+            let tr = self.at(s1, s2, r, total - r).ok()?;
+            let d1 = resp.direct_fast(|k| tr.kernel.direct_hankel(k));
+            let di = resp.direct_fast(|k| tr.kernel.indirect_hankel(k));
+            let g = d1 + di - t.r_direct;
+            g.is_finite().then_some((tr, g))
+        };
+        // A bracket of the root: from the last trial's R1 (trials move little), else a scan of
+        // (0, total); the direct part grows with R1 (the top layer's light follows the
+        // pattern more than the light from below).
+        let mut points: Vec<(f64, f64)> = Vec::new();
+        if let Some(r) = self.last_r1.get().filter(|&r| r > 0.0 && r < total) {
+            for f in [1.0, 0.98, 1.02] {
+                let rr = (r * f).min(total * (1.0 - 1e-9));
+                if let Some((_, g)) = excess(rr) {
+                    points.push((rr, g));
+                }
+            }
+        }
+        let bracket = |pts: &[(f64, f64)]| -> Option<((f64, f64), (f64, f64))> {
+            let mut v: Vec<(f64, f64)> = pts.to_vec();
+            v.sort_by(|a, b| a.0.total_cmp(&b.0));
+            v.windows(2)
+                .find(|w| w[0].1 <= 0.0 && w[1].1 >= 0.0)
+                .map(|w| (w[0], w[1]))
+        };
+        if bracket(&points).is_none() {
+            for j in 1..SPLIT_SCAN {
+                let r = total * j as f64 / SPLIT_SCAN as f64;
+                if let Some((_, g)) = excess(r) {
+                    points.push((r, g));
+                }
+            }
+        }
+        let Some(((mut a, mut ga), (mut b, mut gb))) = bracket(&points) else {
+            return Err(format!(
+                "no R1 in (0, {total:.4}) gives a direct part of {:.4} with both totals met",
+                t.r_direct
+            ));
+        };
+        let mut side = 0i8;
+        for _ in 0..SPLIT_ITERATIONS {
+            let mut c = if gb != ga {
+                (a * gb - b * ga) / (gb - ga)
+            } else {
+                0.5 * (a + b)
+            };
+            if !(c > a && c < b) {
+                c = 0.5 * (a + b);
+            }
+            let Some((tr, gc)) = excess(c) else {
+                return Err(format!(
+                    "the split's model cannot be evaluated at R1 = {c:.4}"
+                ));
+            };
+            if gc.abs() <= 1e-13 || (b - a) <= 1e-12 * c {
+                self.last_r1.set(Some(c));
+                return Ok(tr);
+            }
+            if gc < 0.0 {
+                (a, ga) = (c, gc);
+                if side == -1 {
+                    gb *= 0.5;
+                }
+                side = -1;
+            } else {
+                (b, gb) = (c, gc);
+                if side == 1 {
+                    ga *= 0.5;
+                }
+                side = 1;
+            }
+        }
+        Err(format!("no split fixed point in {SPLIT_ITERATIONS} passes"))
+    }
+}
+
+/// Fits the transport table to `profile` from `start` = (σ's1, σ's2) (1/mm), with the LSF,
+/// response and exclusion of `inputs` (its noise correction is not applied here: give the
+/// corrected totals).
+pub fn refine_transport(
+    profile: &Profile,
+    totals: Totals,
+    start: (f64, f64),
+    settings: &SeedSettings,
+    inputs: &RefineInputs,
+    transport: TransportInputs<'_>,
+) -> Result<TransportStage, FitError> {
+    settings.validate()?;
+    let table = transport.table;
+    table
+        .check_medium(transport.g, settings.eta)
+        .map_err(|e| FitError::BadSetting {
+            name: "transport table",
+            text: format!("g = {}, eta = {}", transport.g, settings.eta),
+            why: e.to_string(),
+        })?;
+    if profile.geometry() != Geometry::Line {
+        return Err(FitError::BadProfile {
+            source_name: "transport stage".into(),
+            what: "the transport stage fits line profiles; this is a point profile".into(),
+        });
+    }
+    let d = settings.thickness_mm;
+    let problem = Problem {
+        table,
+        d_mm: d,
+        totals,
+        response: inputs.response.as_ref(),
+        last_r1: Cell::new(None),
+    };
+    let [(lo1, hi1), (lo2, hi2), ..] = table.ranges(d);
+    let s = profile.samples();
+    let mut lm = settings.lm;
+    lm.absolute_weights = profile.has_stderr();
+    let linear = lm.absolute_weights;
+    let all: Vec<usize> = (0..s.len()).collect();
+    let observed = |i: usize| s[i].value;
+    let exclusion_mm =
+        inputs.exclude_mean_free_paths.unwrap_or(0.0).max(0.0) * (1.0 / start.0.max(1e-9)).min(d);
+    let (data, nonpos, nexcl) = if linear {
+        linear_data(profile, &all, &observed, exclusion_mm)
+    } else {
+        log_data(profile, &all, &observed, exclusion_mm)
+    };
+    if data.idx.len() < 3 {
+        return Err(FitError::TooFewSamples {
+            region: "whole",
+            found: data.idx.len(),
+            needed: 3,
+            rule: format!("positive samples beyond {exclusion_mm:.3} mm of the source"),
+        });
+    }
+    let residual = |v: f64, data: &LogData, i: usize| -> f64 {
+        if linear {
+            (v - data.y[i]) / data.stderr[i]
+        } else {
+            (v.ln() - data.ln_y[i]) / data.sigma[i]
+        }
+    };
+    let lsf = inputs.lsf.as_ref();
+    let half = lsf.map_or(0.0, |l| l.half_support_mm());
+    let x_max = data.pos.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    // One k grid for the whole fit, chosen at the first kernel evaluated (its decay halved, so
+    // trials that absorb less still do not alias): every trial is summed the same way, so the
+    // cost is smooth in the parameters.
+    let line: OnceCell<ConvolvedLine> = OnceCell::new();
+    let evaluations = Cell::new(0usize);
+    let values = |k: &TransportKernel, out: &mut [f64]| {
+        evaluations.set(evaluations.get() + 1);
+        let line = line.get_or_init(|| {
+            let mut grid = k.line_grid(x_max, half, transport.bin_mm);
+            grid = LineGrid::new(grid.k_max_per_mm, 0.5 * grid.decay_per_mm, grid.reach_mm);
+            ConvolvedLine::new(&data.pos, lsf, grid)
+        });
+        k.line_with(line, transport.bin_mm, out);
+    };
+    let cost = |p: (f64, f64)| -> f64 {
+        let Ok(tr) = problem.trial(p.0, p.1) else {
+            return f64::INFINITY;
+        };
+        let mut v = vec![0.0; data.pos.len()];
+        values(&tr.kernel, &mut v);
+        let mut c = 0.0;
+        for (i, &vi) in v.iter().enumerate() {
+            if !(vi > 0.0 && vi.is_finite()) {
+                return f64::INFINITY;
+            }
+            c += residual(vi, &data, i).powi(2);
+        }
+        0.5 * c
+    };
+    let mut p0 = (start.0.clamp(lo1, hi1), start.1.clamp(lo2, hi2));
+    let mut start_searched = false;
+    if !cost(p0).is_finite() {
+        start_searched = true;
+        let n = 9;
+        let node = |lo: f64, hi: f64, j: usize| lo * (hi / lo).powf(j as f64 / (n - 1) as f64);
+        let mut best = f64::INFINITY;
+        for i in 0..n {
+            for j in 0..n {
+                let p = (node(lo1, hi1, i), node(lo2, hi2, j));
+                let c = cost(p);
+                if c < best {
+                    best = c;
+                    p0 = p;
+                }
+            }
+        }
+    }
+    let spec = [
+        ParamSpec::log("sigma_s1_prime_per_mm", p0.0, lo1, hi1),
+        ParamSpec::log("sigma_s2_prime_per_mm", p0.1, lo2, hi2),
+    ];
+    let mut v = vec![0.0; data.pos.len()];
+    let out: FitOutcome = minimize(&spec, data.pos.len(), &lm, |p, r| {
+        let Ok(tr) = problem.trial(p[0], p[1]) else {
+            return false;
+        };
+        values(&tr.kernel, &mut v);
+        for (i, ri) in r.iter_mut().enumerate() {
+            if !(v[i] > 0.0 && v[i].is_finite()) {
+                return false;
+            }
+            *ri = residual(v[i], &data, i);
+        }
+        true
+    });
+    let mut problems = Vec::new();
+    if !out.stop.converged() {
+        problems.push(format!("transport stage: {:?}", out.stop));
+    }
+    let poor_fit = linear && out.reduced_chi2 > MAX_REDUCED_CHI2;
+    if poor_fit {
+        problems.push(format!(
+            "transport stage: the two-layer transport model does not describe the profile: reduced χ² = {:.0} (above {MAX_REDUCED_CHI2})",
+            out.reduced_chi2
+        ));
+    }
+    let on_box = out.at_bound.iter().any(|&b| b);
+    if on_box {
+        problems.push(format!(
+            "transport stage: a σ's ended on the table's box (σ's1 in [{lo1:.3}, {hi1:.3}], σ's2 in [{lo2:.3}, {hi2:.3}] /mm at d = {d} mm)"
+        ));
+    }
+    if start_searched {
+        problems.push(format!(
+            "transport stage: the start ({:.3}, {:.3}) /mm cannot meet the totals; started from the grid point ({:.3}, {:.3})",
+            start.0, start.1, p0.0, p0.1
+        ));
+    }
+    let (s1, s2) = (out.params[0], out.params[1]);
+    let end = problem.trial(s1, s2);
+    let (estimate, split) = match &end {
+        Ok(tr) => {
+            let layer = |sa: f64, sp: f64, refl: f64, thickness: Option<f64>| LayerEstimate {
+                sigma_a_per_mm: sa,
+                sigma_s_prime_per_mm: sp,
+                sigma_t_prime_per_mm: sa + sp,
+                albedo: sp / (sa + sp),
+                reflectance: refl,
+                transmittance: None,
+                thickness_mm: thickness,
+            };
+            let k = &tr.kernel;
+            let e = TwoLayerEstimate {
+                top: layer(tr.sigma_a1, s1, k.direct_reflectance(), Some(d)),
+                bottom: layer(tr.sigma_a2, s2, k.indirect_reflectance(), None),
+            };
+            let split = inputs.response.as_ref().map(|r| {
+                let d1 = r.direct_fast(|q| k.direct_hankel(q));
+                let di = r.direct_fast(|q| k.indirect_hankel(q));
+                (d1 / k.direct_reflectance(), di / k.indirect_reflectance())
+            });
+            (Some(e), split)
+        }
+        Err(why) => {
+            problems.push(format!(
+                "transport stage: the end point cannot be evaluated: {why}"
+            ));
+            (None, None)
+        }
+    };
+    let q = table.quality();
+    let ts = table.settings();
+    Ok(TransportStage {
+        table: TableSummary {
+            g: ts.g,
+            eta: ts.eta,
+            photons_per_node: ts.photons_per_node,
+            runs: ts.runs(),
+            max_relative_stderr_total: q.max_relative_stderr_total,
+        },
+        start_sigma_s_prime_per_mm: p0,
+        start_searched,
+        valid: estimate.is_some() && out.stop.converged() && !on_box && !poor_fit,
+        model_r1: end.as_ref().ok().map(|t| t.kernel.direct_reflectance()),
+        model_r_indirect: end.as_ref().ok().map(|t| t.kernel.indirect_reflectance()),
+        model_direct_fraction_r1: split.map(|s| s.0).filter(|v| v.is_finite()),
+        model_direct_fraction_indirect: split.map(|s| s.1).filter(|v| v.is_finite()),
+        estimate,
+        fit: StageFit {
+            samples_used: data.idx.len(),
+            samples_nonpositive: nonpos,
+            samples_excluded_near_source: nexcl,
+            exclusion_mm,
+            used: data.idx.clone(),
+            outcome: out,
+        },
+        problems,
+        model_evaluations: evaluations.get(),
+    })
+}
+
+#[cfg(test)]
+mod tests_support {
+    use super::*;
+    use crate::fit::profile::ProfileSample;
+    use crate::model::transport::test_table::small;
+
+    pub(super) const TRUTH: (f64, f64, f64, f64, f64) = (0.5, 2.9, 0.25, 1.35, 0.1);
+
+    pub(super) fn truth_kernel() -> TransportKernel {
+        let (d, s1, a1, s2, a2) = TRUTH;
+        small().kernel(d, s1, a1, s2, a2).expect("truth kernel")
+    }
+
+    /// The table's own line profile of the truth, bin averages of 0.1 mm, 1 % stderr.
+    pub(super) fn profile() -> Profile {
+        let x: Vec<f64> = (0..50).map(|i| 0.05 + 0.1 * i as f64).collect();
+        let v = truth_kernel().line_profile(&x, None, Some(0.1));
+        let samples = x
+            .iter()
+            .zip(&v)
+            .map(|(&x, &v)| ProfileSample {
+                pos_mm: x,
+                value: v,
+                stderr: Some(0.01 * v),
+            })
+            .collect();
+        Profile::new(Geometry::Line, samples, "test").expect("profile")
+    }
+
+    pub(super) fn settings() -> SeedSettings {
+        SeedSettings {
+            eta: 1.4,
+            thickness_mm: TRUTH.0,
+            ..SeedSettings::default()
+        }
+    }
+
+    pub(super) fn inputs() -> TransportInputs<'static> {
+        TransportInputs {
+            table: small(),
+            g: 0.9,
+            bin_mm: Some(0.1),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::*;
+    use super::*;
+    use crate::model::PatternKind;
+
+    fn assert_recovered(st: &TransportStage) {
+        assert!(st.valid, "{:?}", st.problems);
+        let e = st.estimate.expect("estimate");
+        let (_, s1, a1, s2, a2) = TRUTH;
+        let got = [
+            e.top.sigma_a_per_mm,
+            e.top.sigma_s_prime_per_mm,
+            e.bottom.sigma_a_per_mm,
+            e.bottom.sigma_s_prime_per_mm,
+        ];
+        // The profile was summed on the truth's own k grid and the fit sums every trial on
+        // the start's: that, and the interpolation's stencils moving between table nodes, leave
+        // the model ~1e-4 (relative) from the data at the truth, which the four parameters
+        // amplify to ~1e-3. Table noise is ~1e-2: these do not limit the fit.
+        for (g, w) in got.iter().zip([a1, s1, a2, s2]) {
+            assert!(
+                (g / w - 1.0).abs() < 3e-3,
+                "{got:?} vs {:?}",
+                [a1, s1, a2, s2]
+            );
+        }
+    }
+
+    #[test]
+    fn the_transport_stage_recovers_its_own_forward_model() {
+        let k = truth_kernel();
+        let totals = Totals::new(k.direct_reflectance(), k.indirect_reflectance()).expect("totals");
+        let st = refine_transport(
+            &profile(),
+            totals,
+            (2.3, 1.1),
+            &settings(),
+            &RefineInputs::default(),
+            inputs(),
+        )
+        .expect("stage");
+        assert_recovered(&st);
+        assert!(
+            st.fit.outcome.reduced_chi2 < 0.01,
+            "{}",
+            st.fit.outcome.reduced_chi2
+        );
+    }
+
+    #[test]
+    fn the_transport_stage_meets_a_separations_split() {
+        let k = truth_kernel();
+        let resp = SeparationResponse::new(PatternKind::Checker, 2.0).expect("response");
+        let direct =
+            resp.direct_fast(|q| k.direct_hankel(q)) + resp.direct_fast(|q| k.indirect_hankel(q));
+        let total = k.direct_reflectance() + k.indirect_reflectance();
+        let totals = Totals::new(direct, total - direct).expect("totals");
+        let ri = RefineInputs {
+            response: Some(resp),
+            ..RefineInputs::default()
+        };
+        let st = refine_transport(&profile(), totals, (3.5, 1.7), &settings(), &ri, inputs())
+            .expect("stage");
+        assert_recovered(&st);
+        let r1 = st.model_r1.expect("model R1");
+        assert!((r1 / k.direct_reflectance() - 1.0).abs() < 3e-3, "{r1}");
+        let (c1, c2) = (
+            st.model_direct_fraction_r1.expect("c1"),
+            st.model_direct_fraction_indirect.expect("c2"),
+        );
+        assert!(c1 > c2 && c1 < 1.0, "{c1} {c2}");
+    }
+
+    #[test]
+    fn a_start_that_cannot_meet_the_totals_is_replaced_by_a_grid_point() {
+        let k = truth_kernel();
+        let totals = Totals::new(k.direct_reflectance(), k.indirect_reflectance()).expect("totals");
+        // Far outside the table: clamped to its corner, where the totals cannot be met.
+        let st = refine_transport(
+            &profile(),
+            totals,
+            (100.0, 0.01),
+            &settings(),
+            &RefineInputs::default(),
+            inputs(),
+        )
+        .expect("stage");
+        assert_recovered(&st);
+        assert!(st.start_searched);
+        assert!(
+            st.problems.iter().any(|p| p.contains("grid point")),
+            "{:?}",
+            st.problems
+        );
+    }
+
+    #[test]
+    fn point_profiles_and_other_media_are_refused() {
+        let k = truth_kernel();
+        let totals = Totals::new(k.direct_reflectance(), k.indirect_reflectance()).expect("totals");
+        let s = profile().samples().to_vec();
+        let point = Profile::new(Geometry::Point, s, "test").expect("point profile");
+        let err = refine_transport(
+            &point,
+            totals,
+            (2.9, 1.35),
+            &settings(),
+            &RefineInputs::default(),
+            inputs(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("line profiles"), "{err}");
+        let other = TransportInputs { g: 0.8, ..inputs() };
+        let err = refine_transport(
+            &profile(),
+            totals,
+            (2.9, 1.35),
+            &settings(),
+            &RefineInputs::default(),
+            other,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("g = 0.9, not 0.8"), "{err}");
+    }
+}
