@@ -597,7 +597,7 @@ fn two_layer_face_profile_is_the_model_convolved_with_the_white_target_lsf() {
                 / area
         };
         let r1 = m.direct_reflectance();
-        let indirect = |x: f64| m.line_profile(x) - m.top().line_reflectance(x);
+        let indirect = |x: f64| m.line_profile(x) - m.direct_line_profile(x);
         let (mut worst_near, mut worst_far, mut worst_local) = (0.0f64, 0.0f64, 0.0f64);
         let mut worst_at = 0.0f64;
         let peak = face.samples().iter().map(|s| s.value).fold(0.0, f64::max);

@@ -84,7 +84,8 @@ fn forward_totals(p: &RegionParams, a1: f64, a2: f64) -> Result<(f64, f64)> {
         }
         Interface::AirFaces => {
             let slab = Slab::new(top, p.thickness_mm, p.boundary)?;
-            let (r1, t1) = (slab.total_reflectance(), slab.total_transmittance());
+            let top = slab.diffusion();
+            let (r1, t1) = (top.total_reflectance(), top.total_transmittance());
             let r2 = dipole_total_reflectance(a2, p.eta, p.boundary)?;
             (r1, t1 * t1 * r2 / (1.0 - r1 * r2))
         }

@@ -604,8 +604,9 @@ fn thin_note(thin: bool, m: &Medium, thickness_mm: f64) -> Value {
         return Value::Null;
     }
     json!(format!(
-        "the (top) layer is thinner than its transport mean free path (l = 1/σ't = {:.4} mm > d = {thickness_mm} mm): diffusion does not hold there, and the values come from the thin-layer rule of docs/models.md, not from the physics",
-        m.mean_free_path_mm()
+        "the (top) layer is thinner than its transport mean free path (l = 1/σ't = {:.4} mm > d = {thickness_mm} mm): diffusion does not hold there; the values come from the thin-layer split of docs/models.md (the share σ't·d = {:.4} of the light scatters as in diffusion, the rest passes unscattered), not from the physics",
+        m.mean_free_path_mm(),
+        m.sigma_t_prime_per_mm() * thickness_mm
     ))
 }
 
@@ -620,13 +621,14 @@ fn total(a: TotalArgs) -> Result<()> {
             "model": "multipole", "boundary": boundary_name(b),
             "R": s.total_reflectance(), "T": s.total_transmittance(),
             "T_on_axis": s.transmittance_on_axis(), "thin_regime": s.is_thin(),
+            "interacting_fraction": s.interacting_fraction(),
             "outside_validity": thin_note(s.is_thin(), s.medium(), s.thickness_mm()),
         }),
         Built::TwoLayer(m) => json!({
             "model": "two-layer", "boundary": boundary_name(b),
             "R": m.total_reflectance(), "T": Value::Null,
             "R_direct": m.direct_reflectance(), "R_indirect": m.indirect_reflectance(),
-            "thin_regime": m.top().is_thin(),
+            "thin_regime": m.top().is_thin(), "interacting_fraction": m.interacting_fraction(),
             "outside_validity": thin_note(m.top().is_thin(), m.top().medium(), m.top().thickness_mm()),
         }),
         Built::TwoLayerExact(m) => json!({

@@ -863,7 +863,7 @@ mod tests {
                 assert!((v.get(Plane::Albedo2) - a2).abs() <= 1e-6, "{what}: {v:?}");
                 let sa2 = (1.0 - a2) * st2;
                 assert!((v.get(Plane::SigmaA2PerMm) - sa2).abs() <= 1e-6, "{what}");
-                let t1 = two.top().total_transmittance();
+                let t1 = two.top().diffusion().total_transmittance();
                 assert!((v.get(Plane::T1) - t1).abs() <= 1e-6, "{what}");
                 // And through the f32 planes.
                 let (maps, _) = one_region(p, &[rd as f32], &[ri as f32], None);

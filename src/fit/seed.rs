@@ -479,11 +479,12 @@ pub(crate) fn dipole_value(d: &Dipole, g: Geometry, pos: f64) -> f64 {
     }
 }
 
-/// Model value of a slab's reflectance at |pos|.
+/// Model value of the top slab's reflectance at |pos|: the diffusion solution the forward
+/// model layers ([`Slab::diffusion`]).
 pub(crate) fn slab_value(s: &Slab, g: Geometry, pos: f64) -> f64 {
     match g {
-        Geometry::Line => s.line_reflectance(pos.abs()),
-        Geometry::Point => s.reflectance_r(pos.abs()),
+        Geometry::Line => s.diffusion().line_reflectance(pos.abs()),
+        Geometry::Point => s.diffusion().reflectance_r(pos.abs()),
     }
 }
 
@@ -547,7 +548,9 @@ pub fn top_slab_albedo(
     // Totals come from closed forms that do not depend on the tolerance; 0.1 keeps the pair
     // search of each trial slab short.
     let total = |a: f64| -> Result<f64, FitError> {
-        Ok(top_slab(a, sigma_t, d, eta, boundary, 0.1)?.total_reflectance())
+        Ok(top_slab(a, sigma_t, d, eta, boundary, 0.1)?
+            .diffusion()
+            .total_reflectance())
     };
     let max = total(1.0)?;
     if !(r1 >= 0.0 && r1 <= max) {
@@ -624,9 +627,9 @@ pub(crate) fn top_totals(
     let below = Slab::with_bottom_eta(m, d, boundary, eta, 0.1)?;
     Ok(TopTotals {
         albedo,
-        t1: up.total_transmittance(),
-        r1_below: below.total_reflectance(),
-        t1_below: below.total_transmittance(),
+        t1: up.diffusion().total_transmittance(),
+        r1_below: below.diffusion().total_reflectance(),
+        t1_below: below.diffusion().total_transmittance(),
     })
 }
 
@@ -918,7 +921,7 @@ pub fn seed(
                 slab_line
                     .borrow_mut()
                     .line_for(pos, None, need)
-                    .evaluate(|k| slab.hankel_reflectance(k), out);
+                    .evaluate(|k| slab.diffusion().hankel_reflectance(k), out);
                 // The grid's sum carries ~1e-15 of the peak in rounding: samples far down a
                 // strongly absorbing trial's tail take the per-sample transform instead, so
                 // they stay positive as before.
@@ -1178,7 +1181,7 @@ mod tests {
         for b in [Boundary::Classical, Boundary::PartialCurrent] {
             for (a, st) in [(0.9, 4.3), (0.5, 2.0), (0.99, 10.0), (0.2, 3.0)] {
                 let slab = top_slab(a, st, 0.5, 1.4, b, 0.1).unwrap();
-                let r = slab.total_reflectance();
+                let r = slab.diffusion().total_reflectance();
                 let back = top_slab_albedo(r, st, 0.5, 1.4, b).unwrap();
                 assert!((back - a).abs() < 1e-12, "{b:?} {a} {st}: {back}");
             }

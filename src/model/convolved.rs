@@ -802,10 +802,11 @@ mod tests {
                 (0.9, 3.0, 2.0),
             ] {
                 let m = Medium::from_albedo(albedo, st, 1.4).unwrap();
-                let slab = Slab::with_bottom_eta(m, d, b, 1.0, 1e-9).unwrap();
+                let top = Slab::with_bottom_eta(m, d, b, 1.0, 1e-9).unwrap();
+                let slab = top.diffusion();
                 let xs: Vec<f64> = (0..=48).map(|i| -3.0 + 0.125 * i as f64).collect();
                 let mut cache = LineCache::new();
-                let ev = cache.line_for(&xs, None, LineGrid::for_slab(&slab, 3.0));
+                let ev = cache.line_for(&xs, None, LineGrid::for_slab(&top, 3.0));
                 let mut out = vec![0.0; xs.len()];
                 ev.evaluate(|k| slab.hankel_reflectance(k), &mut out);
                 // Relative 1e-7 down to where both sums are rounding (1e-13 of the peak: a
@@ -874,7 +875,7 @@ mod tests {
                 check(
                     &t,
                     &sp,
-                    &|k| slab.hankel_reflectance(k),
+                    &|k| slab.diffusion().hankel_reflectance(k),
                     &format!("slab {b:?} {albedo} {st} {d}"),
                 );
             }

@@ -445,6 +445,7 @@ mod tests {
         for n in [
             "slab.totals_in_range",
             "slab.energy_without_absorption",
+            "slab.thin_limit",
             "km.totals_in_range",
             "km.thin_limit",
             "km.thick_limit",

@@ -37,6 +37,9 @@ enum Forward {
         terms: BoundaryTerms,
         /// The bottom face's terms (equal to `terms` unless the slab lies on a further layer).
         terms_bottom: BoundaryTerms,
+        /// Whether the totals are the lone slab's ([`Slab`]'s, with the thin-layer split) or
+        /// the diffusion solution a stack layers ([`Slab::diffusion`]).
+        lone: bool,
     },
 }
 
@@ -47,16 +50,27 @@ impl Forward {
         eta: f64,
         boundary: Boundary,
     ) -> Result<Self, ModelError> {
-        Self::slab_faces(sigma_t_prime, thickness, eta, eta, boundary)
+        Self::slab_with(sigma_t_prime, thickness, eta, eta, boundary, true)
     }
 
-    /// A slab whose bottom face has its own relative index `bottom_eta`.
+    /// A stack's top slab, whose bottom face has its own relative index `bottom_eta`.
     fn slab_faces(
         sigma_t_prime: f64,
         thickness: f64,
         eta: f64,
         bottom_eta: f64,
         boundary: Boundary,
+    ) -> Result<Self, ModelError> {
+        Self::slab_with(sigma_t_prime, thickness, eta, bottom_eta, boundary, false)
+    }
+
+    fn slab_with(
+        sigma_t_prime: f64,
+        thickness: f64,
+        eta: f64,
+        bottom_eta: f64,
+        boundary: Boundary,
+        lone: bool,
     ) -> Result<Self, ModelError> {
         check_above("sigma_t_prime_per_mm", sigma_t_prime, 0.0, false)?;
         check_above("thickness_mm", thickness, 0.0, true)?;
@@ -65,6 +79,7 @@ impl Forward {
             thickness,
             terms: BoundaryTerms::new(boundary, eta)?,
             terms_bottom: BoundaryTerms::new(boundary, bottom_eta)?,
+            lone,
         })
     }
 
@@ -87,15 +102,22 @@ impl Forward {
                 thickness,
                 terms,
                 terms_bottom,
+                lone,
             } => {
                 let medium = Self::medium(*sigma_t_prime, terms, s, albedo);
                 let slab = Slab::closed_form_only(medium, *thickness, *terms, *terms_bottom);
                 match slab.and_then(|top| Ok((top.flipped_closed_form()?, top))) {
-                    Ok((below, top)) => [
+                    Ok((below, top)) if *lone => [
                         top.total_reflectance(),
                         top.total_transmittance(),
                         below.total_reflectance(),
                         below.total_transmittance(),
+                    ],
+                    Ok((below, top)) => [
+                        top.diffusion().total_reflectance(),
+                        top.diffusion().total_transmittance(),
+                        below.diffusion().total_reflectance(),
+                        below.diffusion().total_transmittance(),
                     ],
                     Err(_) => [f64::NAN; 4],
                 }
@@ -112,10 +134,15 @@ impl Forward {
                 thickness,
                 terms,
                 terms_bottom,
+                lone,
             } => {
                 let medium = Self::medium(*sigma_t_prime, terms, s, albedo);
                 match Slab::closed_form_only(medium, *thickness, *terms, *terms_bottom) {
-                    Ok(slab) => (slab.total_reflectance(), slab.total_transmittance()),
+                    Ok(slab) if *lone => (slab.total_reflectance(), slab.total_transmittance()),
+                    Ok(slab) => (
+                        slab.diffusion().total_reflectance(),
+                        slab.diffusion().total_transmittance(),
+                    ),
                     Err(_) => (f64::NAN, f64::NAN),
                 }
             }
@@ -387,7 +414,8 @@ pub fn dipole_albedo(
 }
 
 /// α' of a slab of reduced extinction `sigma_t_prime_per_mm` and `thickness_mm` whose total
-/// reflectance is `total_reflectance`.
+/// reflectance ([`Slab::total_reflectance`], thin-layer split included) is
+/// `total_reflectance`.
 pub fn slab_albedo(
     total_reflectance: f64,
     sigma_t_prime_per_mm: f64,
@@ -439,8 +467,10 @@ pub struct SlabFaces {
 /// Exact inversion (Brent) of a slab whose bottom face has its own relative index `bottom_eta`
 /// (n_slab/n_below: `eta` for a slab in air, η1/η2 for the top layer of
 /// [`super::TwoLayer::index_matched`]): α' from the total reflectance seen from above, then all
-/// four totals at that α' (R', T' are those of the slab seen from below). The reference the
-/// per-pixel tables ([`SlabMapTable`]) are measured against.
+/// four totals at that α' (R', T' are those of the slab seen from below). The totals are the
+/// diffusion solution a stack layers ([`Slab::diffusion`], no thin-layer split: the stack
+/// splits its top's light itself). The reference the per-pixel tables ([`SlabMapTable`]) are
+/// measured against.
 pub fn slab_faces_from_reflectance(
     total_reflectance: f64,
     sigma_t_prime_per_mm: f64,

@@ -179,7 +179,8 @@ impl TwoLayer {
         Self::new(slab, Dipole::with_terms(bottom, terms))
     }
 
-    /// The top slab.
+    /// The top slab. The stack layers its unsplit [`Slab::diffusion`] and splits a thin top's
+    /// light itself ([`TwoLayer::interacting_fraction`]).
     pub fn top(&self) -> &Slab {
         &self.top
     }
@@ -201,14 +202,17 @@ impl TwoLayer {
 
     /// The top layer's part of R̂12: ρ·R̂1(k).
     pub fn direct_hankel(&self, k_per_mm: f64) -> f64 {
-        self.interacting * self.top.hankel_reflectance(k_per_mm)
+        self.interacting * self.top.diffusion().hankel_reflectance(k_per_mm)
     }
 
     /// The light that passed the top layer: ρ·T̂1T̂1'R̂2/(1 − R̂1'R̂2) + (1 − ρ)·R̂_dip,2.
     pub fn indirect_hankel(&self, k_per_mm: f64) -> f64 {
-        let t1 = self.top.hankel_transmittance(k_per_mm);
-        let r1b = self.top_from_below.hankel_reflectance(k_per_mm);
-        let t1b = self.top_from_below.hankel_transmittance(k_per_mm);
+        let t1 = self.top.diffusion().hankel_transmittance(k_per_mm);
+        let r1b = self.top_from_below.diffusion().hankel_reflectance(k_per_mm);
+        let t1b = self
+            .top_from_below
+            .diffusion()
+            .hankel_transmittance(k_per_mm);
         let r2 = self.bottom.hankel(k_per_mm);
         let layered = t1 * t1b * r2 / (1.0 - r1b * r2);
         match &self.bottom_alone {
@@ -227,7 +231,7 @@ impl TwoLayer {
 
     /// The top layer's part of the line profile, ρ·L1(x) (1/mm).
     pub fn direct_line_profile(&self, x_mm: f64) -> f64 {
-        self.interacting * self.top.line_reflectance(x_mm)
+        self.interacting * self.top.diffusion().line_reflectance(x_mm)
     }
 
     /// T1T1'R2/(1 − R2R1') (the seed method's R_indirect).
@@ -260,7 +264,8 @@ impl TwoLayer {
 
     /// R12(r) with a caller's quadrature (a different Ogata step).
     pub fn profile_with(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
-        self.interacting * self.top.reflectance_r(r_mm) + self.indirect_profile_with(r_mm, q)
+        self.interacting * self.top.diffusion().reflectance_r(r_mm)
+            + self.indirect_profile_with(r_mm, q)
     }
 
     /// Two-layer line profile (1/mm) = ρ·L1(x) + (1/π)∫Î(k)cos(kx)dk.
@@ -309,8 +314,8 @@ mod tests {
         for b in [Boundary::Classical, Boundary::PartialCurrent] {
             let m = skin(b);
             let (r1, t1, r2) = (
-                m.top().total_reflectance(),
-                m.top().total_transmittance(),
+                m.top().diffusion().total_reflectance(),
+                m.top().diffusion().total_transmittance(),
                 m.bottom().total_reflectance(),
             );
             let (r, _) = combine_totals(
@@ -420,8 +425,8 @@ mod tests {
         let m = skin(Boundary::PartialCurrent);
         for k in [0.0, 1.0, 10.0] {
             let (r1, t1, r2) = (
-                m.top().hankel_reflectance(k),
-                m.top().hankel_transmittance(k),
+                m.top().diffusion().hankel_reflectance(k),
+                m.top().diffusion().hankel_transmittance(k),
                 m.bottom().hankel(k),
             );
             assert_eq!(m.hankel(k), r1 + t1 * t1 * r2 / (1.0 - r1 * r2));

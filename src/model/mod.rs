@@ -56,7 +56,7 @@ pub use error::{InputError, ModelError, NumericalError};
 pub use fresnel::BoundaryTerms;
 pub use layer::TwoLayer;
 pub use layered::TwoLayerDiffusion;
-pub use multipole::Slab;
+pub use multipole::{Slab, SlabDiffusion};
 pub use separation::{PatternKind, SampledGeometry, SeparationResponse};
 
 use error::{check_at_least, InputError as IE};

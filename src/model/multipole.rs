@@ -29,10 +29,20 @@
 //! z_s = min(l, d): identical to Donner & Jensen for l <= d, continuous in every parameter, and the
 //! source stays inside the slab so that R̂, T̂ > 0 and R + T = 1 without absorption. For l > d the
 //! source sits on the bottom face: part of T is then an on-axis delta (weight
-//! [`Slab::transmittance_on_axis`], included in totals, Hankel forms and layering, excluded from
+//! [`SlabDiffusion::transmittance_on_axis`], included in totals, Hankel forms and layering, excluded from
 //! T(r) and line profiles at r, x > 0), and with the partial-current boundary T(r) has an
 //! integrable 1/r singularity at r = 0 (T(0) = +∞). Diffusion theory does not hold there; the
 //! rule only keeps the model defined and continuous. [`Slab::is_thin`] reports the regime.
+//!
+//! The lone slab's results split a thin slab's light as the two-layer stacks split a thin
+//! top's (`layer.rs`, `layered.rs`): only the share ρ = min(1, σ't·d) scatters and sees the
+//! diffusion solution above, the rest passes unscattered. [`Slab`]'s values are therefore
+//! R = ρ·R_diffusion (totals, Hankel forms, profiles) and T = ρ·T_diffusion + (1 − ρ), the
+//! unscattered share an on-axis part of T (in T̂(k) for every k and in
+//! [`Slab::transmittance_on_axis`], not in T(r) or line profiles at r, x > 0). A slab of no
+//! thickness then reflects nothing and transmits everything, ρ = 1 at σ't·d = 1 keeps every value
+//! continuous, and for σ't·d >= 1 nothing changes. A stack applies its own split to its top, so
+//! it layers the unsplit solution, [`Slab::diffusion`].
 
 use super::dipole::Dipole;
 use super::error::{check_above, check_within, ModelError, NumericalError};
@@ -73,7 +83,15 @@ pub struct Slab {
     z_b_bottom: f64,
     period: f64,
     scale: f64,
+    // ρ = min(1, σ't·d): the share of the light the slab scatters (module docs).
+    interacting: f64,
 }
+
+/// The diffusion solution of a [`Slab`] without the thin-layer split: what a stack layers, since
+/// the stacks split a thin top's light themselves (module docs). For σ't·d >= 1 its values are
+/// the slab's.
+#[derive(Debug, Clone, Copy)]
+pub struct SlabDiffusion<'a>(&'a Slab);
 
 impl Slab {
     /// A slab of `thickness_mm` (> 0, may be +∞) with [`DEFAULT_TOLERANCE`].
@@ -184,6 +202,7 @@ impl Slab {
             z_b_bottom,
             period: 2.0 * (d + z_b + z_b_bottom),
             scale: 0.0,
+            interacting: (medium.sigma_t_prime_per_mm() * d).min(1.0),
         };
         let zv = z_s + 2.0 * z_b;
         let s = sigma_tr;
@@ -313,7 +332,8 @@ impl Slab {
         self.pairs
     }
 
-    /// The certified bound on the truncation error of R(r) and T(r) (1/mm², absolute), at most
+    /// The certified bound on the truncation error of the diffusion solution's R(r) and T(r)
+    /// (1/mm², absolute; the slab's own, ρ times those, are within ρ times it), at most
     /// `tolerance`·[`Slab::scale`].
     pub fn truncation_bound(&self) -> f64 {
         self.bound
@@ -349,18 +369,10 @@ impl Slab {
         self.z_b_bottom
     }
 
-    /// Whether the slab is in the thin regime l > d (see the module docs).
+    /// Whether the slab is in the thin regime l > d, σ't·d < 1 (see the module docs): outside
+    /// diffusion theory, its values those of the thin-layer split.
     pub fn is_thin(&self) -> bool {
         self.medium.mean_free_path_mm() > self.thickness
-    }
-
-    /// Weight of the on-axis delta in T (a source on the bottom face): nonzero only when thin.
-    pub fn transmittance_on_axis(&self) -> f64 {
-        if self.thickness.is_finite() && self.thickness - self.z_s == 0.0 {
-            0.5 * self.albedo * self.terms_bottom.c_flux
-        } else {
-            0.0
-        }
     }
 
     fn image_sum(&self, face: Face, r: f64, n: usize) -> f64 {
@@ -407,28 +419,6 @@ impl Slab {
             out += terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g;
         }
         out
-    }
-
-    /// Reflectance profile R(r) (1/mm²), truncated at [`Slab::pairs`] pairs. Not clamped: within
-    /// the truncation bound of the exact (positive) series.
-    pub fn reflectance_r(&self, r_mm: f64) -> f64 {
-        self.image_sum(Face::Top, r_mm.abs(), self.pairs)
-    }
-
-    /// Transmittance profile T(r) (1/mm²) at the bottom face, [`Slab::pairs`] pairs; excludes the
-    /// on-axis delta of the thin regime.
-    pub fn transmittance_r(&self, r_mm: f64) -> f64 {
-        self.image_sum(Face::Bottom, r_mm.abs(), self.pairs)
-    }
-
-    /// R(r) with an explicit number of pairs (for convergence checks).
-    pub fn reflectance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
-        self.image_sum(Face::Top, r_mm.abs(), pairs)
-    }
-
-    /// T(r) with an explicit number of pairs.
-    pub fn transmittance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
-        self.image_sum(Face::Bottom, r_mm.abs(), pairs)
     }
 
     /// M(w)-type factor of the closed form: everything but the leading e^{−s c}(…) dipole part.
@@ -507,69 +497,6 @@ impl Slab {
         }
     }
 
-    /// R̂(k) (exact infinite series); R̂(0) is the total reflectance.
-    pub fn hankel_reflectance(&self, k_per_mm: f64) -> f64 {
-        self.hankel_face(Face::Top, k_per_mm)
-    }
-
-    /// T̂(k) (exact, including the thin regime's on-axis part); T̂(0) is the total transmittance.
-    pub fn hankel_transmittance(&self, k_per_mm: f64) -> f64 {
-        self.hankel_face(Face::Bottom, k_per_mm)
-    }
-
-    /// R̂(k) summed over i = −n…n images in Hankel space (for convergence checks; the sum
-    /// converges slowly for thin weakly absorbing slabs, which is why the totals use the
-    /// closed form).
-    pub fn hankel_reflectance_with_pairs(&self, k_per_mm: f64, pairs: usize) -> f64 {
-        let s = self.sigma_tr.hypot(k_per_mm);
-        let (c1, c2) = self.offsets(Face::Top);
-        let p = if self.thickness.is_finite() {
-            self.period
-        } else {
-            f64::INFINITY
-        };
-        let signed = |z: f64| -> f64 {
-            if z >= 0.0 {
-                (-z * s).exp()
-            } else {
-                -(z * s).exp()
-            }
-        };
-        // (e^{−|z1|s} − e^{−|z2|s})/s without the 0/0 at s = 0.
-        let fl_diff_over_s = |z1: f64, z2: f64| -> f64 {
-            let (a, b) = (z1.abs(), z2.abs());
-            if a <= b {
-                (-a * s).exp() * (b - a) * one_minus_exp_over((b - a) * s)
-            } else {
-                -(-b * s).exp() * (a - b) * one_minus_exp_over((a - b) * s)
-            }
-        };
-        let mut j = 0.0;
-        let mut g = 0.0;
-        let n = if p.is_finite() { pairs as i64 } else { 0 };
-        for i in -n..=n {
-            let a = i as f64 * p;
-            j += signed(a + c1) - signed(a + c2);
-            g += fl_diff_over_s(a + c1, a + c2);
-        }
-        let mut out = self.terms.c_flux * 0.5 * self.albedo * j;
-        if self.terms.c_phi != 0.0 {
-            out += self.terms.c_phi * 0.5 * self.albedo / self.diffusion * g;
-        }
-        out
-    }
-
-    /// Total reflectance (closed form), in [0, 1].
-    pub fn total_reflectance(&self) -> f64 {
-        self.hankel_reflectance(0.0).clamp(0.0, 1.0)
-    }
-
-    /// Total transmittance (closed form, diffuse part including the thin regime's on-axis
-    /// part), in [0, 1].
-    pub fn total_transmittance(&self) -> f64 {
-        self.hankel_transmittance(0.0).clamp(0.0, 1.0)
-    }
-
     fn leading_line(&self, face: Face, x: f64) -> f64 {
         let c = self.offsets(face).0;
         let zv = c + 2.0 * self.face_z_b(face);
@@ -599,36 +526,6 @@ impl Slab {
         lead + q.inverse_cosine(|k| self.hankel_remainder(face, k), len, x)
     }
 
-    /// R(r) from the exact (untruncated) series: the leading dipole in closed form plus the
-    /// inverse Hankel transform of the remainder. Independent of the pair count; used as the
-    /// reference for the image sum.
-    pub fn reflectance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
-        let r = r_mm.abs();
-        let lead = self.as_dipole_leading_r(Face::Top, r);
-        if self.thickness.is_infinite() {
-            return lead;
-        }
-        lead + q.inverse_2d(
-            |k| self.hankel_remainder(Face::Top, k),
-            self.remainder_decay_length(Face::Top),
-            r,
-        )
-    }
-
-    /// T(r) from the exact series (see [`Slab::reflectance_r_via_transform`]).
-    pub fn transmittance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
-        if self.thickness.is_infinite() {
-            return 0.0;
-        }
-        let r = r_mm.abs();
-        let lead = self.as_dipole_leading_r(Face::Bottom, r);
-        lead + q.inverse_2d(
-            |k| self.hankel_remainder(Face::Bottom, k),
-            self.remainder_decay_length(Face::Bottom),
-            r,
-        )
-    }
-
     fn as_dipole_leading_r(&self, face: Face, r: f64) -> f64 {
         let c = self.offsets(face).0;
         let zv = c + 2.0 * self.face_z_b(face);
@@ -644,17 +541,6 @@ impl Slab {
                 * kernel::fluence_difference(c, zv, r, s);
         }
         out
-    }
-
-    /// Line reflectance profile L_R(x) (1/mm): the leading dipole in closed form (K1, K0) plus
-    /// the cosine transform of the exact remainder of the series (no truncation).
-    pub fn line_reflectance(&self, x_mm: f64) -> f64 {
-        self.line_face(Face::Top, x_mm.abs(), HankelQuadrature::standard())
-    }
-
-    /// Line transmittance profile L_T(x) (1/mm), same method; excludes the on-axis delta.
-    pub fn line_transmittance(&self, x_mm: f64) -> f64 {
-        self.line_face(Face::Bottom, x_mm.abs(), HankelQuadrature::standard())
     }
 
     fn line_images(&self, face: Face, x: f64, n: usize) -> f64 {
@@ -685,17 +571,6 @@ impl Slab {
             + terms.c_phi * self.albedo / (4.0 * PI * self.diffusion) * g
     }
 
-    /// Line reflectance from the image sum with `pairs` pairs (slowly convergent: the tail falls
-    /// as 1/n for weak absorption; for checks only).
-    pub fn line_reflectance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
-        self.line_images(Face::Top, x_mm.abs(), pairs)
-    }
-
-    /// Line transmittance from the image sum with `pairs` pairs (for checks only).
-    pub fn line_transmittance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
-        self.line_images(Face::Bottom, x_mm.abs(), pairs)
-    }
-
     /// The semi-infinite dipole of the same medium and top boundary.
     pub fn as_dipole(&self) -> Dipole {
         Dipole::with_terms(self.medium, self.terms)
@@ -704,6 +579,269 @@ impl Slab {
     /// Decay length of T̂(k) in k (mm); 0 on the thin regime's on-axis source.
     pub(crate) fn transmittance_decay_length_mm(&self) -> f64 {
         self.thickness - self.z_s
+    }
+
+    /// ρ = min(1, σ't·d): the share of the light the slab scatters (module docs); 1 unless
+    /// [`Slab::is_thin`].
+    pub fn interacting_fraction(&self) -> f64 {
+        self.interacting
+    }
+
+    /// The unsplit diffusion solution, which the two-layer stacks layer.
+    pub fn diffusion(&self) -> SlabDiffusion<'_> {
+        SlabDiffusion(self)
+    }
+
+    /// Scattered share of a reflectance-type value: ρ·v.
+    fn scattered(&self, v: f64) -> f64 {
+        self.interacting * v
+    }
+
+    /// A transmittance-type value with the unscattered share added on axis: ρ·v + (1 − ρ).
+    fn passed(&self, v: f64) -> f64 {
+        self.interacting * v + (1.0 - self.interacting)
+    }
+
+    /// Weight of the on-axis part of T: the unscattered share 1 − ρ plus ρ times the diffusion
+    /// solution's delta, [`SlabDiffusion::transmittance_on_axis`].
+    pub fn transmittance_on_axis(&self) -> f64 {
+        self.passed(self.diffusion().transmittance_on_axis())
+    }
+
+    /// R(r) = ρ·[`SlabDiffusion::reflectance_r`] (1/mm²).
+    pub fn reflectance_r(&self, r_mm: f64) -> f64 {
+        self.scattered(self.diffusion().reflectance_r(r_mm))
+    }
+
+    /// T(r) = ρ·[`SlabDiffusion::transmittance_r`] (1/mm²), r > 0: excludes the on-axis part.
+    pub fn transmittance_r(&self, r_mm: f64) -> f64 {
+        self.scattered(self.diffusion().transmittance_r(r_mm))
+    }
+
+    /// ρ·[`SlabDiffusion::reflectance_r_with_pairs`] (for convergence checks).
+    pub fn reflectance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.scattered(self.diffusion().reflectance_r_with_pairs(r_mm, pairs))
+    }
+
+    /// ρ·[`SlabDiffusion::transmittance_r_with_pairs`].
+    pub fn transmittance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.scattered(self.diffusion().transmittance_r_with_pairs(r_mm, pairs))
+    }
+
+    /// R̂(k) = ρ·[`SlabDiffusion::hankel_reflectance`]; R̂(0) is the total reflectance.
+    pub fn hankel_reflectance(&self, k_per_mm: f64) -> f64 {
+        self.scattered(self.diffusion().hankel_reflectance(k_per_mm))
+    }
+
+    /// T̂(k) = ρ·[`SlabDiffusion::hankel_transmittance`] + (1 − ρ); T̂(0) is the total
+    /// transmittance.
+    pub fn hankel_transmittance(&self, k_per_mm: f64) -> f64 {
+        self.passed(self.diffusion().hankel_transmittance(k_per_mm))
+    }
+
+    /// ρ·[`SlabDiffusion::hankel_reflectance_with_pairs`] (for convergence checks).
+    pub fn hankel_reflectance_with_pairs(&self, k_per_mm: f64, pairs: usize) -> f64 {
+        self.scattered(
+            self.diffusion()
+                .hankel_reflectance_with_pairs(k_per_mm, pairs),
+        )
+    }
+
+    /// Total reflectance (closed form), in [0, 1]; 0 in the limit d → 0.
+    pub fn total_reflectance(&self) -> f64 {
+        self.hankel_reflectance(0.0).clamp(0.0, 1.0)
+    }
+
+    /// Total transmittance (closed form, diffuse and on-axis parts), in [0, 1]; 1 in the limit
+    /// d → 0.
+    pub fn total_transmittance(&self) -> f64 {
+        self.hankel_transmittance(0.0).clamp(0.0, 1.0)
+    }
+
+    /// ρ·[`SlabDiffusion::reflectance_r_via_transform`]: the reference for the image sum.
+    pub fn reflectance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        self.scattered(self.diffusion().reflectance_r_via_transform(r_mm, q))
+    }
+
+    /// ρ·[`SlabDiffusion::transmittance_r_via_transform`].
+    pub fn transmittance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        self.scattered(self.diffusion().transmittance_r_via_transform(r_mm, q))
+    }
+
+    /// Line reflectance L_R(x) = ρ·[`SlabDiffusion::line_reflectance`] (1/mm).
+    pub fn line_reflectance(&self, x_mm: f64) -> f64 {
+        self.scattered(self.diffusion().line_reflectance(x_mm))
+    }
+
+    /// Line transmittance L_T(x) = ρ·[`SlabDiffusion::line_transmittance`] (1/mm), x > 0:
+    /// excludes the on-axis part.
+    pub fn line_transmittance(&self, x_mm: f64) -> f64 {
+        self.scattered(self.diffusion().line_transmittance(x_mm))
+    }
+
+    /// ρ·[`SlabDiffusion::line_reflectance_with_pairs`] (for checks only).
+    pub fn line_reflectance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.scattered(self.diffusion().line_reflectance_with_pairs(x_mm, pairs))
+    }
+
+    /// ρ·[`SlabDiffusion::line_transmittance_with_pairs`] (for checks only).
+    pub fn line_transmittance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.scattered(self.diffusion().line_transmittance_with_pairs(x_mm, pairs))
+    }
+}
+
+impl SlabDiffusion<'_> {
+    /// The slab.
+    pub fn slab(&self) -> &Slab {
+        self.0
+    }
+
+    /// Weight of the on-axis delta in T (a source on the bottom face): nonzero only when thin.
+    pub fn transmittance_on_axis(&self) -> f64 {
+        if self.0.thickness.is_finite() && self.0.thickness - self.0.z_s == 0.0 {
+            0.5 * self.0.albedo * self.0.terms_bottom.c_flux
+        } else {
+            0.0
+        }
+    }
+
+    /// Reflectance profile R(r) (1/mm²), truncated at [`Slab::pairs`] pairs. Not clamped: within
+    /// the truncation bound of the exact (positive) series.
+    pub fn reflectance_r(&self, r_mm: f64) -> f64 {
+        self.0.image_sum(Face::Top, r_mm.abs(), self.0.pairs)
+    }
+
+    /// Transmittance profile T(r) (1/mm²) at the bottom face, [`Slab::pairs`] pairs; excludes the
+    /// on-axis delta of the thin regime.
+    pub fn transmittance_r(&self, r_mm: f64) -> f64 {
+        self.0.image_sum(Face::Bottom, r_mm.abs(), self.0.pairs)
+    }
+
+    /// R(r) with an explicit number of pairs (for convergence checks).
+    pub fn reflectance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.0.image_sum(Face::Top, r_mm.abs(), pairs)
+    }
+
+    /// T(r) with an explicit number of pairs.
+    pub fn transmittance_r_with_pairs(&self, r_mm: f64, pairs: usize) -> f64 {
+        self.0.image_sum(Face::Bottom, r_mm.abs(), pairs)
+    }
+
+    /// R̂(k) (exact infinite series); R̂(0) is the total reflectance.
+    pub fn hankel_reflectance(&self, k_per_mm: f64) -> f64 {
+        self.0.hankel_face(Face::Top, k_per_mm)
+    }
+
+    /// T̂(k) (exact, including the thin regime's on-axis part); T̂(0) is the total transmittance.
+    pub fn hankel_transmittance(&self, k_per_mm: f64) -> f64 {
+        self.0.hankel_face(Face::Bottom, k_per_mm)
+    }
+
+    /// R̂(k) summed over i = −n…n images in Hankel space (for convergence checks; the sum
+    /// converges slowly for thin weakly absorbing slabs, which is why the totals use the
+    /// closed form).
+    pub fn hankel_reflectance_with_pairs(&self, k_per_mm: f64, pairs: usize) -> f64 {
+        let s = self.0.sigma_tr.hypot(k_per_mm);
+        let (c1, c2) = self.0.offsets(Face::Top);
+        let p = if self.0.thickness.is_finite() {
+            self.0.period
+        } else {
+            f64::INFINITY
+        };
+        let signed = |z: f64| -> f64 {
+            if z >= 0.0 {
+                (-z * s).exp()
+            } else {
+                -(z * s).exp()
+            }
+        };
+        // (e^{−|z1|s} − e^{−|z2|s})/s without the 0/0 at s = 0.
+        let fl_diff_over_s = |z1: f64, z2: f64| -> f64 {
+            let (a, b) = (z1.abs(), z2.abs());
+            if a <= b {
+                (-a * s).exp() * (b - a) * one_minus_exp_over((b - a) * s)
+            } else {
+                -(-b * s).exp() * (a - b) * one_minus_exp_over((a - b) * s)
+            }
+        };
+        let mut j = 0.0;
+        let mut g = 0.0;
+        let n = if p.is_finite() { pairs as i64 } else { 0 };
+        for i in -n..=n {
+            let a = i as f64 * p;
+            j += signed(a + c1) - signed(a + c2);
+            g += fl_diff_over_s(a + c1, a + c2);
+        }
+        let mut out = self.0.terms.c_flux * 0.5 * self.0.albedo * j;
+        if self.0.terms.c_phi != 0.0 {
+            out += self.0.terms.c_phi * 0.5 * self.0.albedo / self.0.diffusion * g;
+        }
+        out
+    }
+
+    /// Total reflectance (closed form), in [0, 1].
+    pub fn total_reflectance(&self) -> f64 {
+        self.hankel_reflectance(0.0).clamp(0.0, 1.0)
+    }
+
+    /// Total transmittance (closed form, diffuse part including the thin regime's on-axis
+    /// part), in [0, 1].
+    pub fn total_transmittance(&self) -> f64 {
+        self.hankel_transmittance(0.0).clamp(0.0, 1.0)
+    }
+
+    /// R(r) from the exact (untruncated) series: the leading dipole in closed form plus the
+    /// inverse Hankel transform of the remainder. Independent of the pair count; used as the
+    /// reference for the image sum.
+    pub fn reflectance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        let r = r_mm.abs();
+        let lead = self.0.as_dipole_leading_r(Face::Top, r);
+        if self.0.thickness.is_infinite() {
+            return lead;
+        }
+        lead + q.inverse_2d(
+            |k| self.0.hankel_remainder(Face::Top, k),
+            self.0.remainder_decay_length(Face::Top),
+            r,
+        )
+    }
+
+    /// T(r) from the exact series (see [`SlabDiffusion::reflectance_r_via_transform`]).
+    pub fn transmittance_r_via_transform(&self, r_mm: f64, q: &HankelQuadrature) -> f64 {
+        if self.0.thickness.is_infinite() {
+            return 0.0;
+        }
+        let r = r_mm.abs();
+        let lead = self.0.as_dipole_leading_r(Face::Bottom, r);
+        lead + q.inverse_2d(
+            |k| self.0.hankel_remainder(Face::Bottom, k),
+            self.0.remainder_decay_length(Face::Bottom),
+            r,
+        )
+    }
+
+    /// Line reflectance profile L_R(x) (1/mm): the leading dipole in closed form (K1, K0) plus
+    /// the cosine transform of the exact remainder of the series (no truncation).
+    pub fn line_reflectance(&self, x_mm: f64) -> f64 {
+        self.0
+            .line_face(Face::Top, x_mm.abs(), HankelQuadrature::standard())
+    }
+
+    /// Line transmittance profile L_T(x) (1/mm), same method; excludes the on-axis delta.
+    pub fn line_transmittance(&self, x_mm: f64) -> f64 {
+        self.0
+            .line_face(Face::Bottom, x_mm.abs(), HankelQuadrature::standard())
+    }
+
+    /// Line reflectance from the image sum with `pairs` pairs (slowly convergent: the tail falls
+    /// as 1/n for weak absorption; for checks only).
+    pub fn line_reflectance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.0.line_images(Face::Top, x_mm.abs(), pairs)
+    }
+
+    /// Line transmittance from the image sum with `pairs` pairs (for checks only).
+    pub fn line_transmittance_with_pairs(&self, x_mm: f64, pairs: usize) -> f64 {
+        self.0.line_images(Face::Bottom, x_mm.abs(), pairs)
     }
 }
 
@@ -955,6 +1093,118 @@ mod tests {
             }
             let total = sum * h + thin.transmittance_on_axis();
             assert!(((total - t) / t).abs() < 1e-6, "{b:?}: {total} vs {t}");
+        }
+    }
+
+    /// Regression: a slab of no thickness reflected α'·w_R/L (0.465 for σa 0.3, σ's 4 /mm,
+    /// η 1.4 at d = 1e-9 mm) and transmitted the same; with the thin-layer split it reflects
+    /// nothing and transmits everything, while its diffusion solution is left as it was.
+    #[test]
+    fn a_slab_of_no_thickness_reflects_nothing_and_transmits_everything() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            for &(sa, ss, eta) in &[(0.3, 4.0, 1.4), (1e3, 1e-3, 2.0), (1e-6, 1e4, 1.0)] {
+                let s = slab(sa, ss, eta, 1e-9, b);
+                let what = format!("{b:?} σa {sa} σ's {ss} η {eta}");
+                assert!(s.is_thin() && s.interacting_fraction() < 1e-4, "{what}");
+                // R <= ρ and 1 − T <= ρ = σ't·d: below 1e-6 for σ't up to 1000 /mm.
+                let rho = s.interacting_fraction();
+                let (r, t) = (s.total_reflectance(), s.total_transmittance());
+                assert!(r <= rho, "{what}: R {r}");
+                assert!((t - 1.0).abs() <= rho, "{what}: T {t}");
+                assert!((s.transmittance_on_axis() - 1.0).abs() <= rho, "{what}");
+                for k in [0.0, 1.0, 100.0] {
+                    assert!(s.hankel_reflectance(k) <= rho, "{what} k {k}");
+                    assert!(
+                        (s.hankel_transmittance(k) - 1.0).abs() <= rho,
+                        "{what} k {k}"
+                    );
+                }
+                let dif = s.diffusion();
+                for x in [0.01, 0.1, 1.0] {
+                    assert_eq!(s.line_reflectance(x), rho * dif.line_reflectance(x));
+                    assert_eq!(s.reflectance_r(x), rho * dif.reflectance_r(x));
+                    assert_eq!(s.transmittance_r(x), rho * dif.transmittance_r(x));
+                }
+            }
+        }
+        let s = slab(0.3, 4.0, 1.4, 1e-9, Boundary::Classical);
+        assert!(s.total_reflectance() < 1e-6);
+        assert!((s.total_transmittance() - 1.0).abs() < 1e-6);
+        assert!((s.diffusion().total_reflectance() - 0.4651).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_thin_split_is_continuous_at_one_transport_length_and_absent_beyond() {
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            let m = Medium::new(0.3, 4.0, 1.4).unwrap();
+            let l = m.mean_free_path_mm();
+            let below = Slab::new(m, l * (1.0 - 1e-9), b).unwrap();
+            let above = Slab::new(m, l * (1.0 + 1e-9), b).unwrap();
+            assert!(below.is_thin() && !above.is_thin());
+            assert_eq!(above.interacting_fraction(), 1.0);
+            let close = |a: f64, c: f64| (a - c).abs() <= 1e-8 * a.abs().max(c.abs()) + 1e-12;
+            assert!(close(below.total_reflectance(), above.total_reflectance()));
+            assert!(close(
+                below.total_transmittance(),
+                above.total_transmittance()
+            ));
+            for k in [0.5, 5.0] {
+                assert!(close(
+                    below.hankel_reflectance(k),
+                    above.hankel_reflectance(k)
+                ));
+                assert!(close(
+                    below.hankel_transmittance(k),
+                    above.hankel_transmittance(k)
+                ));
+            }
+            for x in [0.05, 0.5, 2.0] {
+                assert!(
+                    close(below.line_reflectance(x), above.line_reflectance(x)),
+                    "x {x}"
+                );
+            }
+            // At and beyond ρ = 1 the slab is its diffusion solution to the bit.
+            for d in [l, 2.0 * l, 0.5] {
+                let s = Slab::new(m, d, b).unwrap();
+                let dif = s.diffusion();
+                assert_eq!(s.total_reflectance(), dif.total_reflectance());
+                assert_eq!(s.total_transmittance(), dif.total_transmittance());
+                assert_eq!(s.hankel_transmittance(3.0), dif.hankel_transmittance(3.0));
+                assert_eq!(s.line_reflectance(0.3), dif.line_reflectance(0.3));
+                assert_eq!(s.transmittance_on_axis(), dif.transmittance_on_axis());
+            }
+        }
+    }
+
+    /// A stack splits its own top: its direct part is the lone slab's reflectance (ρ applied
+    /// once), and a thin top's diffusion totals are what the slab inversions of the stack use.
+    #[test]
+    fn a_stack_layers_the_diffusion_solution_and_its_direct_part_is_the_lone_slab() {
+        use crate::model::inverse::{slab_albedo, slab_faces_from_reflectance};
+        use crate::model::TwoLayer;
+        for b in [Boundary::Classical, Boundary::PartialCurrent] {
+            // α' = 1/2: far from where a thin slab's R1(α') turns over (inverse.rs).
+            let top = Medium::new(2.0, 2.0, 1.4).unwrap();
+            let bottom = Medium::new(0.03, 1.5, 1.4).unwrap();
+            let d = 0.05;
+            let tl = TwoLayer::index_matched(top, d, bottom, b).unwrap();
+            let lone = Slab::with_bottom_eta(top, d, b, 1.0, DEFAULT_TOLERANCE).unwrap();
+            let rho = lone.interacting_fraction();
+            assert!((rho - 0.2).abs() < 1e-12);
+            assert_eq!(tl.interacting_fraction(), rho);
+            assert_eq!(tl.direct_reflectance(), lone.total_reflectance());
+            assert_eq!(tl.direct_line_profile(0.2), lone.line_reflectance(0.2));
+            let r1 = lone.diffusion().total_reflectance();
+            let faces = slab_faces_from_reflectance(r1, 4.0, d, 1.4, 1.0, b).unwrap();
+            assert!(
+                (faces.albedo - top.albedo()).abs() < 1e-10,
+                "{b:?} {faces:?}"
+            );
+            // The lone slab's inversion reads its own (split) reflectance.
+            let free = Slab::new(top, d, b).unwrap();
+            let back = slab_albedo(free.total_reflectance(), 4.0, d, 1.4, b).unwrap();
+            assert!((back - top.albedo()).abs() < 1e-10, "{b:?} {back}");
         }
     }
 

@@ -89,6 +89,40 @@ proptest! {
     }
 
     #[test]
+    fn the_thin_split_scales_the_diffusion_solution_and_is_continuous(
+        m in medium(), b in boundary(), f in log_uniform(1e-9, 1e3), k in log_uniform(1e-6, 1e4),
+        x in log_uniform(1e-6, 1e2)
+    ) {
+        let l = m.mean_free_path_mm();
+        let s = Slab::new(m, f * l, b).unwrap();
+        let rho = s.interacting_fraction();
+        prop_assert!((rho - f.min(1.0)).abs() <= 4.0 * f64::EPSILON, "ρ {} at σ't·d {}", rho, f);
+        let dif = s.diffusion();
+        prop_assert_eq!(s.hankel_reflectance(k), rho * dif.hankel_reflectance(k));
+        prop_assert_eq!(s.hankel_transmittance(k), rho * dif.hankel_transmittance(k) + (1.0 - rho));
+        prop_assert_eq!(s.line_transmittance(x), rho * dif.line_transmittance(x));
+        if f < 1e-6 {
+            prop_assert!(s.total_reflectance() <= 1e-6 && s.total_transmittance() >= 1.0 - 1e-6);
+        }
+        // Continuous where the split starts (σ't·d = 1): a slab just thinner and just thicker.
+        // Any jump would be of the order of the split itself; a step of 2e-10·l moves a smooth
+        // value by up to ~1e-8 (strongly absorbing media), and T̂(k) by about k·Δd more (the
+        // source is within Δd of the bottom face); the unscattered share 1 − ρ moves by 1e-10,
+        // absolute.
+        let below = Slab::new(m, l * (1.0 - 1e-10), b).unwrap();
+        let above = Slab::new(m, l * (1.0 + 1e-10), b).unwrap();
+        let allowed = 1e-6 + 1e-9 * k * l;
+        for (u, v) in [
+            (below.total_reflectance(), above.total_reflectance()),
+            (below.total_transmittance(), above.total_transmittance()),
+            (below.hankel_reflectance(k), above.hankel_reflectance(k)),
+            (below.hankel_transmittance(k), above.hankel_transmittance(k)),
+        ] {
+            prop_assert!((u - v).abs() <= allowed * u.abs().max(v.abs()) + 1e-9, "{} vs {}", u, v);
+        }
+    }
+
+    #[test]
     fn thick_slab_is_the_dipole(m in medium(), b in boundary()) {
         let dip = Dipole::new(m, b).unwrap();
         // Thick compared with both the source depth and the diffusion length.

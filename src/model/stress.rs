@@ -335,11 +335,14 @@ pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
                                 format!("slab totals R {rr} T {tr} at {:?}", at(Some(d), None)),
                             );
                         }
+                        // The image sums' numerics, on the solution before the thin-layer split
+                        // (which only scales it).
+                        let diffusion = slab.diffusion();
                         let unit = config.tolerance * slab.scale();
                         let more = 4 * slab.pairs() + 16;
                         for r in log_grid(0.05 * l.min(d), 1e3, 8) {
-                            let rv = slab.reflectance_r(r);
-                            let tv = slab.transmittance_r(r);
+                            let rv = diffusion.reflectance_r(r);
+                            let tv = diffusion.transmittance_r(r);
                             if !rv.is_finite() || !tv.is_finite() {
                                 violate(
                                     &mut rep,
@@ -347,12 +350,13 @@ pub fn stress(config: &StressConfig) -> Result<StressReport, ModelError> {
                                 );
                             }
                             if slab.scale() > 1e-290 && d.is_finite() {
-                                let e1 = (rv - slab.reflectance_r_with_pairs(r, more)).abs() / unit;
-                                let e2 =
-                                    (tv - slab.transmittance_r_with_pairs(r, more)).abs() / unit;
+                                let e1 =
+                                    (rv - diffusion.reflectance_r_with_pairs(r, more)).abs() / unit;
+                                let e2 = (tv - diffusion.transmittance_r_with_pairs(r, more)).abs()
+                                    / unit;
                                 rep.slab_pairs_vs_more_pairs
                                     .record(e1.max(e2), at(Some(d), Some(r)));
-                                let via = slab.reflectance_r_via_transform(r, q);
+                                let via = diffusion.reflectance_r_via_transform(r, q);
                                 rep.slab_images_vs_transform
                                     .record((rv - via).abs() / slab.scale(), at(Some(d), Some(r)));
                             }

@@ -217,8 +217,9 @@ impl SimTruth {
             Some(t) if t.direct_spread => match t.model(channel) {
                 Ok(m) => {
                     let top = m.top();
-                    top.hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
-                        / top.total_reflectance()
+                    top.diffusion()
+                        .hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
+                        / top.diffusion().total_reflectance()
                 }
                 Err(_) => f64::NAN,
             },

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use super::settings::{SceneChannel, SceneSettings, SkinParams};
 use super::SimError;
 use crate::model::hankel::HankelQuadrature;
-use crate::model::{Boundary, Medium, Slab, TwoLayer};
+use crate::model::{Boundary, Medium, SlabDiffusion, TwoLayer};
 
 fn bad(
     key: impl Into<String>,
@@ -277,7 +277,8 @@ pub struct DirectKernel {
     pub energy_in_radius: f64,
 }
 
-/// Samples the slab's reflectance profile as a kernel: the truncation radius from a radial
+/// Samples the top slab's reflectance profile as a kernel (its diffusion solution: the stack
+/// weighs it by a thin top's share ρ, which leaves its shape alone): the truncation radius from a radial
 /// table of R(r) (trapezoid at pitch/20, out to `max_radius_mm`), then `p²·R(r)` at each pixel's
 /// centre within it, computed on one octant and mirrored (the profile is radial and the pixel
 /// grid has the square's eight symmetries).
@@ -293,7 +294,7 @@ pub struct DirectKernel {
 /// that the white target's LSF does not have; the face's line profile was then wider than the
 /// model ∗ LSF by 9 % of the LSF's variance, and the checkerboard's direct part smaller.
 pub fn direct_kernel(
-    slab: &Slab,
+    slab: SlabDiffusion<'_>,
     pitch_mm: f64,
     max_radius_mm: f64,
     energy_cutoff: f64,
@@ -528,7 +529,7 @@ pub fn build(
         }
         let direct = if skin.direct_spread {
             Some(direct_kernel(
-                model.top(),
+                model.top().diffusion(),
                 pitch_mm,
                 skin.max_radius_mm,
                 skin.energy_cutoff,
@@ -639,7 +640,7 @@ mod tests {
 
     /// Second moment ⟨r²⟩ of the continuous R(r) over r ≤ r_max (Simpson at r_max/4000) and
     /// its total there.
-    fn continuous_moments(slab: &Slab, rmax: f64) -> (f64, f64) {
+    fn continuous_moments(slab: SlabDiffusion<'_>, rmax: f64) -> (f64, f64) {
         let n = 4000;
         let h = rmax / n as f64;
         let (mut m0, mut m2) = (0.0, 0.0);
@@ -671,7 +672,7 @@ mod tests {
             let top = Medium::new(sa, sp, 1.3).unwrap();
             let bottom = Medium::new(0.03, 1.0, 1.3).unwrap();
             let m = TwoLayer::index_matched(top, d, bottom, Boundary::Classical).unwrap();
-            let k = direct_kernel(m.top(), pitch, 20.0, 1e-5, "t").unwrap();
+            let k = direct_kernel(m.top().diffusion(), pitch, 20.0, 1e-5, "t").unwrap();
             let r = k.radius_px;
             let side = 2 * r + 1;
             let s: f64 = k.taps.iter().sum();
@@ -696,7 +697,7 @@ mod tests {
                     k.taps[q] * (i * i + j * j) * pitch * pitch
                 })
                 .sum();
-            let (total, m2c) = continuous_moments(m.top(), k.radius_mm);
+            let (total, m2c) = continuous_moments(m.top().diffusion(), k.radius_mm);
             assert!(
                 (m2s / m2c - 1.0).abs() < 1e-4,
                 "top ({sa}, {sp}, {d}): ⟨r²⟩ sampled {m2s}, continuous {m2c}"
@@ -705,7 +706,7 @@ mod tests {
             assert!((m2s / (m2c + pitch * pitch / 6.0) - 1.0).abs() > 5e-3);
             // The kernel holds what the continuous profile has inside its radius (the slab's
             // own: a thin top's share ρ scales the kernel's weight, not its shape).
-            let r1 = m.top().total_reflectance();
+            let r1 = m.top().diffusion().total_reflectance();
             assert!((k.energy_in_radius - total / r1).abs() < 1e-4, "{k:?}");
             assert!((0.99..1.01).contains(&k.energy_in_radius));
         }
