@@ -12,16 +12,17 @@
 //! - return either a value or a typed error whose message is non-empty and ends in text, not in
 //!   an empty cause,
 //! - allocate no single block, and hold no more live memory on its thread, than
-//!   [`ALLOC_LIMIT`] ([`TIFF_HEADER_LIMIT`] for TIFF): with a pixel budget of [`PIXEL_BUDGET`]
-//!   pixels an image header declaring a huge size must be refused before anything is allocated
-//!   for it.
+//!   [`ALLOC_LIMIT`]: with a pixel budget of [`PIXEL_BUDGET`] pixels an image header declaring a
+//!   huge size must be refused before anything is allocated for it (for TIFF, whose decoder
+//!   parses its first IFD under the `tiff` crate's own limits, that IFD is checked first:
+//!   `src/io/tiff_header.rs`).
 //!
 //! The case counts (300 per image target, 2000 per text target, 600 for arbitrary bytes) keep
 //! this file under a minute in a debug build on two cores; set `SKINRIG_FUZZ_CASES=N` to run N
 //! cases per target (e.g. 20000 in a release build for a night's run). A failing
 //! case is shrunk by proptest and its seed kept in `tests/fuzz_readers.proptest-regressions`
-//! (one there is a TIFF whose tag reserves 197 MB while its header is parsed:
-//! [`TIFF_HEADER_LIMIT`]).
+//! (one there is a TIFF whose tag declared enough values to reserve 197 MB while its header was
+//! parsed: [`tiff_tag_declaring_millions_of_values_reserves_nothing`]).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -48,13 +49,6 @@ const PIXEL_BUDGET: u64 = 1 << 14;
 /// decoders get an allocation limit of max(16 bytes a budget pixel, 64 MiB) (src/io/raster.rs),
 /// so this is that floor with room for the decoder's own bookkeeping.
 const ALLOC_LIMIT: usize = 96 << 20;
-
-/// What the TIFF decoder may reserve while it parses the first IFD: the `image` crate creates
-/// it with the `tiff` crate's default limits (a 256 MiB decoding buffer) and applies ours only
-/// after that, so a tag declaring millions of values reserves that much capacity from a file
-/// of a few hundred bytes (reserved, not touched: the values are read from the file, which
-/// ends). That ceiling is the `tiff` crate's, not input-decided.
-const TIFF_HEADER_LIMIT: usize = (256 << 20) + (16 << 20);
 
 /// An allocation this large is refused outright (the process aborts naming its size) instead
 /// of letting a bad header take the machine's memory.
@@ -593,10 +587,7 @@ fn on_file(name: &str, bytes: &[u8], readers: &[(&str, Reader)]) -> Result<(), T
     for (reader, read) in readers {
         let what = format!("{reader} on {name} of {} bytes", bytes.len());
         let (p, read) = (path.clone(), *read);
-        // The TIFF decoder parses its header before our limits reach it (TIFF_HEADER_LIMIT).
-        let tiff = name.ends_with(".tif") || name.ends_with(".tiff");
-        let limit = if tiff { TIFF_HEADER_LIMIT } else { ALLOC_LIMIT };
-        run_case(&what, limit, move || read(&p))?;
+        run_case(&what, ALLOC_LIMIT, move || read(&p))?;
     }
     Ok(())
 }
@@ -733,4 +724,58 @@ proptest! {
         let bytes = [magic, &rest].concat();
         on_file(name, &bytes, readers)?;
     }
+}
+
+/// A little-endian classic TIFF of 4 × 4 gray 8-bit samples whose first IFD has `extra`
+/// entries (tag, type, count, value or offset) in place of, or after, its own.
+fn tiff_with(extra: &[(u16, u16, u32, u32)]) -> Vec<u8> {
+    let mut entries = vec![
+        (256u16, 3u16, 1u32, 4u32), // ImageWidth
+        (257, 3, 1, 4),             // ImageLength
+        (258, 3, 1, 8),             // BitsPerSample
+        (262, 3, 1, 1),             // PhotometricInterpretation: black is zero
+    ];
+    entries.retain(|e| extra.iter().all(|x| x.0 != e.0));
+    entries.extend_from_slice(extra);
+    entries.sort_by_key(|e| e.0);
+    let mut b = b"II*\0".to_vec();
+    b.extend(8u32.to_le_bytes());
+    b.extend((entries.len() as u16).to_le_bytes());
+    for (tag, ty, count, value) in entries {
+        b.extend(tag.to_le_bytes());
+        b.extend(ty.to_le_bytes());
+        b.extend(count.to_le_bytes());
+        b.extend(value.to_le_bytes());
+    }
+    b.extend(0u32.to_le_bytes());
+    b
+}
+
+/// Regression: the `tiff` crate parses the first IFD under its own 256 MiB limits before ours
+/// reach it, reserving a `Value` (tens of bytes) for each value a tag declares, so a file of a
+/// hundred bytes whose tag declared a few million values made it reserve up to 256 MB (197 MB in
+/// the shrunk fuzz case), and the allowance for TIFF was 272 MiB. The IFD is now checked first
+/// and TIFF gets what every other format gets.
+#[test]
+fn tiff_tag_declaring_millions_of_values_reserves_nothing() {
+    set_budget();
+    for (tag, ty, count) in [
+        (273u16, 4u16, 8_000_000u32), // StripOffsets, LONG
+        (279, 4, 6_000_000),          // StripByteCounts, LONG
+        (273, 3, 7_000_000),          // StripOffsets, SHORT
+        (258, 3, 5_000_000),          // BitsPerSample, SHORT
+        (339, 3, 4_000_000),          // SampleFormat (the `image` crate reads it too)
+    ] {
+        let bytes = tiff_with(&[(tag, ty, count, 8), (278, 3, 1, 4)]);
+        on_file("f.tiff", &bytes, RASTER_READERS).expect("bounded");
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let path = dir.path().join("g.tiff");
+        std::fs::write(&path, &bytes).expect("written");
+        let e = io::read_image_kind(&path, Transfer8::Linear).expect_err("refused");
+        let want = format!("tag {tag} declares {count} values");
+        assert!(e.to_string().contains(&want), "{e}");
+    }
+    // A header declaring a huge image is refused from the IFD as well.
+    let huge = tiff_with(&[(256, 4, 1, 1 << 30), (257, 4, 1, 1 << 30)]);
+    on_file("f.tiff", &huge, RASTER_READERS).expect("bounded");
 }

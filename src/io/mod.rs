@@ -29,6 +29,7 @@ mod maps;
 mod outdir;
 mod preview;
 mod raster;
+mod tiff_header;
 
 pub use atomic::{atomic_write, write_json, write_text, WriteSeek};
 pub use error::IoLayerError;

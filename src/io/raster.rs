@@ -337,6 +337,10 @@ fn read_raster(
         _ => ImageFormat::Tiff,
     };
     let name = container.name();
+    if container == Container::Tiff {
+        // The decoder parses the first IFD under the `tiff` crate's own limits, before ours.
+        super::tiff_header::check_tiff_header(path, name)?;
+    }
     let file = File::open(path).map_err(|e| IoLayerError::io(path, "open", e))?;
     let mut decoder = ImageReader::with_format(BufReader::new(file), format)
         .into_decoder()
