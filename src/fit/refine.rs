@@ -43,6 +43,7 @@ use crate::model::convolved::{LineCache, LineGrid, LineSpread};
 use crate::model::inverse::dipole_albedo;
 use crate::model::separation::noise::{SplitBias, SplitNoise};
 use crate::model::{Medium, SeparationResponse, TwoLayer};
+use crate::num::Num;
 
 /// What the refinement is given beyond the profile, the totals and the settings
 /// (`docs/fit.md`, "Joint refinement"). `RefineInputs::default()` is today's refinement: no LSF,
@@ -364,7 +365,9 @@ fn split_layers(
         let c2 = di / model.indirect_reflectance();
         if !(c1 > c2 && c1.is_finite() && c2.is_finite()) {
             return Err(fail(format!(
-                "the top layer's direct fraction {c1} does not exceed the indirect light's {c2}"
+                "the top layer's direct fraction {:.4} does not exceed the indirect light's {:.4}",
+                Num(c1),
+                Num(c2)
             )));
         }
         Ok((d1 + di, c1, c2))
@@ -379,8 +382,10 @@ fn split_layers(
     for _ in 0..SPLIT_ITERATIONS {
         if !inside(rb) {
             return Err(fail(format!(
-                "R1 = {rb} (outside (0, {total})) would be needed for a direct part of {}",
-                totals.r_direct
+                "R1 = {:.4} (outside (0, {:.4})) would be needed for a direct part of {:.4}",
+                Num(rb),
+                Num(total),
+                Num(totals.r_direct)
             )));
         }
         if (rb - ra).abs() <= 1e-12 * rb {
@@ -402,8 +407,14 @@ fn split_layers(
         rb = next;
     }
     Err(fail(format!(
-        "no fixed point in {SPLIT_ITERATIONS} passes (last R1 = {rb})"
+        "no fixed point in {SPLIT_ITERATIONS} passes (last R1 = {:.4})",
+        Num(rb)
     )))
+}
+
+/// (σ't1, σ't2) for a message, four decimals each.
+fn pair(a: f64, b: f64) -> String {
+    format!("({:.4}, {:.4})", Num(a), Num(b))
 }
 
 /// Values of a model at the profile's positions: the shared k grid for line profiles (with
@@ -687,7 +698,7 @@ fn refine_solve(
             region: "whole",
             found: data.idx.len(),
             needed: 3,
-            rule: format!("positive samples beyond {excl:.3} mm of the source"),
+            rule: format!("positive samples beyond {:.3} mm of the source", Num(excl)),
         });
     }
     // A start where the model cannot be evaluated (R_direct unattainable for the slab, or
@@ -832,8 +843,10 @@ fn refine_solve(
     }
     if out.at_bound.iter().any(|&b| b) {
         problems.push(format!(
-            "refinement: a σ't ended on the box [{lo}, {hi}] /mm: {:?}",
-            out.params
+            "refinement: a σ't ended on the box [{}, {}] /mm: {}",
+            Num(lo),
+            Num(hi),
+            pair(out.params[0], out.params[1])
         ));
     }
     let estimate = match layers(st1, st2) {
@@ -853,13 +866,15 @@ fn refine_solve(
     if thin_top {
         problems.push(format!(
             "refinement: l1 = 1/σ't1 = {:.3} mm exceeds d = {} mm (thin-slab regime: diffusion does not hold)",
-            1.0 / st1,
-            settings.thickness_mm
+            Num(1.0 / st1),
+            Num(settings.thickness_mm)
         ));
     }
     if valid_t1.is_empty() {
         problems.push(format!(
-            "refinement: no σ't1 in [{lo}, {hi}] /mm reproduces both totals (R_direct attainable and R2 ≤ 1)"
+            "refinement: no σ't1 in [{}, {}] /mm reproduces both totals (R_direct attainable and R2 ≤ 1)",
+            Num(lo),
+            Num(hi)
         ));
     }
     if restarted {
@@ -874,7 +889,9 @@ fn refine_solve(
     }
     if start_searched {
         problems.push(format!(
-            "refinement: the model cannot be evaluated at the start {start:?}; started from the grid point {p0:?}"
+            "refinement: the model cannot be evaluated at the start {}; started from the grid point {}",
+            pair(start.0, start.1),
+            pair(p0.0, p0.1)
         ));
     }
     // With a split: the model's R1 and Î(0), and the fractions of each the split calls direct.

@@ -23,6 +23,7 @@ use super::seed::{
 use super::transport::{TableSummary, TransportStage};
 use crate::model::convolved::{ConvolvedLine, LineGrid, LineSpread};
 use crate::model::{Boundary, TwoLayer};
+use crate::num::Num;
 
 /// One layer's parameters with their uncertainties (one sigma; `null` where unknown).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -560,8 +561,8 @@ pub fn svg_with(
     let title = format!(
         "skinrig fit: {} profile, η = {}, d = {} mm, {} boundary",
         g.name(),
-        settings.eta,
-        settings.thickness_mm,
+        Num(settings.eta),
+        Num(settings.thickness_mm),
         boundary_name(b)
     );
     let _ = writeln!(

@@ -50,6 +50,7 @@ use crate::model::error::{InputError, ModelError};
 use crate::model::inverse::dipole_albedo;
 use crate::model::multipole::DEFAULT_TOLERANCE;
 use crate::model::{Boundary, Dipole, Medium, Slab, TwoLayer};
+use crate::num::Num;
 
 /// Which samples form the far region of step 1 (and step 5).
 ///
@@ -1015,9 +1016,9 @@ pub fn seed(
         if !r2.valid {
             problems.push(format!(
                 "step 4: R2 = {:.4} is invalid: R_indirect·(1 − R1') = {:.4} exceeds T1·T1' = {:.4}",
-                r2.r2,
-                totals.r_indirect * (1.0 - top.r1_below),
-                top.t1 * top.t1_below
+                Num(r2.r2),
+                Num(totals.r_indirect * (1.0 - top.r1_below)),
+                Num(top.t1 * top.t1_below)
             ));
             failed = true;
             break;
@@ -1026,7 +1027,7 @@ pub fn seed(
         let albedo2 = match dipole_albedo(r2.r2, 1.0, b) {
             Ok(a) => a,
             Err(e) => {
-                problems.push(format!("step 5: α'2 from R2 = {}: {e}", r2.r2));
+                problems.push(format!("step 5: α'2 from R2 = {:.4}: {e}", Num(r2.r2)));
                 failed = true;
                 break;
             }
@@ -1081,8 +1082,9 @@ pub fn seed(
         // Diffusion does not hold in a slab thinner than its transport length: such an
         // estimate is flagged and not returned (the refinement restarts elsewhere).
         problems.push(format!(
-            "step 2: l1 = 1/σ't1 = {:.3} mm exceeds d = {d} mm (thin-slab regime: not trusted)",
-            1.0 / sl.sigma_t_prime_per_mm
+            "step 2: l1 = 1/σ't1 = {:.3} mm exceeds d = {} mm (thin-slab regime: not trusted)",
+            Num(1.0 / sl.sigma_t_prime_per_mm),
+            Num(d)
         ));
         failed = true;
     }

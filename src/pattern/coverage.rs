@@ -8,6 +8,7 @@ use serde::Serialize;
 use super::error::PatternError;
 use super::spec::{AxisOffsets, GroupSpec};
 use super::Axis;
+use crate::num::Num;
 
 /// Coverage of one shifted axis of a binary group.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -107,7 +108,7 @@ impl fmt::Display for CoverageReport {
             self.group,
             self.kind,
             self.frames.len(),
-            self.lit_fraction
+            Num(self.lit_fraction)
         )?;
         for a in &self.axes {
             write!(
@@ -117,7 +118,7 @@ impl fmt::Display for CoverageReport {
                 a.period_px,
                 a.offsets_px,
                 a.max_step_px,
-                a.ideal_step_px,
+                Num(a.ideal_step_px),
                 if a.rounded { ", rounded" } else { "" },
                 a.covers_period
             )?;
@@ -244,8 +245,11 @@ pub(crate) fn check(set: &str, r: &CoverageReport, w: f64) -> Result<(), Pattern
                 step,
                 limit,
                 format!(
-                    "blur half-width {w} px leaves no fully lit or fully dark point: {what} = \
-                     {run} px, limit s − 2w = {limit} px"
+                    "blur half-width {} px leaves no fully lit or fully dark point: {what} = \
+                     {} px, limit s − 2w = {} px",
+                    Num(w),
+                    run,
+                    Num(limit)
                 ),
             ));
         }
@@ -259,20 +263,35 @@ pub(crate) fn check(set: &str, r: &CoverageReport, w: f64) -> Result<(), Pattern
                 format!(
                     "shifts along {:?} (offsets {:?} px) span only {span} of the {} px period: the \
                      gap from the last shift back to the first is {} px, above the limit \
-                     s − 2w = {limit} px ({what} = {run} px, blur half-width {w} px)",
-                    a.axis, a.offsets_px, a.period_px, a.wrap_gap_px
+                     s − 2w = {} px ({what} = {} px, blur half-width {} px)",
+                    a.axis,
+                    a.offsets_px,
+                    a.period_px,
+                    a.wrap_gap_px,
+                    Num(limit),
+                    run,
+                    Num(w)
                 )
             } else if a.offsets_px.len() == 1 {
                 format!(
                     "a single shift along {:?} cannot cover the {} px period (limit s − 2w = \
-                     {limit} px, {what} = {run} px, blur half-width {w} px)",
-                    a.axis, a.period_px
+                     {} px, {what} = {} px, blur half-width {} px)",
+                    a.axis,
+                    a.period_px,
+                    Num(limit),
+                    run,
+                    Num(w)
                 )
             } else {
                 format!(
                     "shift step {} px along {:?} (offsets {:?} px) exceeds the limit s − 2w = \
-                     {limit} px ({what} = {run} px, blur half-width {w} px): use more shifts",
-                    a.max_step_px, a.axis, a.offsets_px
+                     {} px ({what} = {} px, blur half-width {} px): use more shifts",
+                    a.max_step_px,
+                    a.axis,
+                    a.offsets_px,
+                    Num(limit),
+                    run,
+                    Num(w)
                 )
             };
             return Err(fail(step, limit, detail));
@@ -283,7 +302,10 @@ pub(crate) fn check(set: &str, r: &CoverageReport, w: f64) -> Result<(), Pattern
         return Err(fail(
             p,
             2.0,
-            format!("sinusoid period {p} px is not above 2 px (Nyquist of the projector grid)"),
+            format!(
+                "sinusoid period {} px is not above 2 px (Nyquist of the projector grid)",
+                Num(p)
+            ),
         ));
     }
     if r.kind == "sinusoid" {
@@ -295,8 +317,10 @@ pub(crate) fn check(set: &str, r: &CoverageReport, w: f64) -> Result<(), Pattern
                 p,
                 4.0 * w,
                 format!(
-                    "sinusoid period {p} px must exceed 4w = {} px for blur half-width {w} px",
-                    4.0 * w
+                    "sinusoid period {} px must exceed 4w = {} px for blur half-width {} px",
+                    Num(p),
+                    Num(4.0 * w),
+                    Num(w)
                 ),
             ));
         }
