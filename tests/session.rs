@@ -20,15 +20,32 @@ fn default_session() -> &'static (tempfile::TempDir, SessionReport) {
     })
 }
 
+/// The embedded default without its layered scene: the Gaussian face, one profile region,
+/// the `fit` estimator; the base of the tests that add their own scene or regions.
+fn gaussian_base() -> toml::Table {
+    let mut t: toml::Table = toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    t.remove("separation");
+    if let Some(toml::Value::Table(sim)) = t.get_mut("sim") {
+        sim.remove("scene");
+    }
+    if let Some(toml::Value::Table(p)) = t.get_mut("profile") {
+        p.remove("regions");
+        p.insert(
+            "region_px".into(),
+            toml::Value::try_from([168, 148, 345, 186]).unwrap(),
+        );
+    }
+    t
+}
+
 fn config(extra: &str) -> SessionConfig {
-    let text = format!("{}\n{extra}", skinrig::session::config::DEFAULT_CONFIG_TOML);
-    SessionConfig::from_toml_str(&text, "test").expect("test config parses")
+    config_with(extra)
 }
 
 /// Merges `extra` tables into the default config text (later keys of the same table win only
 /// if the table is not repeated; we only add tables the default lacks).
 fn config_with(tables: &str) -> SessionConfig {
-    let base: toml::Table = toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    let base = gaussian_base();
     let add: toml::Table = toml::from_str(tables).unwrap();
     let mut merged = base;
     merge(&mut merged, add);
@@ -132,15 +149,18 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
         "truth/direct.exr",
         "truth/global.exr",
         "truth/background.exr",
+        "truth/layer1.exr",
+        "truth/indirect.exr",
         "r_direct.exr",
         "r_indirect.exr",
         "profile.csv",
-        "profile-R.csv",
-        "profile-G.csv",
-        "profile-B.csv",
-        "lsf-R.csv",
-        "lsf-G.csv",
-        "lsf-B.csv",
+        "profile-forehead-R.csv",
+        "profile-cheek-G.csv",
+        "profile-chin-B.csv",
+        "lsf-forehead-R.csv",
+        "lsf-cheek-G.csv",
+        "lsf-chin-B.csv",
+        "fit-chin-B.svg",
     ] {
         assert!(r.dir.join(f).is_file(), "missing {f}");
     }
@@ -161,21 +181,34 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
     assert_eq!((hf.period_x_px, hf.period_y_px), (Some(16.0), Some(16.0)));
     let mm = hf.period_x_mm.unwrap();
     assert!((mm - 1.6).abs() < 1e-9, "{mm}");
-    // The default kernel is >= 1 mm wide: the 1.6 mm period leaks < 0.1% of it into direct.
-    let leak = r
-        .manifest
-        .sim
-        .as_ref()
-        .unwrap()
-        .kernel_mtf_at_pattern_rgb
-        .unwrap();
-    assert!(leak.iter().all(|&k| (0.0..1e-3).contains(&k)), "{leak:?}");
-    // Accuracy within what `skinrig bench separation` reports for this estimator (docs/bench.md).
+    // Layered skin: the truth images are the layers' light as the pattern's split divides it
+    // (like with like), so the RMSE is the separation's own error, not the 48 % by which the
+    // top layer's whole light R1 differs from what a 1.6 mm checker calls direct.
+    let sim = r.manifest.sim.as_ref().unwrap();
+    assert!(sim.truth_files.iter().any(|f| f == "truth/layer1.exr"));
     let e = r.truth_error.expect("simulated rig reports error vs truth");
     assert!(e.direct_rel_rmse < 0.05, "direct {e:?}");
-    assert!(e.global_rel_rmse < 0.025, "global {e:?}");
-    assert!(e.direct_rel_bias.abs() < 0.02, "direct bias {e:?}");
+    assert!(e.global_rel_rmse < 0.05, "global {e:?}");
+    assert!(e.direct_rel_bias.abs() < 0.01, "direct bias {e:?}");
+    assert!(e.global_rel_bias.abs() < 0.01, "global bias {e:?}");
     assert!(e.pixels > 50_000);
+    // The split truth and the layers' light hold the same light.
+    let sum = |a: &str, b: &str| -> f64 {
+        let (a, b) = (
+            read_image(&r.dir.join(a)).unwrap(),
+            read_image(&r.dir.join(b)).unwrap(),
+        );
+        a.data()
+            .iter()
+            .zip(b.data())
+            .map(|(x, y)| f64::from(x + y))
+            .sum()
+    };
+    let (split, layers) = (
+        sum("truth/direct.exr", "truth/global.exr"),
+        sum("truth/layer1.exr", "truth/indirect.exr"),
+    );
+    assert!((split / layers - 1.0).abs() < 1e-4, "{split} vs {layers}");
 }
 
 #[test]
@@ -204,10 +237,11 @@ fn default_session_measures_a_calibrated_line_profile() {
         prof.mm_per_camera_px_source,
         "simulated geometry at the region's centre"
     );
-    // The region's centre (256.5, 167) is 25 px above the camera's: the keystone makes its
-    // pixel 0.03 % larger than the centre's 0.090909 mm.
+    // The forehead region's centre is 129 px above the camera's: the keystone makes its pixel
+    // differ from the centre's 0.090909 mm, within the ±0.27 % over the image.
+    let rel = prof.mm_per_camera_px / 0.0909091 - 1.0;
     assert!(
-        (prof.mm_per_camera_px / 0.0909381 - 1.0).abs() < 1e-5,
+        rel.abs() > 1e-5 && rel.abs() < 0.003,
         "{}",
         prof.mm_per_camera_px
     );
@@ -244,50 +278,44 @@ fn default_session_measures_a_calibrated_line_profile() {
 }
 
 #[test]
-fn default_session_fits_every_channel_and_flags_what_no_two_layer_model_explains() {
+fn default_session_fits_every_region_and_channel_within_a_few_percent_of_its_layers() {
     let (_tmp, r) = default_session();
     let f = r
         .fit
         .as_ref()
         .expect("the default session runs the fit step");
-    assert_eq!(f.regions[0].channels.len(), 3);
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(r.dir.join("fit.json")).unwrap()).unwrap();
-    let chans = json["regions"][0]["channels"].as_array().unwrap();
-    assert_eq!(chans.len(), 3);
-    for (c, name) in chans.iter().zip(["R", "G", "B"]) {
-        assert_eq!(c["channel"], name);
-        // The default scene's kernel is a sum of Gaussians with R_indirect well above what a
-        // 0.5 mm top layer with R1 = R_direct can pass (R_ind(1 − R1) > T1²), so the seed
-        // fails; the refinement, which models the checkerboard's split, may match the totals,
-        // but not the profile's shape (reduced χ² in the thousands). The fit must say so, with
-        // its stages' diagnostics, and never report NaN layers.
-        let fit = &c["fit"];
-        assert!(fit.is_object(), "{c}");
-        assert_eq!(fit["layers_from"], "none", "{name}: {fit}");
-        if let Some(problems) = fit["refined"]["problems"].as_array() {
+    let names: Vec<&str> = f.regions.iter().map(|g| g.name.as_str()).collect();
+    assert_eq!(names, ["forehead", "cheek", "chin"]);
+    // Each band is its own medium: every region is scored against its band's layers.
+    let truth_bottom_sa: Vec<f64> = f
+        .regions
+        .iter()
+        .map(|g| g.channels[0].truth.as_ref().unwrap().bottom_sigma_a_per_mm)
+        .collect();
+    assert_eq!(truth_bottom_sa, [0.025, 0.040, 0.032]);
+    for g in &f.regions {
+        assert_eq!(g.channels.len(), 3);
+        for c in &g.channels {
+            let fit = c.fit.as_ref().expect("a report");
             assert!(
-                problems.iter().any(|p| {
-                    let p = p.as_str().unwrap_or("");
-                    p.contains("does not describe the profile") || p.contains("no σ't1")
-                }),
-                "{name}: {problems:?}"
+                fit.layer1.is_some() && fit.layer2.is_some(),
+                "{} {}: no valid estimate",
+                g.name,
+                c.channel
             );
+            let e = c.relative_error.expect("errors against the truth");
+            // Measured 3.7 % at worst (docs/fit.md, "The default session").
+            for (what, v) in [
+                ("σa1", e.top_sigma_a),
+                ("σ's1", e.top_sigma_s_prime),
+                ("σa2", e.bottom_sigma_a),
+                ("σ's2", e.bottom_sigma_s_prime),
+            ] {
+                assert!(v.abs() < 0.08, "{} {} {what}: {v:+.4}", g.name, c.channel);
+            }
+            let plot = c.plot.as_ref().unwrap();
+            assert!(r.dir.join(plot).is_file(), "{plot}");
         }
-        assert!(fit["layer1"].is_null() && fit["layer2"].is_null());
-        assert!(!fit["seed"]["problems"].as_array().unwrap().is_empty());
-        assert!(
-            fit["seed"]["stages"]
-                .as_array()
-                .is_some_and(|s| !s.is_empty()),
-            "{fit}"
-        );
-        let plot = c["plot"].as_str().unwrap();
-        let svg = std::fs::read_to_string(r.dir.join(plot)).unwrap();
-        assert!(
-            svg.starts_with("<svg") || svg.starts_with("<?xml"),
-            "{plot}"
-        );
     }
 }
 
@@ -473,9 +501,7 @@ fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
         ))
         .unwrap();
         let uniform = "[sim.camera]\nnoise_free = true\nquantise = false\n[fit]\nenabled = false\n";
-        let base: toml::Table =
-            toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
-        let mut merged = base;
+        let mut merged = gaussian_base();
         merge(&mut merged, toml::from_str(&file).unwrap());
         merge(&mut merged, toml::from_str(uniform).unwrap());
         let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test")
@@ -792,7 +818,7 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
         "/config/sim-phantom.toml"
     ))
     .unwrap();
-    let base: toml::Table = toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    let base = gaussian_base();
     let mut merged = base;
     merge(&mut merged, toml::from_str(&file).unwrap());
     merge(
@@ -938,8 +964,10 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
         [profile]\npattern_set = \"profile-line\"\nhalf_width_mm = 6.0\n\
         [[profile.regions]]\nname = \"left\"\nregion_px = [121, 173, 253, 211]\nline_index = 1\n\
         [[profile.regions]]\nname = \"right\"\nregion_px = [262, 173, 394, 211]\nline_index = 2\n";
-    let mut merged: toml::Table =
-        toml::from_str(skinrig::session::config::DEFAULT_CONFIG_TOML).unwrap();
+    let mut merged = gaussian_base();
+    if let Some(toml::Value::Table(p)) = merged.get_mut("profile") {
+        p.remove("region_px");
+    }
     merge(&mut merged, toml::from_str(&file).unwrap());
     merge(&mut merged, toml::from_str(regions).unwrap());
     let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test").unwrap();

@@ -298,9 +298,9 @@ fn print_region(
     let Some(f) = fit else {
         return;
     };
-    // On two-layer skin the truth's "direct" is the top layer's whole light, which a max/min
-    // separation only partly calls direct: say how much, so the RMSE above reads as physics
-    // rather than a separation error. Once: every region has the same truth.
+    // On two-layer skin the truth images are the layers' light as this pattern's split divides
+    // it, so the RMSE above is the separation's own error; the top layer's whole light R1 is
+    // another quantity, which the separation only partly calls direct: say how much, once.
     let shares: Vec<String> = f
         .channels
         .iter()
@@ -315,8 +315,9 @@ fn print_region(
         .collect();
     if !shares.is_empty() && first {
         println!(
-            "note        two-layer skin: the truth's direct is the top layer's whole R1; the \
-             separation calls [{}] of it direct at this pattern",
+            "note        two-layer skin: truth direct is the layers' light the pattern's split \
+             calls direct (truth/direct.exr); of the top layer's whole R1 (truth/layer1.exr) \
+             the separation calls [{}] direct",
             shares.join(", ")
         );
     }
@@ -325,10 +326,20 @@ fn print_region(
         .iter()
         .filter_map(|ch| ch.truth_split.map(|t| format!("{:.4}", t.r_direct)))
         .collect();
+    let r1: Vec<String> = f
+        .channels
+        .iter()
+        .filter_map(|ch| {
+            ch.truth
+                .as_ref()
+                .map(|t| format!("{:.4}", t.direct_reflectance))
+        })
+        .collect();
     if !expected.is_empty() {
         println!(
-            "split model R_direct of the true layers [{}] (fit.json truth_split; measured above)",
-            expected.join(", ")
+            "split model R_direct of the true layers [{}], R1 [{}] (fit.json truth_split, truth; measured above)",
+            expected.join(", "),
+            r1.join(", ")
         );
     }
     for ch in &f.channels {

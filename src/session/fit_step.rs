@@ -642,7 +642,7 @@ pub fn fit_regions(
     regions: &[RegionInput],
     settings: &SeedSettings,
     run_refine: bool,
-    truth: Option<&[TwoLayerTruth]>,
+    truth: &[Option<Vec<TwoLayerTruth>>],
     reflectance: Option<(&Image, &Image)>,
     split_caveat: Option<String>,
 ) -> Result<SessionFit, SessionError> {
@@ -696,7 +696,11 @@ pub fn fit_regions(
     for (&(r, c, _), outcome) in jobs.iter().zip(outcomes) {
         let reg = &regions[r];
         let name = CHANNEL_NAMES.get(c).copied().unwrap_or("Y").to_string();
-        let t = truth.and_then(|t| t.get(c)).cloned();
+        let t = truth
+            .get(r)
+            .and_then(|t| t.as_ref())
+            .and_then(|t| t.get(c))
+            .cloned();
         let mut entry = ChannelFit {
             channel: name.clone(),
             fit: None,
@@ -818,6 +822,10 @@ pub fn refit_session(
         .as_ref()
         .and_then(|s| s.truth.get("two_layer"))
         .and_then(|v| serde_json::from_value(v.clone()).ok());
+    let sim_truth: Option<crate::sim::SimTruth> = manifest
+        .sim
+        .as_ref()
+        .and_then(|s| serde_json::from_value(s.truth.clone()).ok());
     let mut cfg = manifest.config.fit.clone();
     adjust(&mut cfg);
     let period_mm = pattern_period_mm(&manifest.patterns);
@@ -881,12 +889,13 @@ pub fn refit_session(
         manifest.superseded.push(k.clone());
         super::manifest::write_manifest(dir, &manifest)?;
     }
+    let truths = region_truths(&regions, sim_truth.as_ref(), truth.as_deref());
     let mut fit = fit_regions(
         out,
         &regions,
         &settings,
         cfg.refine,
-        truth.as_deref(),
+        &truths,
         images.as_ref().map(|(a, b)| (a, b)),
         split_caveat(manifest.config.separation.estimator, &cfg.split),
     )?;
@@ -895,6 +904,24 @@ pub fn refit_session(
         write_fit_json(out, &fit)?;
     }
     Ok(fit)
+}
+
+/// Each region's true layers: the medium under its rectangle's centre (`fallback`, plain
+/// skin's, where the simulator's record cannot say).
+fn region_truths(
+    regions: &[RegionInput],
+    sim: Option<&crate::sim::SimTruth>,
+    fallback: Option<&[TwoLayerTruth]>,
+) -> Vec<Option<Vec<TwoLayerTruth>>> {
+    regions
+        .iter()
+        .map(|reg| {
+            let [x0, y0, x1, y1] = reg.region_px;
+            let (x, y) = ((x0 + x1) as f64 / 2.0, (y0 + y1) as f64 / 2.0);
+            sim.and_then(|s| s.two_layer_at(x, y))
+                .or_else(|| fallback.map(|t| t.to_vec()))
+        })
+        .collect()
 }
 
 /// The fit of every profile region of a measured session.
@@ -939,12 +966,17 @@ pub(crate) fn fit_measured(
             )?,
         });
     }
+    let truths = region_truths(
+        &regions,
+        sim.map(|s| &s.ground_truth().params),
+        truth.as_deref(),
+    );
     super::fit_step::fit_regions(
         dir,
         &regions,
         &settings,
         cfg.fit.refine,
-        truth.as_deref(),
+        &truths,
         Some((&m.r_direct, &m.r_indirect)),
         super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
     )

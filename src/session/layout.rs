@@ -49,6 +49,9 @@ pub const TRUTH_FILES: [&str; 3] = [
     "truth/global.exr",
     "truth/background.exr",
 ];
+/// On two-layer skin, where `truth/direct.exr` and `global.exr` are the separation's split:
+/// the top layer's whole light (R1) and the light that crossed it (the indirect).
+pub const TRUTH_LAYER_FILES: [&str; 2] = ["truth/layer1.exr", "truth/indirect.exr"];
 /// The folders a session writes files into (resume looks in each for stray temp files).
 pub const FOLDERS: [&str; 4] = [".", FRAMES_DIR, PREVIEWS_DIR, TRUTH_DIR];
 

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use super::config::SessionConfig;
 use super::error::{io_err, SessionError};
-use super::layout::{TRUTH_DIR, TRUTH_FILES};
+use super::layout::{TRUTH_DIR, TRUTH_FILES, TRUTH_LAYER_FILES};
 use super::manifest::{Manifest, SimRecord, TruthError};
 use crate::image::{Image, Mask};
 use crate::io;
@@ -24,13 +24,22 @@ pub(crate) fn record_truth(
     let tdir = dir.join(TRUTH_DIR);
     std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
     let background = gt.background.to_image();
-    for (file, image) in TRUTH_FILES
-        .iter()
-        .zip([&gt.direct, &gt.global, &background])
-    {
+    let split = split_truth(cfg, dir, sim, manifest);
+    let (direct, global) = match &split {
+        Some((d, g)) => (d, g),
+        None => (&gt.direct, &gt.global),
+    };
+    for (file, image) in TRUTH_FILES.iter().zip([direct, global, &background]) {
         io::write_exr(&dir.join(file), image, cfg.export.exr_compression)?;
     }
-    let err = truth_error_of(sep, &gt.direct, &gt.global, &gt.background);
+    let mut truth_files: Vec<String> = TRUTH_FILES.iter().map(|f| f.to_string()).collect();
+    if split.is_some() {
+        for (file, image) in TRUTH_LAYER_FILES.iter().zip([&gt.direct, &gt.global]) {
+            io::write_exr(&dir.join(file), image, cfg.export.exr_compression)?;
+            truth_files.push(file.to_string());
+        }
+    }
+    let err = truth_error_of(sep, direct, global, &gt.background);
     // The finest pattern period on the subject sets how much global light leaks into direct.
     let finest_mm = manifest
         .patterns
@@ -52,7 +61,7 @@ pub(crate) fn record_truth(
     manifest.sim = Some(SimRecord {
         kernel_mtf_at_pattern_rgb,
         direct_kernel_mtf_at_pattern_rgb,
-        truth_files: TRUTH_FILES.iter().map(|f| f.to_string()).collect(),
+        truth_files,
         truth: serde_json::to_value(&gt.params).map_err(|e| SessionError::Manifest {
             dir: dir.to_path_buf(),
             message: e.to_string(),
@@ -60,6 +69,50 @@ pub(crate) fn record_truth(
         error: err,
     });
     Ok(err)
+}
+
+/// On two-layer skin, the truth as this session's separation can split it: per medium and
+/// channel, the share of the medium's light the refinement's split model (the pattern's kind,
+/// period and shifts, blurred by the first region's line spread function) calls direct. `None`
+/// without two-layer skin or without a modelled split (the truth is then the layers' light).
+fn split_truth(
+    cfg: &SessionConfig,
+    dir: &Path,
+    sim: &crate::sim::SimRig,
+    manifest: &Manifest,
+) -> Option<(Image, Image)> {
+    let params = &sim.ground_truth().params;
+    let media: Vec<Vec<crate::sim::TwoLayerTruth>> = match &params.two_layer_media {
+        Some(m) => m.iter().map(|m| m.channels.clone()).collect(),
+        None => vec![params.two_layer.clone()?],
+    };
+    let plan = super::fit_step::SplitPlan::new(&cfg.fit, &manifest.patterns).ok()?;
+    let region = manifest
+        .measurement
+        .as_ref()
+        .and_then(|m| m.regions.first());
+    let inputs = plan
+        .inputs(
+            dir,
+            &cfg.fit,
+            region.and_then(|r| r.line_spread.as_ref()),
+            region
+                .and_then(|r| r.profile.as_ref())
+                .map(|p| p.line_width_mm),
+            &[],
+        )
+        .ok()?;
+    let mut shares = Vec::with_capacity(media.len());
+    for channels in &media {
+        let mut share = [0.0; 3];
+        for (c, t) in channels.iter().enumerate().take(3) {
+            let resp = inputs.get(c)?.response.as_ref()?;
+            let s = super::fit_step::truth_split(t, resp)?;
+            share[c] = s.r_direct / (t.direct_reflectance + t.indirect_reflectance);
+        }
+        shares.push(share);
+    }
+    sim.split_ground_truth(&shares).ok()
 }
 
 /// Relative RMSE and bias of direct and global against ground truth, over pixels that are

@@ -32,7 +32,7 @@ pub use settings::{
     FaultSettings, GaussianTerm, GeometrySettings, SceneChannel, SceneSettings, SimCameraSettings,
     SimProjectorSettings, SkinParams, TransportKernel,
 };
-pub use skin::{SkinBoundary, TwoLayerChannel, TwoLayerSkin, TwoLayerTruth};
+pub use skin::{SkinBoundary, TwoLayerChannel, TwoLayerMedia, TwoLayerSkin, TwoLayerTruth};
 
 use optics::{blur_plane, gaussian_kernel_1d, Edge, Homography, Warp, PAD};
 use rng::{Rng, Stream};
@@ -171,9 +171,50 @@ pub struct SimTruth {
     /// scaled to and the sampled kernels' extent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub two_layer: Option<Vec<TwoLayerTruth>>,
+    /// Two-layer mode with regions of their own layers: every medium, plain skin first (whose
+    /// channels are `two_layer`), then each such region's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub two_layer_media: Option<Vec<MediumTruth>>,
+}
+
+/// One two-layer medium of the scene and the region it fills.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MediumTruth {
+    /// The region (`skin`, `forehead`, `cheeks`); plain skin also fills every region without
+    /// layers of its own.
+    pub region: String,
+    /// Per channel R, G, B.
+    pub channels: Vec<TwoLayerTruth>,
 }
 
 impl SimTruth {
+    /// The true layers (per channel R, G, B) of the medium under camera point `(x, y)`: the
+    /// one with the largest weight there; plain skin's where no region has layers of its own
+    /// or the point is off the projector frame. `None` without two-layer skin.
+    pub fn two_layer_at(&self, x: f64, y: f64) -> Option<Vec<TwoLayerTruth>> {
+        let base = self.two_layer.clone()?;
+        let Some(media) = self.two_layer_media.as_ref().filter(|m| m.len() > 1) else {
+            return Some(base);
+        };
+        let p = &self.config.projector;
+        let (w, h) = (p.width as usize, p.height as usize);
+        let Some((u, v)) = optics::Homography::new(self.projector_from_camera).apply(x, y) else {
+            return Some(base);
+        };
+        let (_, _, weights) = scene::layout_at(&self.config.scene, w, h, u, v);
+        let own: Vec<(usize, &MediumTruth)> = media
+            .iter()
+            .skip(1)
+            .filter_map(|m| Some((scene::REGIONS.iter().position(|r| *r == m.region)?, m)))
+            .collect();
+        let base_weight = 1.0 - own.iter().map(|(r, _)| weights[*r]).sum::<f64>();
+        let best = own
+            .iter()
+            .max_by(|a, b| weights[a.0].total_cmp(&weights[b.0]))
+            .filter(|(r, _)| weights[*r] > base_weight);
+        Some(best.map_or(base, |(_, m)| m.channels.clone()))
+    }
+
     /// Period on the subject, in mm, of a pattern with period `period_px` projector pixels.
     pub fn period_mm(&self, period_px: f64) -> f64 {
         period_px * self.config.scene.pitch_mm_per_px
@@ -291,11 +332,24 @@ pub struct SimRig {
     dn_scale: Vec<f64>,
     sensor: Sensor,
     truth: GroundTruth,
-    /// Two-layer mode: each channel's model and sampled kernel.
+    /// Two-layer mode: each channel's model and sampled kernel (plain skin's).
     skin: Option<[ChannelSkin; 3]>,
+    /// Per channel, the transport kernels of the global light and the weight each applies
+    /// with at the light's exit (`None`: everywhere).
+    indirect_groups: [Vec<KernelGroup>; 3],
+    /// The same for the direct light (two-layer mode with the direct spread).
+    direct_groups: [Vec<KernelGroup>; 3],
     /// Two-layer mode with the direct spread: `s = √ρd` per channel on the projector grid (the
     /// direct kernels are transport kernels 3, 4, 5).
     direct_sqrt: Option<[Vec<f32>; 3]>,
+}
+
+/// A transport kernel and where it applies.
+#[derive(Debug)]
+struct KernelGroup {
+    kernel: usize,
+    /// Weight per projector pixel of the exit point (`None`: 1 everywhere).
+    weights: Option<Vec<f32>>,
 }
 
 /// Which light paths to render (ground truth needs them apart).
@@ -304,6 +358,95 @@ enum Paths {
     Both,
     Direct,
     Global,
+}
+
+/// The kernel of `taps`, appended to `kernels` unless an identical one is there.
+fn kernel_index(kernels: &mut Vec<SampledKernel>, radius_px: usize, taps: &[f64]) -> usize {
+    match kernels
+        .iter()
+        .position(|k| k.radius_px == radius_px && k.taps == taps)
+    {
+        Some(i) => i,
+        None => {
+            kernels.push(SampledKernel {
+                radius_px,
+                taps: taps.to_vec(),
+            });
+            kernels.len() - 1
+        }
+    }
+}
+
+/// Per channel, which kernels transport the global and the direct light and with what weight
+/// at the exit point. One medium (or none: the Gaussian scene): its kernels everywhere, as
+/// `kernels` lists them (indirect 0..3, direct 3..6). Regions with layers of their own add
+/// their kernels (media sharing a kernel share its convolution) and weight each medium by its
+/// region's share of the pixel: the light leaving a pixel is transported by the kernel of the
+/// medium it leaves through, wherever it entered, so a line's light crossing into another band
+/// still arrives (a medium's light is not cut off at its edge, unlike a face's outline).
+fn kernel_groups(
+    scene: &SceneSettings,
+    pw: usize,
+    ph: usize,
+    media: &[(usize, [ChannelSkin; 3])],
+    kernels: &mut Vec<SampledKernel>,
+) -> ([Vec<KernelGroup>; 3], [Vec<KernelGroup>; 3]) {
+    let spread = media
+        .first()
+        .is_some_and(|(_, c)| c.iter().all(|c| c.direct.is_some()));
+    let single = |k: usize| {
+        vec![KernelGroup {
+            kernel: k,
+            weights: None,
+        }]
+    };
+    if media.len() <= 1 {
+        let direct = std::array::from_fn(|c| if spread { single(3 + c) } else { Vec::new() });
+        return (std::array::from_fn(single), direct);
+    }
+    let regions = scene::region_weights(scene, pw, ph);
+    let mut weights: Vec<Vec<f32>> = media.iter().map(|(r, _)| regions[*r].clone()).collect();
+    let own: Vec<f32> = (0..pw * ph)
+        .map(|i| weights.iter().skip(1).map(|w| w[i]).sum())
+        .collect();
+    weights[0] = own.iter().map(|o| (1.0 - o).max(0.0)).collect();
+    let group = |c: usize, direct: bool, kernels: &mut Vec<SampledKernel>| {
+        let mut out: Vec<KernelGroup> = Vec::new();
+        for ((_, chans), w) in media.iter().zip(&weights) {
+            let ch = &chans[c];
+            let (r, taps) = match (&ch.direct, direct) {
+                (Some(d), true) => (d.radius_px, &d.taps),
+                (None, true) => continue,
+                _ => (ch.radius_px, &ch.taps),
+            };
+            let k = kernel_index(kernels, r, taps);
+            match out.iter_mut().find(|g| g.kernel == k) {
+                Some(g) => {
+                    if let Some(gw) = g.weights.as_mut() {
+                        gw.iter_mut().zip(w).for_each(|(a, b)| *a += b);
+                    }
+                }
+                None => out.push(KernelGroup {
+                    kernel: k,
+                    weights: Some(w.clone()),
+                }),
+            }
+        }
+        // One kernel for every medium: no weights to apply.
+        if out.len() == 1 {
+            out[0].weights = None;
+        }
+        out
+    };
+    let indirect = std::array::from_fn(|c| group(c, false, kernels));
+    let direct = std::array::from_fn(|c| {
+        if spread {
+            group(c, true, kernels)
+        } else {
+            Vec::new()
+        }
+    });
+    (indirect, direct)
 }
 
 impl SimRig {
@@ -321,10 +464,11 @@ impl SimRig {
             *e = (p.black_level + (1.0 - p.black_level) * g) as f32;
         }
         let pitch = cfg.scene.pitch_mm_per_px;
-        let skin = match &cfg.scene.two_layer {
-            Some(t) => Some(skin::build(t, &cfg.scene, pitch)?),
-            None => None,
+        let media = match &cfg.scene.two_layer {
+            Some(t) => skin::build_media(t, &cfg.scene, pitch)?,
+            None => Vec::new(),
         };
+        let skin: Option<[ChannelSkin; 3]> = media.first().map(|(_, c)| c.clone());
         let too_wide = |(nx, ny): (usize, usize)| SimError::Setting {
             key: if skin.is_some() {
                 "scene.two_layer.max_radius_mm".into()
@@ -339,7 +483,11 @@ impl SimRig {
         };
         // Check the grid before sampling: a too-wide kernel would also be huge to sample.
         let radius_px = match &skin {
-            Some(chans) => chans.iter().map(|c| c.radius_px).max().unwrap_or(1),
+            Some(_) => media
+                .iter()
+                .flat_map(|(_, c)| c.iter().map(|c| c.radius_px))
+                .max()
+                .unwrap_or(1),
             None => SceneChannel::ALL
                 .iter()
                 .map(|&chn| {
@@ -390,6 +538,9 @@ impl SimRig {
                 })
                 .collect(),
         };
+        let mut kernels = kernels;
+        let (indirect_groups, direct_groups) =
+            kernel_groups(&cfg.scene, pw, ph, &media, &mut kernels);
         let transport = Transport::from_sampled(pw, ph, &kernels).map_err(too_wide)?;
         let cfp = Homography::new(cfg.geometry.camera_from_projector);
         let pfc = cfp.inverse().ok_or_else(|| SimError::Setting {
@@ -405,7 +556,7 @@ impl SimRig {
             vec![base]
         };
         let scene = match &skin {
-            Some(chans) => SceneMaps::new(&skin::scaled_scene(&cfg.scene, chans), pw, ph, cfg.seed),
+            Some(_) => SceneMaps::new(&skin::scaled_scene(&cfg.scene, &media), pw, ph, cfg.seed),
             None => SceneMaps::new(&cfg.scene, pw, ph, cfg.seed),
         };
         let spread = skin
@@ -434,6 +585,15 @@ impl SimRig {
             two_layer: skin
                 .as_ref()
                 .map(|c| c.iter().map(|c| c.truth.clone()).collect()),
+            two_layer_media: (media.len() > 1).then(|| {
+                media
+                    .iter()
+                    .map(|(r, c)| MediumTruth {
+                        region: scene::REGIONS[*r].to_string(),
+                        channels: c.iter().map(|c| c.truth.clone()).collect(),
+                    })
+                    .collect()
+            }),
         };
         let placeholder = GroundTruth {
             direct: Image::zeros(cw, ch, cc)?,
@@ -458,6 +618,8 @@ impl SimRig {
             sensor: Sensor::new(c),
             truth: placeholder,
             skin,
+            indirect_groups,
+            direct_groups,
             direct_sqrt,
         };
         rig.truth = rig.compute_ground_truth()?;
@@ -540,6 +702,64 @@ impl SimRig {
     /// Two-layer mode: the model of a scene channel (for true profiles), else `None`.
     pub fn two_layer_model(&self, channel: SceneChannel) -> Option<&crate::model::TwoLayer> {
         self.skin.as_ref().map(|c| &c[channel.index()].model)
+    }
+
+    /// The ground truth split as a separation would split it: per medium (in
+    /// `SimTruth::two_layer_media` order, plain skin alone without it) and channel, the share
+    /// of the medium's light (direct + global) that the separation calls direct. Returns the
+    /// `(direct, global)` images, which sum to the truth's direct + global; each pixel's share
+    /// is its media's, weighted by their part of the pixel on the subject.
+    pub fn split_ground_truth(
+        &self,
+        direct_share: &[[f64; 3]],
+    ) -> Result<(Image, Image), SimError> {
+        let (pw, ph) = (self.pw, self.ph);
+        let n = pw * ph;
+        let mut share: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0f32; n]);
+        match &self.truth.params.two_layer_media {
+            Some(media) if media.len() > 1 => {
+                let regions = scene::region_weights(&self.cfg.scene, pw, ph);
+                let mut own = vec![0f32; n];
+                for (m, sh) in media.iter().zip(direct_share).skip(1) {
+                    let Some(r) = scene::REGIONS.iter().position(|r| *r == m.region) else {
+                        continue;
+                    };
+                    for i in 0..n {
+                        own[i] += regions[r][i];
+                        for c in 0..3 {
+                            share[c][i] += regions[r][i] * sh[c] as f32;
+                        }
+                    }
+                }
+                let base = direct_share.first().copied().unwrap_or([0.0; 3]);
+                for i in 0..n {
+                    for c in 0..3 {
+                        share[c][i] += (1.0 - own[i]).max(0.0) * base[c] as f32;
+                    }
+                }
+            }
+            _ => {
+                let base = direct_share.first().copied().unwrap_or([0.0; 3]);
+                for c in 0..3 {
+                    share[c].iter_mut().for_each(|v| *v = base[c] as f32);
+                }
+            }
+        }
+        let mut e1 = vec![1f32; n];
+        blur_plane(&mut e1, pw, ph, &self.proj_kernel, Edge::Zero);
+        let mut planes = self.subject_radiance(&e1, Paths::Both);
+        let ppw = pw + 2 * PAD;
+        let mut direct = planes.clone();
+        for c in 0..3 {
+            for y in 0..ph {
+                for x in 0..pw {
+                    let i = (y + PAD) * ppw + PAD + x;
+                    direct[c][i] *= share[c][y * pw + x];
+                    planes[c][i] -= direct[c][i];
+                }
+            }
+        }
+        Ok((self.camera_image(&direct)?, self.camera_image(&planes)?))
     }
 
     /// Mean noise-free white level (direct + global) over the face, DN above offset, averaged over
@@ -692,6 +912,39 @@ impl SimRig {
         Ok(e)
     }
 
+    /// `out = Σ_g w_g·(K_g ∗ input)` over a channel's kernel groups.
+    fn convolve_groups(
+        &self,
+        groups: &[KernelGroup],
+        input: &[f32],
+        out: &mut [f32],
+        scratch: &mut Vec<f32>,
+    ) {
+        match groups {
+            [KernelGroup {
+                kernel,
+                weights: None,
+            }] => self.transport.convolve(*kernel, input, out),
+            _ => {
+                out.iter_mut().for_each(|v| *v = 0.0);
+                scratch.resize(out.len(), 0.0);
+                for g in groups {
+                    self.transport.convolve(g.kernel, input, scratch);
+                    match &g.weights {
+                        Some(w) => out
+                            .par_iter_mut()
+                            .zip(scratch.par_iter().zip(w.par_iter()))
+                            .for_each(|(o, (&v, &w))| *o += w * v),
+                        None => out
+                            .par_iter_mut()
+                            .zip(scratch.par_iter())
+                            .for_each(|(o, &v)| *o += v),
+                    }
+                }
+            }
+        }
+    }
+
     /// Subject radiance of the chosen paths, one padded plane per scene channel.
     fn subject_radiance(&self, emission: &[f32], paths: Paths) -> Vec<Vec<f32>> {
         let (pw, ph) = (self.pw, self.ph);
@@ -699,6 +952,7 @@ impl SimRig {
         let mut planes = Vec::with_capacity(3);
         let mut input = vec![0f32; pw * ph];
         let mut conv = vec![0f32; pw * ph];
+        let mut scratch = Vec::new();
         // Direct spread: `s·(Kd ∗ (s·gain·E))` replaces ρd·gain·E in `conv_d`.
         let mut conv_d = match &self.direct_sqrt {
             Some(_) if paths != Paths::Global => vec![0f32; pw * ph],
@@ -712,7 +966,7 @@ impl SimRig {
                     .par_iter_mut()
                     .zip(t.par_iter().zip(emission.par_iter()))
                     .for_each(|(o, (&t, &e))| *o = t * gain * e);
-                self.transport.convolve(c, &input, &mut conv);
+                self.convolve_groups(&self.indirect_groups[c], &input, &mut conv, &mut scratch);
             }
             // The top layer's light enters and leaves through the local direct reflectance,
             // split as √ρd at both ends like the global term's t: the operator stays symmetric
@@ -724,7 +978,7 @@ impl SimRig {
                     .par_iter_mut()
                     .zip(s.par_iter().zip(emission.par_iter()))
                     .for_each(|(o, (&s, &e))| *o = s * gain * e);
-                self.transport.convolve(3 + c, &input, &mut conv_d);
+                self.convolve_groups(&self.direct_groups[c], &input, &mut conv_d, &mut scratch);
                 conv_d
                     .par_iter_mut()
                     .zip(s.par_iter())

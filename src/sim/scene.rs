@@ -44,6 +44,96 @@ fn ellipse(u: f64, v: f64, cu: f64, cv: f64, ru: f64, rv: f64, soft: f64) -> f64
     1.0 - smoothstep(1.0 - soft, 1.0 + soft, d)
 }
 
+/// The named regions, in the order of [`layout_at`]'s weights: plain skin first.
+pub const REGIONS: [&str; 6] = ["skin", "forehead", "cheeks", "lips", "eyebrows", "mole"];
+
+/// Where the bands scene's forehead ends and its chin begins, as fractions of the height.
+pub const BANDS_EDGES_FRAC: [f64; 2] = [0.375, 0.625];
+
+/// The subject at projector point `(px, py)` of a `w`×`h` grid: face membership, the blended
+/// region parameters (before the texture) and each region's weight in the blend (summing to 1;
+/// indexed like [`REGIONS`]).
+pub fn layout_at(
+    s: &SceneSettings,
+    w: usize,
+    h: usize,
+    px: f64,
+    py: f64,
+) -> (f64, SkinParams, [f64; 6]) {
+    let pitch = s.pitch_mm_per_px;
+    let mut weights = [0.0f64; 6];
+    weights[0] = 1.0;
+    let mut p = s.skin;
+    let mut blend = |p: &mut SkinParams, region: usize, a: f64| {
+        let params = [s.skin, s.forehead, s.cheeks, s.lips, s.eyebrows, s.mole][region];
+        *p = lerp(p, &params, a);
+        weights.iter_mut().for_each(|v| *v *= 1.0 - a);
+        weights[region] += a;
+    };
+    match s.shape {
+        SceneShape::Slab => (1.0, s.skin, weights),
+        SceneShape::Bands => {
+            // Edge ramps of ±0.25 mm like the face's.
+            let soft = 0.25 / pitch;
+            let [a, b] = BANDS_EDGES_FRAC.map(|f| f * h as f64);
+            blend(&mut p, 2, smoothstep(a - soft, a + soft, py));
+            blend(&mut p, 0, smoothstep(b - soft, b + soft, py));
+            blend(&mut p, 1, 1.0 - smoothstep(a - soft, a + soft, py));
+            (1.0, p, weights)
+        }
+        SceneShape::Face => {
+            let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+            let (ax, ay) = (FACE_AX_FRAC * w as f64, FACE_AY_FRAC * h as f64);
+            // Edge ramps of ±0.25 mm, expressed in normalised radius.
+            let soft_face = (0.25 / pitch) / ax.min(ay);
+            let u = (px - cx) / ax;
+            let v = (py - cy) / ay;
+            let sf = |scale: f64| soft_face / scale;
+            let f = ellipse(u, v, 0.0, 0.0, 1.0, 1.0, soft_face);
+            blend(&mut p, 1, 1.0 - smoothstep(-0.49, -0.41, v));
+            for side in [-1.0, 1.0] {
+                blend(
+                    &mut p,
+                    2,
+                    ellipse(u, v, side * 0.5, 0.2, 0.26, 0.22, sf(0.22)),
+                );
+                blend(
+                    &mut p,
+                    4,
+                    ellipse(u, v, side * 0.42, -0.3, 0.25, 0.05, sf(0.05)),
+                );
+            }
+            blend(&mut p, 3, ellipse(u, v, 0.0, 0.62, 0.3, 0.1, sf(0.1)));
+            blend(
+                &mut p,
+                5,
+                ellipse(u, v, 0.25, 0.42, 0.05, 0.05 * ax / ay, sf(0.05)),
+            );
+            (f, p, weights)
+        }
+    }
+}
+
+/// Each region's weight per projector pixel (indexed like [`REGIONS`]), the part of a pixel
+/// outside the face counted as plain skin's.
+pub fn region_weights(s: &SceneSettings, w: usize, h: usize) -> [Vec<f32>; 6] {
+    let mut out: [Vec<f32>; 6] = std::array::from_fn(|_| vec![0f32; w * h]);
+    for y in 0..h {
+        for x in 0..w {
+            let (f, _, wts) = layout_at(s, w, h, x as f64 + 0.5, y as f64 + 0.5);
+            for (r, o) in out.iter_mut().enumerate() {
+                let v = if r == 0 {
+                    1.0 - f + f * wts[0]
+                } else {
+                    f * wts[r]
+                };
+                o[y * w + x] = v as f32;
+            }
+        }
+    }
+    out
+}
+
 fn lerp(a: &SkinParams, b: &SkinParams, t: f64) -> SkinParams {
     let mut out = *a;
     for c in 0..3 {
@@ -57,10 +147,6 @@ impl SceneMaps {
     /// Builds the maps of a `w`×`h` subject grid; `seed` only moves the low-frequency texture.
     pub fn new(settings: &SceneSettings, w: usize, h: usize, seed: u64) -> Self {
         let pitch = settings.pitch_mm_per_px;
-        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
-        let (ax, ay) = (FACE_AX_FRAC * w as f64, FACE_AY_FRAC * h as f64);
-        // Edge ramps of ±0.25 mm, expressed in normalised radius.
-        let soft_face = (0.25 / pitch) / ax.min(ay);
         let mut rng = Rng::for_stream(seed, Stream::Scene, 0, 0);
         let waves: Vec<(f64, f64, f64)> = (0..3)
             .map(|_| {
@@ -73,42 +159,13 @@ impl SceneMaps {
             .collect();
         let s = settings;
         let n = w * h;
-        let slab = s.shape == SceneShape::Slab;
         let mut direct = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
         let mut t = [vec![0f32; n], vec![0f32; n], vec![0f32; n]];
         let mut face = vec![0f32; n];
         for y in 0..h {
             for x in 0..w {
                 let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                let u = (px - cx) / ax;
-                let v = (py - cy) / ay;
-                let sf = |scale: f64| soft_face / scale;
-                let (f, p) = if slab {
-                    (1.0, s.skin)
-                } else {
-                    let f = ellipse(u, v, 0.0, 0.0, 1.0, 1.0, soft_face);
-                    let mut p = s.skin;
-                    p = lerp(&p, &s.forehead, 1.0 - smoothstep(-0.49, -0.41, v));
-                    for side in [-1.0, 1.0] {
-                        p = lerp(
-                            &p,
-                            &s.cheeks,
-                            ellipse(u, v, side * 0.5, 0.2, 0.26, 0.22, sf(0.22)),
-                        );
-                        p = lerp(
-                            &p,
-                            &s.eyebrows,
-                            ellipse(u, v, side * 0.42, -0.3, 0.25, 0.05, sf(0.05)),
-                        );
-                    }
-                    p = lerp(&p, &s.lips, ellipse(u, v, 0.0, 0.62, 0.3, 0.1, sf(0.1)));
-                    p = lerp(
-                        &p,
-                        &s.mole,
-                        ellipse(u, v, 0.25, 0.42, 0.05, 0.05 * ax / ay, sf(0.05)),
-                    );
-                    (f, p)
-                };
+                let (f, p, _) = layout_at(s, w, h, px, py);
                 let (xm, ym) = (px * pitch, py * pitch);
                 let wave: f64 = waves
                     .iter()

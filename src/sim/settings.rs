@@ -218,6 +218,10 @@ pub enum SceneShape {
     /// Light that a face's outline would cut off within a diffusion length of the middle
     /// (red's reaches 30 mm) stays in the medium, as in a phantom larger than the view.
     Slab,
+    /// A close-up of a face: skin fills the frame in three horizontal bands, `forehead` above
+    /// 37.5 % of the height, `cheeks` to 62.5 %, plain `skin` (the chin) below; no background.
+    /// Each band is wide enough for a line profile across it away from the others.
+    Bands,
 }
 
 /// The synthetic face-like subject (see docs/simulator.md for the layout).

@@ -100,6 +100,62 @@ pub struct TwoLayerSkin {
     /// Render the top layer's own spread R1(r) (`true`), or keep the direct light local, ρd·E
     /// (`false`, the simulator before the direct kernel existed).
     pub direct_spread: bool,
+    /// The forehead's own layers (absent: plain skin's, scaled by the region's ratios).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub forehead: Option<TwoLayerMedia>,
+    /// The cheeks' own layers (absent: plain skin's, scaled by the region's ratios).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cheeks: Option<TwoLayerMedia>,
+}
+
+/// One region's own two-layer medium: its coefficients per channel (thickness, η and
+/// boundary are the skin's).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TwoLayerMedia {
+    pub red: TwoLayerChannel,
+    pub green: TwoLayerChannel,
+    pub blue: TwoLayerChannel,
+}
+
+fn of_channel(channel: SceneChannel, rgb: [&TwoLayerChannel; 3]) -> &TwoLayerChannel {
+    rgb[channel.index()]
+}
+
+impl TwoLayerMedia {
+    /// The coefficients of one channel.
+    pub fn channel(&self, channel: SceneChannel) -> &TwoLayerChannel {
+        of_channel(channel, [&self.red, &self.green, &self.blue])
+    }
+}
+
+/// The config key of a medium's channel (`region` indexes [`crate::sim::scene::REGIONS`]).
+fn medium_key(region: usize, ch: SceneChannel) -> String {
+    match region {
+        0 => format!("scene.two_layer.{}", ch.name()),
+        r => format!(
+            "scene.two_layer.{}.{}",
+            crate::sim::scene::REGIONS[r],
+            ch.name()
+        ),
+    }
+}
+
+/// The media of a two-layer scene: plain skin first, then each region with its own layers.
+/// Regions index [`crate::sim::scene::REGIONS`].
+pub fn media_of(skin: &TwoLayerSkin) -> Vec<(usize, TwoLayerMedia)> {
+    let base = TwoLayerMedia {
+        red: skin.red,
+        green: skin.green,
+        blue: skin.blue,
+    };
+    let mut out = vec![(0, base)];
+    for (region, m) in [(1, &skin.forehead), (2, &skin.cheeks)] {
+        if let Some(m) = m {
+            out.push((region, *m));
+        }
+    }
+    out
 }
 
 impl Default for TwoLayerSkin {
@@ -123,6 +179,8 @@ impl Default for TwoLayerSkin {
             max_radius_mm: 20.0,
             energy_cutoff: 1e-5,
             direct_spread: true,
+            forehead: None,
+            cheeks: None,
         }
     }
 }
@@ -130,11 +188,7 @@ impl Default for TwoLayerSkin {
 impl TwoLayerSkin {
     /// The coefficients of one channel.
     pub fn channel(&self, channel: SceneChannel) -> &TwoLayerChannel {
-        match channel {
-            SceneChannel::Red => &self.red,
-            SceneChannel::Green => &self.green,
-            SceneChannel::Blue => &self.blue,
-        }
+        of_channel(channel, [&self.red, &self.green, &self.blue])
     }
 
     /// The two-layer model of one channel.
@@ -163,26 +217,28 @@ impl TwoLayerSkin {
         if !self.eta.is_finite() || !(1.0..=2.0).contains(&self.eta) {
             return Err(bad("scene.two_layer.eta", self.eta, "must be in [1, 2]"));
         }
-        for ch in SceneChannel::ALL {
-            let c = self.channel(ch);
-            let key = format!("scene.two_layer.{}", ch.name());
-            for (name, v) in [
-                ("top_sigma_a_per_mm", c.top_sigma_a_per_mm),
-                ("top_sigma_s_prime_per_mm", c.top_sigma_s_prime_per_mm),
-                ("bottom_sigma_a_per_mm", c.bottom_sigma_a_per_mm),
-                ("bottom_sigma_s_prime_per_mm", c.bottom_sigma_s_prime_per_mm),
-            ] {
-                if !v.is_finite() || !(0.0..=1000.0).contains(&v) {
-                    return Err(bad(format!("{key}.{name}"), v, "must be in [0, 1000] /mm"));
+        for (region, media) in media_of(self) {
+            for ch in SceneChannel::ALL {
+                let c = media.channel(ch);
+                let key = medium_key(region, ch);
+                for (name, v) in [
+                    ("top_sigma_a_per_mm", c.top_sigma_a_per_mm),
+                    ("top_sigma_s_prime_per_mm", c.top_sigma_s_prime_per_mm),
+                    ("bottom_sigma_a_per_mm", c.bottom_sigma_a_per_mm),
+                    ("bottom_sigma_s_prime_per_mm", c.bottom_sigma_s_prime_per_mm),
+                ] {
+                    if !v.is_finite() || !(0.0..=1000.0).contains(&v) {
+                        return Err(bad(format!("{key}.{name}"), v, "must be in [0, 1000] /mm"));
+                    }
                 }
-            }
-            // The semi-infinite layer needs absorption, or its kernel never decays.
-            if c.bottom_sigma_a_per_mm <= 0.0 {
-                return Err(bad(
-                    format!("{key}.bottom_sigma_a_per_mm"),
-                    c.bottom_sigma_a_per_mm,
-                    "must be > 0 (a non-absorbing half-space has an unbounded kernel)",
-                ));
+                // The semi-infinite layer needs absorption, or its kernel never decays.
+                if c.bottom_sigma_a_per_mm <= 0.0 {
+                    return Err(bad(
+                        format!("{key}.bottom_sigma_a_per_mm"),
+                        c.bottom_sigma_a_per_mm,
+                        "must be > 0 (a non-absorbing half-space has an unbounded kernel)",
+                    ));
+                }
             }
         }
         Ok(())
@@ -419,17 +475,40 @@ impl ChannelSkin {
     }
 }
 
-/// Builds the sampled kernel and truth of every channel at `pitch_mm` per projector pixel.
-pub fn build(
+/// Builds the sampled kernels and truth of every medium (plain skin first, then each region
+/// with its own layers, as [`media_of`]) at `pitch_mm` per projector pixel.
+pub fn build_media(
     skin: &TwoLayerSkin,
     base: &SceneSettings,
     pitch_mm: f64,
-) -> Result<[ChannelSkin; 3], SimError> {
+) -> Result<Vec<(usize, [ChannelSkin; 3])>, SimError> {
     skin.validate()?;
+    media_of(skin)
+        .into_iter()
+        .map(|(region, media)| Ok((region, build(skin, &media, region, base, pitch_mm)?)))
+        .collect()
+}
+
+/// Builds the sampled kernel and truth of every channel of one medium at `pitch_mm` per
+/// projector pixel. This is where the kernels' source is chosen, for every medium: the
+/// diffusion model's radial indirect profile and its top slab's R1(r).
+pub fn build(
+    skin: &TwoLayerSkin,
+    media: &TwoLayerMedia,
+    region: usize,
+    base: &SceneSettings,
+    pitch_mm: f64,
+) -> Result<[ChannelSkin; 3], SimError> {
     let q = HankelQuadrature::standard();
     let one = |ch: SceneChannel| -> Result<ChannelSkin, SimError> {
-        let model = skin.model(ch)?;
-        let key = format!("scene.two_layer.{}", ch.name());
+        let key = medium_key(region, ch);
+        let model = channel_model(
+            media.channel(ch),
+            skin.thickness_mm,
+            skin.eta,
+            skin.boundary,
+            &key,
+        )?;
         let r1 = model.direct_reflectance();
         let i0 = model.indirect_reflectance();
         if !(r1.is_finite() && i0.is_finite() && i0 > 0.0 && r1 >= 0.0 && r1 + i0 <= 1.0) {
@@ -517,7 +596,7 @@ pub fn build(
             ));
         }
         taps.iter_mut().for_each(|t| *t /= sum);
-        let c = skin.channel(ch);
+        let c = media.channel(ch);
         let i = ch.index();
         let (d0, g0) = (base.skin.direct_rgb[i], base.skin.global_albedo_rgb[i]);
         if d0 <= 0.0 || g0 <= 0.0 {
@@ -573,8 +652,11 @@ pub fn build(
 
 /// The scene settings with every face region scaled by the channels' factors (see the module
 /// docs); the background stays as configured. Values are clamped to [0, 1].
-pub fn scaled_scene(base: &SceneSettings, channels: &[ChannelSkin; 3]) -> SceneSettings {
+pub fn scaled_scene(base: &SceneSettings, media: &[(usize, [ChannelSkin; 3])]) -> SceneSettings {
     let mut s = base.clone();
+    let Some((_, channels)) = media.first() else {
+        return s;
+    };
     let scale = |p: &mut SkinParams| {
         for (c, ch) in channels.iter().enumerate() {
             p.direct_rgb[c] = (p.direct_rgb[c] * ch.truth.direct_scale).clamp(0.0, 1.0);
@@ -592,6 +674,18 @@ pub fn scaled_scene(base: &SceneSettings, channels: &[ChannelSkin; 3]) -> SceneS
     ] {
         scale(p);
     }
+    // A region with its own medium returns that medium's totals, not plain skin's scaled.
+    for (region, chans) in media.iter().skip(1) {
+        let p = match region {
+            1 => &mut s.forehead,
+            2 => &mut s.cheeks,
+            _ => continue,
+        };
+        for (c, ch) in chans.iter().enumerate() {
+            p.direct_rgb[c] = ch.truth.direct_reflectance.clamp(0.0, 1.0);
+            p.global_albedo_rgb[c] = ch.truth.indirect_reflectance.clamp(0.0, 1.0);
+        }
+    }
     s
 }
 
@@ -603,8 +697,9 @@ mod tests {
     fn kernel_sums_to_one_and_matches_the_model() {
         let skin = TwoLayerSkin::default();
         let base = SceneSettings::default();
-        let chans = build(&skin, &base, 0.1).unwrap();
-        for c in &chans {
+        let media = build_media(&skin, &base, 0.1).unwrap();
+        let chans = &media[0].1;
+        for c in chans {
             let s: f64 = c.taps.iter().sum();
             assert!((s - 1.0).abs() < 1e-12);
             let t = &c.truth;
@@ -630,7 +725,7 @@ mod tests {
         // Red travels furthest.
         assert!(chans[0].truth.kernel_radius_mm > chans[2].truth.kernel_radius_mm);
         // Plain skin becomes exactly R1 and Î(0).
-        let s = scaled_scene(&base, &chans);
+        let s = scaled_scene(&base, &media);
         for (c, ch) in chans.iter().enumerate() {
             assert!((s.skin.direct_rgb[c] - ch.truth.direct_reflectance).abs() < 1e-12);
             assert!((s.skin.global_albedo_rgb[c] - ch.truth.indirect_reflectance).abs() < 1e-12);
@@ -715,13 +810,14 @@ mod tests {
     #[test]
     fn direct_spread_is_a_setting_and_its_mtf_starts_at_one() {
         let base = SceneSettings::default();
-        let on = build(&TwoLayerSkin::default(), &base, 0.1).unwrap();
+        let on = build_media(&TwoLayerSkin::default(), &base, 0.1).unwrap();
+        let on = &on[0].1;
         let off = TwoLayerSkin {
             direct_spread: false,
             ..TwoLayerSkin::default()
         };
-        let off = build(&off, &base, 0.1).unwrap();
-        for (a, b) in on.iter().zip(&off) {
+        let off = build_media(&off, &base, 0.1).unwrap();
+        for (a, b) in on.iter().zip(&off[0].1) {
             let d = a.direct.as_ref().unwrap();
             assert!(b.direct.is_none());
             assert!(a.truth.direct_spread && !b.truth.direct_spread);

@@ -57,12 +57,16 @@ pub fn assert_clean_failure(out: &Output, needles: &[&str]) {
 /// quickest whole session (the white reference and its operator step stay).
 pub fn quick_session_config() -> String {
     let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
-    let text = base.replace("[profile]\nenabled = true", "[profile]\nenabled = false");
-    assert_ne!(
-        text, base,
-        "config/sim.toml's [profile] table changed shape"
+    let text = base
+        .replace("[profile]\nenabled = true", "[profile]\nenabled = false")
+        .replace("[fit]\nenabled = true", "[fit]\nenabled = false");
+    assert_eq!(
+        text.matches("enabled = false").count(),
+        base.matches("enabled = false").count() + 2,
+        "config/sim.toml's [profile] or [fit] table changed shape"
     );
-    format!("{text}\n[fit]\nenabled = false\n\n[separation]\nestimator = \"max-min\"\n")
+    assert!(text.contains("estimator = \"max-min\""));
+    text
 }
 
 /// Every file under `dir`: relative path → bytes.
