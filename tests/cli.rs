@@ -1386,9 +1386,9 @@ fn config_file_refuses_what_a_session_would_refuse() {
             ["profile.line_index", "99"],
         ),
         (
-            "region_px = [168, 148, 345, 186]",
-            "region_px = [168, 148, 9000, 186]",
-            ["profile.region_px", "outside the frame"],
+            "region_px = [175, 50, 352, 76]",
+            "region_px = [175, 50, 9000, 76]",
+            ["profile.regions[0].region_px", "outside the frame"],
         ),
     ] {
         assert!(base.contains(from));

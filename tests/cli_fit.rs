@@ -539,10 +539,12 @@ fn a_fit_without_an_estimate_writes_its_report_and_exits_2() {
 fn fit_session_in_place_keeps_the_fit_it_replaces_and_records_it() {
     let t = tempfile::tempdir().unwrap();
     let cfg = t.path().join("s.toml");
-    let text = format!(
-        "{}\n[fit]\nrefine = false\n",
-        skinrig::session::config::DEFAULT_CONFIG_TOML
+    let base = skinrig::session::config::DEFAULT_CONFIG_TOML;
+    let text = base.replace(
+        "[fit]\nenabled = true\nrefine = true",
+        "[fit]\nenabled = true\nrefine = false",
     );
+    assert_ne!(text, base, "config/sim.toml's [fit] table changed shape");
     std::fs::write(&cfg, text).unwrap();
     let dir = t.path().join("s");
     let d = dir.to_str().unwrap();

@@ -226,8 +226,9 @@ fn a_whole_session_through_the_api() {
     assert!(end["frames_captured"].as_u64().unwrap() > 20, "{end}");
     let dir = d.root.join("face-1");
     assert!(dir.join("direct.exr").is_file() && dir.join("global.exr").is_file());
+    // Measured 6.8 %: without the profile's LSF the truth's split lacks the optics' blur.
     assert!(
-        end["truth_error"]["direct_rel_rmse"].as_f64().unwrap() < 0.2,
+        end["truth_error"]["direct_rel_rmse"].as_f64().unwrap() < 0.1,
         "{end}"
     );
 

@@ -1,5 +1,7 @@
 //! The simulated rig end to end: capture → separation → export, re-separation, faults.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -48,20 +50,9 @@ fn config_with(tables: &str) -> SessionConfig {
     let base = gaussian_base();
     let add: toml::Table = toml::from_str(tables).unwrap();
     let mut merged = base;
-    merge(&mut merged, add);
+    common::merge_toml(&mut merged, add);
     let text = toml::to_string(&merged).unwrap();
     SessionConfig::from_toml_str(&text, "test").expect("test config parses")
-}
-
-fn merge(into: &mut toml::Table, from: toml::Table) {
-    for (k, v) in from {
-        match (into.get_mut(&k), v) {
-            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
-            (_, v) => {
-                into.insert(k, v);
-            }
-        }
-    }
 }
 
 /// `a` and `b` equal, numbers to 1e-7 relative: the refinement's inner solve for R1 (the
@@ -237,14 +228,13 @@ fn default_session_measures_a_calibrated_line_profile() {
         prof.mm_per_camera_px_source,
         "simulated geometry at the region's centre"
     );
-    // The forehead region's centre is 129 px above the camera's: the keystone makes its pixel
-    // differ from the centre's 0.090909 mm, within the ±0.27 % over the image.
-    let rel = prof.mm_per_camera_px / 0.0909091 - 1.0;
-    assert!(
-        rel.abs() > 1e-5 && rel.abs() < 0.003,
-        "{}",
-        prof.mm_per_camera_px
-    );
+    // Each region's pixel is measured at its centre: the keystone makes the forehead's (129 px
+    // above the camera's centre) 0.19 % larger than the centre's 0.090909 mm, the cheek's (at
+    // the centre) the same, the chin's (129 px below) 0.19 % smaller.
+    for (reg, want) in rec.regions.iter().zip([0.0910824, 0.0909093, 0.0907373]) {
+        let got = reg.profile.as_ref().unwrap().mm_per_camera_px;
+        assert!((got / want - 1.0).abs() < 1e-5, "{}: {got}", reg.name);
+    }
     assert!((prof.line_width_mm - 0.2).abs() < 1e-12);
     assert_eq!(prof.exposures_us.len(), 4);
     // The HDR bracket reaches well beyond what one exposure could.
@@ -253,25 +243,24 @@ fn default_session_measures_a_calibrated_line_profile() {
         assert!(dr > 2.0, "{}: {dr} decades", c.channel);
         assert!(c.exposures.iter().all(|e| e.samples_used > 0), "{c:?}");
     }
-    // Calibrated reflectance: the region's mean direct reflectance is the truth's, which the
-    // simulator gives in DN per unit radiance.
+    // Calibrated reflectance: each region's mean direct reflectance is the truth's (the split
+    // the pattern makes), which the simulator gives in DN per unit radiance, plus the max/min's
+    // upward noise bias (measured +0.2 to +0.8 %, red's the largest).
     let truth: serde_json::Value = r.manifest.sim.as_ref().unwrap().truth.clone();
     let dn: Vec<f64> = serde_json::from_value(truth["dn_per_unit_radiance"].clone()).unwrap();
     let gt = read_image(&r.dir.join("truth/direct.exr")).unwrap();
-    let region = skinrig::fit::measure::PixelRect::from_array(rec.regions[0].region_px);
-    let gt_mean = skinrig::fit::measure::region_mean(&gt, &region, None).unwrap();
-    for c in 0..3 {
-        let want = gt_mean[c] / dn[c];
-        let got = m.regions[0].mean_direct[c];
-        assert!(
-            (got / want - 1.0).abs() < 0.03,
-            "channel {c}: {got} vs {want}"
-        );
-        assert!(
-            m.regions[0].mean_indirect[c] > 0.05,
-            "{:?}",
-            m.regions[0].mean_indirect
-        );
+    for (reg, got) in rec.regions.iter().zip(&m.regions) {
+        let region = skinrig::fit::measure::PixelRect::from_array(reg.region_px);
+        let gt_mean = skinrig::fit::measure::region_mean(&gt, &region, None).unwrap();
+        for c in 0..3 {
+            let rel = got.mean_direct[c] / (gt_mean[c] / dn[c]) - 1.0;
+            assert!(
+                rel > 0.0 && rel < 0.012,
+                "{} channel {c}: {rel:+.4}",
+                reg.name
+            );
+            assert!(got.mean_indirect[c] > 0.05, "{:?}", got.mean_indirect);
+        }
     }
     let rd = read_image(&r.dir.join("r_direct.exr")).unwrap();
     assert_eq!(rd.shape(), gt.shape());
@@ -362,9 +351,12 @@ fn separate_command_on_the_session_frames_reproduces_the_session_output() {
         .separation
         .noise
         .expect("sim noise model recorded");
+    let estimator = serde_json::to_value(r.manifest.config.separation.estimator).unwrap();
     let out = tmp.path().join("resep");
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_skinrig"));
     cmd.arg("separate")
+        .arg("--estimator")
+        .arg(estimator.as_str().unwrap())
         .arg("--dark")
         .arg(frame("dark"))
         .arg("--white")
@@ -502,8 +494,8 @@ fn two_layer_session() -> &'static (tempfile::TempDir, SessionReport) {
         .unwrap();
         let uniform = "[sim.camera]\nnoise_free = true\nquantise = false\n[fit]\nenabled = false\n";
         let mut merged = gaussian_base();
-        merge(&mut merged, toml::from_str(&file).unwrap());
-        merge(&mut merged, toml::from_str(uniform).unwrap());
+        common::merge_toml(&mut merged, toml::from_str(&file).unwrap());
+        common::merge_toml(&mut merged, toml::from_str(uniform).unwrap());
         let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test")
             .expect("two-layer test config parses");
         let tmp = tempfile::tempdir().expect("tempdir");
@@ -820,8 +812,8 @@ fn noisy_phantom_totals_are_corrected_for_the_max_min_noise_bias() {
     .unwrap();
     let base = gaussian_base();
     let mut merged = base;
-    merge(&mut merged, toml::from_str(&file).unwrap());
-    merge(
+    common::merge_toml(&mut merged, toml::from_str(&file).unwrap());
+    common::merge_toml(
         &mut merged,
         toml::from_str("[fit]\nenabled = false\n").unwrap(),
     );
@@ -968,8 +960,8 @@ fn two_regions_on_two_lines_are_each_fitted_and_mapped() {
     if let Some(toml::Value::Table(p)) = merged.get_mut("profile") {
         p.remove("region_px");
     }
-    merge(&mut merged, toml::from_str(&file).unwrap());
-    merge(&mut merged, toml::from_str(regions).unwrap());
+    common::merge_toml(&mut merged, toml::from_str(&file).unwrap());
+    common::merge_toml(&mut merged, toml::from_str(regions).unwrap());
     let cfg = SessionConfig::from_toml_str(&toml::to_string(&merged).unwrap(), "test").unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();

@@ -2,29 +2,32 @@
 //! faults real drivers produce: late frames, counter gaps, repeated buffers, a free-running
 //! camera, and a camera unplugged mid-session.
 
+mod common;
+
 use indicatif::ProgressBar;
 use skinrig::rig::{FrameMatching, TriggerKind};
 use skinrig::session::{run_session, SessionConfig, SessionError};
 
 /// The default config without the measurement stage and the fit (what these tests check is
-/// the capture of the separation set).
+/// the capture of the separation set), with `tables` merged into it key by key.
 fn config(tables: &str) -> SessionConfig {
-    let text = format!(
-        "{}\n{tables}",
-        skinrig::session::config::DEFAULT_CONFIG_TOML
-            .replace("white_reference = true", "white_reference = false")
-            .replace("[profile]\nenabled = true", "[profile]\nenabled = false")
+    let text = skinrig::session::config::DEFAULT_CONFIG_TOML
+        .replace("white_reference = true", "white_reference = false")
+        .replace("[profile]\nenabled = true", "[profile]\nenabled = false");
+    let mut base: toml::Table = toml::from_str(&text).expect("default config parses");
+    common::merge_toml(
+        &mut base,
+        toml::from_str(tables).expect("test tables parse"),
     );
+    let text = toml::to_string(&base).expect("config serialises");
     SessionConfig::from_toml_str(&text, "test").expect("test config parses")
 }
 
 #[test]
 fn late_frames_are_drained_as_stale_when_they_arrive_during_the_retry() {
     // A late frame lands 0.8 s after its trigger: past the 0.5 s timeout, during the retry.
-    let cfg = config(
-        "[fit]\nenabled = false\n[sim.faults]\nlate_probability = 0.15\nlate_ms = 800\n\
-         [separation]\nestimator = \"max-min\"\n",
-    );
+    let cfg =
+        config("[fit]\nenabled = false\n[sim.faults]\nlate_probability = 0.15\nlate_ms = 800\n");
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
     assert!(r.dropped_frames > 0, "{r:?}");
@@ -45,10 +48,7 @@ fn late_frames_are_drained_as_stale_when_they_arrive_during_the_retry() {
 
 #[test]
 fn a_free_running_camera_is_matched_by_timestamp_after_the_settle() {
-    let cfg = config(
-        "[fit]\nenabled = false\n[rig.trigger]\nkind = \"free-run\"\n\
-         [separation]\nestimator = \"max-min\"\n",
-    );
+    let cfg = config("[fit]\nenabled = false\n[rig.trigger]\nkind = \"free-run\"\n");
     assert_eq!(cfg.rig.trigger.kind, TriggerKind::FreeRun);
     let tmp = tempfile::tempdir().unwrap();
     let r = run_session(&cfg, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();
@@ -67,7 +67,7 @@ fn a_free_running_camera_is_matched_by_timestamp_after_the_settle() {
         );
     }
     // As good as the same session triggered: every accepted frame saw its own pattern.
-    let triggered = config("[fit]\nenabled = false\n[separation]\nestimator = \"max-min\"\n");
+    let triggered = config("[fit]\nenabled = false\n");
     let t = run_session(&triggered, &tmp.path().join("t"), &ProgressBar::hidden()).unwrap();
     let (e, et) = (r.truth_error.unwrap(), t.truth_error.unwrap());
     assert!(
@@ -158,7 +158,7 @@ mod serial_box {
 
     #[test]
     fn every_frame_is_the_boxs_pulse_and_the_separation_is_the_triggered_ones() {
-        let tables = "[fit]\nenabled = false\n[separation]\nestimator = \"max-min\"\n";
+        let tables = "[fit]\nenabled = false\n";
         let (cfg, world, sim, tmp) = wired(tables, BoxSimConfig::default());
         let rig = open_rig_in(world, &cfg.rig.trigger).unwrap();
         let r = run_session_on(&cfg, rig, &tmp.path().join("s"), &ProgressBar::hidden()).unwrap();

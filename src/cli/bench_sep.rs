@@ -141,7 +141,7 @@ fn separate(
     let out = sep.finish()?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let gt = rig.ground_truth();
-    let err = truth_error_of(&out, &gt.direct, &gt.global, &gt.background)
+    let err = truth_error_of(&out, &gt.direct, &gt.global, &gt.background, None)
         .context("no foreground pixels to compare")?;
     Ok((ms, err))
 }

@@ -224,6 +224,14 @@ fn print_report(report: &SessionReport) {
             100.0 * e.global_rel_bias,
             e.pixels
         );
+        if let Some(b) = e.blocks {
+            println!(
+                "  blocks    of {0}×{0} px (the finest pattern's period): direct rel. RMSE {1:.3}%, global {2:.3}% (the rest is per pixel: noise, and the max/min's dependence on where a pixel sits in the shifts)",
+                b.block_px,
+                100.0 * b.direct_rel_rmse,
+                100.0 * b.global_rel_rmse
+            );
+        }
     }
     let fit_regions = report.fit.as_ref().map(|f| f.regions.as_slice());
     if let Some(m) = &report.measurement {

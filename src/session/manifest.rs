@@ -197,6 +197,21 @@ pub struct TruthError {
     pub direct_rel_bias: f64,
     pub global_rel_bias: f64,
     pub pixels: usize,
+    /// The same errors of block means: what remains of them at the pattern's scale.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub blocks: Option<BlockError>,
+}
+
+/// Relative RMSE of the means over square blocks of camera pixels (about one period of the
+/// finest pattern), `‖mean(est) − mean(gt)‖₂ / ‖mean(gt)‖₂` over blocks at least half of
+/// whose pixels count: the per-pixel noise and the max/min's dependence on where a pixel sits
+/// in the pattern's shifts average out, the error the region means of a fit see remains.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BlockError {
+    pub block_px: usize,
+    pub direct_rel_rmse: f64,
+    pub global_rel_rmse: f64,
+    pub blocks: usize,
 }
 
 /// Simulator ground truth: files and parameters.

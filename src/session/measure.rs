@@ -918,7 +918,7 @@ mod tests {
             "{}\n[[profile.regions]]\nname = \"a\"\nregion_px = [0, 0, 9, 9]\nline_index = 1\n\
              [[profile.regions]]\nname = \"b\"\nregion_px = [0, 0, 9, 9]\nline_index = 2\n\
              [[profile.regions]]\nname = \"c\"\nregion_px = [0, 0, 9, 9]\nline_index = 1\n",
-            crate::session::config::DEFAULT_CONFIG_TOML
+            crate::session::config::one_region_toml()
         );
         let cfg = SessionConfig::from_toml_str(&text, "t").unwrap();
         let plan = measurement_plan(&cfg);

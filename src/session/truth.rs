@@ -6,7 +6,7 @@ use std::path::Path;
 use super::config::SessionConfig;
 use super::error::{io_err, SessionError};
 use super::layout::{TRUTH_DIR, TRUTH_FILES, TRUTH_LAYER_FILES};
-use super::manifest::{Manifest, SimRecord, TruthError};
+use super::manifest::{BlockError, Manifest, SimRecord, TruthError};
 use crate::image::{Image, Mask};
 use crate::io;
 use crate::separate::Separation;
@@ -39,7 +39,6 @@ pub(crate) fn record_truth(
             truth_files.push(file.to_string());
         }
     }
-    let err = truth_error_of(sep, direct, global, &gt.background);
     // The finest pattern period on the subject sets how much global light leaks into direct.
     let finest_mm = manifest
         .patterns
@@ -47,6 +46,14 @@ pub(crate) fn record_truth(
         .flat_map(|p| [p.period_x_mm, p.period_y_mm])
         .flatten()
         .fold(f64::INFINITY, f64::min);
+    let (cw, ch, _) = sim.camera_shape();
+    let block_px = gt
+        .params
+        .mm_per_camera_px_at(cw as f64 / 2.0, ch as f64 / 2.0, (1.0, 0.0))
+        .map(|mm| (finest_mm / mm).round())
+        .filter(|b| b.is_finite() && *b >= 2.0)
+        .map(|b| b as usize);
+    let err = truth_error_of(sep, direct, global, &gt.background, block_px);
     let kernel_mtf_at_pattern_rgb = finest_mm
         .is_finite()
         .then(|| crate::sim::SceneChannel::ALL.map(|ch| sim.kernel_mtf(ch, 1.0 / finest_mm)));
@@ -122,6 +129,7 @@ pub fn truth_error_of(
     gt_direct: &Image,
     gt_global: &Image,
     gt_background: &Mask,
+    block_px: Option<usize>,
 ) -> Option<TruthError> {
     if sep.direct.shape() != gt_direct.shape() || sep.global.shape() != gt_global.shape() {
         return None;
@@ -130,11 +138,13 @@ pub fn truth_error_of(
     let (mut dd, mut dg, mut nd, mut ng, mut bd, mut bg) = (0.0f64, 0.0f64, 0.0, 0.0, 0.0, 0.0);
     let (mut sd, mut sg) = (0.0f64, 0.0f64);
     let mut pixels = 0usize;
-    for p in 0..gt_direct.pixel_count() {
-        let skip = gt_background.data().get(p).copied().unwrap_or(true)
+    let skip = |p: usize| {
+        gt_background.data().get(p).copied().unwrap_or(true)
             || sep.qa.background.data().get(p).copied().unwrap_or(true)
-            || sep.qa.saturation.data().get(p).copied().unwrap_or(true);
-        if skip {
+            || sep.qa.saturation.data().get(p).copied().unwrap_or(true)
+    };
+    for p in 0..gt_direct.pixel_count() {
+        if skip(p) {
             continue;
         }
         pixels += 1;
@@ -167,5 +177,60 @@ pub fn truth_error_of(
         direct_rel_bias: bd / sd,
         global_rel_bias: bg / sg,
         pixels,
+        blocks: block_px.and_then(|b| block_error(sep, gt_direct, gt_global, &skip, b)),
+    })
+}
+
+/// [`BlockError`] over `b`×`b` blocks; `skip` says which pixels do not count.
+fn block_error(
+    sep: &Separation,
+    gt_direct: &Image,
+    gt_global: &Image,
+    skip: &dyn Fn(usize) -> bool,
+    b: usize,
+) -> Option<BlockError> {
+    let (w, h, c) = gt_direct.shape();
+    let (mut dd, mut dg, mut nd, mut ng) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut blocks = 0usize;
+    let mut sums = vec![0.0f64; 4 * c];
+    for by in 0..h / b {
+        for bx in 0..w / b {
+            sums.iter_mut().for_each(|v| *v = 0.0);
+            let mut n = 0usize;
+            for y in by * b..(by + 1) * b {
+                for x in bx * b..(bx + 1) * b {
+                    let p = y * w + x;
+                    if skip(p) {
+                        continue;
+                    }
+                    n += 1;
+                    for k in 0..c {
+                        let i = p * c + k;
+                        sums[4 * k] += f64::from(sep.direct.data()[i]);
+                        sums[4 * k + 1] += f64::from(gt_direct.data()[i]);
+                        sums[4 * k + 2] += f64::from(sep.global.data()[i]);
+                        sums[4 * k + 3] += f64::from(gt_global.data()[i]);
+                    }
+                }
+            }
+            // A block mostly outside the compared pixels would weigh its few pixels' noise.
+            if 2 * n < b * b {
+                continue;
+            }
+            blocks += 1;
+            for s in sums.chunks_exact(4) {
+                let [ed, td, eg, tg] = [s[0], s[1], s[2], s[3]].map(|v| v / n as f64);
+                dd += (ed - td).powi(2);
+                dg += (eg - tg).powi(2);
+                nd += td * td;
+                ng += tg * tg;
+            }
+        }
+    }
+    (blocks > 0 && nd > 0.0 && ng > 0.0).then(|| BlockError {
+        block_px: b,
+        direct_rel_rmse: (dd / nd).sqrt(),
+        global_rel_rmse: (dg / ng).sqrt(),
+        blocks,
     })
 }

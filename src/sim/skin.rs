@@ -674,9 +674,12 @@ pub fn scaled_scene(base: &SceneSettings, media: &[(usize, [ChannelSkin; 3])]) -
     ] {
         scale(p);
     }
-    // A region with its own medium returns that medium's totals, not plain skin's scaled.
-    for (region, chans) in media.iter().skip(1) {
+    // A region with its own medium returns that medium's totals, not plain skin's scaled; plain
+    // skin's too, set rather than scaled, so that a region given plain skin's medium renders
+    // bit for bit like plain skin.
+    for (region, chans) in media {
         let p = match region {
+            0 => &mut s.skin,
             1 => &mut s.forehead,
             2 => &mut s.cheeks,
             _ => continue,

@@ -1,6 +1,6 @@
 //! Tests of the assembled simulated rig.
 
-use super::settings::default_homography;
+use super::settings::{default_homography, SceneShape};
 use super::transport::Transport;
 use super::*;
 use proptest::prelude::*;
@@ -619,4 +619,76 @@ fn the_camera_pixel_size_follows_the_keystone() {
     // A step of two pixels spans twice the subject.
     let two = p.mm_per_camera_px_at(w, h, (2.0, 0.0)).unwrap();
     assert!((two / at(w) - 2.0).abs() < 1e-6);
+}
+
+/// The bands scene with plain skin's medium in every band is the slab of that medium: the
+/// per-region kernels collapse into the one kernel (no weights, no second convolution) and
+/// every pixel renders bit for bit alike. A band of its own medium adds its kernels only.
+#[test]
+fn bands_of_one_medium_render_like_the_slab_and_shared_kernels_are_one() {
+    let mut slab = noise_free(small_config());
+    slab.scene.shape = SceneShape::Slab;
+    slab.scene.variation_amplitude = 0.0;
+    slab.scene.two_layer = Some(TwoLayerSkin::default());
+    let skin = TwoLayerSkin::default();
+    let own = TwoLayerMedia {
+        red: skin.red,
+        green: skin.green,
+        blue: skin.blue,
+    };
+    let mut bands = slab.clone();
+    bands.scene.shape = SceneShape::Bands;
+    bands.scene.two_layer = Some(TwoLayerSkin {
+        forehead: Some(own),
+        cheeks: Some(own),
+        ..skin.clone()
+    });
+    let (a, b) = (SimRig::new(&slab).unwrap(), SimRig::new(&bands).unwrap());
+    assert_eq!(
+        b.ground_truth()
+            .params
+            .two_layer_media
+            .as_ref()
+            .unwrap()
+            .len(),
+        3
+    );
+    for c in 0..3 {
+        for g in [&b.indirect_groups[c], &b.direct_groups[c]] {
+            assert_eq!(g.len(), 1, "channel {c}");
+            assert!(g[0].weights.is_none());
+        }
+        // The top layers are alike in every channel: one direct kernel serves all three.
+        assert_eq!(b.direct_groups[c][0].kernel, b.direct_groups[0][0].kernel);
+    }
+    let (ta, tb) = (a.ground_truth(), b.ground_truth());
+    assert_eq!(ta.direct.data(), tb.direct.data());
+    assert_eq!(ta.global.data(), tb.global.data());
+    let checker = checkerboard(&a, 4, false);
+    for drive in [white(&a), checker] {
+        assert_eq!(
+            a.render_radiance(&drive).unwrap().data(),
+            b.render_radiance(&drive).unwrap().data()
+        );
+    }
+    // The forehead's own dermis: a second kernel per channel, weighted; the cheeks still
+    // share plain skin's.
+    let mut third = bands.clone();
+    if let Some(t) = third.scene.two_layer.as_mut() {
+        if let Some(f) = t.forehead.as_mut() {
+            f.red.bottom_sigma_a_per_mm *= 0.8;
+            f.green.bottom_sigma_a_per_mm *= 0.8;
+            f.blue.bottom_sigma_a_per_mm *= 0.8;
+        }
+    }
+    let r = SimRig::new(&third).unwrap();
+    for c in 0..3 {
+        assert_eq!(r.indirect_groups[c].len(), 2, "channel {c}");
+        assert!(r.indirect_groups[c].iter().all(|g| g.weights.is_some()));
+        assert_eq!(
+            r.direct_groups[c].len(),
+            1,
+            "the top layers are alike: channel {c}"
+        );
+    }
 }

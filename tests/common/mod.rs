@@ -90,3 +90,17 @@ pub fn folder_files(dir: &std::path::Path) -> std::collections::BTreeMap<String,
     walk(dir, dir, &mut out);
     out
 }
+
+/// Merges `from` into `into` table by table: a key of `from` replaces the same key of `into`,
+/// a table is merged key by key (TOML refuses a table written twice, so configs are combined
+/// this way rather than by appending text).
+pub fn merge_toml(into: &mut toml::Table, from: toml::Table) {
+    for (k, v) in from {
+        match (into.get_mut(&k), v) {
+            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge_toml(a, b),
+            (_, v) => {
+                into.insert(k, v);
+            }
+        }
+    }
+}

@@ -549,12 +549,31 @@ impl SessionConfig {
     }
 }
 
+/// The embedded default with one profile region (`profile.region_px`) in place of its list of
+/// regions: the base of tests that list regions of their own.
+#[cfg(test)]
+pub(crate) fn one_region_toml() -> String {
+    let text = DEFAULT_CONFIG_TOML;
+    let start = text
+        .find("[[profile.regions]]")
+        .and_then(|i| text[..i].rfind("\n#").map(|j| j + 1))
+        .expect("config/sim.toml lists profile regions after a comment");
+    let end = text
+        .find("\n[fit]")
+        .expect("config/sim.toml has a [fit] table");
+    format!(
+        "{}region_px = [168, 148, 345, 186]\n{}",
+        &text[..start],
+        &text[end..]
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn parse(extra: &str) -> Result<SessionConfig, ConfigError> {
-        SessionConfig::from_toml_str(&format!("{DEFAULT_CONFIG_TOML}\n{extra}"), "test.toml")
+        SessionConfig::from_toml_str(&format!("{}\n{extra}", one_region_toml()), "test.toml")
     }
 
     const TWO: &str = "[[profile.regions]]\nname = \"left\"\nregion_px = [10, 20, 30, 40]\n\
@@ -563,7 +582,15 @@ mod tests {
 
     #[test]
     fn one_region_without_a_list_and_the_listed_ones_with_their_lines() {
-        let one = SessionConfig::embedded_default().unwrap();
+        let embedded = SessionConfig::embedded_default().unwrap();
+        let names: Vec<String> = embedded
+            .profile
+            .resolved_regions()
+            .into_iter()
+            .map(|r| r.name)
+            .collect();
+        assert_eq!(names, ["forehead", "cheek", "chin"]);
+        let one = SessionConfig::from_toml_str(&one_region_toml(), "one.toml").unwrap();
         let r = one.profile.resolved_regions();
         assert_eq!(r.len(), 1);
         assert_eq!(r[0].name, DEFAULT_REGION_NAME);
@@ -631,7 +658,7 @@ mod tests {
             assert!(e.contains(key) && e.contains(why), "{e}");
         }
         // The one-region key beside a list is refused rather than silently unused.
-        let text = DEFAULT_CONFIG_TOML.replace(
+        let text = one_region_toml().replace(
             "region_px = [168, 148, 345, 186]",
             "region_px = [1, 2, 300, 200]",
         );
