@@ -388,3 +388,20 @@ impl TransportTable {
         Ok(())
     }
 }
+
+/// The table built into skinrig: `data/transport/skin-g0.9-eta1.4.bin`, the skin grid
+/// ([`TableSettings::skin`]) at g = 0.9, η = 1.4, 40000 photons a node, made by
+/// `skinrig model table build --out data/transport/skin-g0.9-eta1.4.bin --photons 40000`
+/// (docs/transport.md).
+pub fn skin_table() -> Result<&'static TransportTable, TransportError> {
+    static TABLE: std::sync::OnceLock<Result<TransportTable, String>> = std::sync::OnceLock::new();
+    TABLE
+        .get_or_init(|| {
+            TransportTable::from_bytes(include_bytes!(
+                "../../../data/transport/skin-g0.9-eta1.4.bin"
+            ))
+            .map_err(|e| e.to_string())
+        })
+        .as_ref()
+        .map_err(|e| TransportError::Format(format!("the built-in skin table: {e}")))
+}

@@ -191,3 +191,32 @@ fn the_kernel_is_positive_and_decreasing_in_k_and_continued_beyond_the_table() {
     let ratio = k.hankel(4.0 * kmax) / k.hankel(kmax);
     assert!((ratio - 0.25).abs() < 1e-9, "1/k beyond the table: {ratio}");
 }
+
+#[test]
+fn the_built_in_skin_table_reads_and_covers_the_skin_grid() {
+    let t = skin_table().expect("built-in table");
+    let s = t.settings();
+    assert_eq!((s.g, s.eta), (0.9, 1.4));
+    assert_eq!(
+        s,
+        &TableSettings {
+            photons_per_node: 40_000,
+            ..TableSettings::skin(0.9, 1.4)
+        }
+    );
+    // The skin grid of docs/transport.md at both ends of the thickness range.
+    for d in [0.1, 0.5] {
+        for (s1, a1, s2, a2) in [
+            (1.0, 0.02, 0.5, 0.005),
+            (5.0, 1.0, 3.0, 0.5),
+            (1.0, 1.0, 3.0, 0.005),
+            (5.0, 0.02, 0.5, 0.5),
+        ] {
+            let k = t
+                .kernel(d, s1, a1, s2, a2)
+                .unwrap_or_else(|e| panic!("d {d}: {e}"));
+            let r = k.direct_reflectance() + k.indirect_reflectance();
+            assert!(r > 0.0 && r < 1.0, "d {d}: R = {r}");
+        }
+    }
+}
