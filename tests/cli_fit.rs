@@ -629,3 +629,91 @@ fn fit_session_in_place_keeps_the_fit_it_replaces_and_records_it() {
         "the session's own fit stays"
     );
 }
+
+/// `tests/data/mc-epi-skin1-red-line.csv` is the in-project Monte Carlo's line profile of
+/// epi/Skin1 (red) at g = 0.9, η = 1.4: `skinrig model profile --model mc --sigma-a-per-mm 0.3
+/// --sigma-s-prime-per-mm 4.0 --eta 1.4 --thickness-mm 0.5 --layer2-sigma-a-per-mm 0.032
+/// --layer2-sigma-s-prime-per-mm 0.74 --geometry line --r-mm 0.05:7.95:0.1 --photons 200000
+/// --seed 1000`; R1 = 0.23796 and R = 0.31079 from `skinrig model table check` with the same
+/// photons and seed. The truth is transport, not a diffusion model.
+#[test]
+fn the_transport_stage_follows_the_diffusion_stages_and_recovers_monte_carlo_layers() {
+    let table = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/transport/skin-g0.9-eta1.4.bin"
+    );
+    let csv = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/mc-epi-skin1-red-line.csv"
+    );
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv,
+        "--direct",
+        "0.23796",
+        "--indirect",
+        "0.07283",
+        "--eta",
+        "1.4",
+        "--thickness-mm",
+        "0.5",
+        "--boundary",
+        "partial-current",
+        "--transport-table",
+        table,
+        "--bin-mm",
+        "0.1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // Stage order: the seed's three, the diffusion refinement, the transport stage; the
+    // estimate is the transport stage's.
+    let seed: Vec<&str> = j["seed"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(seed, ["far_dipole", "near_slab", "refit_dipole"]);
+    assert_eq!(j["refined"]["stage"]["stage"], "refined");
+    assert_eq!(j["transport"]["stage"]["stage"], "transport");
+    assert_eq!(j["transport"]["valid"], true, "{}", j["transport"]);
+    assert_eq!(j["layers_from"], "transport");
+    assert!(j["transport"]["stage"]["cost"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
+    assert!(j["transport"]["stage"]["stop"]["converged"].is_string());
+    let err = |layer: &serde_json::Value, key: &str, t: f64| {
+        (layer[key].as_f64().unwrap() / t - 1.0).abs()
+    };
+    let (l1, l2) = (&j["layer1"], &j["layer2"]);
+    // Measured: +5.5 %, +1.4 %, −13.7 %, +10.6 % (docs/transport.md); the diffusion
+    // refinement on the same profile: +14.1 %, +4.1 %, −55.1 %, +40.4 %.
+    assert!(err(l1, "sigma_a_per_mm", 0.3) < 0.07, "{l1}");
+    assert!(err(l1, "sigma_s_prime_per_mm", 4.0) < 0.03, "{l1}");
+    assert!(err(l2, "sigma_a_per_mm", 0.032) < 0.16, "{l2}");
+    assert!(err(l2, "sigma_s_prime_per_mm", 0.74) < 0.13, "{l2}");
+    let r = &j["refined"]["layer2"];
+    assert!(
+        err(r, "sigma_a_per_mm", 0.032) > 0.3,
+        "the diffusion stage is the worse: {r}"
+    );
+    // A table for another medium is refused by name.
+    let o = run(&[
+        "fit",
+        "--profile",
+        csv,
+        "--direct",
+        "0.23796",
+        "--indirect",
+        "0.07283",
+        "--eta",
+        "1.33",
+        "--transport-table",
+        table,
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("eta"), "{}", stderr(&o));
+}

@@ -46,6 +46,9 @@ pub enum BenchCommand {
     Window(super::bench_window::BenchWindowArgs),
     /// The daemon's overhead: the same session by the CLI's call and through the API.
     Daemon(super::bench_daemon::BenchDaemonArgs),
+    /// The built-in transport table against direct Monte Carlo runs, and the fit's recovery
+    /// on Monte Carlo profiles by stage: seed, diffusion refinement, transport.
+    Transport(super::bench_transport::BenchTransportArgs),
 }
 
 #[derive(Debug, Args)]
@@ -75,6 +78,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Session(s) => super::bench_session::run(s),
         BenchCommand::Window(w) => super::bench_window::run(w),
         BenchCommand::Daemon(d) => super::bench_daemon::run(d),
+        BenchCommand::Transport(t) => super::bench_transport::run(t),
     }
 }
 

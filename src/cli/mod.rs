@@ -9,6 +9,7 @@ mod bench_maps;
 mod bench_models;
 mod bench_sep;
 mod bench_session;
+mod bench_transport;
 mod bench_window;
 mod calibrate;
 mod camera;

@@ -31,6 +31,14 @@ use crate::model::SeparationResponse;
 
 /// Most root-finding passes of the split constraint.
 const SPLIT_ITERATIONS: usize = 60;
+/// The table's line profile is trusted to this fraction of the profile's peak, added in
+/// quadrature to every sample's uncertainty (docs/transport.md, "Accuracy"; `skinrig model table
+/// check` shows errors of ~1e-5 of the peak beyond 5 mm).
+pub const MODEL_FLOOR: f64 = 3e-5;
+
+/// Points per axis of the grid a failed start or solve is restarted from.
+const GRID_POINTS: usize = 9;
+
 /// Points of the scan that brackets the split's R1 when the last trial's does not.
 const SPLIT_SCAN: usize = 24;
 
@@ -246,16 +254,32 @@ pub fn refine_transport(
     let s = profile.samples();
     let mut lm = settings.lm;
     lm.absolute_weights = profile.has_stderr();
+    // The table is piecewise polynomial in the parameters (its stencils move at the nodes):
+    // differences over 1e-4 (relative) see its slope, not its kinks.
+    lm.diff_step = lm.diff_step.max(1e-4);
+    lm.xtol = lm.xtol.max(1e-8);
     let linear = lm.absolute_weights;
     let all: Vec<usize> = (0..s.len()).collect();
     let observed = |i: usize| s[i].value;
     let exclusion_mm =
         inputs.exclude_mean_free_paths.unwrap_or(0.0).max(0.0) * (1.0 / start.0.max(1e-9)).min(d);
-    let (data, nonpos, nexcl) = if linear {
+    let (mut data, nonpos, nexcl) = if linear {
         linear_data(profile, &all, &observed, exclusion_mm)
     } else {
         log_data(profile, &all, &observed, exclusion_mm)
     };
+    // The table's line profile is good to about MODEL_FLOOR of its peak (its photons' noise,
+    // Fourier-summed from R̂(k)): far-tail samples measured more precisely than that would
+    // otherwise weigh the fit with the table's noise.
+    let peak = data.y.iter().fold(0.0f64, |a, &y| a.max(y));
+    let floor = MODEL_FLOOR * peak;
+    for i in 0..data.y.len() {
+        if linear {
+            data.stderr[i] = data.stderr[i].hypot(floor);
+        } else if data.y[i] > 0.0 {
+            data.sigma[i] = data.sigma[i].hypot(floor / data.y[i]);
+        }
+    }
     if data.idx.len() < 3 {
         return Err(FitError::TooFewSamples {
             region: "whole",
@@ -303,42 +327,90 @@ pub fn refine_transport(
         }
         0.5 * c
     };
-    let mut p0 = (start.0.clamp(lo1, hi1), start.1.clamp(lo2, hi2));
-    let mut start_searched = false;
-    if !cost(p0).is_finite() {
-        start_searched = true;
-        let n = 9;
+    // The best point of a log grid over the table's box (computed only when needed) whose
+    // neighbourhood also meets the totals: a point on the edge of the region where they can be
+    // met gives the solver no finite differences to step on.
+    let grid_best = || -> Option<(f64, f64)> {
+        let n = GRID_POINTS;
         let node = |lo: f64, hi: f64, j: usize| lo * (hi / lo).powf(j as f64 / (n - 1) as f64);
-        let mut best = f64::INFINITY;
+        let mut pts: Vec<(f64, (f64, f64))> = Vec::with_capacity(n * n);
         for i in 0..n {
             for j in 0..n {
                 let p = (node(lo1, hi1, i), node(lo2, hi2, j));
                 let c = cost(p);
-                if c < best {
-                    best = c;
-                    p0 = p;
+                if c.is_finite() {
+                    pts.push((c, p));
                 }
             }
         }
-    }
-    let spec = [
-        ParamSpec::log("sigma_s1_prime_per_mm", p0.0, lo1, hi1),
-        ParamSpec::log("sigma_s2_prime_per_mm", p0.1, lo2, hi2),
-    ];
-    let mut v = vec![0.0; data.pos.len()];
-    let out: FitOutcome = minimize(&spec, data.pos.len(), &lm, |p, r| {
-        let Ok(tr) = problem.trial(p[0], p[1]) else {
-            return false;
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let inner = |p: (f64, f64)| {
+            [
+                (1.0 + 1e-3, 1.0),
+                (1.0 - 1e-3, 1.0),
+                (1.0, 1.0 + 1e-3),
+                (1.0, 1.0 - 1e-3),
+            ]
+            .iter()
+            .all(|&(f1, f2)| cost((p.0 * f1, p.1 * f2)).is_finite())
         };
-        values(&tr.kernel, &mut v);
-        for (i, ri) in r.iter_mut().enumerate() {
-            if !(v[i] > 0.0 && v[i].is_finite()) {
-                return false;
-            }
-            *ri = residual(v[i], &data, i);
+        pts.iter()
+            .map(|&(_, p)| p)
+            .find(|&p| inner(p))
+            .or_else(|| pts.first().map(|&(_, p)| p))
+    };
+    let mut p0 = (start.0.clamp(lo1, hi1), start.1.clamp(lo2, hi2));
+    let mut start_searched = false;
+    if !cost(p0).is_finite() {
+        start_searched = true;
+        if let Some(p) = grid_best() {
+            p0 = p;
         }
-        true
-    });
+    }
+    let mut v = vec![0.0; data.pos.len()];
+    let mut solve = |p0: (f64, f64)| -> FitOutcome {
+        let spec = [
+            ParamSpec::log("sigma_s1_prime_per_mm", p0.0, lo1, hi1),
+            ParamSpec::log("sigma_s2_prime_per_mm", p0.1, lo2, hi2),
+        ];
+        minimize(&spec, data.pos.len(), &lm, |p, r| {
+            let Ok(tr) = problem.trial(p[0], p[1]) else {
+                return false;
+            };
+            values(&tr.kernel, &mut v);
+            for (i, ri) in r.iter_mut().enumerate() {
+                if !(v[i] > 0.0 && v[i].is_finite()) {
+                    return false;
+                }
+                *ri = residual(v[i], &data, i);
+            }
+            true
+        })
+    };
+    // Ranked by: converged off the box with a plausible χ², then lower cost.
+    let rank = |o: &FitOutcome| {
+        let good = o.stop.converged()
+            && !o.at_bound.iter().any(|&b| b)
+            && !(linear && o.reduced_chi2 > MAX_REDUCED_CHI2);
+        (good, -o.cost)
+    };
+    let mut out = solve(p0);
+    // A solve that stalls, ends on the box or cannot describe the profile is restarted once
+    // from the best grid point (the diffusion start can lie in another basin); the better end
+    // is kept.
+    let mut restarted = false;
+    if !rank(&out).0 {
+        if let Some(p) = grid_best().filter(|&p| p != p0) {
+            restarted = true;
+            let mut again = solve(p);
+            again.evaluations += out.evaluations;
+            if rank(&again).partial_cmp(&rank(&out)) == Some(std::cmp::Ordering::Greater) {
+                out = again;
+            } else {
+                out.evaluations = again.evaluations;
+            }
+        }
+    }
     let mut problems = Vec::new();
     if !out.stop.converged() {
         problems.push(format!("transport stage: {:?}", out.stop));
@@ -355,6 +427,12 @@ pub fn refine_transport(
         problems.push(format!(
             "transport stage: a σ's ended on the table's box (σ's1 in [{lo1:.3}, {hi1:.3}], σ's2 in [{lo2:.3}, {hi2:.3}] /mm at d = {d} mm)"
         ));
+    }
+    if restarted {
+        problems.push(
+            "transport stage: the first solve did not converge to a fit; restarted from a grid point"
+                .into(),
+        );
     }
     if start_searched {
         problems.push(format!(
