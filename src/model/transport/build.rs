@@ -7,19 +7,19 @@ use super::{TableQuality, TableSettings, TransportError, TransportTable};
 use crate::model::mc::{run_exits, ExitSink, Layer, McConfig};
 use crate::model::special::bessel_j0;
 
-/// What one (τ1, τ2) run gives: R̂1 on [b1][k] and Î on [b1][b2][k], with the relative standard
-/// error of each total R̂(0) on [b1][b2].
+/// What one (τ1, τ2) run gives: R̂1 on `[b1][k]` and Î on `[b1][b2][k]`, with the relative standard
+/// error of each total R̂(0) on `[b1][b2]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NodeRun {
     /// τ1 = σ's1·d.
     pub tau1: f64,
     /// τ2 = σ's2·d.
     pub tau2: f64,
-    /// R̂1 per photon launched, [b1][k].
+    /// R̂1 per photon launched, `[b1][k]`.
     pub direct: Vec<f64>,
-    /// Î per photon launched, [b1][b2][k].
+    /// Î per photon launched, `[b1][b2][k]`.
     pub indirect: Vec<f64>,
-    /// Relative standard error of R̂1(0) + Î(0), [b1][b2].
+    /// Relative standard error of R̂1(0) + Î(0), `[b1][b2]`.
     pub relative_stderr_total: Vec<f64>,
     /// Transport steps.
     pub steps: u64,

@@ -302,9 +302,9 @@ pub struct TableQuality {
 pub struct TransportTable {
     settings: TableSettings,
     quality: TableQuality,
-    /// [τ1][b1][k].
+    /// `[τ1][b1][k]`.
     direct: Vec<f64>,
-    /// [τ1][τ2][b1][b2][k].
+    /// `[τ1][τ2][b1][b2][k]`.
     indirect: Vec<f64>,
 }
 
