@@ -23,6 +23,8 @@ use crate::fit::maps::{
 use crate::fit::refine::{refine_with, RefineInputs};
 use crate::fit::report::{svg_with, FitReport};
 use crate::fit::seed::{seed, SeedSettings, Totals};
+use crate::fit::transport::{refine_transport, TransportInputs, TransportStage};
+use crate::model::transport::skin_table;
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::model::separation::noise::SplitNoise;
@@ -637,11 +639,58 @@ pub struct RegionInput<'a> {
 // The session and `fit --session` pass their pieces from different owners (a live
 // measurement, files read back), so they are arguments rather than one borrowed struct.
 #[allow(clippy::too_many_arguments)]
+/// The transport stage of one channel on the built-in table, from the refinement's estimate
+/// (else the seed's, else the table's centre), with the totals the refinement's noise
+/// correction settled on.
+fn transport_stage(
+    profile: &Profile,
+    totals: Totals,
+    sd: &crate::fit::seed::SeedResult,
+    rf: Option<&crate::fit::refine::Refined>,
+    settings: &SeedSettings,
+    inputs: &RefineInputs,
+) -> Result<TransportStage, FitError> {
+    let table = skin_table().map_err(|e| FitError::BadSetting {
+        name: "fit.transport",
+        text: "true".into(),
+        why: e.to_string(),
+    })?;
+    let start = rf
+        .and_then(|r| r.estimate)
+        .or(sd.estimate)
+        .map(|e| (e.top.sigma_s_prime_per_mm, e.bottom.sigma_s_prime_per_mm))
+        .unwrap_or_else(|| {
+            let [(a, b), (c, d), ..] = table.ranges(settings.thickness_mm);
+            ((a * b).sqrt(), (c * d).sqrt())
+        });
+    let totals = match rf.and_then(|r| r.inputs.noise_correction.as_ref()) {
+        Some(n) => Totals::new(n.r_direct, n.r_indirect)?,
+        None => totals,
+    };
+    let plain = RefineInputs {
+        noise: None,
+        ..inputs.clone()
+    };
+    refine_transport(
+        profile,
+        totals,
+        start,
+        settings,
+        &plain,
+        TransportInputs {
+            table,
+            g: table.settings().g,
+            bin_mm: None,
+        },
+    )
+}
+
 pub fn fit_regions(
     dir: &Path,
     regions: &[RegionInput],
     settings: &SeedSettings,
     run_refine: bool,
+    run_transport: bool,
     truth: &[Option<Vec<TwoLayerTruth>>],
     reflectance: Option<(&Image, &Image)>,
     split_caveat: Option<String>,
@@ -675,9 +724,14 @@ pub fn fit_regions(
             } else {
                 None
             };
+            let tr = if run_transport {
+                Some(transport_stage(profile, totals, &sd, rf.as_ref(), settings, inputs)?)
+            } else {
+                None
+            };
             // The plot draws the refined model as fitted: through this channel's LSF.
             Ok((
-                FitReport::new(profile, settings, &sd, rf.as_ref()),
+                FitReport::new(profile, settings, &sd, rf.as_ref()).with_transport(tr.as_ref()),
                 svg_with(profile, settings, &sd, rf.as_ref(), inputs.lsf.as_ref()),
             ))
         })
@@ -895,6 +949,7 @@ pub fn refit_session(
         &regions,
         &settings,
         cfg.refine,
+        cfg.transport,
         &truths,
         images.as_ref().map(|(a, b)| (a, b)),
         split_caveat(manifest.config.separation.estimator, &cfg.split),
@@ -976,6 +1031,7 @@ pub(crate) fn fit_measured(
         &regions,
         &settings,
         cfg.fit.refine,
+        cfg.fit.transport,
         &truths,
         Some((&m.r_direct, &m.r_indirect)),
         super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),

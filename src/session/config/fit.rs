@@ -41,6 +41,9 @@ pub struct FitConfig {
     /// (`split = "pattern"` with a max/min separation and a noise model only; `docs/fit.md`,
     /// "The noise's max/min bias").
     pub noise_correction: bool,
+    /// After the refinement, fit the Monte Carlo transport model of the built-in table
+    /// (g = 0.9, η = 1.4: `docs/transport.md`); where it converges its layers are the result.
+    pub transport: bool,
 }
 
 impl Default for FitConfig {
@@ -55,6 +58,7 @@ impl Default for FitConfig {
             lsf: true,
             split: "pattern".into(),
             noise_correction: true,
+            transport: false,
         }
     }
 }
