@@ -180,7 +180,13 @@ fn default_session_writes_every_file_and_matches_ground_truth() {
     let e = r.truth_error.expect("simulated rig reports error vs truth");
     assert!(e.direct_rel_rmse < 0.05, "direct {e:?}");
     assert!(e.global_rel_rmse < 0.05, "global {e:?}");
-    assert!(e.direct_rel_bias.abs() < 0.01, "direct bias {e:?}");
+    // The max/min's upward noise bias on the direct part (measured +1.36 %; +0.08 % with the
+    // camera's noise off, docs/simulator.md "Ground truth"): the transport skin's direct part
+    // is smaller (0.096 against diffusion's 0.151), so the same noise weighs more on it.
+    assert!(
+        e.direct_rel_bias > 0.0 && e.direct_rel_bias < 0.02,
+        "direct bias {e:?}"
+    );
     assert!(e.global_rel_bias.abs() < 0.01, "global bias {e:?}");
     assert!(e.pixels > 50_000);
     // The split truth and the layers' light hold the same light.
@@ -245,7 +251,7 @@ fn default_session_measures_a_calibrated_line_profile() {
     }
     // Calibrated reflectance: each region's mean direct reflectance is the truth's (the split
     // the pattern makes), which the simulator gives in DN per unit radiance, plus the max/min's
-    // upward noise bias (measured +0.2 to +0.8 %, red's the largest).
+    // upward noise bias (measured +0.9 to +2.2 %, red's the largest).
     let truth: serde_json::Value = r.manifest.sim.as_ref().unwrap().truth.clone();
     let dn: Vec<f64> = serde_json::from_value(truth["dn_per_unit_radiance"].clone()).unwrap();
     let gt = read_image(&r.dir.join("truth/direct.exr")).unwrap();
@@ -255,7 +261,7 @@ fn default_session_measures_a_calibrated_line_profile() {
         for c in 0..3 {
             let rel = got.mean_direct[c] / (gt_mean[c] / dn[c]) - 1.0;
             assert!(
-                rel > 0.0 && rel < 0.012,
+                rel > 0.0 && rel < 0.03,
                 "{} channel {c}: {rel:+.4}",
                 reg.name
             );
@@ -266,8 +272,12 @@ fn default_session_measures_a_calibrated_line_profile() {
     assert_eq!(rd.shape(), gt.shape());
 }
 
+/// The default skin renders the Monte Carlo transport table, which the diffusion refinement
+/// does not invert: every region and channel still gets a valid estimate, scored against its
+/// band's layers, but not within a few percent. What holds is the top layer's scattering,
+/// biased low by 27–31 % in every region and channel (docs/fit.md, "The session's fit step").
 #[test]
-fn default_session_fits_every_region_and_channel_within_a_few_percent_of_its_layers() {
+fn default_session_fits_every_region_and_channel_against_its_bands_transport_truth() {
     let (_tmp, r) = default_session();
     let f = r
         .fit
@@ -282,9 +292,24 @@ fn default_session_fits_every_region_and_channel_within_a_few_percent_of_its_lay
         .map(|g| g.channels[0].truth.as_ref().unwrap().bottom_sigma_a_per_mm)
         .collect();
     assert_eq!(truth_bottom_sa, [0.025, 0.040, 0.032]);
+    let table = skinrig::model::transport::skin_table().unwrap();
     for g in &f.regions {
         assert_eq!(g.channels.len(), 3);
         for c in &g.channels {
+            // The truth is the table's: R1 = R̂1(0) and Î(0) at the band's layers.
+            let t = c.truth.as_ref().unwrap();
+            assert_eq!(t.kernels, skinrig::sim::KernelSource::Transport);
+            let k = table
+                .kernel(
+                    t.thickness_mm,
+                    t.top_sigma_s_prime_per_mm,
+                    t.top_sigma_a_per_mm,
+                    t.bottom_sigma_s_prime_per_mm,
+                    t.bottom_sigma_a_per_mm,
+                )
+                .unwrap();
+            assert_eq!(t.direct_reflectance, k.direct_reflectance());
+            assert_eq!(t.indirect_reflectance, k.indirect_reflectance());
             let fit = c.fit.as_ref().expect("a report");
             assert!(
                 fit.layer1.is_some() && fit.layer2.is_some(),
@@ -293,14 +318,16 @@ fn default_session_fits_every_region_and_channel_within_a_few_percent_of_its_lay
                 c.channel
             );
             let e = c.relative_error.expect("errors against the truth");
-            // Measured 3.7 % at worst (docs/fit.md, "The default session").
-            for (what, v) in [
-                ("σa1", e.top_sigma_a),
-                ("σ's1", e.top_sigma_s_prime),
-                ("σa2", e.bottom_sigma_a),
-                ("σ's2", e.bottom_sigma_s_prime),
-            ] {
-                assert!(v.abs() < 0.08, "{} {} {what}: {v:+.4}", g.name, c.channel);
+            // Measured −27.3 to −30.9 %.
+            assert!(
+                (-0.40..-0.20).contains(&e.top_sigma_s_prime),
+                "{} {} σ's1: {:+.4}",
+                g.name,
+                c.channel,
+                e.top_sigma_s_prime
+            );
+            for v in [e.top_sigma_a, e.bottom_sigma_a, e.bottom_sigma_s_prime] {
+                assert!(v.is_finite(), "{} {}: {e:?}", g.name, c.channel);
             }
             let plot = c.plot.as_ref().unwrap();
             assert!(r.dir.join(plot).is_file(), "{plot}");

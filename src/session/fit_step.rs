@@ -329,7 +329,7 @@ pub struct TruthSplit {
 
 /// [`TruthSplit`] of one channel's truth under `response`.
 pub fn truth_split(t: &TwoLayerTruth, response: &SeparationResponse) -> Option<TruthSplit> {
-    let m = t.model().ok()?;
+    let m = t.kernel().ok()?;
     let k_hat = |k: f64| m.direct_hankel(k) + m.indirect_hankel(k);
     let split = response.split(k_hat);
     let ideal = SeparationResponse::new(response.kind(), response.period_mm())

@@ -32,7 +32,10 @@ pub use settings::{
     FaultSettings, GaussianTerm, GeometrySettings, SceneChannel, SceneSettings, SimCameraSettings,
     SimProjectorSettings, SkinParams, TransportKernel,
 };
-pub use skin::{SkinBoundary, TwoLayerChannel, TwoLayerMedia, TwoLayerSkin, TwoLayerTruth};
+pub use skin::{
+    KernelSource, SkinBoundary, SkinKernel, TwoLayerChannel, TwoLayerMedia, TwoLayerSkin,
+    TwoLayerTruth,
+};
 
 use optics::{blur_plane, gaussian_kernel_1d, Edge, Homography, Warp, PAD};
 use rng::{Rng, Stream};
@@ -234,36 +237,26 @@ impl SimTruth {
     /// Fraction of channel `channel`'s global transport a pattern of spatial frequency
     /// `freq_per_mm` (cycles/mm on the subject) leaks into "direct": K̂(f).
     ///
-    /// In two-layer mode this is the continuous indirect kernel's Î(2πf)/Î(0) (the model is
+    /// In two-layer mode this is the continuous indirect kernel's Î(2πf)/Î(0) (the kernels are
     /// rebuilt from the recorded settings; NaN if that fails, which it cannot for a rig that was
     /// built from this configuration).
     pub fn kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
         match &self.config.scene.two_layer {
-            Some(t) => match t.model(channel) {
-                Ok(m) => {
-                    let i0 = m.indirect_reflectance();
-                    m.indirect_hankel(2.0 * std::f64::consts::PI * freq_per_mm) / i0
-                }
-                Err(_) => f64::NAN,
-            },
+            Some(t) => t
+                .kernel(channel)
+                .map_or(f64::NAN, |k| k.indirect_mtf(freq_per_mm)),
             None => self.config.scene.kernel.mtf(channel, freq_per_mm),
         }
     }
 
     /// K̂d(f) of channel `channel`'s direct kernel: R̂1(2πf)/R1 of the continuous top-layer
     /// profile in two-layer mode with `direct_spread`, else 1 (local direct light); NaN if the
-    /// recorded settings do not rebuild the model.
+    /// recorded settings do not rebuild the kernels.
     pub fn direct_kernel_mtf(&self, channel: SceneChannel, freq_per_mm: f64) -> f64 {
         match &self.config.scene.two_layer {
-            Some(t) if t.direct_spread => match t.model(channel) {
-                Ok(m) => {
-                    let top = m.top();
-                    top.diffusion()
-                        .hankel_reflectance(2.0 * std::f64::consts::PI * freq_per_mm)
-                        / top.diffusion().total_reflectance()
-                }
-                Err(_) => f64::NAN,
-            },
+            Some(t) if t.direct_spread => t
+                .kernel(channel)
+                .map_or(f64::NAN, |k| k.direct_mtf(freq_per_mm)),
             _ => 1.0,
         }
     }
@@ -699,9 +692,16 @@ impl SimRig {
             .collect()
     }
 
-    /// Two-layer mode: the model of a scene channel (for true profiles), else `None`.
+    /// Two-layer mode: the diffusion model of a scene channel's layers, else `None` (the
+    /// rendered kernels only with `kernels = "diffusion"`; see [`SimRig::two_layer_kernel`]).
     pub fn two_layer_model(&self, channel: SceneChannel) -> Option<&crate::model::TwoLayer> {
         self.skin.as_ref().map(|c| &c[channel.index()].model)
+    }
+
+    /// Two-layer mode: the continuous kernels plain skin's channel is rendered with, else
+    /// `None`.
+    pub fn two_layer_kernel(&self, channel: SceneChannel) -> Option<&skin::SkinKernel> {
+        self.skin.as_ref().map(|c| &c[channel.index()].kernel)
     }
 
     /// The ground truth split as a separation would split it: per medium (in
