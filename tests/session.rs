@@ -293,6 +293,7 @@ fn default_session_fits_every_region_and_channel_against_its_bands_transport_tru
         .collect();
     assert_eq!(truth_bottom_sa, [0.025, 0.040, 0.032]);
     let table = skinrig::model::transport::skin_table().unwrap();
+    let mut transport = 0;
     for g in &f.regions {
         assert_eq!(g.channels.len(), 3);
         for c in &g.channels {
@@ -318,21 +319,36 @@ fn default_session_fits_every_region_and_channel_against_its_bands_transport_tru
                 c.channel
             );
             let e = c.relative_error.expect("errors against the truth");
-            // Measured −27.3 to −30.9 %.
-            assert!(
-                (-0.40..-0.20).contains(&e.top_sigma_s_prime),
-                "{} {} σ's1: {:+.4}",
-                g.name,
-                c.channel,
-                e.top_sigma_s_prime
-            );
             for v in [e.top_sigma_a, e.bottom_sigma_a, e.bottom_sigma_s_prime] {
                 assert!(v.is_finite(), "{} {}: {e:?}", g.name, c.channel);
+            }
+            if fit.layers_from == "transport" {
+                transport += 1;
+                // The transport stage's σ's1: measured within +0.2 … +3.5 %.
+                assert!(
+                    e.top_sigma_s_prime.abs() < 0.05,
+                    "{} {} σ's1: {:+.4}",
+                    g.name,
+                    c.channel,
+                    e.top_sigma_s_prime
+                );
+            } else {
+                // The diffusion refinement on transport-made skin: measured −28.5 to −30.9 %.
+                assert!(
+                    (-0.40..-0.20).contains(&e.top_sigma_s_prime),
+                    "{} {} σ's1: {:+.4}",
+                    g.name,
+                    c.channel,
+                    e.top_sigma_s_prime
+                );
             }
             let plot = c.plot.as_ref().unwrap();
             assert!(r.dir.join(plot).is_file(), "{plot}");
         }
     }
+    // Measured: the transport stage is valid in 5 of the 9 (red in every band, green on the
+    // forehead and chin); the others stall and fall back to the refinement.
+    assert!(transport >= 4, "transport stage valid in {transport} of 9");
 }
 
 #[test]

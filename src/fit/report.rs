@@ -6,8 +6,9 @@
 //! matters most), the refinement with an LSF is fitted as the model convolved with it, so its
 //! curve is the convolved model, with the unblurred refined model beside it for comparison.
 //!
-//! The report's `layer1`/`layer2` are the refined estimate when the refinement converged,
-//! else the seed's (`layers_from` says which); both estimates are in `seed` and `refined`.
+//! The report's `layer1`/`layer2` are the transport stage's estimate when it ran and is valid,
+//! else the refined one when the refinement converged, else the seed's (`layers_from` says
+//! which); every stage's estimate is in `seed`, `refined` and `transport`.
 //! Non-finite numbers never appear: a value that does not exist is `null`.
 
 use std::fmt::Write as _;
@@ -209,7 +210,8 @@ pub struct FitReport {
     /// Whether the profile carried per-sample stderr (absolute weights) or not (unit weights,
     /// uncertainties scaled by the reduced χ²).
     pub has_stderr: bool,
-    /// "refined" or "seed": where `layer1`/`layer2` come from ("none" if neither is valid).
+    /// "transport", "refined" or "seed": where `layer1`/`layer2` come from, the last valid stage
+    /// ("none" if none is).
     pub layers_from: &'static str,
     /// Layer 1 (top).
     pub layer1: Option<LayerReport>,

@@ -19,7 +19,7 @@ use std::cell::{Cell, OnceCell};
 use serde::Serialize;
 
 use super::error::FitError;
-use super::lm::{minimize, FitOutcome, ParamSpec};
+use super::lm::{minimize, FitOutcome, ParamSpec, StopReason};
 use super::profile::{Geometry, Profile};
 use super::refine::{RefineInputs, MAX_REDUCED_CHI2};
 use super::seed::{
@@ -36,8 +36,17 @@ const SPLIT_ITERATIONS: usize = 60;
 /// check` shows errors of ~1e-5 of the peak beyond 5 mm).
 pub const MODEL_FLOOR: f64 = 3e-5;
 
-/// Points per axis of the grid a failed start or solve is restarted from.
-const GRID_POINTS: usize = 9;
+/// The split's residual row has this uncertainty, relative to R_direct (the separation's
+/// own error on a region mean is of this order or larger).
+const SPLIT_SIGMA: f64 = 1e-3;
+
+/// Most fresh solves that continue a stalled one.
+const STALL_RESTARTS: usize = 4;
+
+/// Points per axis of the grid the extra starts are chosen from.
+const GRID_POINTS: usize = 7;
+/// Solves from the best grid points besides the one from the start.
+const GRID_STARTS: usize = 2;
 
 /// Points of the scan that brackets the split's R1 when the last trial's does not.
 const SPLIT_SCAN: usize = 24;
@@ -126,6 +135,37 @@ impl Problem<'_> {
             sigma_a2: a2,
             kernel,
         })
+    }
+
+    /// The medium with R1 = `r` and I = total − r, and how far its split's direct part is from
+    /// R_direct (with a response; 0 without).
+    fn soft(&self, s1: f64, s2: f64, r: f64) -> Option<(Trial, f64)> {
+        let t = self.totals;
+        let total = t.r_direct + t.r_indirect;
+        let tr = self.at(s1, s2, r, total - r).ok()?;
+        let g = match self.response {
+            Some(resp) => {
+                resp.direct_fast(|k| tr.kernel.direct_hankel(k))
+                    + resp.direct_fast(|k| tr.kernel.indirect_hankel(k))
+                    - t.r_direct
+            }
+            None => 0.0,
+        };
+        g.is_finite().then_some((tr, g))
+    }
+
+    /// The R1 at (σ's1, σ's2) whose split comes nearest R_direct: the root where there is one,
+    /// else the best of a scan of (0, total).
+    fn best_r(&self, s1: f64, s2: f64) -> Option<f64> {
+        if let Ok(tr) = self.trial(s1, s2) {
+            return Some(tr.kernel.direct_reflectance());
+        }
+        let total = self.totals.r_direct + self.totals.r_indirect;
+        (1..SPLIT_SCAN)
+            .map(|j| total * j as f64 / SPLIT_SCAN as f64)
+            .filter_map(|r| self.soft(s1, s2, r).map(|(_, g)| (r, g.abs())))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(r, _)| r)
     }
 
     /// The trial meeting the constraint.
@@ -312,13 +352,21 @@ pub fn refine_transport(
         });
         k.line_with(line, transport.bin_mm, out);
     };
+    // With a split, R1 is a third parameter and the split a residual row of uncertainty
+    // SPLIT_SIGMA·R_direct: as a hard constraint it can be met only in a narrow band of
+    // (σ's1, σ's2), and a solver started outside the band cannot step into it.
+    let split = problem.response.is_some();
+    let split_row = |g: f64| g / (SPLIT_SIGMA * totals.r_direct);
     let cost = |p: (f64, f64)| -> f64 {
-        let Ok(tr) = problem.trial(p.0, p.1) else {
+        let Some((tr, g)) = problem
+            .best_r(p.0, p.1)
+            .and_then(|r| problem.soft(p.0, p.1, r))
+        else {
             return f64::INFINITY;
         };
         let mut v = vec![0.0; data.pos.len()];
         values(&tr.kernel, &mut v);
-        let mut c = 0.0;
+        let mut c = split_row(g).powi(2);
         for (i, &vi) in v.iter().enumerate() {
             if !(vi > 0.0 && vi.is_finite()) {
                 return f64::INFINITY;
@@ -330,7 +378,7 @@ pub fn refine_transport(
     // The best point of a log grid over the table's box (computed only when needed) whose
     // neighbourhood also meets the totals: a point on the edge of the region where they can be
     // met gives the solver no finite differences to step on.
-    let grid_best = || -> Option<(f64, f64)> {
+    let grid_starts = || -> Vec<(f64, f64)> {
         let n = GRID_POINTS;
         let node = |lo: f64, hi: f64, j: usize| lo * (hi / lo).powf(j as f64 / (n - 1) as f64);
         let mut pts: Vec<(f64, (f64, f64))> = Vec::with_capacity(n * n);
@@ -354,35 +402,59 @@ pub fn refine_transport(
             .iter()
             .all(|&(f1, f2)| cost((p.0 * f1, p.1 * f2)).is_finite())
         };
-        pts.iter()
+        let mut best: Vec<(f64, f64)> = pts
+            .iter()
             .map(|&(_, p)| p)
-            .find(|&p| inner(p))
-            .or_else(|| pts.first().map(|&(_, p)| p))
+            .filter(|&p| inner(p))
+            .take(GRID_STARTS)
+            .collect();
+        if best.is_empty() {
+            best.extend(pts.first().map(|&(_, p)| p));
+        }
+        best
     };
+    let starts_cell: OnceCell<Vec<(f64, f64)>> = OnceCell::new();
+    let starts = || starts_cell.get_or_init(grid_starts);
     let mut p0 = (start.0.clamp(lo1, hi1), start.1.clamp(lo2, hi2));
     let mut start_searched = false;
     if !cost(p0).is_finite() {
         start_searched = true;
-        if let Some(p) = grid_best() {
+        if let Some(&p) = starts().first() {
             p0 = p;
         }
     }
     let mut v = vec![0.0; data.pos.len()];
-    let mut solve = |p0: (f64, f64)| -> FitOutcome {
-        let spec = [
+    let total = totals.r_direct + totals.r_indirect;
+    let mut solve = |p0: (f64, f64), r_start: Option<f64>| -> FitOutcome {
+        let mut spec = vec![
             ParamSpec::log("sigma_s1_prime_per_mm", p0.0, lo1, hi1),
             ParamSpec::log("sigma_s2_prime_per_mm", p0.1, lo2, hi2),
         ];
-        minimize(&spec, data.pos.len(), &lm, |p, r| {
-            let Ok(tr) = problem.trial(p[0], p[1]) else {
+        if split {
+            let r0 = r_start
+                .or_else(|| problem.best_r(p0.0, p0.1))
+                .unwrap_or(totals.r_direct);
+            spec.push(ParamSpec::log("r1", r0, 1e-3 * total, total * (1.0 - 1e-9)));
+        }
+        let m = data.pos.len() + usize::from(split);
+        minimize(&spec, m, &lm, |p, r| {
+            let trial = if split {
+                problem.soft(p[0], p[1], p[2])
+            } else {
+                problem.trial(p[0], p[1]).ok().map(|t| (t, 0.0))
+            };
+            let Some((tr, g)) = trial else {
                 return false;
             };
             values(&tr.kernel, &mut v);
-            for (i, ri) in r.iter_mut().enumerate() {
+            for (i, ri) in r.iter_mut().enumerate().take(v.len()) {
                 if !(v[i] > 0.0 && v[i].is_finite()) {
                     return false;
                 }
                 *ri = residual(v[i], &data, i);
+            }
+            if split {
+                r[v.len()] = split_row(g);
             }
             true
         })
@@ -394,21 +466,42 @@ pub fn refine_transport(
             && !(linear && o.reduced_chi2 > MAX_REDUCED_CHI2);
         (good, -o.cost)
     };
-    let mut out = solve(p0);
-    // A solve that stalls, ends on the box or cannot describe the profile is restarted once
-    // from the best grid point (the diffusion start can lie in another basin); the better end
-    // is kept.
-    let mut restarted = false;
-    if !rank(&out).0 {
-        if let Some(p) = grid_best().filter(|&p| p != p0) {
-            restarted = true;
-            let mut again = solve(p);
+    // A stall (no step lowers the cost at the finite-difference scale: the table's stencils
+    // move at its nodes) is continued by fresh solves from where it stopped while they gain.
+    let mut solve_on = |p0: (f64, f64)| -> FitOutcome {
+        let mut out = solve(p0, None);
+        for _ in 0..STALL_RESTARTS {
+            if out.stop != StopReason::Stalled {
+                break;
+            }
+            let r = split.then(|| out.params[2]);
+            let mut again = solve((out.params[0], out.params[1]), r);
             again.evaluations += out.evaluations;
-            if rank(&again).partial_cmp(&rank(&out)) == Some(std::cmp::Ordering::Greater) {
+            again.iterations += out.iterations;
+            if again.cost < out.cost * (1.0 - 1e-9) {
                 out = again;
             } else {
                 out.evaluations = again.evaluations;
+                break;
             }
+        }
+        out
+    };
+    let mut out = solve_on(p0);
+    // A solve that stalls, ends on the box or cannot describe the profile is repeated from the
+    // best grid points, and the best end kept: the totals can be met in a narrow band of
+    // (σ's1, σ's2) only, and the refinement's start can lie outside it or in another basin.
+    let mut restarted = false;
+    let retry = !rank(&out).0;
+    let extra: &[(f64, f64)] = if retry { starts() } else { &[] };
+    for &p in extra.iter().filter(|&&p| p != p0) {
+        let mut again = solve_on(p);
+        again.evaluations += out.evaluations;
+        if rank(&again).partial_cmp(&rank(&out)) == Some(std::cmp::Ordering::Greater) {
+            restarted = true;
+            out = again;
+        } else {
+            out.evaluations = again.evaluations;
         }
     }
     let mut problems = Vec::new();
@@ -430,7 +523,7 @@ pub fn refine_transport(
     }
     if restarted {
         problems.push(
-            "transport stage: the first solve did not converge to a fit; restarted from a grid point"
+            "transport stage: a solve from a grid point ended better than the one from the start"
                 .into(),
         );
     }
@@ -441,7 +534,23 @@ pub fn refine_transport(
         ));
     }
     let (s1, s2) = (out.params[0], out.params[1]);
-    let end = problem.trial(s1, s2);
+    let end = if split {
+        let r1 = out.params[2];
+        match problem.soft(s1, s2, r1) {
+            Some((tr, g)) => {
+                if split_row(g).abs() > 3.0 {
+                    problems.push(format!(
+                        "transport stage: the model's split misses R_direct by {:.2} % at the end",
+                        100.0 * g / totals.r_direct
+                    ));
+                }
+                Ok(tr)
+            }
+            None => Err(format!("no medium has R1 = {r1:.4} at this scattering")),
+        }
+    } else {
+        problem.trial(s1, s2)
+    };
     let (estimate, split) = match &end {
         Ok(tr) => {
             let layer = |sa: f64, sp: f64, refl: f64, thickness: Option<f64>| LayerEstimate {

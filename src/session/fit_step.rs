@@ -24,10 +24,10 @@ use crate::fit::refine::{refine_with, RefineInputs};
 use crate::fit::report::{svg_with, FitReport};
 use crate::fit::seed::{seed, SeedSettings, Totals};
 use crate::fit::transport::{refine_transport, TransportInputs, TransportStage};
-use crate::model::transport::skin_table;
 use crate::fit::{FitError, Profile};
 use crate::image::Image;
 use crate::model::separation::noise::SplitNoise;
+use crate::model::transport::skin_table;
 use crate::model::{PatternKind, SampledGeometry, SeparationResponse};
 use crate::sim::skin::TwoLayerTruth;
 
@@ -641,7 +641,7 @@ pub struct RegionInput<'a> {
 #[allow(clippy::too_many_arguments)]
 /// The transport stage of one channel on the built-in table, from the refinement's estimate
 /// (else the seed's, else the table's centre), with the totals the refinement's noise
-/// correction settled on.
+/// correction settled on; `None` (logged) where the fit's η is not the table's.
 fn transport_stage(
     profile: &Profile,
     totals: Totals,
@@ -649,12 +649,16 @@ fn transport_stage(
     rf: Option<&crate::fit::refine::Refined>,
     settings: &SeedSettings,
     inputs: &RefineInputs,
-) -> Result<TransportStage, FitError> {
+) -> Result<Option<TransportStage>, FitError> {
     let table = skin_table().map_err(|e| FitError::BadSetting {
         name: "fit.transport",
         text: "true".into(),
         why: e.to_string(),
     })?;
+    if let Err(e) = table.check_medium(table.settings().g, settings.eta) {
+        info!("transport stage skipped: {e} (the built-in table's)");
+        return Ok(None);
+    }
     let start = rf
         .and_then(|r| r.estimate)
         .or(sd.estimate)
@@ -683,6 +687,7 @@ fn transport_stage(
             bin_mm: None,
         },
     )
+    .map(Some)
 }
 
 pub fn fit_regions(
@@ -725,7 +730,7 @@ pub fn fit_regions(
                 None
             };
             let tr = if run_transport {
-                Some(transport_stage(profile, totals, &sd, rf.as_ref(), settings, inputs)?)
+                transport_stage(profile, totals, &sd, rf.as_ref(), settings, inputs)?
             } else {
                 None
             };
