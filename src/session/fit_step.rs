@@ -639,6 +639,25 @@ pub struct RegionInput<'a> {
 // The session and `fit --session` pass their pieces from different owners (a live
 // measurement, files read back), so they are arguments rather than one borrowed struct.
 #[allow(clippy::too_many_arguments)]
+/// Which stages after the seed a session's fit runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stages {
+    /// The joint diffusion refinement.
+    pub refine: bool,
+    /// The transport stage on the built-in table.
+    pub transport: bool,
+}
+
+impl Stages {
+    /// The stages `[fit]` asks for.
+    pub fn of(cfg: &FitConfig) -> Self {
+        Self {
+            refine: cfg.refine,
+            transport: cfg.transport,
+        }
+    }
+}
+
 /// The transport stage of one channel on the built-in table, from the refinement's estimate
 /// (else the seed's, else the table's centre), with the totals the refinement's noise
 /// correction settled on; `None` (logged) where the fit's η is not the table's.
@@ -694,8 +713,7 @@ pub fn fit_regions(
     dir: &Path,
     regions: &[RegionInput],
     settings: &SeedSettings,
-    run_refine: bool,
-    run_transport: bool,
+    stages: Stages,
     truth: &[Option<Vec<TwoLayerTruth>>],
     reflectance: Option<(&Image, &Image)>,
     split_caveat: Option<String>,
@@ -724,12 +742,12 @@ pub fn fit_regions(
             let sd = seed(profile, totals, settings)?;
             let none = RefineInputs::default();
             let inputs = reg.inputs.get(c).unwrap_or(&none);
-            let rf = if run_refine {
+            let rf = if stages.refine {
                 Some(refine_with(profile, totals, &sd, settings, inputs)?)
             } else {
                 None
             };
-            let tr = if run_transport {
+            let tr = if stages.transport {
                 transport_stage(profile, totals, &sd, rf.as_ref(), settings, inputs)?
             } else {
                 None
@@ -953,8 +971,7 @@ pub fn refit_session(
         out,
         &regions,
         &settings,
-        cfg.refine,
-        cfg.transport,
+        Stages::of(&cfg),
         &truths,
         images.as_ref().map(|(a, b)| (a, b)),
         split_caveat(manifest.config.separation.estimator, &cfg.split),
@@ -1035,8 +1052,7 @@ pub(crate) fn fit_measured(
         dir,
         &regions,
         &settings,
-        cfg.fit.refine,
-        cfg.fit.transport,
+        Stages::of(&cfg.fit),
         &truths,
         Some((&m.r_direct, &m.r_indirect)),
         super::fit_step::split_caveat(cfg.separation.estimator, &cfg.fit.split),
