@@ -44,7 +44,7 @@ const SPLIT_SIGMA: f64 = 1e-3;
 const STALL_RESTARTS: usize = 4;
 
 /// Points per axis of the grid the extra starts are chosen from.
-const GRID_POINTS: usize = 7;
+const GRID_POINTS: usize = 9;
 /// Solves from the best grid points besides the one from the start.
 const GRID_STARTS: usize = 2;
 
@@ -160,6 +160,8 @@ impl Problem<'_> {
         if let Ok(tr) = self.trial(s1, s2) {
             return Some(tr.kernel.direct_reflectance());
         }
+        // Without a split R1 is R_direct: nothing else meets the totals.
+        self.response?;
         let total = self.totals.r_direct + self.totals.r_indirect;
         (1..SPLIT_SCAN)
             .map(|j| total * j as f64 / SPLIT_SCAN as f64)
