@@ -2,13 +2,14 @@
 //! ([`crate::model::transport`]) instead of the diffusion models, started from the diffusion
 //! refinement (`docs/fit.md`, "The transport stage").
 //!
-//! Free parameters: σ's1 and σ's2 (log scale, in the table's box at the given thickness). The
-//! totals are hard constraints as in the diffusion refinement: for a trial (σ's1, σ's2), σa1 is
-//! the absorption whose top-layer light R̂1(0) is R1 and σa2 the one whose indirect light Î(0)
-//! is I (both monotone one-dimensional roots in the table). Without a separation response
-//! R1 = R_direct and I = R_indirect; with one, R1 is found so that the split's direct part
-//! D(R̂1) + D(Î) is R_direct with R1 + I = R_direct + R_indirect (secant steps from the
-//! fixed point with frozen direct fractions, as [`crate::fit::refine::layers_at_with`]).
+//! Free parameters: σ's1 and σ's2 (log scale, in the table's box at the given thickness). For a
+//! trial, σa1 is the absorption whose top-layer light R̂1(0) is R1 and σa2 the one whose
+//! indirect light Î(0) is I (both monotone one-dimensional roots in the table). Without a
+//! separation response R1 = R_direct and I = R_indirect: the totals are hard constraints, as in
+//! the diffusion refinement. With one, R1 is a third free parameter, I = R_direct + R_indirect −
+//! R1, and the split's direct part D(R̂1) + D(Î) = R_direct is a residual row of uncertainty
+//! [`SPLIT_SIGMA`]·R_direct (met hard, it holds only in a narrow band of (σ's1, σ's2) that a
+//! solver started outside cannot step into); starts take the R1 of the split's root there.
 //!
 //! Residuals are the refinement's: (model − y)/stderr with per-sample uncertainties, ln model −
 //! ln y with unit weights without. Transport holds at the source, so no sample is excluded
@@ -38,7 +39,7 @@ pub const MODEL_FLOOR: f64 = 3e-5;
 
 /// The split's residual row has this uncertainty, relative to R_direct (the separation's
 /// own error on a region mean is of this order or larger).
-const SPLIT_SIGMA: f64 = 1e-3;
+pub const SPLIT_SIGMA: f64 = 1e-3;
 
 /// Most fresh solves that continue a stalled one.
 const STALL_RESTARTS: usize = 4;
@@ -154,52 +155,25 @@ impl Problem<'_> {
         g.is_finite().then_some((tr, g))
     }
 
-    /// The R1 at (σ's1, σ's2) whose split comes nearest R_direct: the root where there is one,
-    /// else the best of a scan of (0, total).
+    /// The R1 at (σ's1, σ's2) whose split comes nearest R_direct: the root of D(R1) = R_direct
+    /// where one is bracketed (from the last root's neighbourhood, trials move little, else by a
+    /// scan of (0, total); the direct part grows with R1, the top layer's light following the
+    /// pattern more than the light from below), else the scan point nearest it. Without a split
+    /// R1 is R_direct: nothing else meets the totals.
     fn best_r(&self, s1: f64, s2: f64) -> Option<f64> {
-        if let Ok(tr) = self.trial(s1, s2) {
-            return Some(tr.kernel.direct_reflectance());
-        }
-        // Without a split R1 is R_direct: nothing else meets the totals.
-        self.response?;
-        let total = self.totals.r_direct + self.totals.r_indirect;
-        (1..SPLIT_SCAN)
-            .map(|j| total * j as f64 / SPLIT_SCAN as f64)
-            .filter_map(|r| self.soft(s1, s2, r).map(|(_, g)| (r, g.abs())))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(r, _)| r)
-    }
-
-    /// The trial meeting the constraint.
-    fn trial(&self, s1: f64, s2: f64) -> Result<Trial, String> {
-        let t = self.totals;
-        let Some(resp) = self.response else {
+        if self.response.is_none() {
             return self
-                .at(s1, s2, t.r_direct, t.r_indirect)
-                .map_err(|e| e.to_string());
-        };
-        let total = t.r_direct + t.r_indirect;
-        // D(R1) − R_direct for the model with R1 = r, I = total − r; `None` where no absorption
-        // meets (r, total − r).
-        let excess = |r: f64| -> Option<(Trial, f64)> {
-            let tr = self.at(s1, s2, r, total - r).ok()?;
-            let d1 = resp.direct_fast(|k| tr.kernel.direct_hankel(k));
-            let di = resp.direct_fast(|k| tr.kernel.indirect_hankel(k));
-            let g = d1 + di - t.r_direct;
-            g.is_finite().then_some((tr, g))
-        };
-        // A bracket of the root: from the last trial's R1 (trials move little), else a scan of
-        // (0, total); the direct part grows with R1 (the top layer's light follows the
-        // pattern more than the light from below).
-        let mut points: Vec<(f64, f64)> = Vec::new();
-        if let Some(r) = self.last_r1.get().filter(|&r| r > 0.0 && r < total) {
-            for f in [1.0, 0.98, 1.02] {
-                let rr = (r * f).min(total * (1.0 - 1e-9));
-                if let Some((_, g)) = excess(rr) {
-                    points.push((rr, g));
-                }
-            }
+                .trial(s1, s2)
+                .ok()
+                .map(|t| t.kernel.direct_reflectance());
         }
+        let total = self.totals.r_direct + self.totals.r_indirect;
+        let point = |r: f64| self.soft(s1, s2, r).map(|(_, g)| (r, g));
+        let scan = || -> Vec<(f64, f64)> {
+            (1..SPLIT_SCAN)
+                .filter_map(|j| point(total * j as f64 / SPLIT_SCAN as f64))
+                .collect()
+        };
         let bracket = |pts: &[(f64, f64)]| -> Option<((f64, f64), (f64, f64))> {
             let mut v: Vec<(f64, f64)> = pts.to_vec();
             v.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -207,20 +181,35 @@ impl Problem<'_> {
                 .find(|w| w[0].1 <= 0.0 && w[1].1 >= 0.0)
                 .map(|w| (w[0], w[1]))
         };
-        if bracket(&points).is_none() {
-            for j in 1..SPLIT_SCAN {
-                let r = total * j as f64 / SPLIT_SCAN as f64;
-                if let Some((_, g)) = excess(r) {
-                    points.push((r, g));
-                }
-            }
+        let mut points: Vec<(f64, f64)> = Vec::new();
+        if let Some(r) = self.last_r1.get().filter(|&r| r > 0.0 && r < total) {
+            points.extend(
+                [1.0, 0.98, 1.02]
+                    .iter()
+                    .filter_map(|f| point((r * f).min(total * (1.0 - 1e-9)))),
+            );
         }
-        let Some(((mut a, mut ga), (mut b, mut gb))) = bracket(&points) else {
-            return Err(format!(
-                "no R1 in (0, {total:.4}) gives a direct part of {:.4} with both totals met",
-                t.r_direct
-            ));
-        };
+        let mut scanned = None;
+        if bracket(&points).is_none() {
+            let sc = scan();
+            points.extend_from_slice(&sc);
+            scanned = Some(sc);
+        }
+        if let Some(root) = bracket(&points).and_then(|br| self.split_root(s1, s2, br)) {
+            return Some(root);
+        }
+        scanned
+            .unwrap_or_else(scan)
+            .into_iter()
+            .min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .map(|(r, _)| r)
+    }
+
+    /// The root of D(R1) = R_direct in a bracket ((a, g(a)), (b, g(b))) by Illinois steps, as
+    /// the R1 = R̂1(0) of the medium there; `None` where a step cannot be evaluated or the steps
+    /// run out.
+    fn split_root(&self, s1: f64, s2: f64, br: ((f64, f64), (f64, f64))) -> Option<f64> {
+        let ((mut a, mut ga), (mut b, mut gb)) = br;
         let mut side = 0i8;
         for _ in 0..SPLIT_ITERATIONS {
             let mut c = if gb != ga {
@@ -231,14 +220,10 @@ impl Problem<'_> {
             if !(c > a && c < b) {
                 c = 0.5 * (a + b);
             }
-            let Some((tr, gc)) = excess(c) else {
-                return Err(format!(
-                    "the split's model cannot be evaluated at R1 = {c:.4}"
-                ));
-            };
+            let (tr, gc) = self.soft(s1, s2, c)?;
             if gc.abs() <= 1e-13 || (b - a) <= 1e-12 * c {
                 self.last_r1.set(Some(c));
-                return Ok(tr);
+                return Some(tr.kernel.direct_reflectance());
             }
             if gc < 0.0 {
                 (a, ga) = (c, gc);
@@ -254,7 +239,14 @@ impl Problem<'_> {
                 side = 1;
             }
         }
-        Err(format!("no split fixed point in {SPLIT_ITERATIONS} passes"))
+        None
+    }
+
+    /// The medium meeting the totals without a split: R1 = R_direct, I = R_indirect.
+    fn trial(&self, s1: f64, s2: f64) -> Result<Trial, String> {
+        let t = self.totals;
+        self.at(s1, s2, t.r_direct, t.r_indirect)
+            .map_err(|e| e.to_string())
     }
 }
 
